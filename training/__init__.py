@@ -1,0 +1,1 @@
+"""Training of the bundled default model on procedurally generated stereo scenes (not installed)."""

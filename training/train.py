@@ -1,0 +1,128 @@
+"""Train the ``tiny`` ICVP preset on procedural scenes (CPU friendly, resumable, time-boxed).
+
+    python -m training.train --out runs/tiny --minutes 90 [--resume]
+
+Loss: smooth L1 (paper), Adam, gradient clipping at max norm 0.1 (paper), learning rate
+halved at fixed fractions of the time budget. Checkpoints are written in the authors'
+format (``model_state_dict``, ``epoch``, ``optimizer``) to ``OUT/last.pt``; the log with
+validation EPE on held-out generated scenes goes to ``OUT/log.txt``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from icvp_infer.export import build_model, load_state_dict
+
+from .scenes import SceneConfig, SceneGenerator, load_photographs
+
+VAL_SEED = 10_000_019  # held-out scenes: a seed range training never uses
+
+
+def to_batch(samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[torch.Tensor, ...]:
+    left = torch.from_numpy(np.stack([s[0] for s in samples])).permute(0, 3, 1, 2).float()
+    right = torch.from_numpy(np.stack([s[1] for s in samples])).permute(0, 3, 1, 2).float()
+    disp = torch.from_numpy(np.stack([s[2] for s in samples]))[:, None]
+    return left, right, disp
+
+
+def validation_epe(model: torch.nn.Module, batches: list[tuple[torch.Tensor, ...]]) -> float:
+    model.eval()
+    errors = []
+    with torch.no_grad():
+        for left, right, gt in batches:
+            errors.append((model(left, right) - gt).abs().mean().item())
+    model.train()
+    return float(np.mean(errors))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--minutes", type=float, default=60.0)
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--batch", type=int, default=2)
+    p.add_argument("--height", type=int, default=192)
+    p.add_argument("--width", type=int, default=288)
+    p.add_argument("--max-disp", type=int, default=96)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--clip", type=float, default=0.1)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--val-every", type=int, default=200)
+    args = p.parse_args()
+
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    args.out.mkdir(parents=True, exist_ok=True)
+    ckpt_path, log_path = args.out / "last.pt", args.out / "log.txt"
+
+    model = build_model("tiny", max_disp=args.max_disp).train()
+    optim = torch.optim.Adam(model.parameters(), lr=args.lr)
+    step, elapsed_before = 0, 0.0
+    if args.resume and ckpt_path.exists():
+        ck = torch.load(ckpt_path, weights_only=True)
+        load_state_dict(model, ck["model_state_dict"])
+        optim.load_state_dict(ck["optimizer"])
+        step, elapsed_before = ck["step"], ck["elapsed_s"]
+        model.train()
+
+    photos = load_photographs()
+    cfg = SceneConfig(height=args.height, width=args.width, max_disp=args.max_disp)
+    train_gen = SceneGenerator(cfg, seed=args.seed * 1_000_003 + step, photos=photos)
+    val_gen = SceneGenerator(cfg, seed=VAL_SEED, photos=photos)
+    val_batches = [to_batch([val_gen.sample() for _ in range(2)]) for _ in range(6)]
+
+    budget = args.minutes * 60
+    start = time.time()
+    last_save = start
+
+    def save() -> None:
+        tmp = ckpt_path.with_suffix(".tmp")
+        torch.save({"model_state_dict": model.state_dict(), "epoch": step, "optimizer": optim.state_dict(),
+                    "step": step, "elapsed_s": elapsed_before + time.time() - start,
+                    "train_args": {k: str(v) for k, v in vars(args).items()}}, tmp)
+        tmp.replace(ckpt_path)
+
+    with log_path.open("a") as log:
+        while True:
+            elapsed = elapsed_before + time.time() - start
+            if time.time() - start >= budget:
+                break
+            frac = elapsed / max(elapsed_before + budget, 1.0)
+            lr = args.lr * 0.5 ** sum(frac > m for m in (0.6, 0.75, 0.85, 0.93))
+            for group in optim.param_groups:
+                group["lr"] = lr
+            left, right, gt = to_batch([train_gen.sample() for _ in range(args.batch)])
+            pred = model(left, right)
+            valid = gt < args.max_disp - 1
+            loss = F.smooth_l1_loss(pred[valid], gt[valid])
+            optim.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)
+            optim.step()
+            step += 1
+            if step % 20 == 0:
+                log.write(json.dumps({"step": step, "loss": round(loss.item(), 4), "lr": lr,
+                                      "elapsed_s": round(elapsed)}) + "\n")
+                log.flush()
+            if step % args.val_every == 0:
+                log.write(json.dumps({"step": step, "val_epe": round(validation_epe(model, val_batches), 4)}) + "\n")
+                log.flush()
+            if time.time() - last_save > 300:
+                save()
+                last_save = time.time()
+        save()
+        log.write(json.dumps({"step": step, "val_epe": round(validation_epe(model, val_batches), 4),
+                              "done": True}) + "\n")
+
+
+if __name__ == "__main__":
+    main()

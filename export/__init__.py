@@ -12,3 +12,7 @@ __all__ = [
     "build_model", "count_parameters", "get_preset", "infer_config", "load_checkpoint",
     "load_state_dict",
 ]
+
+from .onnx_export import ExportError, ExportReport, ExportValidationError, export_onnx, sha256_file  # noqa: E402
+
+__all__ += ["ExportError", "ExportReport", "ExportValidationError", "export_onnx", "sha256_file"]

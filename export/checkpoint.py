@@ -40,7 +40,8 @@ def read_checkpoint(path: str | os.PathLike[str], *, trusted: bool = False) -> o
             ) from exc
         raise CheckpointError(f"cannot read checkpoint {path}: not a valid PyTorch file") from exc
     except Exception as exc:  # zip/pickle/EOF errors of a corrupt file
-        raise CheckpointError(f"cannot read checkpoint {path}: not a valid PyTorch file ({type(exc).__name__})") from exc
+        reason = type(exc).__name__
+        raise CheckpointError(f"cannot read checkpoint {path}: not a valid PyTorch file ({reason})") from exc
 
 
 def extract_state_dict(obj: object) -> dict[str, torch.Tensor]:

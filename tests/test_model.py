@@ -201,7 +201,6 @@ def test_correlation_matches_inplace_formulation(w):
 def test_transposed_cna_matches_output_size(skip_size):
     torch.manual_seed(0)
     block = CNA(4, 3, deconv=True).eval()
-    skip = torch.zeros(1, 3, *skip_size)
     x = torch.randn(1, 4, (skip_size[0] + 1) // 2, (skip_size[1] + 1) // 2)
     ref = block.conv(x, output_size=list(skip_size))
     ours = block.conv(x)[:, :, : skip_size[0], : skip_size[1]]

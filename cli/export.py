@@ -1,0 +1,76 @@
+"""icvp-export: ICVP checkpoint (authors' format) -> validated ONNX graph."""
+
+from __future__ import annotations
+
+import enum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from .common import fail, make_app, one_line, run_app
+
+PROG = "icvp-export"
+app = make_app(__doc__)
+
+
+class Variant(str, enum.Enum):
+    auto = "auto"
+    paper = "paper"
+    general = "general"
+    tiny = "tiny"
+
+
+class Preset(str, enum.Enum):
+    paper = "paper"
+    general = "general"
+    tiny = "tiny"
+
+
+@app.command()
+def main(
+    checkpoint: Annotated[Path | None, typer.Argument(help="Checkpoint written by the authors' code (.pt).")] = None,
+    output: Annotated[Path, typer.Option("-o", "--output", help="The .onnx file to write.")] = Path("icvp.onnx"),
+    variant: Annotated[Variant, typer.Option(help="Preset the checkpoint must be; auto detects.")] = Variant.auto,
+    max_disp: Annotated[int, typer.Option(help="Max disparity in pixels, fixed in the graph; multiple of 48.")] = 192,
+    opset: Annotated[int, typer.Option(min=13, max=21, help="ONNX opset.")] = 17,
+    fp16: Annotated[bool, typer.Option("--fp16", help="Half-precision body for GPUs (I/O stays float32).")] = False,
+    verify: Annotated[bool, typer.Option("--verify/--no-verify", help="Check ONNX Runtime against PyTorch.")] = True,
+    random_init: Annotated[Preset | None, typer.Option(
+        help="Export an untrained preset (runtime/memory benchmarks) instead of a checkpoint.")] = None,
+    trust_checkpoint: Annotated[bool, typer.Option(
+        help="Allow full unpickling (can run code) for trusted checkpoints with non-tensor entries.")] = False,
+    tolerance: Annotated[float | None, typer.Option(help="Validation tolerance in px.")] = None,
+) -> None:
+    """Export CHECKPOINT (or --random-init PRESET) to ONNX with dynamic batch, height and width."""
+    if (checkpoint is None) == (random_init is None):
+        fail(PROG, "give a CHECKPOINT or --random-init PRESET (one of them)", 2)
+    if max_disp <= 0 or max_disp % 48:
+        fail(PROG, f"--max-disp must be a positive multiple of 48, got {max_disp}", 2)
+    if output.suffix.lower() != ".onnx":
+        fail(PROG, f"output must end in .onnx: {output}", 2)
+
+    from icvp_infer.export import CheckpointError, ExportError, build_model, export_onnx, load_checkpoint, sha256_file
+
+    try:
+        if random_init is not None:
+            model = build_model(random_init.value, max_disp=max_disp)
+            trained, digest = False, "none"
+        else:
+            model = load_checkpoint(checkpoint, variant=variant.value, max_disp=max_disp, trusted=trust_checkpoint)
+            trained, digest = True, sha256_file(checkpoint)
+        report = export_onnx(model, output, opset=opset, fp16=fp16, verify=verify, tolerance=tolerance,
+                             trained=trained, source_sha256=digest)
+    except (CheckpointError, ExportError) as exc:
+        fail(PROG, one_line(exc))
+    except Exception as exc:  # anything unforeseen still ends as one line
+        fail(PROG, f"{type(exc).__name__}: {one_line(exc)}")
+    typer.echo(report.summary())
+
+
+def entry() -> None:
+    run_app(app)
+
+
+if __name__ == "__main__":
+    entry()

@@ -1,0 +1,258 @@
+"""ONNX export with dynamic H and W (and batch), metadata, and validation against PyTorch.
+
+The graph contract is fixed by ``StereoExportWrapper``: inputs ``left`` and ``right``
+float32 (N, 3, H, W) RGB 0..255, output ``disparity`` float32 (N, 1, H, W). The
+normalisation is inside the graph; padding to ``pad_multiple`` is not (the runtime pads).
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import os
+import tempfile
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from icvp_infer import __version__
+from icvp_infer import metadata as meta
+
+from .model import ICVP
+
+INPUT_NAMES = ["left", "right"]
+OUTPUT_NAMES = ["disparity"]
+DYNAMIC_AXES = {name: {0: "batch", 2: "height", 3: "width"} for name in INPUT_NAMES + OUTPUT_NAMES}
+DEFAULT_OPSET = 17
+FP32_OPS = ["Resize", "Softmax", "ReduceSum", "Mul", "Div", "Add", "Sub", "Gather"]
+
+
+class ExportError(RuntimeError):
+    """Export failed; the message is one line."""
+
+
+class ExportValidationError(ExportError):
+    """ONNX Runtime disagrees with PyTorch beyond the tolerance."""
+
+    def __init__(self, size: tuple[int, int], diff: float, tolerance: float, kind: str = "max") -> None:
+        self.size, self.diff, self.tolerance, self.kind = size, diff, tolerance, kind
+        super().__init__(f"ONNX Runtime differs from PyTorch at {size[0]}x{size[1]}: "
+                         f"{kind} |diff| {diff:.3g} px > tolerance {tolerance:.3g} px")
+
+
+class StereoExportWrapper(nn.Module):
+    """Fixes the graph's contract: positional inputs ``left``, ``right`` -> ``disparity``."""
+
+    def __init__(self, model: ICVP) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        return self.model(left, right)
+
+
+@dataclass
+class ExportReport:
+    path: Path
+    variant: str
+    max_disp: int
+    opset: int
+    precision: str
+    trained: bool
+    file_bytes: int = 0
+    export_seconds: float = 0.0
+    checks: list[dict[str, object]] = field(default_factory=list)
+
+    def summary(self) -> str:
+        lines = [f"exported {self.variant} (max disparity {self.max_disp}, opset {self.opset}, "
+                 f"{self.precision}{'' if self.trained else ', untrained'}) to {self.path}",
+                 f"  file size {self.file_bytes / 2**20:.1f} MiB, export {self.export_seconds:.1f} s"]
+        for c in self.checks:
+            lines.append(f"  check {c['size']}: |onnx - torch| max {c['max_diff']:.2e} px, "
+                         f"mean {c['mean_diff']:.2e} px (torch fp32 vs fp64: {c['fp32_noise']:.1e})"
+                         + (f" (fp16 vs fp32 max {c['fp16_vs_fp32']:.2e} px)" if "fp16_vs_fp32" in c else ""))
+        if not self.checks:
+            lines.append("  validation skipped (--no-verify)")
+        return "\n".join(lines)
+
+
+def sha256_file(path: str | os.PathLike[str]) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _metadata(model: ICVP, trained: bool, source_sha256: str, precision: str,
+              extra: dict[str, str] | None) -> dict[str, str]:
+    props = {
+        meta.VARIANT: model.cfg.name,
+        meta.MAX_DISP: str(model.max_disp),
+        meta.PAD_MULTIPLE: str(model.cfg.pad_multiple),
+        meta.INPUT: meta.INPUT_CONTRACT,
+        meta.OUTPUT: meta.OUTPUT_CONTRACT,
+        meta.CONFIG: json.dumps(model.cfg.to_dict()),
+        meta.VERSION: __version__,
+        meta.SOURCE_SHA256: source_sha256,
+        meta.TRAINED: "true" if trained else "false",
+        meta.PRECISION: precision,
+        meta.BATCH: "dynamic",
+    }
+    props.update(extra or {})
+    return props
+
+
+def _check_writable(path: Path) -> None:
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise ExportError(f"cannot write {path}: folder {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise ExportError(f"cannot write {path}: folder {parent} is not writable")
+    if path.is_dir():
+        raise ExportError(f"cannot write {path}: it is a folder")
+
+
+def _trace(model: ICVP, path: Path, opset: int) -> None:
+    size = 2 * model.cfg.pad_multiple, 3 * model.cfg.pad_multiple
+    example = (torch.rand(1, 3, *size) * 255, torch.rand(1, 3, *size) * 255)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        # The TorchScript-based exporter: seconds instead of minutes for this graph, and
+        # it keeps batch, height and width symbolic.
+        torch.onnx.export(StereoExportWrapper(model).eval(), example, str(path), dynamo=False,
+                          input_names=INPUT_NAMES, output_names=OUTPUT_NAMES,
+                          dynamic_axes=DYNAMIC_AXES, opset_version=opset, do_constant_folding=True)
+
+
+def _to_fp16(path: Path) -> None:
+    """Half precision for the convolutions (nearly all of the compute) and the layers
+    between them; element-wise arithmetic, the correlation sums, the resize and the
+    soft-argmax stay float32, as do the graph inputs and output."""
+    import onnx
+    from onnxconverter_common import float16
+
+    model = onnx.load(str(path))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the converter warns about values clipped to fp16 range
+        model = float16.convert_float_to_float16(model, keep_io_types=True, op_block_list=FP32_OPS)
+    onnx.save(model, str(path))
+
+
+def _write_metadata(path: Path, props: dict[str, str]) -> None:
+    import onnx
+
+    model = onnx.load(str(path))
+    del model.metadata_props[:]
+    for k, v in props.items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = k, v
+    model.producer_name = "icvp-infer"
+    model.producer_version = __version__
+    onnx.save(model, str(path))
+
+
+def validation_sizes(model: ICVP) -> list[tuple[int, int]]:
+    """The traced size and a transposed one (tall instead of wide)."""
+    m = model.cfg.pad_multiple
+    return [(2 * m, 3 * m), (3 * m, 2 * m)]
+
+
+def synthetic_pair(rng: np.random.Generator, h: int, w: int, shift: int = 6) -> tuple[np.ndarray, np.ndarray]:
+    """A smooth random texture and its copy shifted left by ``shift`` px: (1, 3, H, W)
+    float32 0..255 each. Image-like inputs keep the soft-argmax away from the near-ties
+    that pure noise produces, where float rounding alone moves the output."""
+    import cv2
+
+    coarse = rng.random((h // 6 + 2, (w + shift) // 6 + 2, 3)).astype(np.float32)
+    tex = cv2.resize(coarse, (w + shift, h), interpolation=cv2.INTER_CUBIC)
+    tex = np.clip(tex * 255 + rng.normal(0, 8, tex.shape), 0, 255).astype(np.float32)
+    left = tex[:, shift:].transpose(2, 0, 1)[None]
+    right = tex[:, :w].transpose(2, 0, 1)[None]
+    return np.ascontiguousarray(left), np.ascontiguousarray(right)
+
+
+def verify_onnx(path: Path, model: ICVP, tolerance: float, sizes: list[tuple[int, int]],
+                fp32_path: Path | None = None, seed: int = 0) -> list[dict[str, object]]:
+    """onnx.checker, then ONNX Runtime (CPU) vs PyTorch on image-like pairs at each size.
+
+    The bound is ``tolerance`` or twice the float32 noise floor of the network itself
+    (torch float32 vs float64 on the same input), whichever is larger: with random or
+    perturbed weights a few near-tie pixels move by ~1e-3 px under any float32 rounding.
+    """
+    import onnx
+    import onnxruntime as ort
+
+    onnx.checker.check_model(str(path))
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    ref_session = ort.InferenceSession(str(fp32_path), providers=["CPUExecutionProvider"]) if fp32_path else None
+    model64 = copy.deepcopy(model).double()
+    rng = np.random.default_rng(seed)
+    checks = []
+    for h, w in sizes:
+        left, right = synthetic_pair(rng, h, w)
+        with torch.no_grad():
+            expected = model(torch.from_numpy(left), torch.from_numpy(right)).numpy()
+            exact = model64(torch.from_numpy(left).double(), torch.from_numpy(right).double()).numpy()
+        got = session.run(OUTPUT_NAMES, {"left": left, "right": right})[0]
+        if got.shape != expected.shape:
+            raise ExportError(f"ONNX output shape {got.shape} != torch {expected.shape} at {h}x{w}")
+        diff = np.abs(got - expected)
+        noise = float(np.abs(expected - exact).max())
+        check: dict[str, object] = {"size": f"{h}x{w}", "max_diff": float(diff.max()),
+                                    "mean_diff": float(diff.mean()), "fp32_noise": noise}
+        if ref_session is not None:
+            fp32 = ref_session.run(OUTPUT_NAMES, {"left": left, "right": right})[0]
+            check["fp16_vs_fp32"] = float(np.abs(got - fp32).max())
+            # fp16 rounding moves isolated pixels of an untrained network by whole pixels,
+            # so half precision is held to a mean bound.
+            kind, measured, bound = "mean", check["mean_diff"], tolerance
+        else:
+            kind, measured, bound = "max", check["max_diff"], max(tolerance, 2 * noise)
+        if measured > bound:
+            raise ExportValidationError((h, w), measured, bound, kind)
+        checks.append(check)
+    return checks
+
+
+def export_onnx(model: ICVP, output: str | os.PathLike[str], *, opset: int = DEFAULT_OPSET,
+                fp16: bool = False, verify: bool = True, tolerance: float | None = None,
+                trained: bool = True, source_sha256: str = "none",
+                extra_metadata: dict[str, str] | None = None) -> ExportReport:
+    """Export ``model`` to ``output`` atomically: nothing is left there unless the export
+    (and, by default, validation) succeeded. ``tolerance`` defaults to a max of 5e-3 px
+    (fp32) or a mean of 0.2 px (fp16)."""
+    output = Path(output)
+    _check_writable(output)
+    precision = "fp16" if fp16 else "fp32"
+    tolerance = tolerance if tolerance is not None else (0.2 if fp16 else 5e-3)
+    report = ExportReport(output, model.cfg.name, model.max_disp, opset, precision, trained)
+    model = model.eval()
+    start = time.time()
+    with tempfile.TemporaryDirectory(dir=output.parent, prefix=".icvp-export-") as tmp:
+        tmp_path = Path(tmp) / "model.onnx"
+        fp32_path = Path(tmp) / "fp32.onnx"
+        try:
+            _trace(model, tmp_path, opset)
+            if fp16:
+                fp32_path.write_bytes(tmp_path.read_bytes())
+                _to_fp16(tmp_path)
+            _write_metadata(tmp_path, _metadata(model, trained, source_sha256, precision, extra_metadata))
+        except ExportError:
+            raise
+        except Exception as exc:
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+            raise ExportError(f"export failed: {type(exc).__name__}: {first}") from exc
+        report.export_seconds = time.time() - start
+        if verify:
+            report.checks = verify_onnx(tmp_path, model, tolerance, validation_sizes(model),
+                                        fp32_path if fp16 else None)
+        os.replace(tmp_path, output)
+    report.file_bytes = output.stat().st_size
+    return report

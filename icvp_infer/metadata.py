@@ -1,0 +1,57 @@
+"""Keys of the ONNX ``metadata_props`` that the exporter writes and the runtime reads.
+
+The runtime never guesses the model's contract from shapes or node names.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+PREFIX = "icvp."
+VARIANT = PREFIX + "variant"
+MAX_DISP = PREFIX + "max_disp"
+PAD_MULTIPLE = PREFIX + "pad_multiple"
+INPUT = PREFIX + "input"
+OUTPUT = PREFIX + "output"
+CONFIG = PREFIX + "config"
+VERSION = PREFIX + "package_version"
+SOURCE_SHA256 = PREFIX + "source_sha256"
+TRAINED = PREFIX + "trained"
+PRECISION = PREFIX + "precision"
+BATCH = PREFIX + "batch"
+TRAINING_INFO = PREFIX + "training"
+
+INPUT_CONTRACT = "left,right: float32 (N, 3, H, W), RGB, 0..255; H, W multiples of icvp.pad_multiple"
+OUTPUT_CONTRACT = "disparity: float32 (N, 1, H, W), pixels of the input resolution, >= 0"
+REQUIRED = (VARIANT, MAX_DISP, PAD_MULTIPLE, INPUT)
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What the runtime needs to know about an exported ICVP graph."""
+
+    variant: str
+    max_disp: int
+    pad_multiple: int
+    trained: bool
+    precision: str
+    props: dict[str, str]
+
+    @classmethod
+    def from_props(cls, props: dict[str, str]) -> ModelInfo:
+        missing = [k for k in REQUIRED if k not in props]
+        if missing:
+            raise ValueError(f"not an ICVP graph: metadata lacks {', '.join(missing)}")
+        return cls(
+            variant=props[VARIANT],
+            max_disp=int(props[MAX_DISP]),
+            pad_multiple=int(props[PAD_MULTIPLE]),
+            trained=props.get(TRAINED, "true") == "true",
+            precision=props.get(PRECISION, "fp32"),
+            props=dict(props),
+        )
+
+    @property
+    def config(self) -> dict[str, object]:
+        return json.loads(self.props.get(CONFIG, "{}"))

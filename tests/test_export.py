@@ -1,0 +1,177 @@
+"""ONNX export: dynamic sizes, ONNX Runtime vs torch and the authors' vectors, metadata, errors."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+onnx = pytest.importorskip("onnx")
+ort = pytest.importorskip("onnxruntime")
+
+from icvp_infer.cli.export import app  # noqa: E402
+from icvp_infer.export import ExportValidationError, build_model, export_onnx, load_checkpoint  # noqa: E402
+from icvp_infer.export.onnx_export import synthetic_pair, verify_onnx  # noqa: E402
+from typer.testing import CliRunner  # noqa: E402
+
+from icvp_infer import metadata as meta  # noqa: E402
+
+from .conftest import FIXTURES, MANIFEST, REFERENCE_MAX_DISP  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """Both reference checkpoints exported once (max disparity 96)."""
+    out = {}
+    for variant in ("paper", "general"):
+        ck = FIXTURES / MANIFEST["variants"][variant]["checkpoint"]
+        model = load_checkpoint(ck, max_disp=REFERENCE_MAX_DISP)
+        path = tmp_path_factory.mktemp("onnx") / f"{variant}.onnx"
+        report = export_onnx(model, path, source_sha256="abc")
+        out[variant] = (model, path, report)
+    return out
+
+
+def run(path, left, right):
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    return session.run(["disparity"], {"left": left, "right": right})[0]
+
+
+def nchw(img):
+    return np.ascontiguousarray(img.transpose(2, 0, 1)[None].astype(np.float32))
+
+
+@pytest.mark.parametrize("variant", ["paper", "general"])
+def test_onnx_reproduces_reference(exported, variant, reference_pair):
+    _, path, report = exported[variant]
+    assert len(report.checks) == 2 and report.checks[0]["size"] != report.checks[1]["size"]
+    left, right = reference_pair
+    disp = run(path, nchw(left), nchw(right))[0, 0]
+    err = np.abs(disp - np.load(FIXTURES / MANIFEST["variants"][variant]["expected_disparity"]))
+    # 5e-3 px is at this fixture's float32 noise floor (see test_model); mean stays 1e-4.
+    assert err.max() < 1e-2, err.max()
+    assert err.mean() < 1e-4, err.mean()
+
+
+@pytest.mark.parametrize("size", [(96, 96), (144, 48), (48, 192), (61, 100)])
+def test_onnx_matches_torch_at_other_sizes(exported, size):
+    model, path, _ = exported["paper"]
+    left, right = synthetic_pair(np.random.default_rng(3), *size)
+    got = run(path, left, right)
+    with torch.no_grad():
+        expected = model(torch.from_numpy(left), torch.from_numpy(right)).numpy()
+    assert got.shape == (1, 1, *size)
+    assert np.abs(got - expected).max() < 5e-3
+
+
+def test_batch_of_two_equals_singles(exported):
+    _, path, _ = exported["general"]
+    rng = np.random.default_rng(5)
+    pairs = [synthetic_pair(rng, 96, 144) for _ in range(2)]
+    left = np.concatenate([p[0] for p in pairs])
+    right = np.concatenate([p[1] for p in pairs])
+    both = run(path, left, right)
+    singles = np.concatenate([run(path, *p) for p in pairs])
+    assert both.shape == (2, 1, 96, 144)
+    assert np.abs(both - singles).max() < 5e-3
+    assert np.abs(both - singles).mean() < 1e-4
+
+
+def test_graph_contract_and_metadata(exported):
+    model, path, _ = exported["paper"]
+    proto = onnx.load(str(path))
+    props = {p.key: p.value for p in proto.metadata_props}
+    assert props[meta.VARIANT] == "custom"
+    assert props[meta.MAX_DISP] == "96"
+    assert props[meta.PAD_MULTIPLE] == "48"
+    assert "RGB" in props[meta.INPUT] and "0..255" in props[meta.INPUT]
+    assert props[meta.TRAINED] == "true" and props[meta.SOURCE_SHA256] == "abc"
+    assert props[meta.PRECISION] == "fp32"
+    info = meta.ModelInfo.from_props(props)
+    assert info.config["channels_3d"] == [8, 16, 16, 32]
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    inputs = {i.name: i.shape for i in session.get_inputs()}
+    assert inputs == {"left": ["batch", 3, "height", "width"], "right": ["batch", 3, "height", "width"]}
+    assert [(o.name, o.shape) for o in session.get_outputs()] == [("disparity", ["batch", 1, "height", "width"])]
+
+
+def test_validation_error_is_typed(exported):
+    _, path, _ = exported["paper"]
+    other = load_checkpoint(FIXTURES / "general_small.pt", max_disp=REFERENCE_MAX_DISP)
+    with pytest.raises(ExportValidationError) as info:
+        verify_onnx(path, other, 5e-3, [(96, 144)])
+    assert info.value.diff > 5e-3 and "96x144" in str(info.value)
+
+
+def test_failed_validation_leaves_no_file(tmp_path, monkeypatch):
+    import icvp_infer.export.onnx_export as ox
+
+    model = build_model("tiny", max_disp=48)
+    real_trace = ox._trace
+    perturbed = build_model("tiny", max_disp=48)  # other random weights
+    monkeypatch.setattr(ox, "_trace", lambda m, p, o: real_trace(perturbed, p, o))
+    with pytest.raises(ExportValidationError):
+        export_onnx(model, tmp_path / "x.onnx")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_fp16_export(tmp_path):
+    model = load_checkpoint(FIXTURES / "paper_small.pt", max_disp=48)
+    report = export_onnx(model, tmp_path / "h.onnx", fp16=True)
+    assert report.precision == "fp16"
+    assert all("fp16_vs_fp32" in c for c in report.checks)
+    props = {p.key: p.value for p in onnx.load(str(tmp_path / "h.onnx")).metadata_props}
+    assert props[meta.PRECISION] == "fp16"
+    session = ort.InferenceSession(str(tmp_path / "h.onnx"), providers=["CPUExecutionProvider"])
+    assert session.get_inputs()[0].type == "tensor(float)"
+
+
+runner = CliRunner()
+
+
+def test_cli_random_init(tmp_path):
+    out = tmp_path / "tiny.onnx"
+    result = runner.invoke(app, ["--random-init", "tiny", "--max-disp", "48", "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "untrained" in result.output and "check 96x144" in result.output
+    props = {p.key: p.value for p in onnx.load(str(out)).metadata_props}
+    assert props[meta.TRAINED] == "false" and props[meta.VARIANT] == "tiny"
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["{tmp}/missing.pt"], "checkpoint not found"),
+        (["{tmp}/corrupt.pt"], "not a valid PyTorch file"),
+        ([str(FIXTURES / "paper_small.pt"), "--variant", "general"], "does not fit ICVP 'general'"),
+        ([str(FIXTURES / "paper_small.pt"), "--max-disp", "100"], "multiple of 48"),
+        ([str(FIXTURES / "paper_small.pt"), "-o", "{tmp}/no/such/dir/m.onnx"], "does not exist"),
+        ([str(FIXTURES / "paper_small.pt"), "-o", "{tmp}"], "must end in .onnx"),
+        ([str(FIXTURES / "paper_small.pt"), "-o", "{tmp}/adir.onnx"], "it is a folder"),
+        ([], "give a CHECKPOINT or --random-init"),
+        (["--variant", "huge"], "huge"),
+    ],
+)
+def test_cli_errors(tmp_path, args, message):
+    (tmp_path / "corrupt.pt").write_bytes(b"\x00garbage")
+    (tmp_path / "adir.onnx").mkdir()
+    args = [a.format(tmp=tmp_path) for a in args]
+    if "-o" not in args:
+        args += ["-o", str(tmp_path / "out.onnx")]
+    result = runner.invoke(app, args)
+    assert result.exit_code != 0
+    assert message in result.output
+    assert "Traceback" not in result.output
+    assert not (tmp_path / "out.onnx").exists()
+    assert not list(tmp_path.glob(".icvp-export-*"))
+
+
+def test_console_script_one_line_error(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "icvp_infer.cli.export", str(tmp_path / "x.pt"),
+                           "-o", str(tmp_path / "m.onnx")], capture_output=True, text=True)
+    assert proc.returncode == 1
+    assert proc.stderr.strip().count("\n") == 0
+    assert proc.stderr.startswith("icvp-export: error: checkpoint not found")

@@ -26,3 +26,25 @@ def reference_pair() -> tuple[np.ndarray, np.ndarray]:
 @pytest.fixture(scope="session")
 def fixtures_dir() -> Path:
     return FIXTURES
+
+
+@pytest.fixture(scope="session")
+def reference_onnx(tmp_path_factory) -> dict[str, Path]:
+    """The reference checkpoints exported to ONNX once per session (max disparity 96)."""
+    pytest.importorskip("torch")
+    from icvp_infer.export import export_onnx, load_checkpoint
+
+    folder = tmp_path_factory.mktemp("reference_onnx")
+    out = {}
+    for variant, spec in MANIFEST["variants"].items():
+        model = load_checkpoint(FIXTURES / spec["checkpoint"], max_disp=REFERENCE_MAX_DISP)
+        out[variant] = folder / f"{variant}.onnx"
+        export_onnx(model, out[variant], verify=False)
+    return out
+
+
+def write_rgb(path: Path, rgb: np.ndarray) -> Path:
+    import cv2
+
+    cv2.imwrite(str(path), np.ascontiguousarray(rgb[:, :, ::-1]))
+    return path

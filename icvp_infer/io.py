@@ -1,0 +1,222 @@
+"""Reading images and writing/reading disparity maps (PFM, 16-bit PNG, NPY), atomically.
+
+Disparity arrays are (H, W) float32 in pixels; invalid pixels are ``inf`` in memory, in PFM
+and in NPY, and 0 in KITTI-style PNG.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+DISPARITY_FORMATS = (".pfm", ".png", ".npy")
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
+
+
+class ImageError(ValueError):
+    """An image or disparity file that cannot be read or written; one-line message."""
+
+
+def read_image(path: str | os.PathLike[str]) -> np.ndarray:
+    """Read an image file as (H, W, 3) RGB, float32 in 0..255.
+
+    Grayscale is repeated to 3 channels, alpha is dropped, 16-bit is scaled to 0..255.
+    OpenCV decodes to BGR; the channels are reordered here, once.
+    """
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise ImageError(f"image not found: {path}")
+    data = np.fromfile(str(path), dtype=np.uint8)
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if img is None:
+        raise ImageError(f"cannot decode image: {path}")
+    if img.ndim == 3 and img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
+    elif img.ndim == 3 and img.shape[2] == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return to_rgb_float(img)
+
+
+def to_rgb_float(img: np.ndarray) -> np.ndarray:
+    """An in-memory image (H, W), (H, W, 1), (H, W, 3) RGB or (H, W, 4) RGBA, uint8, uint16 or
+    float in 0..255 -> (H, W, 3) float32 RGB in 0..255."""
+    img = np.asarray(img)
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[:, :, 0]
+    if img.ndim == 2:
+        img = np.repeat(img[:, :, None], 3, axis=2)
+    if img.ndim != 3 or img.shape[2] not in (3, 4):
+        raise ImageError(f"expected an (H, W), (H, W, 3) or (H, W, 4) image, got shape {img.shape}")
+    img = img[:, :, :3]
+    if img.dtype == np.uint16:
+        return img.astype(np.float32) / 257.0
+    if img.dtype == np.uint8:
+        return img.astype(np.float32)
+    if np.issubdtype(img.dtype, np.floating) or np.issubdtype(img.dtype, np.integer):
+        return img.astype(np.float32)
+    raise ImageError(f"unsupported image dtype {img.dtype}")
+
+
+def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], None]) -> None:
+    """Call ``write(tmp)`` on a temporary file next to ``path``, then rename it into place:
+    a failure never leaves a half-written file."""
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        raise ImageError(f"cannot write {path}: folder {folder} does not exist")
+    try:
+        fd, tmp_name = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=path.suffix)
+    except OSError as exc:
+        raise ImageError(f"cannot write {path}: {exc.strerror}") from exc
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except Exception:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_pfm(path: str | os.PathLike[str], disp: np.ndarray) -> None:
+    """Little-endian PFM (scale -1), rows bottom to top, as SceneFlow and Middlebury."""
+    disp = np.asarray(disp, dtype="<f4")
+    if disp.ndim != 2:
+        raise ImageError(f"PFM needs a 2-D array, got shape {disp.shape}")
+    h, w = disp.shape
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
+            f.write(f"Pf\n{w} {h}\n-1.0\n".encode("ascii"))
+            f.write(np.ascontiguousarray(disp[::-1]).tobytes())
+
+    atomic_write(path, write)
+
+
+def read_pfm(path: str | os.PathLike[str]) -> np.ndarray:
+    """Read a grey PFM ('Pf') or the first channel of a colour one ('PF'), as (H, W) float32."""
+    with open(path, "rb") as f:
+        header = f.readline().strip()
+        if header not in (b"Pf", b"PF"):
+            raise ImageError(f"not a PFM file: {path}")
+        dims = f.readline().split()
+        while not dims:
+            dims = f.readline().split()
+        w, h = int(dims[0]), int(dims[1])
+        scale = float(f.readline().strip())
+        channels = 3 if header == b"PF" else 1
+        data = np.frombuffer(f.read(w * h * channels * 4), dtype="<f4" if scale < 0 else ">f4")
+    if data.size != w * h * channels:
+        raise ImageError(f"truncated PFM file: {path}")
+    img = data.reshape(h, w, channels)[::-1, :, 0]
+    return np.ascontiguousarray(img, dtype=np.float32)
+
+
+def write_png16(path: str | os.PathLike[str], disp: np.ndarray) -> None:
+    """KITTI-style 16-bit PNG: round(disparity * 256), 0 = invalid (max 255.99 px)."""
+    import cv2
+
+    disp = np.asarray(disp, dtype=np.float32)
+    valid = np.isfinite(disp) & (disp > 0)
+    encoded = np.zeros(disp.shape, np.uint16)
+    encoded[valid] = np.clip(np.round(disp[valid] * 256.0), 1, 65535).astype(np.uint16)
+
+    def write(tmp: Path) -> None:
+        ok, buf = cv2.imencode(".png", encoded)
+        if not ok:
+            raise ImageError(f"cannot encode PNG for {path}")
+        tmp.write_bytes(buf.tobytes())
+
+    atomic_write(path, write)
+
+
+def read_png16(path: str | os.PathLike[str]) -> np.ndarray:
+    """KITTI-style 16-bit PNG -> (H, W) float32 disparity, ``inf`` where the file has 0."""
+    import cv2
+
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.dtype != np.uint16 or raw.ndim != 2:
+        raise ImageError(f"not a 16-bit single-channel disparity PNG: {path}")
+    disp = raw.astype(np.float32) / 256.0
+    disp[raw == 0] = np.inf
+    return disp
+
+
+def write_npy(path: str | os.PathLike[str], disp: np.ndarray) -> None:
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
+            np.save(f, np.asarray(disp, dtype=np.float32))
+
+    atomic_write(path, write)
+
+
+def write_disparity(path: str | os.PathLike[str], disp: np.ndarray) -> None:
+    """Write by extension: .pfm, .png (16-bit KITTI) or .npy."""
+    suffix = Path(path).suffix.lower()
+    writers = {".pfm": write_pfm, ".png": write_png16, ".npy": write_npy}
+    if suffix not in writers:
+        raise ImageError(f"unknown disparity format {suffix or '(none)'} for {path}; use .pfm, .png or .npy")
+    writers[suffix](path, disp)
+
+
+def read_disparity(path: str | os.PathLike[str]) -> np.ndarray:
+    suffix = Path(path).suffix.lower()
+    if suffix == ".pfm":
+        return read_pfm(path)
+    if suffix == ".png":
+        return read_png16(path)
+    if suffix == ".npy":
+        return np.load(path).astype(np.float32)
+    raise ImageError(f"unknown disparity format {suffix or '(none)'} for {path}")
+
+
+def colorize(disp: np.ndarray, vmin: float, vmax: float) -> np.ndarray:
+    """(H, W) disparity -> (H, W, 3) uint8 BGR (OpenCV's TURBO map) over the fixed range
+    [vmin, vmax], so frames of a sequence are comparable; invalid pixels are black."""
+    import cv2
+
+    disp = np.asarray(disp, dtype=np.float32)
+    valid = np.isfinite(disp)
+    norm = np.zeros(disp.shape, np.float32)
+    norm[valid] = (disp[valid] - vmin) / max(vmax - vmin, 1e-6)
+    img = cv2.applyColorMap(np.clip(norm * 255, 0, 255).astype(np.uint8), cv2.COLORMAP_TURBO)
+    img[~valid] = 0
+    return img
+
+
+def write_color(path: str | os.PathLike[str], disp: np.ndarray, vmin: float, vmax: float) -> None:
+    import cv2
+
+    suffix = Path(path).suffix.lower()
+    if suffix not in (".png", ".jpg", ".jpeg"):
+        raise ImageError(f"colour view must be .png or .jpg: {path}")
+
+    def write(tmp: Path) -> None:
+        ok, buf = cv2.imencode(suffix, colorize(disp, vmin, vmax))
+        if not ok:
+            raise ImageError(f"cannot encode {path}")
+        tmp.write_bytes(buf.tobytes())
+
+    atomic_write(path, write)
+
+
+def write_mask(path: str | os.PathLike[str], valid: np.ndarray) -> None:
+    """8-bit PNG, 255 = valid, 0 = invalid."""
+    import cv2
+
+    if Path(path).suffix.lower() != ".png":
+        raise ImageError(f"mask must be .png: {path}")
+
+    def write(tmp: Path) -> None:
+        ok, buf = cv2.imencode(".png", np.where(valid, 255, 0).astype(np.uint8))
+        if not ok:
+            raise ImageError(f"cannot encode {path}")
+        tmp.write_bytes(buf.tobytes())
+
+    atomic_write(path, write)

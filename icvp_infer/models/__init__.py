@@ -1,0 +1,25 @@
+"""Model files shipped inside the package (the default model)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+BUNDLED_DIR = Path(__file__).parent
+DEFAULT_MODEL_NAME = "icvp_tiny_synthetic.onnx"
+ENV_VAR = "ICVP_MODEL"
+
+
+def bundled_model() -> Path | None:
+    path = BUNDLED_DIR / DEFAULT_MODEL_NAME
+    return path if path.is_file() else None
+
+
+def default_model() -> tuple[Path | None, str]:
+    """The model to use without --model: ``$ICVP_MODEL``, else the bundled one.
+    Returns (path or None, where it came from)."""
+    env = os.environ.get(ENV_VAR)
+    if env:
+        return Path(env), f"${ENV_VAR}"
+    path = bundled_model()
+    return (path, "bundled default") if path else (None, "none")

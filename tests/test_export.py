@@ -12,12 +12,12 @@ torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
-from icvp_infer.cli.export import app  # noqa: E402
-from icvp_infer.export import ExportValidationError, build_model, export_onnx, load_checkpoint  # noqa: E402
-from icvp_infer.export.onnx_export import synthetic_pair, verify_onnx  # noqa: E402
 from typer.testing import CliRunner  # noqa: E402
 
 from icvp_infer import metadata as meta  # noqa: E402
+from icvp_infer.cli.export import app  # noqa: E402
+from icvp_infer.export import ExportValidationError, build_model, export_onnx, load_checkpoint  # noqa: E402
+from icvp_infer.export.onnx_export import synthetic_pair, verify_onnx  # noqa: E402
 
 from .conftest import FIXTURES, MANIFEST, REFERENCE_MAX_DISP  # noqa: E402
 

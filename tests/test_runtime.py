@@ -28,7 +28,8 @@ def torch_model():
 
 
 def torch_disp(model, left_rgb, right_rgb):
-    t = [torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)).permute(2, 0, 1)[None] for x in (left_rgb, right_rgb)]
+    t = [torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)).permute(2, 0, 1)[None]
+         for x in (left_rgb, right_rgb)]
     with torch.no_grad():
         return model(*t)[0, 0].numpy()
 

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+
 from icvp_infer.export import build_model, load_state_dict
 
 from .scenes import SceneConfig, SceneGenerator, load_photographs

@@ -1,0 +1,170 @@
+"""icvp-infer as a new user would run it: single pairs, formats, batches, every error path."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from icvp_infer import io as sio
+from icvp_infer.cli.infer import app
+
+from .conftest import FIXTURES, write_rgb
+
+runner = CliRunner()
+LEFT, RIGHT = str(FIXTURES / "left.png"), str(FIXTURES / "right.png")
+
+
+@pytest.fixture(scope="module")
+def model(reference_onnx):
+    return str(reference_onnx["general"])
+
+
+def invoke(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def test_formats_agree(tmp_path, model):
+    outs = {}
+    for ext in ("pfm", "png", "npy"):
+        r = invoke(LEFT, RIGHT, "-o", tmp_path / f"d.{ext}", "--model", model)
+        assert r.exit_code == 0, r.output
+        outs[ext] = sio.read_disparity(tmp_path / f"d.{ext}")
+    assert outs["pfm"].shape == (96, 144)
+    assert np.array_equal(outs["pfm"], outs["npy"])
+    # KITTI PNG: 1/256 px steps, and 0 means invalid, so valid values below 1/256 px become 1/256.
+    expected_png = np.maximum(outs["pfm"], 1 / 256)
+    assert np.abs(outs["png"] - expected_png).max() <= 0.5 / 256 + 1e-6
+
+
+def test_color_mask_and_verbose(tmp_path, model):
+    r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, "--lr-check", "1", "--mask",
+               tmp_path / "m.png", "--color", tmp_path / "c.png", "--color-range", "0:96", "-v")
+    assert r.exit_code == 0, r.output
+    assert "providers CPUExecutionProvider" in r.output
+    import cv2
+
+    mask = cv2.imread(str(tmp_path / "m.png"), cv2.IMREAD_UNCHANGED)
+    disp = sio.read_pfm(tmp_path / "d.pfm")
+    assert set(np.unique(mask)) <= {0, 255}
+    assert np.array_equal(mask == 0, np.isinf(disp))
+    assert cv2.imread(str(tmp_path / "c.png")).shape == (96, 144, 3)
+
+
+def test_env_model_is_used(tmp_path, model, monkeypatch):
+    monkeypatch.setenv("ICVP_MODEL", model)
+    r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.npy", "-v")
+    assert r.exit_code == 0, r.output
+    assert "$ICVP_MODEL" in r.output
+
+
+def test_no_model_says_how_to_get_one(tmp_path, monkeypatch):
+    import icvp_infer.models as models
+
+    monkeypatch.delenv("ICVP_MODEL", raising=False)
+    monkeypatch.setattr(models, "bundled_model", lambda: None)
+    r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm")
+    assert r.exit_code == 1
+    assert "no model" in r.output and "icvp-export" in r.output
+
+
+def make_batch(tmp_path, reference_pair, corrupt: bool):
+    left_dir, right_dir = tmp_path / "L", tmp_path / "R"
+    left_dir.mkdir()
+    right_dir.mkdir()
+    left, right = reference_pair
+    for name in ("a.png", "b.png", "c.png"):
+        write_rgb(left_dir / name, left)
+        write_rgb(right_dir / name, right)
+    if corrupt:
+        (right_dir / "b.png").write_bytes(b"garbage")
+    return left_dir, right_dir
+
+
+def test_batch_skips_corrupt_pair_and_exits_nonzero(tmp_path, model, reference_pair):
+    left_dir, right_dir = make_batch(tmp_path, reference_pair, corrupt=True)
+    out = tmp_path / "out"
+    r = invoke(left_dir, right_dir, "-o", out, "--model", model, "--format", "png", "--color", tmp_path / "col")
+    assert r.exit_code == 1
+    assert "b.png" in r.output and "cannot decode" in r.output
+    assert "2 of 3 pairs" in r.output
+    assert sorted(p.name for p in out.iterdir()) == ["a.png", "c.png"]
+    assert sorted(p.name for p in (tmp_path / "col").iterdir()) == ["a.png", "c.png"]
+    assert sio.read_disparity(out / "a.png").shape == (96, 144)
+
+
+def test_batch_by_glob(tmp_path, model, reference_pair):
+    left, right = reference_pair
+    for i in range(2):
+        write_rgb(tmp_path / f"f{i}_left.png", left)
+        write_rgb(tmp_path / f"f{i}_right.png", right)
+    r = invoke(tmp_path / "*_left.png", tmp_path / "*_right.png", "-o", tmp_path / "out", "--model", model)
+    assert r.exit_code == 0, r.output
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["f0_left.pfm", "f1_left.pfm"]
+
+
+def test_batch_reports_unmatched_left(tmp_path, model, reference_pair):
+    left_dir, right_dir = make_batch(tmp_path, reference_pair, corrupt=False)
+    (right_dir / "c.png").unlink()
+    r = invoke(left_dir, right_dir, "-o", tmp_path / "out", "--model", model)
+    assert r.exit_code == 1 and "no right image named c.png" in r.output
+
+
+@pytest.mark.parametrize(
+    "case, message, code",
+    [
+        ("missing", "image not found", 1),
+        ("corrupt", "cannot decode image", 1),
+        ("size", "differ in size", 1),
+        ("not_onnx", "not a loadable ONNX model", 1),
+        ("no_dir", "does not exist", 1),
+        ("extension", "unknown output format", 2),
+        ("size_flag", "--size must be HxW", 2),
+        ("scale_and_size", "not both", 2),
+        ("strict_provider", "not available", 1),
+    ],
+)
+def test_errors(tmp_path, model, reference_pair, case, message, code):
+    left, right, out, extra = LEFT, RIGHT, tmp_path / "d.pfm", []
+    if case == "missing":
+        left = tmp_path / "nope.png"
+    elif case == "corrupt":
+        left = tmp_path / "bad.png"
+        left.write_bytes(b"\x89PNG\r\n\x1a\n truncated")
+    elif case == "size":
+        right = write_rgb(tmp_path / "small.png", reference_pair[1][:, :100])
+    elif case == "not_onnx":
+        fake = tmp_path / "fake.onnx"
+        fake.write_text("hello")
+        extra = ["--model", fake]
+    elif case == "no_dir":
+        out = tmp_path / "missing" / "d.pfm"
+    elif case == "extension":
+        out = tmp_path / "d.exr"
+    elif case == "size_flag":
+        extra = ["--size", "big"]
+    elif case == "scale_and_size":
+        extra = ["--size", "48x48", "--scale", "0.5"]
+    elif case == "strict_provider":
+        extra = ["--provider", "tensorrt", "--strict-providers"]
+    if "--model" not in extra:
+        extra += ["--model", model]
+    r = invoke(left, right, "-o", out, *extra)
+    assert r.exit_code == code, r.output
+    assert message in r.output
+    assert "Traceback" not in r.output
+    assert not any(p.suffix in (".pfm", ".png") and p.name.startswith(("d.", ".d.")) for p in tmp_path.rglob("*"))
+
+
+def test_console_script_help_and_error(tmp_path):
+    exe = shutil.which("icvp-infer")
+    cmd = [exe] if exe else [sys.executable, "-m", "icvp_infer.cli.infer"]
+    assert subprocess.run(cmd + ["--help"], capture_output=True, text=True).returncode == 0
+    proc = subprocess.run(cmd + [str(tmp_path / "l.png"), str(tmp_path / "r.png"), "-o", str(tmp_path / "d.pfm"),
+                                 "--model", str(tmp_path / "m.onnx")], capture_output=True, text=True)
+    assert proc.returncode == 1
+    assert proc.stderr.strip() == f"icvp-infer: error: model not found: {tmp_path / 'm.onnx'}"

@@ -1,0 +1,53 @@
+"""icvp-bench on a tiny configuration: well-formed JSON, positive numbers, skipped rows listed."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from icvp_infer.benchmarks.bench import app, markdown
+
+pytest.importorskip("torch")
+
+
+def test_tiny_bench_json(tmp_path):
+    out = tmp_path / "out.json"
+    result = CliRunner().invoke(app, ["--variant", "tiny", "--backend", "ort-cpu", "--backend", "torch-cpu",
+                                      "--backend", "ort-tensorrt", "--resolution", "48x96", "--resolution",
+                                      "144x240", "--runs", "1", "--warmup", "0", "--json", str(out),
+                                      "--csv", str(tmp_path / "out.csv")])
+    assert result.exit_code == 0, result.output
+    assert "| tiny | ort-cpu |" in result.output and "**Input 144x240**" in result.output
+    data = json.loads(out.read_text())
+    assert data["environment"]["onnxruntime"] and data["environment"]["cpu_count"] >= 1
+    rows = {(r["backend"], r["resolution"]): r for r in data["rows"]}
+    assert len(rows) == 6
+    for backend in ("ort-cpu", "torch-cpu"):
+        small, large = rows[(backend, "48x96")], rows[(backend, "144x240")]
+        for r in (small, large):
+            assert r["status"] == "ok", r["reason"]
+            assert r["median_s"] > 0 and r["min_s"] <= r["median_s"] <= r["p90_s"]
+            assert len(r["model_sha256"]) == 64 or r["model_sha256"] == "random-init"
+        assert large["memory_mb"] > small["memory_mb"] > 0
+    skipped = rows[("ort-tensorrt", "48x96")]
+    assert skipped["status"] == "skipped" and "TensorrtExecutionProvider" in skipped["reason"]
+    assert (tmp_path / "out.csv").read_text().count("\n") == 7
+
+
+def test_bad_arguments():
+    runner = CliRunner()
+    r = runner.invoke(app, ["--backend", "tpu"])
+    assert r.exit_code == 2 and "unknown backend" in r.output
+    r = runner.invoke(app, ["--resolution", "big"])
+    assert r.exit_code == 2 and "HxW" in r.output
+    r = runner.invoke(app, ["--variant", "missing.onnx"])
+    assert r.exit_code == 1 and "not found" in r.output
+
+
+def test_markdown_shows_missing_accuracy_as_dash():
+    from icvp_infer.benchmarks.bench import Row
+
+    row = Row("tiny", "ort-cpu", "48x96", padded_size="48x96", median_s=0.1, p90_s=0.1, min_s=0.1, memory_mb=5)
+    assert "| tiny | ort-cpu | 0.100 | 0.100 | 0.100 | 5 | - | - |" in markdown([row])

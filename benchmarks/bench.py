@@ -191,7 +191,8 @@ def measure(model: Model, backend: str, resolution: str, args: dict, cache: Path
             cmd += ["--onnx", str(onnx_path)]
             row.model_sha256 = sha256(onnx_path)
     except Exception as exc:
-        row.status, row.reason = "failed", f"export: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+        first = str(exc).splitlines()[0] if str(exc) else ""
+        row.status, row.reason = "failed", f"export: {type(exc).__name__}: {first}"
         return row
     proc = subprocess.run(cmd, capture_output=True, text=True)
     try:
@@ -215,7 +216,8 @@ def markdown(rows: list[Row]) -> str:
     """The paper's layout: one block per input size; model/backend | time (s) | memory (MB)."""
     lines = []
     for res in dict.fromkeys(r.resolution for r in rows):
-        lines += [f"\n**Input {res}** (padded to {next((r.padded_size for r in rows if r.resolution == res and r.padded_size), '-')})\n",
+        padded = next((r.padded_size for r in rows if r.resolution == res and r.padded_size), "-")
+        lines += [f"\n**Input {res}** (padded to {padded})\n",
                   "| model | backend | time median (s) | p90 (s) | min (s) | memory (MB) | EPE | bad-2 (%) |",
                   "|---|---|---|---|---|---|---|---|"]
         for r in (r for r in rows if r.resolution == res):

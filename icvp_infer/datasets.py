@@ -1,0 +1,131 @@
+"""Readers for stereo datasets: each yields ``Sample`` records with ground truth loaded.
+
+Layouts (``root`` is the folder given to ``icvp-eval --root``):
+- ``sceneflow``: ``frames_{finalpass,cleanpass}/**/left/*.png`` (+ ``right/``) and
+  ``disparity/**/left/*.pfm``.
+- ``kitti2015``: ``[training/]image_2/*_10.png``, ``image_3``, ``disp_occ_0`` (all) and
+  ``disp_noc_0`` (non-occluded), 16-bit PNG (disparity x 256, 0 = invalid).
+- ``kitti2012``: ``[training/]colored_0/*_10.png``, ``colored_1``, ``disp_occ``, ``disp_noc``.
+- ``middlebury``: ``<scene>/im0.png``, ``im1.png``, ``disp0GT.pfm``, ``calib.txt`` (ndisp),
+  optional ``mask0nocc.png`` (255 = non-occluded).
+- ``eth3d``: ``<scene>/im0.png``, ``im1.png``, ``disp0GT.pfm``, ``mask0nocc.png``.
+- ``folder``: ``root`` or its subfolders, each with ``left.png``, ``right.png`` and
+  ``disp.pfm``, ``disp.npy`` or ``disp.png`` (16-bit KITTI).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .io import ImageError, read_disparity, read_pfm, read_png16
+
+DATASETS = ("sceneflow", "kitti2015", "kitti2012", "middlebury", "eth3d", "folder")
+
+
+@dataclass
+class Sample:
+    name: str
+    left: Path
+    right: Path
+    gt: np.ndarray  # (H, W) float32 px; inf where invalid
+    noc_mask: np.ndarray | None = None  # (H, W) bool, True = non-occluded
+    info: dict[str, str] = field(default_factory=dict)
+
+
+def read_calib(path: Path) -> dict[str, str]:
+    """Middlebury ``calib.txt``: ``key=value`` lines (cam0, doffs, baseline, ndisp, ...)."""
+    out = {}
+    for line in path.read_text().splitlines():
+        if "=" in line:
+            k, v = line.split("=", 1)
+            out[k.strip()] = v.strip()
+    return out
+
+
+def _mask_png(path: Path) -> np.ndarray | None:
+    import cv2
+
+    if not path.is_file():
+        return None
+    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if m is None:
+        raise ImageError(f"cannot read mask {path}")
+    return m == 255
+
+
+def _kitti(root: Path, left: str, right: str, occ: str, noc: str) -> Iterator[Sample]:
+    base = root / "training" if (root / "training" / left).is_dir() else root
+    if not (base / left).is_dir():
+        raise FileNotFoundError(f"no {left}/ folder under {root}")
+    for lp in sorted((base / left).glob("*_10.png")):
+        gt_path = base / occ / lp.name
+        if not gt_path.is_file():
+            continue
+        noc_path = base / noc / lp.name
+        noc_mask = np.isfinite(read_png16(noc_path)) if noc_path.is_file() else None
+        yield Sample(lp.stem, lp, base / right / lp.name, read_png16(gt_path), noc_mask)
+
+
+def _scene_folders(root: Path, left: str, right: str, gt: str, mask: str | None) -> Iterator[Sample]:
+    scenes = sorted(p for p in root.iterdir() if (p / left).is_file()) if root.is_dir() else []
+    if (root / left).is_file():
+        scenes = [root]
+    if not scenes:
+        raise FileNotFoundError(f"no scene folders with {left} under {root}")
+    for scene in scenes:
+        gt_path = scene / gt
+        if not gt_path.is_file():
+            continue
+        info = read_calib(scene / "calib.txt") if (scene / "calib.txt").is_file() else {}
+        noc = _mask_png(scene / mask) if mask else None
+        yield Sample(scene.name, scene / left, scene / right, read_pfm(gt_path), noc, info)
+
+
+def _sceneflow(root: Path) -> Iterator[Sample]:
+    lefts = sorted(p for pattern in ("frames_finalpass", "frames_cleanpass")
+                   for p in (root / pattern).glob("**/left/*.png"))
+    if not lefts:
+        raise FileNotFoundError(f"no frames_finalpass/ or frames_cleanpass/ under {root}")
+    for lp in lefts:
+        rel = lp.relative_to(root)
+        gt_path = root / "disparity" / Path(*rel.parts[1:]).with_suffix(".pfm")
+        if gt_path.is_file():
+            name = "_".join(p for p in rel.parts[1:-1] if p != "left") + "_" + lp.stem
+            yield Sample(name, lp, lp.parent.parent / "right" / lp.name, read_pfm(gt_path))
+
+
+def _folder(root: Path) -> Iterator[Sample]:
+    scenes = [root] if (root / "left.png").is_file() else sorted(p for p in root.iterdir() if (p / "left.png").is_file())
+    if not scenes:
+        raise FileNotFoundError(f"no left.png in {root} or its subfolders")
+    for scene in scenes:
+        gt_path = next((scene / f"disp{ext}" for ext in (".pfm", ".npy", ".png") if (scene / f"disp{ext}").is_file()),
+                       None)
+        if gt_path is None:
+            continue
+        noc = _mask_png(scene / "mask_noc.png")
+        yield Sample(scene.name, scene / "left.png", scene / "right.png", read_disparity(gt_path), noc)
+
+
+def iter_dataset(name: str, root: str | Path) -> Iterator[Sample]:
+    """Samples of dataset layout ``name`` under ``root`` (see the module docstring)."""
+    root = Path(root)
+    if not root.exists():
+        raise FileNotFoundError(f"dataset root not found: {root}")
+    if name == "sceneflow":
+        return _sceneflow(root)
+    if name == "kitti2015":
+        return _kitti(root, "image_2", "image_3", "disp_occ_0", "disp_noc_0")
+    if name == "kitti2012":
+        return _kitti(root, "colored_0", "colored_1", "disp_occ", "disp_noc")
+    if name == "middlebury":
+        return _scene_folders(root, "im0.png", "im1.png", "disp0GT.pfm", "mask0nocc.png")
+    if name == "eth3d":
+        return _scene_folders(root, "im0.png", "im1.png", "disp0GT.pfm", "mask0nocc.png")
+    if name == "folder":
+        return _folder(root)
+    raise ValueError(f"unknown dataset {name!r}; choose from {', '.join(DATASETS)}")

@@ -1,0 +1,135 @@
+"""Evaluation pipeline: a matcher (ICVP through ONNX Runtime, or OpenCV SGBM) over a dataset.
+
+``evaluate`` returns per-pair and mean metrics plus runtime per pair; it can write the
+KITTI (``disp_0/*.png``) and ETH3D (``low_res_two_view/*.pfm`` + ``*.txt``) submission
+layouts.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import metrics
+from .datasets import Sample, iter_dataset
+from .io import read_image, write_disparity
+
+#: Matcher: (left, right) (H, W, 3) RGB float32 0..255 -> (H, W) disparity px, inf = hole.
+Matcher = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class SGBMSettings:
+    """OpenCV StereoSGBM as used for the baseline (block 5, P1 = 8*3*5^2, P2 = 32*3*5^2,
+    3-way mode, uniqueness 10, speckle window 100 / range 2, LR max diff 1).
+    ``num_disparities`` None: the tightest multiple of 16 covering the pair's ground truth."""
+
+    num_disparities: int | None = None
+    block_size: int = 5
+    fill_holes: bool = False
+
+
+def sgbm_disparity(left: np.ndarray, right: np.ndarray, num_disparities: int, block_size: int = 5) -> np.ndarray:
+    """OpenCV SGBM on an RGB pair; (H, W) float32 px with inf where SGBM gives no value."""
+    import cv2
+
+    nd = int(np.ceil(num_disparities / 16) * 16)
+    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=nd, blockSize=block_size,
+                                 P1=8 * 3 * block_size**2, P2=32 * 3 * block_size**2, disp12MaxDiff=1,
+                                 uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
+                                 mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    to_u8 = lambda x: np.clip(x, 0, 255).astype(np.uint8)[:, :, ::-1].copy()  # noqa: E731  (BGR for OpenCV)
+    raw = sgbm.compute(to_u8(left), to_u8(right)).astype(np.float32) / 16.0
+    raw[raw < 0] = np.inf
+    return raw
+
+
+def fill_holes(disp: np.ndarray) -> np.ndarray:
+    """Fill each hole with the smaller (farther) of the nearest valid values to its left and
+    right on the same row, the usual background-favouring interpolation."""
+    disp = np.asarray(disp, dtype=np.float32)
+    valid = np.isfinite(disp)
+    h, w = disp.shape
+    idx = np.where(valid, np.arange(w)[None, :], -1)
+    left_idx = np.maximum.accumulate(idx, axis=1)
+    idx_r = np.where(valid, np.arange(w)[None, :], w)
+    right_idx = np.minimum.accumulate(idx_r[:, ::-1], axis=1)[:, ::-1]
+    rows = np.arange(h)[:, None]
+    big = np.float32(np.inf)
+    from_left = np.where(left_idx >= 0, disp[rows, np.clip(left_idx, 0, w - 1)], big)
+    from_right = np.where(right_idx < w, disp[rows, np.clip(right_idx, 0, w - 1)], big)
+    filled = np.where(valid, disp, np.minimum(from_left, from_right))
+    filled[~np.isfinite(filled)] = 0.0  # a row without any valid pixel
+    return filled
+
+
+def evaluate(matcher: Matcher, samples: Iterable[Sample], *, max_disp: float | None = None, limit: int | None = None,
+             submission: tuple[str, Path] | None = None, progress: Callable[[Iterable], Iterable] | None = None,
+             ) -> dict:
+    """Run ``matcher`` on each sample; returns {"pairs": [...], "mean": {...}, "failed": [...]}.
+
+    ``submission``: ("kitti", DIR) writes DIR/disp_0/<name>.png; ("eth3d", DIR) writes
+    DIR/low_res_two_view/<name>.pfm and <name>.txt with the runtime.
+    """
+    samples = list(samples)[:limit] if limit else list(samples)
+    rows, failed = [], []
+    iterator = progress(samples) if progress else samples
+    for sample in iterator:
+        try:
+            left, right = read_image(sample.left), read_image(sample.right)
+            start = time.perf_counter()
+            pred = matcher(left, right)
+            seconds = time.perf_counter() - start
+        except (ValueError, OSError) as exc:
+            failed.append({"name": sample.name, "error": str(exc).splitlines()[0] if str(exc) else type(exc).__name__})
+            continue
+        row = {"name": sample.name, "seconds": seconds,
+               **metrics.evaluate(pred, sample.gt, max_disp=max_disp, noc_mask=sample.noc_mask)}
+        rows.append(row)
+        if submission is not None:
+            _write_submission(submission, sample.name, pred, seconds)
+    keys = [k for k in rows[0] if k != "name"] if rows else []
+    mean = {k: float(np.nanmean([r[k] for r in rows])) for k in keys}
+    return {"pairs": rows, "mean": mean, "failed": failed}
+
+
+def _write_submission(submission: tuple[str, Path], name: str, pred: np.ndarray, seconds: float) -> None:
+    kind, folder = submission
+    pred = np.where(np.isfinite(pred), pred, 0.0).astype(np.float32)
+    if kind == "kitti":
+        (folder / "disp_0").mkdir(parents=True, exist_ok=True)
+        write_disparity(folder / "disp_0" / f"{name}.png", pred)
+    elif kind == "eth3d":
+        out = folder / "low_res_two_view"
+        out.mkdir(parents=True, exist_ok=True)
+        write_disparity(out / f"{name}.pfm", pred)
+        (out / f"{name}.txt").write_text(f"runtime {seconds:.4f}\n")
+    else:
+        raise ValueError(f"unknown submission layout {kind!r}; use kitti or eth3d")
+
+
+def onnx_matcher(model_path: str | Path, providers: Sequence[str] | None = None, **match_kwargs) -> tuple[Matcher, object]:
+    from .runtime import StereoMatcher
+
+    sm = StereoMatcher(model_path, providers=providers)
+    return (lambda left, right: sm.match(left, right, **match_kwargs).disparity), sm
+
+
+def sgbm_matcher(settings: SGBMSettings, gt_max: Callable[[], float]) -> Matcher:
+    def run(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        nd = settings.num_disparities or int(np.ceil((gt_max() + 1) / 16) * 16)
+        disp = sgbm_disparity(left, right, nd, settings.block_size)
+        return fill_holes(disp) if settings.fill_holes else disp
+
+    return run
+
+
+def evaluate_model(model_path: str | Path, dataset: str, root: str | Path, *, providers: Sequence[str] | None = None,
+                   limit: int | None = None) -> dict:
+    """Convenience: an ICVP .onnx over a dataset with default settings."""
+    matcher, _ = onnx_matcher(model_path, providers)
+    return evaluate(matcher, iter_dataset(dataset, root), limit=limit)

@@ -1,0 +1,162 @@
+"""Metrics against hand-computed values, every dataset reader on fixtures in its format, icvp-eval."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from icvp_infer import io as sio
+from icvp_infer import metrics
+from icvp_infer.cli.evaluate import app
+from icvp_infer.datasets import iter_dataset
+from icvp_infer.evaluation import fill_holes
+
+MIDDLEBURY = Path(__file__).resolve().parents[2] / "shared" / "data" / "middlebury2014_motorcycle_q"
+
+
+def test_metrics_by_hand():
+    gt = np.array([[1.0, 2.0, 10.0, np.inf], [0.0, np.nan, 100.0, 4.0]])
+    pred = np.array([[1.5, 5.0, 10.2, 3.0], [7.0, 1.0, 90.0, np.inf]])
+    valid = metrics.valid_gt(gt)
+    assert valid.tolist() == [[True, True, True, False], [False, False, True, True]]
+    # errors on valid px: 0.5, 3, 0.2, 10, (hole)
+    assert metrics.epe(pred, gt) == pytest.approx((0.5 + 3 + 0.2 + 10) / 4)
+    assert metrics.bad_pixel_rate(pred, gt, 1.0) == pytest.approx(100 * 3 / 5)
+    assert metrics.bad_pixel_rate(pred, gt, 3.0) == pytest.approx(100 * 2 / 5)  # 10 and the hole; 3 is not > 3
+    # D1: > 3 px and > 5 %: 10 px on gt 100 is 10 % -> bad; the hole is bad.
+    assert metrics.d1(pred, gt) == pytest.approx(100 * 2 / 5)
+    assert metrics.density(pred, valid) == pytest.approx(80.0)
+    cut = metrics.evaluate(pred, gt, max_disp=50)
+    assert cut["valid_px"] == 4 and cut["bad_0.5"] == pytest.approx(100 * 2 / 4)
+    noc = metrics.evaluate(pred, gt, noc_mask=np.array([[1, 0, 1, 1], [1, 1, 1, 0]], bool))
+    assert noc["epe_noc"] == pytest.approx((0.5 + 0.2 + 10) / 3) and noc["valid_px_noc"] == 3
+
+
+def test_d1_relative_threshold():
+    gt = np.array([[80.0, 80.0]])
+    pred = np.array([[83.5, 84.5]])  # 3.5 px < 5 % of 80 (4 px); 4.5 px > 4 px
+    assert metrics.d1(pred, gt) == pytest.approx(50.0)
+
+
+def test_fill_holes_prefers_background():
+    disp = np.array([[5.0, np.inf, np.inf, 20.0, np.inf], [np.inf, np.inf, np.inf, np.inf, np.inf]], np.float32)
+    filled = fill_holes(disp)
+    assert filled[0].tolist() == [5.0, 5.0, 5.0, 20.0, 20.0]
+    assert filled[1].tolist() == [0.0] * 5
+
+
+def _pair(folder: Path, names: tuple[str, str], size=(20, 30)):
+    img = (np.random.default_rng(0).random((*size, 3)) * 255).astype(np.uint8)
+    for n in names:
+        (folder / n).parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(folder / n), img)
+
+
+def _gt(size=(20, 30)):
+    gt = np.full(size, 12.5, np.float32)
+    gt[0, 0] = np.inf
+    return gt
+
+
+def test_reader_kitti2015(tmp_path):
+    base = tmp_path / "training"
+    _pair(base, ("image_2/000001_10.png", "image_3/000001_10.png"))
+    (base / "disp_occ_0").mkdir()
+    (base / "disp_noc_0").mkdir()
+    sio.write_png16(base / "disp_occ_0/000001_10.png", _gt())
+    noc = _gt()
+    noc[5, 5] = np.inf
+    sio.write_png16(base / "disp_noc_0/000001_10.png", noc)
+    (s,) = iter_dataset("kitti2015", tmp_path)
+    assert s.name == "000001_10" and s.right.name == "000001_10.png" and s.right.parent.name == "image_3"
+    assert np.isinf(s.gt[0, 0]) and s.gt[1, 1] == 12.5
+    assert not s.noc_mask[5, 5] and s.noc_mask[1, 1]
+
+
+def test_reader_kitti2012(tmp_path):
+    _pair(tmp_path, ("colored_0/000002_10.png", "colored_1/000002_10.png"))
+    (tmp_path / "disp_occ").mkdir()
+    sio.write_png16(tmp_path / "disp_occ/000002_10.png", _gt())
+    (s,) = iter_dataset("kitti2012", tmp_path)
+    assert s.gt.shape == (20, 30) and s.noc_mask is None
+
+
+@pytest.mark.parametrize("layout", ["middlebury", "eth3d"])
+def test_reader_middlebury_eth3d(tmp_path, layout):
+    scene = tmp_path / "Scene"
+    _pair(scene, ("im0.png", "im1.png"))
+    sio.write_pfm(scene / "disp0GT.pfm", _gt())
+    mask = np.full((20, 30), 255, np.uint8)
+    mask[3, 3] = 128
+    cv2.imwrite(str(scene / "mask0nocc.png"), mask)
+    (scene / "calib.txt").write_text("cam0=[1 0 0; 0 1 0; 0 0 1]\nndisp=64\nbaseline=100\n")
+    (s,) = iter_dataset(layout, tmp_path)
+    assert s.name == "Scene" and s.info["ndisp"] == "64"
+    assert np.isinf(s.gt[0, 0]) and not s.noc_mask[3, 3] and s.noc_mask[0, 1]
+
+
+def test_reader_sceneflow(tmp_path):
+    _pair(tmp_path, ("frames_finalpass/TEST/A/0000/left/0006.png", "frames_finalpass/TEST/A/0000/right/0006.png"))
+    (tmp_path / "disparity/TEST/A/0000/left").mkdir(parents=True)
+    sio.write_pfm(tmp_path / "disparity/TEST/A/0000/left/0006.pfm", _gt())
+    (s,) = iter_dataset("sceneflow", tmp_path)
+    assert s.name == "TEST_A_0000_0006" and s.right.parent.name == "right" and s.right.is_file()
+
+
+@pytest.mark.parametrize("ext", [".pfm", ".npy", ".png"])
+def test_reader_folder(tmp_path, ext):
+    for scene in ("a", "b"):
+        _pair(tmp_path / scene, ("left.png", "right.png"))
+        sio.write_disparity(tmp_path / scene / f"disp{ext}", _gt())
+    samples = list(iter_dataset("folder", tmp_path))
+    assert [s.name for s in samples] == ["a", "b"]
+    assert np.isinf(samples[0].gt[0, 0]) and abs(samples[0].gt[1, 1] - 12.5) < 1 / 256
+
+
+def test_reader_errors(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        list(iter_dataset("folder", tmp_path / "none"))
+    with pytest.raises(FileNotFoundError):
+        list(iter_dataset("kitti2015", tmp_path))
+    with pytest.raises(ValueError, match="unknown dataset"):
+        iter_dataset("nyu", tmp_path)
+
+
+runner = CliRunner()
+
+
+@pytest.mark.skipif(not MIDDLEBURY.is_dir(), reason="shared Middlebury pair not present")
+def test_eval_middlebury_sgbm_end_to_end(tmp_path):
+    out = tmp_path / "r.json"
+    r = runner.invoke(app, ["--dataset", "folder", "--root", str(MIDDLEBURY), "--baseline", "sgbm",
+                            "--only-baseline", "--json", str(out)])
+    assert r.exit_code == 0, r.output
+    res = json.loads(out.read_text())
+    raw, filled = res["SGBM raw"]["mean"], res["SGBM hole-filled"]["mean"]
+    assert raw["valid_px"] == pytest.approx(500 * 741 * (1 - 0.073), rel=0.01)  # 7.3 % has no ground truth
+    assert filled["density"] == 100.0 and raw["density"] < 95
+    assert 5 < filled["bad_3"] < 12 and filled["bad_3"] < raw["bad_3"]
+    assert "| SGBM raw | 1 |" in r.output
+
+
+@pytest.mark.skipif(not MIDDLEBURY.is_dir(), reason="shared Middlebury pair not present")
+def test_eval_with_model_and_submission(tmp_path, reference_onnx):
+    r = runner.invoke(app, ["--dataset", "folder", "--root", str(MIDDLEBURY), "--model", str(reference_onnx["general"]),
+                            "--submission", "eth3d", "--submission-dir", str(tmp_path / "sub")])
+    assert r.exit_code == 0, r.output
+    assert "EPE" in r.output and "bad-3" in r.output
+    pfm = tmp_path / "sub/low_res_two_view/middlebury2014_motorcycle_q.pfm"
+    assert sio.read_pfm(pfm).shape == (500, 741)
+    assert pfm.with_suffix(".txt").read_text().startswith("runtime ")
+
+
+def test_eval_errors(tmp_path):
+    r = runner.invoke(app, ["--dataset", "folder", "--root", str(tmp_path / "none"), "--only-baseline"])
+    assert r.exit_code == 1 and "not found" in r.output
+    r = runner.invoke(app, ["--dataset", "folder", "--root", str(tmp_path), "--only-baseline"])
+    assert r.exit_code == 1 and "no left.png" in r.output

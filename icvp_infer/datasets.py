@@ -99,7 +99,10 @@ def _sceneflow(root: Path) -> Iterator[Sample]:
 
 
 def _folder(root: Path) -> Iterator[Sample]:
-    scenes = [root] if (root / "left.png").is_file() else sorted(p for p in root.iterdir() if (p / "left.png").is_file())
+    if (root / "left.png").is_file():
+        scenes = [root]
+    else:
+        scenes = sorted(p for p in root.iterdir() if (p / "left.png").is_file())
     if not scenes:
         raise FileNotFoundError(f"no left.png in {root} or its subfolders")
     for scene in scenes:

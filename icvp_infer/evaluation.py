@@ -112,7 +112,8 @@ def _write_submission(submission: tuple[str, Path], name: str, pred: np.ndarray,
         raise ValueError(f"unknown submission layout {kind!r}; use kitti or eth3d")
 
 
-def onnx_matcher(model_path: str | Path, providers: Sequence[str] | None = None, **match_kwargs) -> tuple[Matcher, object]:
+def onnx_matcher(model_path: str | Path, providers: Sequence[str] | None = None,
+                 **match_kwargs) -> tuple[Matcher, object]:
     from .runtime import StereoMatcher
 
     sm = StereoMatcher(model_path, providers=providers)

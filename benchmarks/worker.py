@@ -115,9 +115,9 @@ def run_ort(args, h: int, w: int) -> dict:
                 "ort-tensorrt": "TensorrtExecutionProvider"}[args.backend]
     gpu = provider != "CPUExecutionProvider"
     rss, base_gpu = RssPeak(), nvml_used_mb() if gpu else None
-    options = ort.SessionOptions()
-    if args.threads:
-        options.intra_op_num_threads = args.threads
+    from icvp_infer.runtime import session_options
+
+    options = session_options(args.threads or None)
     providers = [provider] + (["CPUExecutionProvider"] if gpu else [])
     session = ort.InferenceSession(args.onnx, options, providers=providers)
     if session.get_providers()[0] != provider:

@@ -32,6 +32,10 @@ class CNA(nn.Module):
                  dims: int = 2, deconv: bool = False) -> None:
         super().__init__()
         self.deconv = deconv
+        #: False when inputs are known to be multiples of the pad multiple (the exported
+        #: graph): every upsampled map then already has its skip's size, and skipping the
+        #: no-op crop saves a full copy of the largest volume.
+        self.crop_to_reference = True
         if deconv:
             self.conv = _DECONV[dims](in_ch, out_ch, 3, stride=2, padding=1, output_padding=1, bias=False)
         else:
@@ -42,7 +46,7 @@ class CNA(nn.Module):
 
     def forward(self, x: torch.Tensor, like: torch.Tensor | None = None) -> torch.Tensor:
         x = self.conv(x)
-        if self.deconv:
+        if self.deconv and self.crop_to_reference:
             if like is None:
                 raise ValueError("a transposed CNA needs the tensor whose size it upsamples to")
             x = crop_like(x, like)

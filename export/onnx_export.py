@@ -24,6 +24,7 @@ from torch import nn
 from icvp_infer import __version__
 from icvp_infer import metadata as meta
 
+from .blocks import CNA
 from .model import ICVP
 
 INPUT_NAMES = ["left", "right"]
@@ -47,11 +48,16 @@ class ExportValidationError(ExportError):
 
 
 class StereoExportWrapper(nn.Module):
-    """Fixes the graph's contract: positional inputs ``left``, ``right`` -> ``disparity``."""
+    """Fixes the graph's contract: positional inputs ``left``, ``right`` -> ``disparity``,
+    H and W multiples of ``pad_multiple`` (the runtime pads), so the upsampling crops,
+    which are no-ops at those sizes, are left out of the graph."""
 
     def __init__(self, model: ICVP) -> None:
         super().__init__()
-        self.model = model
+        self.model = copy.deepcopy(model)
+        for module in self.model.modules():
+            if isinstance(module, CNA):
+                module.crop_to_reference = False
 
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         return self.model(left, right)

@@ -41,12 +41,18 @@ def regress_disparity(cost: torch.Tensor, height: int, width: int, max_disp: int
     disparity in pixels of the input resolution, in [0, max_disp - 1].
 
     The authors resize with 5-D trilinear interpolation (align_corners=True) to
-    (max_disp, H, W). Linear interpolation is separable, so this does the disparity axis
-    first (at low resolution, where it is cheap) and then a 4-D bilinear resize, which
-    ONNX Runtime runs on CPU and CUDA alike. Same result up to float rounding.
+    (max_disp, H, W), take a softmax over disparities and its expectation. Linear
+    interpolation is separable, so this does the disparity axis first (at low resolution,
+    where it is cheap) and then a 4-D bilinear resize, which ONNX Runtime runs on CPU and
+    CUDA alike. The soft-argmax is written as exp(V - max) followed by one 1x1 conv that
+    yields both sum_k k * e_k and sum_k e_k: the same numbers as softmax-then-sum up to
+    float rounding, without materialising the probabilities, and without ONNX Runtime's
+    slow Softmax over a non-innermost axis (30 % of the CPU time of the whole network).
     """
     cost = upsample_disparity_axis(cost[:, 0], max_disp)
     cost = F.interpolate(cost, size=(height, width), mode="bilinear", align_corners=True)
-    prob = torch.softmax(cost, dim=1)
-    disparities = torch.arange(max_disp, dtype=cost.dtype, device=cost.device)[None, :, None, None]
-    return (prob * disparities).sum(dim=1, keepdim=True)
+    weights = torch.stack([torch.arange(max_disp, dtype=cost.dtype, device=cost.device),
+                           torch.ones(max_disp, dtype=cost.dtype, device=cost.device)])[:, :, None, None]
+    expo = torch.exp(cost - cost.amax(dim=1, keepdim=True))
+    moments = F.conv2d(expo, weights)
+    return moments[:, :1] / moments[:, 1:]

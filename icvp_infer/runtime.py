@@ -45,6 +45,23 @@ class InputError(ValueError):
 AUTO_ORDER = ("CUDAExecutionProvider", "CPUExecutionProvider")
 
 
+def session_options(threads: int | None = None):
+    """ONNX Runtime session options used for ICVP graphs (also by icvp-bench).
+
+    Memory-pattern planning is off: with dynamic shapes it doubled the CPU peak from the
+    second run on (3.8 -> 7.8 GB for ``general`` at 576x960) and made runs no faster.
+    """
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.enable_mem_pattern = False
+    if threads:
+        options.intra_op_num_threads = threads
+    options.log_severity_level = 3
+    return options
+
+
 def resolve_providers(requested: Sequence[str] | None, available: Sequence[str], strict: bool = False) -> list[str]:
     """Map short names ('cuda', 'cpu', ...) to ONNX Runtime names and keep the available
     ones, in order. A missing one warns loudly (or raises with ``strict``); CPU is the
@@ -118,11 +135,7 @@ class StereoMatcher:
         if not self.model_path.is_file():
             raise ModelError(f"model not found: {self.model_path}")
         chosen = resolve_providers(providers, ort.get_available_providers(), strict_providers)
-        options = ort.SessionOptions()
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        if threads:
-            options.intra_op_num_threads = threads
-        options.log_severity_level = 3
+        options = session_options(threads)
         provider_list = [(p, (provider_options or {}).get(p, {})) for p in chosen]
         try:
             self.session = ort.InferenceSession(str(self.model_path), options, providers=provider_list)

@@ -56,7 +56,7 @@ def test_onnx_reproduces_reference(exported, variant, reference_pair):
     assert err.mean() < 1e-4, err.mean()
 
 
-@pytest.mark.parametrize("size", [(96, 96), (144, 48), (48, 192), (61, 100)])
+@pytest.mark.parametrize("size", [(96, 96), (144, 48), (48, 192), (192, 240)])
 def test_onnx_matches_torch_at_other_sizes(exported, size):
     model, path, _ = exported["paper"]
     left, right = synthetic_pair(np.random.default_rng(3), *size)

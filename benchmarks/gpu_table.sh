@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# The GPU table in one prepared run (fits in 10 minutes on one H100/RTX-class GPU):
+# torch-cuda, ort-cuda and ort-tensorrt (where present), fp32 and fp16, at the paper's sizes.
+# Usage on a machine with an NVIDIA GPU, from the repository root:
+#   bash benchmarks/gpu_table.sh [OUT_DIR]
+# It installs onnxruntime-gpu in place of onnxruntime (and pynvml for device memory) when
+# CUDAExecutionProvider is missing. Results: OUT_DIR/gpu_{fp32,fp16}.{md,json}.
+set -euo pipefail
+out="${1:-benchmarks/results}"
+mkdir -p "$out"
+python - <<'PY' || { pip uninstall -y -q onnxruntime; pip install -q onnxruntime-gpu; }
+import onnxruntime, sys
+sys.exit(0 if "CUDAExecutionProvider" in onnxruntime.get_available_providers() else 1)
+PY
+pip install -q pynvml nvidia-ml-py 2>/dev/null || true
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$out/gpu_device.txt"
+for precision in fp32 fp16; do
+  flag=""; [ "$precision" = fp16 ] && flag="--fp16"
+  icvp-bench --variant paper --variant general --variant tiny \
+    --backend torch-cuda --backend ort-cuda --backend ort-tensorrt \
+    --resolution 512x960 --resolution 540x960 --runs 10 --warmup 3 $flag \
+    --json "$out/gpu_$precision.json" > "$out/gpu_$precision.md"
+  cat "$out/gpu_$precision.md"
+done

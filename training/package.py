@@ -1,0 +1,55 @@
+"""Package a trained tiny checkpoint as the bundled default model.
+
+    python -m training.package runs/tiny/last.pt [--max-disp 192]
+
+Writes into ``icvp_infer/models/``: the checkpoint in the authors' format (weights only,
+no optimizer), its validated fp32 ONNX export with training metadata, and a JSON card.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+
+from icvp_infer import metadata as meta
+from icvp_infer.export import export_onnx, load_checkpoint, sha256_file
+from icvp_infer.models import BUNDLED_DIR, DEFAULT_MODEL_NAME
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("checkpoint", type=Path)
+    p.add_argument("--max-disp", type=int, default=192)
+    args = p.parse_args()
+
+    raw = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
+    log_path = args.checkpoint.parent / "log.txt"
+    log = [json.loads(line) for line in log_path.read_text().splitlines()] if log_path.exists() else []
+    val = [entry["val_epe"] for entry in log if "val_epe" in entry]
+    training = {
+        "data": "procedural layered scenes (training/scenes.py): scikit-image photographs and procedural "
+                "textures, slanted planes, occlusions; never the Middlebury pair",
+        "steps": raw.get("step"), "cpu_minutes": round(raw.get("elapsed_s", 0) / 60, 1),
+        "args": raw.get("train_args", {}), "final_val_epe_px": val[-1] if val else None,
+        "loss": "smooth L1", "optimizer": "Adam, grad-clip 0.1",
+    }
+    stem = Path(DEFAULT_MODEL_NAME).stem
+    pt_path = BUNDLED_DIR / f"{stem}.pt"
+    torch.save({"model_state_dict": raw["model_state_dict"], "epoch": raw.get("step", 0), "training": training},
+               pt_path)
+    model = load_checkpoint(pt_path, max_disp=args.max_disp)
+    report = export_onnx(model, BUNDLED_DIR / DEFAULT_MODEL_NAME, source_sha256=sha256_file(pt_path),
+                         extra_metadata={meta.TRAINING_INFO: json.dumps(training)})
+    print(report.summary())
+    card = {"model": DEFAULT_MODEL_NAME, "checkpoint": pt_path.name, "variant": model.cfg.name,
+            "max_disp": args.max_disp, "training": training,
+            "statement": "demonstration-grade model trained on synthetic scenes; for benchmark accuracy "
+                         "bring ICVP weights trained on real data"}
+    (BUNDLED_DIR / f"{stem}.json").write_text(json.dumps(card, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

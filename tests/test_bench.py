@@ -51,3 +51,15 @@ def test_markdown_shows_missing_accuracy_as_dash():
 
     row = Row("tiny", "ort-cpu", "48x96", padded_size="48x96", median_s=0.1, p90_s=0.1, min_s=0.1, memory_mb=5)
     assert "| tiny | ort-cpu | 0.100 | 0.100 | 0.100 | 5 | - | - |" in markdown([row])
+
+
+def test_ablation_rows_run(tmp_path):
+    out = tmp_path / "a.json"
+    r = CliRunner().invoke(app, ["--variant", "tiny", "--ablation", "--backend", "torch-cpu", "--resolution", "48x96",
+                                 "--runs", "1", "--warmup", "0", "--json", str(out)])
+    assert r.exit_code == 0, r.output
+    rows = json.loads(out.read_text())["rows"]
+    assert [row["model"] for row in rows] == [
+        "tiny 2D=n GWC=n atrous=n", "tiny 2D=y GWC=n atrous=n", "tiny 2D=y GWC=n atrous=y",
+        "tiny 2D=y GWC=y atrous=n", "tiny 2D=y GWC=y atrous=y"]
+    assert all(row["status"] == "ok" and row["median_s"] > 0 for row in rows)

@@ -168,3 +168,19 @@ def test_console_script_help_and_error(tmp_path):
                                  "--model", str(tmp_path / "m.onnx")], capture_output=True, text=True)
     assert proc.returncode == 1
     assert proc.stderr.strip() == f"icvp-infer: error: model not found: {tmp_path / 'm.onnx'}"
+
+
+MIDDLEBURY = FIXTURES.parents[2] / "shared" / "data" / "middlebury2014_motorcycle_q"
+
+
+@pytest.mark.skipif(not MIDDLEBURY.is_dir(), reason="shared Middlebury pair not present")
+def test_real_odd_size_pair_formats_agree(tmp_path, model):
+    """500x741 (not a multiple of 48): padded, matched, cropped; the three formats agree."""
+    outs = {}
+    for ext in ("pfm", "png", "npy"):
+        r = invoke(MIDDLEBURY / "left.png", MIDDLEBURY / "right.png", "-o", tmp_path / f"d.{ext}", "--model", model)
+        assert r.exit_code == 0, r.output
+        outs[ext] = sio.read_disparity(tmp_path / f"d.{ext}")
+    assert outs["pfm"].shape == (500, 741)
+    assert np.array_equal(outs["pfm"], outs["npy"])
+    assert np.abs(outs["png"] - np.maximum(outs["pfm"], 1 / 256)).max() <= 0.5 / 256 + 1e-6

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import enum
 import json
+import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -67,8 +68,6 @@ def main(
     submission_dir: Annotated[Path, typer.Option(help="Folder for --submission.")] = Path("submission"),
 ) -> None:
     """Print per-pair and mean EPE / bad-n / D1 with runtime per pair."""
-    import numpy as np
-
     from icvp_infer.datasets import iter_dataset
     from icvp_infer.evaluation import SGBMSettings, evaluate, onnx_matcher, sgbm_matcher
 
@@ -78,17 +77,9 @@ def main(
         fail(PROG, one_line(exc))
     if not samples:
         fail(PROG, f"no pairs with ground truth found in {root} ({dataset.value} layout)")
-    current: dict[str, object] = {}
-
-    def gt_max() -> float:
-        gt = current["sample"].gt  # type: ignore[union-attr]
-        return float(np.max(gt[np.isfinite(gt)], initial=16.0))
-
     def tracked(items):
-        with typer.progressbar(items, label="evaluating", file=None) as bar:
-            for s in bar:
-                current["sample"] = s
-                yield s
+        with typer.progressbar(items, label="evaluating", file=sys.stderr) as bar:
+            yield from bar
 
     methods = {}
     if not only_baseline:
@@ -106,7 +97,7 @@ def main(
     if baseline is not None:
         for fill in (False, True):
             settings = SGBMSettings(num_disparities=sgbm_disparities, fill_holes=fill)
-            methods[f"SGBM {'hole-filled' if fill else 'raw'}"] = (sgbm_matcher(settings, gt_max), False)
+            methods[f"SGBM {'hole-filled' if fill else 'raw'}"] = (sgbm_matcher(settings), False)
     if not methods:
         fail(PROG, "nothing to evaluate: --only-baseline needs --baseline sgbm", 2)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import sys
 import time
 from dataclasses import dataclass
 from glob import glob
@@ -185,7 +186,7 @@ def main(
                 fail(PROG, f"cannot create folder {folder}: {exc.strerror}")
     failures = list(problems)
     times = []
-    with typer.progressbar(pairs, label="matching", file=None) as bar:
+    with typer.progressbar(pairs, label="matching", file=sys.stderr) as bar:
         for pair in bar:
             try:
                 times.append(process(pair.left, pair.right, output / f"{pair.name}.{fmt}",

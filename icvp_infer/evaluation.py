@@ -18,8 +18,10 @@ from . import metrics
 from .datasets import Sample, iter_dataset
 from .io import read_image, write_disparity
 
-#: Matcher: (left, right) (H, W, 3) RGB float32 0..255 -> (H, W) disparity px, inf = hole.
-Matcher = Callable[[np.ndarray, np.ndarray], np.ndarray]
+#: Matcher: (left, right, sample) -> (H, W) disparity px, inf = hole; left, right are
+#: (H, W, 3) RGB float32 0..255. The sample is there for methods that need per-pair settings
+#: (SGBM's disparity range); networks ignore it.
+Matcher = Callable[[np.ndarray, np.ndarray, Sample], np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -82,7 +84,7 @@ def evaluate(matcher: Matcher, samples: Iterable[Sample], *, max_disp: float | N
         try:
             left, right = read_image(sample.left), read_image(sample.right)
             start = time.perf_counter()
-            pred = matcher(left, right)
+            pred = matcher(left, right, sample)
             seconds = time.perf_counter() - start
         except (ValueError, OSError) as exc:
             failed.append({"name": sample.name, "error": str(exc).splitlines()[0] if str(exc) else type(exc).__name__})
@@ -117,12 +119,18 @@ def onnx_matcher(model_path: str | Path, providers: Sequence[str] | None = None,
     from .runtime import StereoMatcher
 
     sm = StereoMatcher(model_path, providers=providers)
-    return (lambda left, right: sm.match(left, right, **match_kwargs).disparity), sm
+    return (lambda left, right, sample: sm.match(left, right, **match_kwargs).disparity), sm
 
 
-def sgbm_matcher(settings: SGBMSettings, gt_max: Callable[[], float]) -> Matcher:
-    def run(left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        nd = settings.num_disparities or int(np.ceil((gt_max() + 1) / 16) * 16)
+def tightest_range(gt: np.ndarray) -> int:
+    """Smallest multiple of 16 above the largest valid ground-truth disparity."""
+    top = float(np.max(gt[np.isfinite(gt)], initial=15.0))
+    return int(np.ceil((top + 1) / 16) * 16)
+
+
+def sgbm_matcher(settings: SGBMSettings) -> Matcher:
+    def run(left: np.ndarray, right: np.ndarray, sample: Sample) -> np.ndarray:
+        nd = settings.num_disparities or tightest_range(sample.gt)
         disp = sgbm_disparity(left, right, nd, settings.block_size)
         return fill_holes(disp) if settings.fill_holes else disp
 

@@ -332,7 +332,7 @@ def accuracy(onnx_path: Path, root: Path, backend: str) -> dict:
 
 
 def entry() -> None:
-    run_app(app)
+    run_app(app, PROG)
 
 
 if __name__ == "__main__":

@@ -23,10 +23,20 @@ def make_app(help_text: str) -> typer.Typer:
                        no_args_is_help=False, context_settings={"help_option_names": ["-h", "--help"]})
 
 
-def run_app(app: typer.Typer) -> None:
-    """Entry point wrapper: Ctrl-C exits 130 without a traceback."""
+def run_app(app: typer.Typer, program: str) -> None:
+    """Console-script entry: usage errors (bad option values, missing arguments) become one
+    line on stderr with exit code 2 instead of a framed panel; Ctrl-C exits 130."""
+    try:  # typer >= 0.20 vendors click; older releases depend on it
+        from typer._click import exceptions as click_exceptions
+    except ImportError:
+        from click import exceptions as click_exceptions
+
     try:
-        app()
-    except KeyboardInterrupt:
-        typer.echo("interrupted", err=True)
+        code = app(standalone_mode=False)
+    except click_exceptions.ClickException as exc:
+        typer.echo(f"{program}: error: {exc.format_message()} (see {program} --help)", err=True)
+        sys.exit(exc.exit_code)
+    except (typer.Abort, KeyboardInterrupt):
+        typer.echo(f"{program}: interrupted", err=True)
         sys.exit(130)
+    sys.exit(code if isinstance(code, int) else 0)

@@ -120,7 +120,7 @@ def main(
 
 
 def entry() -> None:
-    run_app(app)
+    run_app(app, PROG)
 
 
 if __name__ == "__main__":

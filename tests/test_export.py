@@ -169,6 +169,15 @@ def test_cli_errors(tmp_path, args, message):
     assert not list(tmp_path.glob(".icvp-export-*"))
 
 
+def test_console_script_usage_error_is_one_line(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "icvp_infer.cli.export", "--variant", "huge", "-o",
+                           str(tmp_path / "m.onnx")], capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0
+    assert proc.stderr.startswith("icvp-export: error: Invalid value for '--variant'")
+    assert "huge" in proc.stderr
+
+
 def test_console_script_one_line_error(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "icvp_infer.cli.export", str(tmp_path / "x.pt"),
                            "-o", str(tmp_path / "m.onnx")], capture_output=True, text=True)

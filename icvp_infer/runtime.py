@@ -171,6 +171,7 @@ class StereoMatcher:
         return self.match(left, right).disparity
 
     def predict_files(self, left: str | os.PathLike[str], right: str | os.PathLike[str], **kwargs) -> Prediction:
+        """Read two image files (BGR on disk via OpenCV -> RGB) and ``match`` them."""
         return self.match(read_image(left), read_image(right), **kwargs)
 
     def match(self, left: np.ndarray, right: np.ndarray, *, scale: float | None = None,

@@ -63,3 +63,27 @@ def test_ablation_rows_run(tmp_path):
         "tiny 2D=n GWC=n atrous=n", "tiny 2D=y GWC=n atrous=n", "tiny 2D=y GWC=n atrous=y",
         "tiny 2D=y GWC=y atrous=n", "tiny 2D=y GWC=y atrous=y"]
     assert all(row["status"] == "ok" and row["median_s"] > 0 for row in rows)
+
+
+def test_accuracy_column_with_gt(tmp_path, reference_onnx):
+    import cv2
+    import numpy as np
+
+    from icvp_infer import io as sio
+
+    scene = tmp_path / "gt" / "s0"
+    scene.mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    img = (rng.random((48, 96, 3)) * 255).astype(np.uint8)
+    cv2.imwrite(str(scene / "left.png"), img)
+    cv2.imwrite(str(scene / "right.png"), img)
+    sio.write_pfm(scene / "disp.pfm", np.full((48, 96), 3.0, np.float32))
+    out = tmp_path / "b.json"
+    r = CliRunner().invoke(app, ["--variant", str(reference_onnx["paper"]), "--backend", "ort-cpu", "--backend",
+                                 "torch-cpu", "--resolution", "48x96", "--runs", "1", "--warmup", "0",
+                                 "--max-disp", "96", "--gt", str(tmp_path / "gt"), "--json", str(out)])
+    assert r.exit_code == 0, r.output
+    rows = {row["backend"]: row for row in json.loads(out.read_text())["rows"]}
+    assert rows["ort-cpu"]["accuracy"]["epe"] >= 0 and 0 <= rows["ort-cpu"]["accuracy"]["bad_2"] <= 100
+    assert rows["torch-cpu"]["status"] == "skipped" and "preset or a .pt" in rows["torch-cpu"]["reason"]
+    assert "| - | - |" in r.output  # torch row has no accuracy

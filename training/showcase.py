@@ -1,0 +1,61 @@
+"""Picture and numbers of the bundled default model on the held-out Middlebury pair.
+
+    python -m training.showcase ../shared/data/middlebury2014_motorcycle_q docs/default_model_middlebury.png
+
+Prints EPE / bad-2 / bad-3 of the model (fed RGB and, as a check, BGR) and of OpenCV SGBM
+(raw and hole-filled, range = tightest multiple of 16 covering the ground truth), plus the
+network's EPE on exactly the pixels where raw SGBM gives a value.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from icvp_infer import StereoMatcher, metrics
+from icvp_infer.datasets import iter_dataset
+from icvp_infer.evaluation import SGBMSettings, evaluate, sgbm_matcher
+from icvp_infer.io import colorize, read_image
+from icvp_infer.models import bundled_model
+
+
+def main() -> None:
+    root, picture = Path(sys.argv[1]), Path(sys.argv[2])
+    matcher = StereoMatcher(bundled_model(), providers=["cpu"])
+    samples = list(iter_dataset("folder", root))
+    rows = {
+        "ICVP tiny (bundled), RGB": evaluate(lambda a, b, _: matcher.predict(a, b), samples),
+        "ICVP tiny (bundled), fed BGR": evaluate(lambda a, b, _: matcher.predict(a[:, :, ::-1], b[:, :, ::-1]),
+                                                 samples),
+        "OpenCV SGBM raw": evaluate(sgbm_matcher(SGBMSettings()), samples),
+        "OpenCV SGBM hole-filled": evaluate(sgbm_matcher(SGBMSettings(fill_holes=True)), samples),
+    }
+    print("| method | EPE (px) | bad-2 (%) | bad-3 (%) | density (%) | s/pair |")
+    print("|---|---|---|---|---|---|")
+    for name, r in rows.items():
+        m = r["mean"]
+        print(f"| {name} | {m['epe']:.3f} | {m['bad_2']:.2f} | {m['bad_3']:.2f} | {m['density']:.1f} | "
+              f"{m['seconds']:.2f} |")
+    sample = samples[0]
+    left, right = read_image(sample.left), read_image(sample.right)
+    net = matcher.predict(left, right)
+    sgbm = sgbm_matcher(SGBMSettings())(left, right, sample)
+    on_sgbm = metrics.valid_gt(sample.gt) & np.isfinite(sgbm)
+    print(f"\nOn the {100 * on_sgbm.sum() / metrics.valid_gt(sample.gt).sum():.1f} % of pixels where raw SGBM "
+          f"has a value: network EPE {metrics.epe(net, sample.gt, on_sgbm):.3f} px, "
+          f"SGBM EPE {metrics.epe(sgbm, sample.gt, on_sgbm):.3f} px")
+    vmax = float(np.max(sample.gt[np.isfinite(sample.gt)]))
+    panels = [cv2.cvtColor(left.astype(np.uint8), cv2.COLOR_RGB2BGR), colorize(net, 0, vmax),
+              colorize(sample.gt, 0, vmax)]
+    strip = np.concatenate(panels, axis=1)
+    strip = cv2.resize(strip, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+    picture.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(picture), strip, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    print(f"wrote {picture}: left image | default model | ground truth (same colour range 0..{vmax:.0f} px)")
+
+
+if __name__ == "__main__":
+    main()

@@ -32,7 +32,8 @@ def main() -> None:
     training = {
         "data": "procedural layered scenes (training/scenes.py): scikit-image photographs and procedural "
                 "textures, slanted planes, occlusions; never the Middlebury pair",
-        "steps": raw.get("step"), "cpu_minutes": round(raw.get("elapsed_s", 0) / 60, 1),
+        "steps": raw.get("step"), "wall_minutes": round(raw.get("elapsed_s", 0) / 60, 1),
+        "hardware": "2-core CPU (about 95 of the wall minutes trained; the rest paused for benchmarks)",
         "args": raw.get("train_args", {}), "final_val_epe_px": val[-1] if val else None,
         "loss": "smooth L1", "optimizer": "Adam, grad-clip 0.1",
     }

@@ -1,0 +1,73 @@
+"""The bundled default model: loads, is what icvp-infer uses, and is accurate on real images."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from icvp_infer import StereoMatcher
+from icvp_infer import io as sio
+from icvp_infer.cli.infer import app
+from icvp_infer.datasets import iter_dataset
+from icvp_infer.evaluation import evaluate
+from icvp_infer.models import BUNDLED_DIR, DEFAULT_MODEL_NAME, bundled_model
+
+MIDDLEBURY = Path(__file__).resolve().parents[2] / "shared" / "data" / "middlebury2014_motorcycle_q"
+#: The README's statement for the default model on the Middlebury pair (EPE px, bad-3 %).
+STATED_EPE, STATED_BAD3 = 1.90, 10.20
+
+
+def test_bundled_files_and_metadata():
+    path = bundled_model()
+    assert path is not None and path.name == DEFAULT_MODEL_NAME
+    assert path.stat().st_size < 10 * 2**20
+    pt = BUNDLED_DIR / (Path(DEFAULT_MODEL_NAME).stem + ".pt")
+    assert pt.stat().st_size < 10 * 2**20
+    m = StereoMatcher(path, providers=["cpu"])
+    assert m.info.variant == "tiny" and m.info.trained
+    training = json.loads(m.info.props["icvp.training"])
+    assert training["steps"] > 0 and "procedural" in training["data"]
+
+
+def test_checkpoint_loads_and_matches_onnx():
+    torch = pytest.importorskip("torch")
+    from icvp_infer.export import load_checkpoint
+
+    pt = BUNDLED_DIR / (Path(DEFAULT_MODEL_NAME).stem + ".pt")
+    m = StereoMatcher(bundled_model(), providers=["cpu"])
+    model = load_checkpoint(pt, max_disp=m.max_disp)
+    assert model.cfg.name == "tiny"
+    rng = np.random.default_rng(0)
+    from icvp_infer.export.onnx_export import synthetic_pair
+
+    left, right = synthetic_pair(rng, 96, 144)
+    with torch.no_grad():
+        expected = model(torch.from_numpy(left), torch.from_numpy(right))[0, 0].numpy()
+    got = m.predict(left[0].transpose(1, 2, 0), right[0].transpose(1, 2, 0))
+    assert np.abs(got - expected).max() < 5e-3
+
+
+def test_icvp_infer_uses_it_by_default(tmp_path, monkeypatch):
+    monkeypatch.delenv("ICVP_MODEL", raising=False)
+    fixtures = Path(__file__).parent / "fixtures"
+    r = CliRunner().invoke(app, [str(fixtures / "left.png"), str(fixtures / "right.png"), "-o", str(tmp_path / "d.pfm"),
+                                 "-v"])
+    assert r.exit_code == 0, r.output
+    assert "bundled default" in r.output and "variant tiny" in r.output
+    assert sio.read_pfm(tmp_path / "d.pfm").shape == (96, 144)
+    assert "bundled" in CliRunner().invoke(app, ["--help"]).output
+
+
+@pytest.mark.skipif(not MIDDLEBURY.is_dir(), reason="shared Middlebury pair not present")
+def test_accuracy_on_middlebury_rgb_and_bgr():
+    matcher = StereoMatcher(bundled_model(), providers=["cpu"])
+    samples = list(iter_dataset("folder", MIDDLEBURY))
+    rgb = evaluate(lambda left, right, _: matcher.predict(left, right), samples)["mean"]
+    bgr = evaluate(lambda left, right, _: matcher.predict(left[:, :, ::-1], right[:, :, ::-1]), samples)["mean"]
+    assert rgb["epe"] <= STATED_EPE * 1.05 + 0.05, rgb
+    assert rgb["bad_3"] <= STATED_BAD3 * 1.05 + 0.5, rgb
+    assert bgr["bad_3"] > rgb["bad_3"] + 0.5 or bgr["epe"] > rgb["epe"] + 0.05, (rgb, bgr)

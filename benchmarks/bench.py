@@ -24,6 +24,7 @@ import numpy as np
 import typer
 
 from icvp_infer.cli.common import fail, make_app, run_app
+from icvp_infer.io import sha256_file
 
 PROG = "icvp-bench"
 BACKENDS = ("torch-cpu", "torch-cuda", "ort-cpu", "ort-cuda", "ort-tensorrt")
@@ -63,14 +64,6 @@ class Row:
     precision: str = "fp32"
     model_sha256: str = ""
     accuracy: dict = field(default_factory=dict)
-
-
-def sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def backend_status(backend: str) -> str | None:
@@ -182,14 +175,14 @@ def measure(model: Model, backend: str, resolution: str, args: dict, cache: Path
         if backend.startswith("torch"):
             if model.checkpoint is not None:
                 cmd += ["--checkpoint", str(model.checkpoint)]
-                row.model_sha256 = sha256(model.checkpoint)
+                row.model_sha256 = sha256_file(model.checkpoint)
             else:
                 cmd += ["--config", json.dumps(model.config)]
                 row.model_sha256 = "random-init"
         else:
             onnx_path = export_for_ort(model, args["max_disp"], args["fp16"], cache)
             cmd += ["--onnx", str(onnx_path)]
-            row.model_sha256 = sha256(onnx_path)
+            row.model_sha256 = sha256_file(onnx_path)
     except Exception as exc:
         first = str(exc).splitlines()[0] if str(exc) else ""
         row.status, row.reason = "failed", f"export: {type(exc).__name__}: {first}"

@@ -60,10 +60,6 @@ def nvml_used_mb() -> float | None:
         return None
 
 
-def padded(size: tuple[int, int], multiple: int = 48) -> tuple[int, int]:
-    return tuple(-(-s // multiple) * multiple for s in size)  # type: ignore[return-value]
-
-
 def run_torch(args, h: int, w: int) -> dict:
     import torch
 
@@ -157,7 +153,9 @@ def main() -> None:
     p.add_argument("--checkpoint", help=".pt file (torch backends)")
     p.add_argument("--onnx", help=".onnx file (ort backends)")
     args = p.parse_args()
-    h, w = padded((args.height, args.width))
+    from icvp_infer.runtime import Padding
+
+    h, w = Padding(args.height, args.width, 48).padded
     try:
         out = run_torch(args, h, w) if args.backend.startswith("torch") else run_ort(args, h, w)
         out["padded_size"] = f"{h}x{w}"

@@ -132,8 +132,7 @@ def main(
     model_path, source = _resolve_model(model)
     import warnings
 
-    from icvp_infer import InputError, ModelError, ProviderUnavailableError, StereoMatcher
-    from icvp_infer.io import ImageError
+    from icvp_infer import ModelError, ProviderUnavailableError, StereoMatcher
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -165,7 +164,7 @@ def main(
             write_color(color_out, pred.disparity, vmin, vmax)
         return seconds
 
-    errors = (ImageError, InputError, OSError, ValueError)
+    errors = (OSError, ValueError)  # ImageError and InputError are ValueErrors
     if not batch:
         try:
             seconds = process(Path(left), Path(right), output, mask, color)

@@ -8,7 +8,6 @@ normalisation is inside the graph; padding to ``pad_multiple`` is not (the runti
 from __future__ import annotations
 
 import copy
-import hashlib
 import json
 import os
 import tempfile
@@ -23,6 +22,7 @@ from torch import nn
 
 from icvp_infer import __version__
 from icvp_infer import metadata as meta
+from icvp_infer.io import sha256_file  # noqa: F401  (re-exported by icvp_infer.export)
 
 from .blocks import CNA
 from .model import ICVP
@@ -86,14 +86,6 @@ class ExportReport:
         if not self.checks:
             lines.append("  validation skipped (--no-verify)")
         return "\n".join(lines)
-
-
-def sha256_file(path: str | os.PathLike[str]) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _metadata(model: ICVP, trained: bool, source_sha256: str, precision: str,

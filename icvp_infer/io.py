@@ -63,6 +63,17 @@ def to_rgb_float(img: np.ndarray) -> np.ndarray:
     raise ImageError(f"unsupported image dtype {img.dtype}")
 
 
+def sha256_file(path: str | os.PathLike[str]) -> str:
+    """Hex sha256 of a file (model provenance in metadata and benchmark records)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
 def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], None]) -> None:
     """Call ``write(tmp)`` on a temporary file next to ``path``, then rename it into place:
     a failure never leaves a half-written file."""

@@ -48,6 +48,7 @@ class SceneConfig:
     max_disp: int = 96
     min_layers: int = 3
     max_layers: int = 9
+    augment: bool = True  # photometric and occlusion-patch augmentation (off: views exactly consistent)
 
 
 class SceneGenerator:
@@ -116,8 +117,17 @@ class SceneGenerator:
         mask = np.zeros((h, w), np.uint8)
         cx, cy = rng.uniform(0, w), rng.uniform(0, h)
         size = rng.uniform(0.08, 0.45) * min(h, w) * 1.5
-        kind = rng.integers(3)
-        if kind == 0:
+        kind = rng.integers(5)
+        if kind >= 3:  # thin strips (leaves, poles, wires): a curved polyline, 2..14 px wide
+            for _ in range(int(rng.integers(1, 5))):
+                n = int(rng.integers(2, 5))
+                length = rng.uniform(0.3, 1.2) * min(h, w)
+                ang = rng.uniform(0, np.pi) + np.cumsum(rng.normal(0, 0.35, n))
+                steps = np.stack([np.cos(ang), np.sin(ang)], 1) * length / n
+                pts = np.vstack([[cx, cy], [cx, cy] + np.cumsum(steps, 0)]).astype(np.int32)
+                cv2.polylines(mask, [pts], False, 1, int(rng.integers(2, 15)))
+                cx, cy = cx + rng.normal(0, 15), cy + rng.normal(0, 15)
+        elif kind == 0:
             axes = (int(size * rng.uniform(0.3, 1)), int(size * rng.uniform(0.3, 1)))
             cv2.ellipse(mask, (int(cx), int(cy)), axes, rng.uniform(0, 180), 0, 360, 1, -1)
         elif kind == 1:
@@ -132,12 +142,14 @@ class SceneGenerator:
             cv2.fillPoly(mask, [box], 1)
         return mask.astype(np.float32)
 
-    def _plane(self, near: float, h: int, w: int) -> tuple[float, float, float]:
-        """Planar disparity around ``near`` at the image centre, mildly slanted."""
+    def _plane(self, near: float, mask: np.ndarray) -> tuple[float, float, float]:
+        """Planar disparity, ``near`` at the centre of ``mask`` (H x W), slanted up to 0.3 px/px."""
         rng = self.rng
-        b = rng.uniform(-0.15, 0.15) if rng.random() < 0.6 else 0.0
-        c = rng.uniform(-0.15, 0.15) if rng.random() < 0.6 else 0.0
-        a = near - b * w / 2 - c * h / 2
+        b = rng.uniform(-0.3, 0.3) if rng.random() < 0.6 else 0.0
+        c = rng.uniform(-0.3, 0.3) if rng.random() < 0.6 else 0.0
+        ys, xs = np.nonzero(mask)
+        cy, cx = (ys.mean(), xs.mean()) if len(xs) else (mask.shape[0] / 2, mask.shape[1] / 2)
+        a = near - b * cx - c * cy
         return a, b, c
 
     # -- scene ------------------------------------------------------------------------
@@ -156,11 +168,12 @@ class SceneGenerator:
         right = np.zeros((h, w, 3), np.float32)
         disp = np.zeros((h, w), np.float32)
         for i, near in enumerate([lo, *levels]):
-            a, b, c = self._plane(near, h, w)
             tex = self._texture(h, lw)
             mask = np.ones((h, lw), np.float32) if i == 0 else self._mask(h, lw)
+            a, b, c = self._plane(near, mask[:, :w])
             d_left = (a + b * xx + c * yy).astype(np.float32)
-            if np.any(d_left < 0) or np.any(d_left >= cfg.max_disp - 1):
+            inside = d_left[mask[:, :w] > 0]  # only the visible part of the layer must be in range
+            if inside.size and (inside.min() < 0 or inside.max() >= cfg.max_disp - 1):
                 b = c = 0.0
                 d_left = np.full_like(xx, near)
                 a = near
@@ -172,6 +185,9 @@ class SceneGenerator:
             left = np.where(m_l[..., None] > 0, tex[:, :w], left)
             right = np.where(m_r[..., None] > 0, t_r, right)
             disp = np.where(m_l > 0, d_left, disp)
+        if not cfg.augment:
+            return np.clip(np.rint(left), 0, 255).astype(np.uint8), np.clip(np.rint(right), 0, 255).astype(
+                np.uint8), disp.astype(np.float32)
         left, right = self._photometric(left), self._photometric(right, partner=True)
         if rng.random() < 0.5:
             right = self._occlusion_patch(right)

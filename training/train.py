@@ -3,8 +3,9 @@
     python -m training.train --out runs/tiny --minutes 90 [--resume]
 
 Loss: smooth L1 (paper), Adam, gradient clipping at max norm 0.1 (paper), learning rate
-halved at fixed fractions of the time budget. Checkpoints are written in the authors'
-format (``model_state_dict``, ``epoch``, ``optimizer``) to ``OUT/last.pt``; the log with
+halved at 60/75/85/93 % of this run's time budget (a resumed run starts again at ``--lr``).
+Checkpoints are written in the authors' format (``model_state_dict``, ``epoch``,
+``optimizer``) to ``OUT/last.pt`` every 5 minutes and on SIGTERM/Ctrl-C; the log with
 validation EPE on held-out generated scenes goes to ``OUT/log.txt``.
 """
 
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import time
 from pathlib import Path
 
@@ -91,38 +93,43 @@ def main() -> None:
                     "train_args": {k: str(v) for k, v in vars(args).items()}}, tmp)
         tmp.replace(ckpt_path)
 
+    def stop(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, stop)  # kill or Ctrl-C: save the current step, then exit
     with log_path.open("a") as log:
-        while True:
-            elapsed = elapsed_before + time.time() - start
-            if time.time() - start >= budget:
-                break
-            frac = elapsed / max(elapsed_before + budget, 1.0)
-            lr = args.lr * 0.5 ** sum(frac > m for m in (0.6, 0.75, 0.85, 0.93))
-            for group in optim.param_groups:
-                group["lr"] = lr
-            left, right, gt = to_batch([train_gen.sample() for _ in range(args.batch)])
-            pred = model(left, right)
-            valid = gt < args.max_disp - 1
-            loss = F.smooth_l1_loss(pred[valid], gt[valid])
-            optim.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)
-            optim.step()
-            step += 1
-            if step % 20 == 0:
-                log.write(json.dumps({"step": step, "loss": round(loss.item(), 4), "lr": lr,
-                                      "elapsed_s": round(elapsed)}) + "\n")
-                log.flush()
-            if step % args.val_every == 0:
-                log.write(json.dumps({"step": step, "val_epe": round(validation_epe(model, val_batches), 4)}) + "\n")
-                log.flush()
-            if time.time() - last_save > 300:
-                save()
-                last_save = time.time()
+        try:
+            while time.time() - start < budget:
+                elapsed = elapsed_before + time.time() - start
+                frac = (time.time() - start) / budget  # a resumed run restarts the schedule (warm restart)
+                lr = args.lr * 0.5 ** sum(frac > m for m in (0.6, 0.75, 0.85, 0.93))
+                for group in optim.param_groups:
+                    group["lr"] = lr
+                left, right, gt = to_batch([train_gen.sample() for _ in range(args.batch)])
+                pred = model(left, right)
+                valid = gt < args.max_disp - 1
+                loss = F.smooth_l1_loss(pred[valid], gt[valid])
+                optim.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)
+                optim.step()
+                step += 1
+                if step % 20 == 0:
+                    log.write(json.dumps({"step": step, "loss": round(loss.item(), 4), "lr": lr,
+                                          "elapsed_s": round(elapsed)}) + "\n")
+                    log.flush()
+                if step % args.val_every == 0:
+                    val = round(validation_epe(model, val_batches), 4)
+                    log.write(json.dumps({"step": step, "val_epe": val}) + "\n")
+                    log.flush()
+                if time.time() - last_save > 300:
+                    save()
+                    last_save = time.time()
+        except KeyboardInterrupt:
+            log.write(json.dumps({"step": step, "interrupted": True}) + "\n")
         save()
         log.write(json.dumps({"step": step, "val_epe": round(validation_epe(model, val_batches), 4),
                               "done": True}) + "\n")
-
 
 if __name__ == "__main__":
     main()

@@ -23,6 +23,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoint", type=Path)
     p.add_argument("--max-disp", type=int, default=192)
+    p.add_argument("--note", default="", help="how the run went (restarts, generator changes), for the card")
     args = p.parse_args()
 
     raw = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
@@ -31,9 +32,9 @@ def main() -> None:
     val = [entry["val_epe"] for entry in log if "val_epe" in entry]
     training = {
         "data": "procedural layered scenes (training/scenes.py): scikit-image photographs and procedural "
-                "textures, slanted planes, occlusions; never the Middlebury pair",
+                "textures, slanted planes, thin strips, occlusions; never the Middlebury test pairs",
         "steps": raw.get("step"), "wall_minutes": round(raw.get("elapsed_s", 0) / 60, 1),
-        "hardware": "2-core CPU (about 95 of the wall minutes trained; the rest paused for benchmarks)",
+        "hardware": "2-core CPU, shared with other work at times", "note": args.note,
         "args": raw.get("train_args", {}), "final_val_epe_px": val[-1] if val else None,
         "loss": "smooth L1", "optimizer": "Adam, grad-clip 0.1",
     }

@@ -1,7 +1,9 @@
-"""Picture and numbers of the bundled default model on the held-out Middlebury pair.
+"""Pictures and numbers of the bundled default model on held-out real pairs.
 
-    python -m training.showcase ../shared/data/middlebury2014_motorcycle_q docs/default_model_middlebury.png
+    python -m training.showcase ../shared/data/middlebury2014_motorcycle_q docs/default_model_middlebury.png \
+        data/middlebury2006_aloe_third docs/default_model_aloe.png
 
+For each ``ROOT PICTURE`` pair (``folder`` layout):
 Prints EPE / bad-2 / bad-3 of the model (fed RGB and, as a check, BGR) and of OpenCV SGBM
 (raw and hole-filled, range = tightest multiple of 16 covering the ground truth), plus the
 network's EPE on exactly the pixels where raw SGBM gives a value.
@@ -23,8 +25,16 @@ from icvp_infer.models import bundled_model
 
 
 def main() -> None:
-    root, picture = Path(sys.argv[1]), Path(sys.argv[2])
+    args = sys.argv[1:]
+    if not args or len(args) % 2:
+        sys.exit("usage: python -m training.showcase ROOT PICTURE [ROOT PICTURE ...]")
     matcher = StereoMatcher(bundled_model(), providers=["cpu"])
+    for root, picture in zip(args[::2], args[1::2]):
+        print(f"\n## {root}\n")
+        showcase(matcher, Path(root), Path(picture))
+
+
+def showcase(matcher: StereoMatcher, root: Path, picture: Path) -> None:
     samples = list(iter_dataset("folder", root))
     rows = {
         "ICVP tiny (bundled), RGB": evaluate(lambda a, b, _: matcher.predict(a, b), samples),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 _CONV = {2: nn.Conv2d, 3: nn.Conv3d}
@@ -36,6 +37,10 @@ class CNA(nn.Module):
         #: graph): every upsampled map then already has its skip's size, and skipping the
         #: no-op crop saves a full copy of the largest volume.
         self.crop_to_reference = True
+        #: Output channels per transposed-conv call; 0 = all at once. ONNX Runtime's CPU
+        #: ConvTranspose holds a column buffer of out_ch * 27 x input voxels (1.7 GB for the
+        #: top 3D level at 576x960); computing 8 output channels at a time cuts it 4x.
+        self.deconv_chunk = 0
         if deconv:
             self.conv = _DECONV[dims](in_ch, out_ch, 3, stride=2, padding=1, output_padding=1, bias=False)
         else:
@@ -45,12 +50,22 @@ class CNA(nn.Module):
         self.act = nn.LeakyReLU(NEGATIVE_SLOPE)
 
     def forward(self, x: torch.Tensor, like: torch.Tensor | None = None) -> torch.Tensor:
-        x = self.conv(x)
+        x = self._chunked_deconv(x) if self.deconv and 0 < self.deconv_chunk < self.conv.out_channels \
+            else self.conv(x)
         if self.deconv and self.crop_to_reference:
             if like is None:
                 raise ValueError("a transposed CNA needs the tensor whose size it upsamples to")
             x = crop_like(x, like)
         return self.act(self.norm(x))
+
+
+    def _chunked_deconv(self, x: torch.Tensor) -> torch.Tensor:
+        """The same transposed conv, computed ``deconv_chunk`` output channels at a time."""
+        weight, step = self.conv.weight, self.deconv_chunk  # weight: (in_ch, out_ch, 3, ...)
+        upsample = F.conv_transpose3d if x.dim() == 5 else F.conv_transpose2d
+        parts = [upsample(x, weight[:, i: i + step], stride=2, padding=1, output_padding=1)
+                 for i in range(0, weight.shape[1], step)]
+        return torch.cat(parts, dim=1)
 
 
 class NA(nn.Module):

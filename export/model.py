@@ -26,6 +26,8 @@ class ICVP(Propagation2D, Propagation3D):
         super().__init__()
         self.cfg = cfg
         self.max_disp = check_max_disp(max_disp)
+        #: Disparity planes regressed at a time (0 = all); the exported graph uses 48.
+        self.regression_chunk = 0
         self.feature = FeatureExtractor(cfg)
         if cfg.use_2d_propagation:
             self._build_propagation_2d(cfg)
@@ -49,7 +51,7 @@ class ICVP(Propagation2D, Propagation3D):
         else:
             encoder_gates = decoder_gates = None
         cost = self._propagate_3d(volume, encoder_gates, decoder_gates)
-        return regress_disparity(cost, height, width, self.max_disp)
+        return regress_disparity(cost, height, width, self.max_disp, self.regression_chunk)
 
 
 def build_model(variant: str | ICVPConfig, max_disp: int = 192) -> ICVP:

@@ -30,6 +30,10 @@ from .model import ICVP
 INPUT_NAMES = ["left", "right"]
 OUTPUT_NAMES = ["disparity"]
 DYNAMIC_AXES = {name: {0: "batch", 2: "height", 3: "width"} for name in INPUT_NAMES + OUTPUT_NAMES}
+#: Output channels per ConvTranspose3d node in the exported graph (memory; see CNA.deconv_chunk).
+DECONV_CHUNK = 8
+#: Disparity planes per soft-argmax chunk in the exported graph (see regress_disparity).
+REGRESSION_CHUNK = 48
 DEFAULT_OPSET = 17
 FP32_OPS = ["Resize", "Softmax", "ReduceSum", "Mul", "Div", "Add", "Sub", "Gather"]
 
@@ -50,14 +54,20 @@ class ExportValidationError(ExportError):
 class StereoExportWrapper(nn.Module):
     """Fixes the graph's contract: positional inputs ``left``, ``right`` -> ``disparity``,
     H and W multiples of ``pad_multiple`` (the runtime pads), so the upsampling crops,
-    which are no-ops at those sizes, are left out of the graph."""
+    which are no-ops at those sizes, are left out of the graph. 3D transposed convs run
+    8 output channels at a time (see ``CNA.deconv_chunk``) and the soft-argmax 48 disparity
+    planes at a time (see ``regress_disparity``): same values, less memory."""
 
-    def __init__(self, model: ICVP) -> None:
+    def __init__(self, model: ICVP, deconv_chunk: int = DECONV_CHUNK,
+                 regression_chunk: int = REGRESSION_CHUNK) -> None:
         super().__init__()
         self.model = copy.deepcopy(model)
+        self.model.regression_chunk = regression_chunk
         for module in self.model.modules():
             if isinstance(module, CNA):
                 module.crop_to_reference = False
+                if module.deconv and isinstance(module.conv, torch.nn.ConvTranspose3d):
+                    module.deconv_chunk = deconv_chunk
 
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         return self.model(left, right)

@@ -36,7 +36,7 @@ def upsample_disparity_axis(cost: torch.Tensor, size_out: int) -> torch.Tensor:
     return a + (b - a) * w
 
 
-def regress_disparity(cost: torch.Tensor, height: int, width: int, max_disp: int) -> torch.Tensor:
+def regress_disparity(cost: torch.Tensor, height: int, width: int, max_disp: int, chunk: int = 0) -> torch.Tensor:
     """cost: (N, 1, D, h, w) final volume, D = max_disp // 3. Returns (N, 1, H, W)
     disparity in pixels of the input resolution, in [0, max_disp - 1].
 
@@ -48,11 +48,26 @@ def regress_disparity(cost: torch.Tensor, height: int, width: int, max_disp: int
     yields both sum_k k * e_k and sum_k e_k: the same numbers as softmax-then-sum up to
     float rounding, without materialising the probabilities, and without ONNX Runtime's
     slow Softmax over a non-innermost axis (30 % of the CPU time of the whole network).
+
+    ``chunk`` > 0 resizes and reduces ``chunk`` disparity planes at a time and merges the
+    partial sums with their own maxima (the log-sum-exp merge), so only ``chunk`` of the
+    ``max_disp`` full-resolution planes exist at once: exact up to float rounding, and the
+    largest tensors of the whole network shrink by max_disp / chunk.
     """
     cost = upsample_disparity_axis(cost[:, 0], max_disp)
-    cost = F.interpolate(cost, size=(height, width), mode="bilinear", align_corners=True)
     weights = torch.stack([torch.arange(max_disp, dtype=cost.dtype, device=cost.device),
                            torch.ones(max_disp, dtype=cost.dtype, device=cost.device)])[:, :, None, None]
-    expo = torch.exp(cost - cost.amax(dim=1, keepdim=True))
-    moments = F.conv2d(expo, weights)
+    step = chunk if 0 < chunk < max_disp else max_disp
+    peak = moments = None
+    for start in range(0, max_disp, step):
+        planes = F.interpolate(cost[:, start: start + step], size=(height, width), mode="bilinear",
+                               align_corners=True)
+        part_peak = planes.amax(dim=1, keepdim=True)
+        part = F.conv2d(torch.exp(planes - part_peak), weights[:, start: start + step])
+        if moments is None:
+            peak, moments = part_peak, part
+        else:
+            new_peak = torch.maximum(peak, part_peak)
+            moments = moments * torch.exp(peak - new_peak) + part * torch.exp(part_peak - new_peak)
+            peak = new_peak
     return moments[:, :1] / moments[:, 1:]

@@ -215,3 +215,28 @@ def test_regression_matches_trilinear(size):
     volume = F.interpolate(cost, size=(48, h, w), mode="trilinear", align_corners=True)[:, 0]
     ref = (torch.softmax(volume, 1) * torch.arange(48.0)[None, :, None, None]).sum(1, keepdim=True)
     assert (regress_disparity(cost, h, w, 48) - ref).abs().max() < 1e-3
+
+
+@pytest.mark.parametrize("dims", [2, 3])
+def test_chunked_transposed_conv_is_identical(dims):
+    """The export computes transposed convs a few output channels at a time (memory): same values."""
+    torch.manual_seed(0)
+    block = CNA(6, 20, dims=dims, deconv=True).eval()
+    x = torch.randn(1, 6, *([3, 5, 7][:dims] if dims == 3 else [5, 7]))
+    like = torch.empty(1, 20, *[2 * s - 1 for s in x.shape[2:]])
+    whole = block(x, like)
+    block.deconv_chunk = 8  # 8 + 8 + 4 channels
+    assert torch.equal(block(x, like), whole)
+
+
+@pytest.mark.parametrize("chunk", [7, 16, 48])
+def test_chunked_regression_matches_whole(chunk):
+    """Soft-argmax over disparity chunks merged by their maxima equals the one-shot form,
+    also for a sharply peaked volume (the merge must not overflow or lose the peak)."""
+    torch.manual_seed(1)
+    cost = torch.randn(2, 1, 16, 7, 11) * 20
+    cost[0, 0, 12] += 200.0  # a plane far above the others
+    whole = regress_disparity(cost, 19, 31, 48)
+    chunked = regress_disparity(cost, 19, 31, 48, chunk=chunk)
+    assert torch.isfinite(chunked).all()
+    assert (chunked - whole).abs().max() < 1e-4

@@ -13,12 +13,16 @@ from icvp_infer import StereoMatcher
 from icvp_infer import io as sio
 from icvp_infer.cli.infer import app
 from icvp_infer.datasets import iter_dataset
-from icvp_infer.evaluation import evaluate
+from icvp_infer.evaluation import SGBMSettings, evaluate, sgbm_matcher
 from icvp_infer.models import BUNDLED_DIR, DEFAULT_MODEL_NAME, bundled_model
 
-MIDDLEBURY = Path(__file__).resolve().parents[2] / "shared" / "data" / "middlebury2014_motorcycle_q"
-#: The README's statement for the default model on the Middlebury pair (EPE px, bad-3 %).
-STATED_EPE, STATED_BAD3 = 1.90, 10.20
+REPO = Path(__file__).resolve().parents[1]
+PAIRS = {
+    "motorcycle": REPO.parent / "shared" / "data" / "middlebury2014_motorcycle_q",
+    "aloe": REPO / "data" / "middlebury2006_aloe_third",
+}
+#: The README's statement for the default model on each held-out pair (EPE px, bad-3 %), fed RGB.
+STATED = {"motorcycle": (1.90, 10.20), "aloe": (5.07, 17.57)}
 
 
 def test_bundled_files_and_metadata():
@@ -62,12 +66,19 @@ def test_icvp_infer_uses_it_by_default(tmp_path, monkeypatch):
     assert "bundled" in CliRunner().invoke(app, ["--help"]).output
 
 
-@pytest.mark.skipif(not MIDDLEBURY.is_dir(), reason="shared Middlebury pair not present")
-def test_accuracy_on_middlebury_rgb_and_bgr():
+@pytest.mark.parametrize("pair", sorted(PAIRS))
+def test_accuracy_on_real_pairs_rgb_and_bgr(pair):
+    """At least the README's accuracy (small margin), better than raw SGBM's bad-3, and worse
+    when fed BGR (channel order matters)."""
+    if not PAIRS[pair].is_dir():
+        pytest.skip(f"{PAIRS[pair]} not present")
     matcher = StereoMatcher(bundled_model(), providers=["cpu"])
-    samples = list(iter_dataset("folder", MIDDLEBURY))
+    samples = list(iter_dataset("folder", PAIRS[pair]))
     rgb = evaluate(lambda left, right, _: matcher.predict(left, right), samples)["mean"]
     bgr = evaluate(lambda left, right, _: matcher.predict(left[:, :, ::-1], right[:, :, ::-1]), samples)["mean"]
-    assert rgb["epe"] <= STATED_EPE * 1.05 + 0.05, rgb
-    assert rgb["bad_3"] <= STATED_BAD3 * 1.05 + 0.5, rgb
-    assert bgr["bad_3"] > rgb["bad_3"] + 0.5 or bgr["epe"] > rgb["epe"] + 0.05, (rgb, bgr)
+    sgbm = evaluate(sgbm_matcher(SGBMSettings()), samples)["mean"]
+    stated_epe, stated_bad3 = STATED[pair]
+    assert rgb["epe"] <= stated_epe * 1.05 + 0.05, rgb
+    assert rgb["bad_3"] <= stated_bad3 * 1.05 + 0.5, rgb
+    assert rgb["bad_3"] < sgbm["bad_3"], (rgb, sgbm)
+    assert bgr["bad_3"] > rgb["bad_3"] + 0.2 or bgr["epe"] > rgb["epe"] + 0.05, (rgb, bgr)

@@ -22,7 +22,10 @@ PAIRS = {
     "aloe": REPO / "data" / "middlebury2006_aloe_third",
 }
 #: The README's statement for the default model on each held-out pair (EPE px, bad-3 %), fed RGB.
-STATED = {"motorcycle": (1.90, 10.20), "aloe": (5.07, 17.57)}
+STATED = {"motorcycle": (1.74, 9.09), "aloe": (2.64, 12.52)}
+#: Pairs where feeding BGR is measurably worse. On Aloe (green plant, red pot) it is not: BGR gives
+#: EPE 2.66 / bad-3 11.93 against RGB's 2.64 / 12.52, reported in the README.
+BGR_SENSITIVE = {"motorcycle"}
 
 
 def test_bundled_files_and_metadata():
@@ -68,8 +71,9 @@ def test_icvp_infer_uses_it_by_default(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("pair", sorted(PAIRS))
 def test_accuracy_on_real_pairs_rgb_and_bgr(pair):
-    """At least the README's accuracy (small margin), better than raw SGBM's bad-3, and worse
-    when fed BGR (channel order matters)."""
+    """At least the README's accuracy (small margin); better than raw SGBM's bad-3; made sparse
+    by its own 1 px left-right check, a lower EPE than raw SGBM's at about its density; and
+    (Motorcycle) worse when fed BGR: channel order matters."""
     if not PAIRS[pair].is_dir():
         pytest.skip(f"{PAIRS[pair]} not present")
     matcher = StereoMatcher(bundled_model(), providers=["cpu"])
@@ -81,4 +85,7 @@ def test_accuracy_on_real_pairs_rgb_and_bgr(pair):
     assert rgb["epe"] <= stated_epe * 1.05 + 0.05, rgb
     assert rgb["bad_3"] <= stated_bad3 * 1.05 + 0.5, rgb
     assert rgb["bad_3"] < sgbm["bad_3"], (rgb, sgbm)
-    assert bgr["bad_3"] > rgb["bad_3"] + 0.2 or bgr["epe"] > rgb["epe"] + 0.05, (rgb, bgr)
+    sparse = evaluate(lambda left, right, _: matcher.match(left, right, lr_check=1.0).disparity, samples)["mean"]
+    assert sparse["epe"] < sgbm["epe"] and sparse["density"] > sgbm["density"] - 2.0, (sparse, sgbm)
+    if pair in BGR_SENSITIVE:
+        assert bgr["bad_3"] > rgb["bad_3"] + 0.2 or bgr["epe"] > rgb["epe"] + 0.2, (rgb, bgr)

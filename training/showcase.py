@@ -3,10 +3,11 @@
     python -m training.showcase ../shared/data/middlebury2014_motorcycle_q docs/default_model_middlebury.png \
         data/middlebury2006_aloe_third docs/default_model_aloe.png
 
-For each ``ROOT PICTURE`` pair (``folder`` layout) it prints EPE / bad-2 / bad-3 of the model (fed RGB and, as a check, BGR) and of OpenCV SGBM
-(raw and hole-filled, range = tightest multiple of 16 covering the ground truth), plus the
-network's EPE on exactly the pixels where raw SGBM gives a value, and the network made sparse
-by its own left-right check (1 px), the like-for-like comparison with raw SGBM.
+For each ``ROOT PICTURE`` pair (``folder`` layout) it prints EPE / bad-2 / bad-3 of the
+model (fed RGB and, as a check, BGR) and of OpenCV SGBM (raw and hole-filled, range = tightest
+multiple of 16 covering the ground truth), plus the network's EPE on exactly the pixels where
+raw SGBM gives a value, and the network made sparse by its own left-right check (1 px), the
+like-for-like comparison with raw SGBM.
 """
 
 from __future__ import annotations

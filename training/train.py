@@ -93,43 +93,46 @@ def main() -> None:
                     "train_args": {k: str(v) for k, v in vars(args).items()}}, tmp)
         tmp.replace(ckpt_path)
 
-    def stop(signum: int, frame: object) -> None:
-        raise KeyboardInterrupt
+    stop_requested = []
 
-    signal.signal(signal.SIGTERM, stop)  # kill or Ctrl-C: save the current step, then exit
+    def stop(signum: int, frame: object) -> None:
+        stop_requested.append(signum)  # finish the current step (never half an optimizer step)
+
+    signal.signal(signal.SIGTERM, stop)  # kill or Ctrl-C: finish the step, save, exit
+    signal.signal(signal.SIGINT, stop)
     with log_path.open("a") as log:
-        try:
-            while time.time() - start < budget:
-                elapsed = elapsed_before + time.time() - start
-                frac = (time.time() - start) / budget  # a resumed run restarts the schedule (warm restart)
-                lr = args.lr * 0.5 ** sum(frac > m for m in (0.6, 0.75, 0.85, 0.93))
-                for group in optim.param_groups:
-                    group["lr"] = lr
-                left, right, gt = to_batch([train_gen.sample() for _ in range(args.batch)])
-                pred = model(left, right)
-                valid = gt < args.max_disp - 1
-                loss = F.smooth_l1_loss(pred[valid], gt[valid])
-                optim.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)
-                optim.step()
-                step += 1
-                if step % 20 == 0:
-                    log.write(json.dumps({"step": step, "loss": round(loss.item(), 4), "lr": lr,
-                                          "elapsed_s": round(elapsed)}) + "\n")
-                    log.flush()
-                if step % args.val_every == 0:
-                    val = round(validation_epe(model, val_batches), 4)
-                    log.write(json.dumps({"step": step, "val_epe": val}) + "\n")
-                    log.flush()
-                if time.time() - last_save > 300:
-                    save()
-                    last_save = time.time()
-        except KeyboardInterrupt:
+        while time.time() - start < budget and not stop_requested:
+            elapsed = elapsed_before + time.time() - start
+            frac = (time.time() - start) / budget  # a resumed run restarts the schedule (warm restart)
+            lr = args.lr * 0.5 ** sum(frac > m for m in (0.6, 0.75, 0.85, 0.93))
+            for group in optim.param_groups:
+                group["lr"] = lr
+            left, right, gt = to_batch([train_gen.sample() for _ in range(args.batch)])
+            pred = model(left, right)
+            valid = gt < args.max_disp - 1
+            loss = F.smooth_l1_loss(pred[valid], gt[valid])
+            optim.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)
+            optim.step()
+            step += 1
+            if step % 20 == 0:
+                log.write(json.dumps({"step": step, "loss": round(loss.item(), 4), "lr": lr,
+                                      "elapsed_s": round(elapsed)}) + "\n")
+                log.flush()
+            if step % args.val_every == 0:
+                val = round(validation_epe(model, val_batches), 4)
+                log.write(json.dumps({"step": step, "val_epe": val}) + "\n")
+                log.flush()
+            if time.time() - last_save > 300:
+                save()
+                last_save = time.time()
+        if stop_requested:
             log.write(json.dumps({"step": step, "interrupted": True}) + "\n")
         save()
         log.write(json.dumps({"step": step, "val_epe": round(validation_epe(model, val_batches), 4),
                               "done": True}) + "\n")
+
 
 if __name__ == "__main__":
     main()

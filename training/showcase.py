@@ -20,7 +20,7 @@ import numpy as np
 
 from icvp_infer import StereoMatcher, metrics
 from icvp_infer.datasets import iter_dataset
-from icvp_infer.evaluation import SGBMSettings, evaluate, sgbm_matcher
+from icvp_infer.evaluation import SGBMSettings, evaluate, fill_holes, sgbm_matcher
 from icvp_infer.io import colorize, read_image
 from icvp_infer.models import bundled_model
 
@@ -43,6 +43,8 @@ def showcase(matcher: StereoMatcher, root: Path, picture: Path) -> None:
                                                  samples),
         "ICVP tiny (bundled), RGB, left-right check 1 px (sparse)": evaluate(
             lambda a, b, _: matcher.match(a, b, lr_check=1.0).disparity, samples),
+        "ICVP tiny (bundled), RGB, left-right check 1 px + SGBM's hole filling": evaluate(
+            lambda a, b, _: fill_holes(matcher.match(a, b, lr_check=1.0).disparity), samples),
         "OpenCV SGBM raw": evaluate(sgbm_matcher(SGBMSettings()), samples),
         "OpenCV SGBM hole-filled": evaluate(sgbm_matcher(SGBMSettings(fill_holes=True)), samples),
     }

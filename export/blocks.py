@@ -58,13 +58,14 @@ class CNA(nn.Module):
             x = crop_like(x, like)
         return self.act(self.norm(x))
 
-
     def _chunked_deconv(self, x: torch.Tensor) -> torch.Tensor:
-        """The same transposed conv, computed ``deconv_chunk`` output channels at a time."""
-        weight, step = self.conv.weight, self.deconv_chunk  # weight: (in_ch, out_ch, 3, ...)
+        """``self.conv`` (its own stride, padding, output padding), ``deconv_chunk`` output
+        channels at a time."""
+        conv, step = self.conv, self.deconv_chunk  # conv.weight: (in_ch, out_ch, 3, ...)
         upsample = F.conv_transpose3d if x.dim() == 5 else F.conv_transpose2d
-        parts = [upsample(x, weight[:, i: i + step], stride=2, padding=1, output_padding=1)
-                 for i in range(0, weight.shape[1], step)]
+        parts = [upsample(x, conv.weight[:, i: i + step], stride=conv.stride, padding=conv.padding,
+                          output_padding=conv.output_padding)
+                 for i in range(0, conv.out_channels, step)]
         return torch.cat(parts, dim=1)
 
 

@@ -186,8 +186,8 @@ class SceneGenerator:
             right = np.where(m_r[..., None] > 0, t_r, right)
             disp = np.where(m_l > 0, d_left, disp)
         if not cfg.augment:
-            return np.clip(np.rint(left), 0, 255).astype(np.uint8), np.clip(np.rint(right), 0, 255).astype(
-                np.uint8), disp.astype(np.float32)
+            left, right = (np.clip(np.rint(v), 0, 255).astype(np.uint8) for v in (left, right))
+            return left, right, disp
         left, right = self._photometric(left), self._photometric(right, partner=True)
         if rng.random() < 0.5:
             right = self._occlusion_patch(right)

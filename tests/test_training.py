@@ -42,6 +42,17 @@ def test_scene_shapes_and_range():
     assert np.isfinite(disp).all() and disp.min() >= 0 and disp.max() < 32
 
 
+def test_near_range_sets_how_near_scenes_are():
+    """``near_range`` bounds the nearest layer: small fractions give small disparities."""
+    def median_disp(near_range: tuple[float, float]) -> float:
+        cfg = SceneConfig(height=64, width=96, max_disp=64, near_range=near_range)
+        gen = SceneGenerator(cfg, seed=3, photos=_photo())
+        return float(np.median([gen.sample()[2] for _ in range(6)]))
+
+    far, near = median_disp((0.1, 0.2)), median_disp((0.7, 0.95))
+    assert far < 0.2 * 64 + 2 and near > far + 10, (far, near)
+
+
 def test_ground_truth_is_exact_for_a_single_plane():
     """One slanted, textured plane and no augmentation: the right view warped by the ground truth
     reproduces the left view (up to interpolation) better than disparities 0.5 or 2 px off."""

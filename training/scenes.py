@@ -48,6 +48,9 @@ class SceneConfig:
     max_disp: int = 96
     min_layers: int = 3
     max_layers: int = 9
+    #: The nearest layer's disparity is drawn from (lo, hi) x max_disp: a model trained at
+    #: max disparity 192 should mostly see the smaller disparities of real scenes too.
+    near_range: tuple[float, float] = (0.3, 0.95)
     augment: bool = True  # photometric and occlusion-patch augmentation (off: views exactly consistent)
 
 
@@ -160,7 +163,7 @@ class SceneGenerator:
         margin = cfg.max_disp
         lw = w + margin
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-        hi = cfg.max_disp * rng.uniform(0.3, 0.95)
+        hi = cfg.max_disp * rng.uniform(*cfg.near_range)
         lo = rng.uniform(0, hi * 0.5)
         n_layers = int(rng.integers(cfg.min_layers, cfg.max_layers + 1))
         levels = np.sort(rng.uniform(lo, hi, n_layers))

@@ -1,6 +1,8 @@
 """Train the ``tiny`` ICVP preset on procedural scenes (CPU friendly, resumable, time-boxed).
 
     python -m training.train --out runs/tiny --minutes 90 [--resume]
+    python -m training.train --out runs/tiny192 --init runs/tiny/last.pt --max-disp 192 \
+        --width 288 --near-min 0.15 --lr 2.5e-4     # fine-tune at the shipped max disparity
 
 Loss: smooth L1 (paper), Adam, gradient clipping at max norm 0.1 (paper), learning rate
 halved at 60/75/85/93 % of this run's time budget (a resumed run starts again at ``--lr``).
@@ -54,6 +56,10 @@ def main() -> None:
     p.add_argument("--height", type=int, default=192)
     p.add_argument("--width", type=int, default=288)
     p.add_argument("--max-disp", type=int, default=96)
+    p.add_argument("--near-min", type=float, default=0.3,
+                   help="smallest nearest-layer disparity, as a fraction of --max-disp")
+    p.add_argument("--init", type=Path, help="start from these weights (a fine-tune; ignored with --resume "
+                                              "when OUT/last.pt exists)")
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--clip", type=float, default=0.1)
     p.add_argument("--threads", type=int, default=2)
@@ -75,12 +81,16 @@ def main() -> None:
         optim.load_state_dict(ck["optimizer"])
         step, elapsed_before = ck["step"], ck["elapsed_s"]
         model.train()
+    elif args.init:
+        load_state_dict(model, torch.load(args.init, weights_only=True)["model_state_dict"])
+        model.train()
 
     photos = load_photographs()
-    cfg = SceneConfig(height=args.height, width=args.width, max_disp=args.max_disp)
+    cfg = SceneConfig(height=args.height, width=args.width, max_disp=args.max_disp,
+                      near_range=(args.near_min, 0.95))
     train_gen = SceneGenerator(cfg, seed=args.seed * 1_000_003 + step, photos=photos)
     val_gen = SceneGenerator(cfg, seed=VAL_SEED, photos=photos)
-    val_batches = [to_batch([val_gen.sample() for _ in range(2)]) for _ in range(6)]
+    val_batches = [to_batch([val_gen.sample() for _ in range(2)]) for _ in range(16)]
 
     budget = args.minutes * 60
     start = time.time()

@@ -44,13 +44,13 @@ def test_scene_shapes_and_range():
 
 def test_near_range_sets_how_near_scenes_are():
     """``near_range`` bounds the nearest layer: small fractions give small disparities."""
-    def median_disp(near_range: tuple[float, float]) -> float:
+    def near_disp(near_range: tuple[float, float]) -> float:  # mean over scenes of the 90th percentile
         cfg = SceneConfig(height=64, width=96, max_disp=64, near_range=near_range)
         gen = SceneGenerator(cfg, seed=3, photos=_photo())
-        return float(np.median([gen.sample()[2] for _ in range(6)]))
+        return float(np.mean([np.percentile(gen.sample()[2], 90) for _ in range(8)]))
 
-    far, near = median_disp((0.1, 0.2)), median_disp((0.7, 0.95))
-    assert far < 0.2 * 64 + 2 and near > far + 10, (far, near)
+    far, near = near_disp((0.1, 0.2)), near_disp((0.7, 0.95))
+    assert far < 0.2 * 64 + 4 and near > 2 * far + 10, (far, near)
 
 
 def test_ground_truth_is_exact_for_a_single_plane():

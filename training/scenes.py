@@ -7,7 +7,8 @@ right pixel back to its left coordinate, which for a planar layer is exact:
 x_r = x_l - d(x_l, y)  =>  x_l = (x_r + a + c*y) / (1 - b). Near layers drawn later
 occlude far ones in both views, so occlusions are geometrically consistent.
 
-Textures: crops of the photographs that ship inside scikit-image (never the Middlebury
+Shapes: ellipses, polygons, boxes (half of them see-through: lattices or holes) and thin
+curved strips. Textures: crops of the photographs that ship inside scikit-image (never the Middlebury
 motorcycle pair, which is the held-out test) and procedural noise, stripes and checks.
 """
 
@@ -143,7 +144,33 @@ class SceneGenerator:
             rw, rh = size * rng.uniform(0.2, 1), size * rng.uniform(0.2, 1)
             box = cv2.boxPoints(((cx, cy), (rw * 2, rh * 2), rng.uniform(0, 90))).astype(np.int32)
             cv2.fillPoly(mask, [box], 1)
+        if kind < 3 and rng.random() < 0.5:
+            self._cut_holes(mask)
         return mask.astype(np.float32)
+
+    def _cut_holes(self, mask: np.ndarray) -> None:
+        """See-through shapes (fences, chairs, spoked wheels): the background shows through holes
+        or between the bars of a lattice, so occlusion boundaries are everywhere (in place)."""
+        rng = self.rng
+        h, w = mask.shape
+        if rng.random() < 0.5:  # lattice: keep bars of width `bar` every `period` px, one or two ways
+            period, bar = rng.uniform(8, 40), rng.uniform(2, 10)
+            angle = rng.uniform(0, np.pi)
+            yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+            u = xx * np.cos(angle) + yy * np.sin(angle)
+            keep = (u % period) < bar
+            if rng.random() < 0.5:
+                v = -xx * np.sin(angle) + yy * np.cos(angle)
+                keep |= (v % period) < bar
+            mask &= keep.astype(np.uint8)
+        else:  # perforation: random elliptical holes inside the shape
+            ys, xs = np.nonzero(mask)
+            if not len(xs):
+                return
+            for _ in range(int(rng.integers(1, 8))):
+                i = rng.integers(len(xs))
+                axes = (int(rng.integers(3, 25)), int(rng.integers(3, 25)))
+                cv2.ellipse(mask, (int(xs[i]), int(ys[i])), axes, rng.uniform(0, 180), 0, 360, 0, -1)
 
     def _plane(self, near: float, mask: np.ndarray) -> tuple[float, float, float]:
         """Planar disparity, ``near`` at the centre of ``mask`` (H x W), slanted up to 0.3 px/px."""

@@ -22,11 +22,7 @@ PAIRS = {
     "aloe": REPO / "data" / "middlebury2006_aloe_third",
 }
 #: The README's statement for the default model on each held-out pair (EPE px, bad-3 %), fed RGB.
-STATED = {"motorcycle": (1.74, 9.09), "aloe": (2.64, 12.52)}
-#: Pairs where feeding BGR is measurably worse. On Aloe (green plant, red pot) it is not: BGR gives
-#: EPE 2.66 / bad-3 11.93 against RGB's 2.64 / 12.52, reported in the README.
-BGR_SENSITIVE = {"motorcycle"}
-
+STATED = {"motorcycle": (1.40, 7.98), "aloe": (1.47, 10.37)}
 
 def test_bundled_files_and_metadata():
     path = bundled_model()
@@ -73,7 +69,7 @@ def test_icvp_infer_uses_it_by_default(tmp_path, monkeypatch):
 def test_accuracy_on_real_pairs_rgb_and_bgr(pair):
     """At least the README's accuracy (small margin); better than raw SGBM's bad-3; made sparse
     by its own 1 px left-right check, a lower EPE than raw SGBM's at about its density; and
-    (Motorcycle) worse when fed BGR: channel order matters."""
+    worse when fed BGR: channel order matters."""
     if not PAIRS[pair].is_dir():
         pytest.skip(f"{PAIRS[pair]} not present")
     matcher = StereoMatcher(bundled_model(), providers=["cpu"])
@@ -87,5 +83,6 @@ def test_accuracy_on_real_pairs_rgb_and_bgr(pair):
     assert rgb["bad_3"] < sgbm["bad_3"], (rgb, sgbm)
     sparse = evaluate(lambda left, right, _: matcher.match(left, right, lr_check=1.0).disparity, samples)["mean"]
     assert sparse["epe"] < sgbm["epe"] and sparse["density"] > sgbm["density"] - 2.0, (sparse, sgbm)
-    if pair in BGR_SENSITIVE:
-        assert bgr["bad_3"] > rgb["bad_3"] + 0.2 or bgr["epe"] > rgb["epe"] + 0.2, (rgb, bgr)
+    # Fed BGR it is worse on both numbers (the generator permutes the channels of 30 % of its
+    # photo textures, so the model is only mildly colour-sensitive: README gives the numbers).
+    assert bgr["bad_3"] > rgb["bad_3"] + 0.1 and bgr["epe"] > rgb["epe"] + 0.01, (rgb, bgr)

@@ -24,6 +24,7 @@ PAIRS = {
 #: The README's statement for the default model on each held-out pair (EPE px, bad-3 %), fed RGB.
 STATED = {"motorcycle": (1.40, 7.98), "aloe": (1.47, 10.37)}
 
+
 def test_bundled_files_and_metadata():
     path = bundled_model()
     assert path is not None and path.name == DEFAULT_MODEL_NAME

@@ -24,21 +24,19 @@ def main() -> None:
     p.add_argument("checkpoint", type=Path)
     p.add_argument("--max-disp", type=int, default=192)
     p.add_argument("--note", default="", help="how the run went (restarts, generator changes), for the card")
-    p.add_argument("--prior-steps", type=int, default=0,
-                   help="steps of the run(s) a fine-tune (--init) started from, added to the card's count")
-    p.add_argument("--prior-minutes", type=float, default=0.0, help="their wall-clock minutes")
     args = p.parse_args()
 
     raw = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
     log_path = args.checkpoint.parent / "log.txt"
     log = [json.loads(line) for line in log_path.read_text().splitlines()] if log_path.exists() else []
+    prior = raw.get("prior", {"steps": 0, "elapsed_s": 0.0})
     val = [entry["val_epe"] for entry in log if "val_epe" in entry]
     training = {
         "data": "procedural layered scenes (training/scenes.py): scikit-image photographs and procedural "
                 "textures, slanted planes, thin strips, see-through shapes, occlusions; never the held-out "
                 "test pairs",
-        "steps": args.prior_steps + raw.get("step", 0),
-        "wall_minutes": round(args.prior_minutes + raw.get("elapsed_s", 0) / 60, 1),
+        "steps": prior["steps"] + raw.get("step", 0),  # a fine-tune counts the run(s) it started from
+        "wall_minutes": round((prior["elapsed_s"] + raw.get("elapsed_s", 0)) / 60, 1),
         "hardware": "2-core CPU, shared with other work at times", "note": args.note,
         "args": raw.get("train_args", {}), "final_val_epe_px": val[-1] if val else None,
         "loss": "smooth L1", "optimizer": "Adam, grad-clip 0.1",

@@ -75,15 +75,19 @@ def main() -> None:
     model = build_model("tiny", max_disp=args.max_disp).train()
     optim = torch.optim.Adam(model.parameters(), lr=args.lr)
     step, elapsed_before = 0, 0.0
+    prior = {"steps": 0, "elapsed_s": 0.0}  # training of the weights an --init fine-tune started from
     if args.resume and ckpt_path.exists():
         ck = torch.load(ckpt_path, weights_only=True)
         load_state_dict(model, ck["model_state_dict"])
         optim.load_state_dict(ck["optimizer"])
         step, elapsed_before = ck["step"], ck["elapsed_s"]
-        model.train()
+        prior = ck.get("prior", prior)
     elif args.init:
-        load_state_dict(model, torch.load(args.init, weights_only=True)["model_state_dict"])
-        model.train()
+        ck = torch.load(args.init, weights_only=True)
+        load_state_dict(model, ck["model_state_dict"])
+        before = ck.get("prior", prior)
+        prior = {"steps": before["steps"] + ck.get("step", 0),
+                 "elapsed_s": before["elapsed_s"] + ck.get("elapsed_s", 0.0)}
 
     photos = load_photographs()
     cfg = SceneConfig(height=args.height, width=args.width, max_disp=args.max_disp,
@@ -99,7 +103,7 @@ def main() -> None:
     def save() -> None:
         tmp = ckpt_path.with_suffix(".tmp")
         torch.save({"model_state_dict": model.state_dict(), "epoch": step, "optimizer": optim.state_dict(),
-                    "step": step, "elapsed_s": elapsed_before + time.time() - start,
+                    "step": step, "elapsed_s": elapsed_before + time.time() - start, "prior": prior,
                     "train_args": {k: str(v) for k, v in vars(args).items()}}, tmp)
         tmp.replace(ckpt_path)
 

@@ -98,3 +98,34 @@ def test_second_test_pair_is_consistent():
     exact = np.nanmedian(np.where(valid, _warp_error(left, right, gt), np.nan))
     shifted = np.nanmedian(np.where(valid, _warp_error(left, right, gt + 2.0), np.nan))
     assert exact < 0.5 * shifted, (exact, shifted)
+
+
+def _train(monkeypatch: pytest.MonkeyPatch, *args: str) -> dict:
+    """Run the trainer for a fraction of a second on 48x96 scenes; returns its checkpoint."""
+    torch = pytest.importorskip("torch")
+    from training import train
+
+    monkeypatch.setattr(train, "load_photographs", _photo)
+    monkeypatch.setattr("sys.argv", ["train", "--minutes", "0.002", "--height", "48", "--width", "96",
+                                     "--max-disp", "48", "--batch", "1", "--threads", "1", *args])
+    train.main()
+    out = Path(args[args.index("--out") + 1])
+    return torch.load(out / "last.pt", weights_only=True)
+
+
+def test_fine_tune_records_the_training_it_started_from(monkeypatch, tmp_path):
+    first = _train(monkeypatch, "--out", str(tmp_path / "a"))
+    assert first["step"] >= 1 and first["prior"] == {"steps": 0, "elapsed_s": 0.0}
+    assert set(first) >= {"model_state_dict", "epoch", "optimizer"}  # the authors' format
+
+    tuned = _train(monkeypatch, "--out", str(tmp_path / "b"), "--init", str(tmp_path / "a" / "last.pt"))
+    assert tuned["prior"] == {"steps": first["step"], "elapsed_s": first["elapsed_s"]}
+
+    resumed = _train(monkeypatch, "--out", str(tmp_path / "b"), "--resume")
+    assert resumed["prior"] == tuned["prior"] and resumed["step"] > tuned["step"]
+
+    chained = _train(monkeypatch, "--out", str(tmp_path / "c"), "--init", str(tmp_path / "b" / "last.pt"))
+    assert chained["prior"]["steps"] == first["step"] + resumed["step"]
+    log = [json.loads(line) for line in (tmp_path / "b" / "log.txt").read_text().splitlines()]
+    assert [e["done"] for e in log if "done" in e] == [True, True] and all(e["val_epe"] > 0 for e in log
+                                                                          if "val_epe" in e)

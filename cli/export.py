@@ -41,12 +41,17 @@ def main(
     trust_checkpoint: Annotated[bool, typer.Option(
         help="Allow full unpickling (can run code) for trusted checkpoints with non-tensor entries.")] = False,
     tolerance: Annotated[float | None, typer.Option(help="Validation tolerance in px.")] = None,
+    regression_window: Annotated[int, typer.Option(
+        help="0: the authors' soft-argmax over all disparities. R > 0: soft-argmax within R px of the "
+             "argmax (sharper depth edges, fewer flying pixels; not the authors' output).")] = 0,
 ) -> None:
     """Export CHECKPOINT (or --random-init PRESET) to ONNX with dynamic batch, height and width."""
     if (checkpoint is None) == (random_init is None):
         fail(PROG, "give a CHECKPOINT or --random-init PRESET (one of them)", 2)
     if max_disp <= 0 or max_disp % 48:
         fail(PROG, f"--max-disp must be a positive multiple of 48, got {max_disp}", 2)
+    if not 0 <= regression_window < max_disp:
+        fail(PROG, f"--regression-window must be in [0, {max_disp}), got {regression_window}", 2)
     if output.suffix.lower() != ".onnx":
         fail(PROG, f"output must end in .onnx: {output}", 2)
 
@@ -59,6 +64,7 @@ def main(
         else:
             model = load_checkpoint(checkpoint, variant=variant.value, max_disp=max_disp, trusted=trust_checkpoint)
             trained, digest = True, sha256_file(checkpoint)
+        model.regression_window = regression_window
         report = export_onnx(model, output, opset=opset, fp16=fp16, verify=verify, tolerance=tolerance,
                              trained=trained, source_sha256=digest)
     except (CheckpointError, ExportError) as exc:

@@ -146,7 +146,8 @@ def main(
     if verbose:
         info = matcher.info
         typer.echo(f"model {model_path} ({source}): variant {info.variant}, max disparity {info.max_disp}, "
-                   f"{info.precision}{'' if info.trained else ', UNTRAINED'}; providers {', '.join(matcher.providers)}",
+                   f"{info.precision}{'' if info.trained else ', UNTRAINED'}, {info.regression}; "
+                   f"providers {', '.join(matcher.providers)}",
                    err=True)
     vmin, vmax = crange or (0.0, float(matcher.max_disp))
     options = dict(scale=scale, size=target_size, lr_check=lr_check)

@@ -28,6 +28,9 @@ class ICVP(Propagation2D, Propagation3D):
         self.max_disp = check_max_disp(max_disp)
         #: Disparity planes regressed at a time (0 = all); the exported graph uses 48.
         self.regression_chunk = 0
+        #: 0: the authors' soft-argmax over all planes; r > 0: over the planes within r px of
+        #: the argmax (an inference-time option, see ``regress_disparity``; the export records it).
+        self.regression_window = 0
         self.feature = FeatureExtractor(cfg)
         if cfg.use_2d_propagation:
             self._build_propagation_2d(cfg)
@@ -51,7 +54,7 @@ class ICVP(Propagation2D, Propagation3D):
         else:
             encoder_gates = decoder_gates = None
         cost = self._propagate_3d(volume, encoder_gates, decoder_gates)
-        return regress_disparity(cost, height, width, self.max_disp, self.regression_chunk)
+        return regress_disparity(cost, height, width, self.max_disp, self.regression_chunk, self.regression_window)
 
 
 def build_model(variant: str | ICVPConfig, max_disp: int = 192) -> ICVP:

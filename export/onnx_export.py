@@ -81,13 +81,14 @@ class ExportReport:
     opset: int
     precision: str
     trained: bool
+    regression: str = "soft-argmax"
     file_bytes: int = 0
     export_seconds: float = 0.0
     checks: list[dict[str, object]] = field(default_factory=list)
 
     def summary(self) -> str:
         lines = [f"exported {self.variant} (max disparity {self.max_disp}, opset {self.opset}, "
-                 f"{self.precision}{'' if self.trained else ', untrained'}) to {self.path}",
+                 f"{self.precision}{'' if self.trained else ', untrained'}, {self.regression}) to {self.path}",
                  f"  file size {self.file_bytes / 2**20:.1f} MiB, export {self.export_seconds:.1f} s"]
         for c in self.checks:
             lines.append(f"  check {c['size']}: |onnx - torch| max {c['max_diff']:.2e} px, "
@@ -112,9 +113,15 @@ def _metadata(model: ICVP, trained: bool, source_sha256: str, precision: str,
         meta.TRAINED: "true" if trained else "false",
         meta.PRECISION: precision,
         meta.BATCH: "dynamic",
+        meta.REGRESSION: regression_name(model.regression_window),
     }
     props.update(extra or {})
     return props
+
+
+def regression_name(window: int) -> str:
+    """The ``icvp.regression`` value for ``ICVP.regression_window``."""
+    return meta.SOFT_ARGMAX if window <= 0 else f"{meta.SOFT_ARGMAX} within {window} px of the argmax"
 
 
 def _check_writable(path: Path) -> None:
@@ -240,7 +247,8 @@ def export_onnx(model: ICVP, output: str | os.PathLike[str], *, opset: int = DEF
     _check_writable(output)
     precision = "fp16" if fp16 else "fp32"
     tolerance = tolerance if tolerance is not None else (0.2 if fp16 else 5e-3)
-    report = ExportReport(output, model.cfg.name, model.max_disp, opset, precision, trained)
+    report = ExportReport(output, model.cfg.name, model.max_disp, opset, precision, trained,
+                          regression_name(model.regression_window))
     model = model.eval()
     start = time.time()
     with tempfile.TemporaryDirectory(dir=output.parent, prefix=".icvp-export-") as tmp:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 import torch.nn.functional as F
 
@@ -36,7 +38,8 @@ def upsample_disparity_axis(cost: torch.Tensor, size_out: int) -> torch.Tensor:
     return a + (b - a) * w
 
 
-def regress_disparity(cost: torch.Tensor, height: int, width: int, max_disp: int, chunk: int = 0) -> torch.Tensor:
+def regress_disparity(cost: torch.Tensor, height: int, width: int, max_disp: int, chunk: int = 0,
+                      window: int = 0) -> torch.Tensor:
     """cost: (N, 1, D, h, w) final volume, D = max_disp // 3. Returns (N, 1, H, W)
     disparity in pixels of the input resolution, in [0, max_disp - 1].
 
@@ -53,21 +56,60 @@ def regress_disparity(cost: torch.Tensor, height: int, width: int, max_disp: int
     partial sums with their own maxima (the log-sum-exp merge), so only ``chunk`` of the
     ``max_disp`` full-resolution planes exist at once: exact up to float rounding, and the
     largest tensors of the whole network shrink by max_disp / chunk.
+
+    ``window`` > 0 is not the authors' regression but an inference-time option: the
+    soft-argmax over only the planes within ``window`` px of each pixel's argmax ("sub-pixel
+    MAP", Tulyakov et al., NeurIPS 2018). Where the distribution has two modes (the two sides
+    of a depth edge) it returns one of them instead of their blend, so there are fewer
+    "flying pixels" between foreground and background; it costs a second pass over the planes.
     """
     cost = upsample_disparity_axis(cost[:, 0], max_disp)
     weights = torch.stack([torch.arange(max_disp, dtype=cost.dtype, device=cost.device),
                            torch.ones(max_disp, dtype=cost.dtype, device=cost.device)])[:, :, None, None]
     step = chunk if 0 < chunk < max_disp else max_disp
+    starts = range(0, max_disp, step)
+
+    def planes_at(start: int) -> torch.Tensor:
+        return F.interpolate(cost[:, start: start + step], size=(height, width), mode="bilinear",
+                             align_corners=True)
+
+    if window > 0:
+        return _windowed_soft_argmax(planes_at, starts, weights, window)
     peak = moments = None
-    for start in range(0, max_disp, step):
-        planes = F.interpolate(cost[:, start: start + step], size=(height, width), mode="bilinear",
-                               align_corners=True)
+    for start in starts:
+        planes = planes_at(start)
         part_peak = planes.amax(dim=1, keepdim=True)
-        part = F.conv2d(torch.exp(planes - part_peak), weights[:, start: start + step])
+        part = F.conv2d(torch.exp(planes - part_peak), weights[:, start: start + planes.shape[1]])
         if moments is None:
             peak, moments = part_peak, part
         else:
             new_peak = torch.maximum(peak, part_peak)
             moments = moments * torch.exp(peak - new_peak) + part * torch.exp(part_peak - new_peak)
             peak = new_peak
+    return moments[:, :1] / moments[:, 1:]
+
+
+def _windowed_soft_argmax(planes_at: Callable[[int], torch.Tensor], starts: range, weights: torch.Tensor,
+                          window: int) -> torch.Tensor:
+    """Two passes over the chunks of full-resolution planes: the first finds each pixel's
+    peak value and its plane (the first one on ties), the second sums exp(V - peak) over
+    the planes within ``window`` of it."""
+    peak = index = None
+    for start in starts:
+        part_peak, part_index = planes_at(start).max(dim=1, keepdim=True)
+        part_index = part_index + start
+        if peak is None:
+            peak, index = part_peak, part_index
+        else:
+            better = part_peak > peak
+            peak = torch.where(better, part_peak, peak)
+            index = torch.where(better, part_index, index)
+    centre = index.to(peak.dtype)
+    moments = None
+    for start in starts:
+        planes = planes_at(start)
+        plane_k = weights[0, start: start + planes.shape[1]][None]  # (1, n, 1, 1) disparity of each plane
+        inside = ((plane_k - centre).abs() <= window).to(planes.dtype)
+        part = F.conv2d(torch.exp(planes - peak) * inside, weights[:, start: start + planes.shape[1]])
+        moments = part if moments is None else moments + part
     return moments[:, :1] / moments[:, 1:]

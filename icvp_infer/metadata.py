@@ -21,9 +21,11 @@ TRAINED = PREFIX + "trained"
 PRECISION = PREFIX + "precision"
 BATCH = PREFIX + "batch"
 TRAINING_INFO = PREFIX + "training"
+REGRESSION = PREFIX + "regression"
 
 INPUT_CONTRACT = "left,right: float32 (N, 3, H, W), RGB, 0..255; H, W multiples of icvp.pad_multiple"
 OUTPUT_CONTRACT = "disparity: float32 (N, 1, H, W), pixels of the input resolution, >= 0"
+SOFT_ARGMAX = "soft-argmax"  # the authors' regression over all disparity planes
 REQUIRED = (VARIANT, MAX_DISP, PAD_MULTIPLE, INPUT)
 
 
@@ -51,6 +53,11 @@ class ModelInfo:
             precision=props.get(PRECISION, "fp32"),
             props=dict(props),
         )
+
+    @property
+    def regression(self) -> str:
+        """``soft-argmax`` (the authors') or ``soft-argmax within R px of the argmax``."""
+        return self.props.get(REGRESSION, SOFT_ARGMAX)
 
     @property
     def config(self) -> dict[str, object]:

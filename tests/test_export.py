@@ -91,6 +91,7 @@ def test_graph_contract_and_metadata(exported):
     assert props[meta.TRAINED] == "true" and props[meta.SOURCE_SHA256] == "abc"
     assert props[meta.PRECISION] == "fp32"
     info = meta.ModelInfo.from_props(props)
+    assert info.regression == props[meta.REGRESSION] == "soft-argmax"  # the authors' by default
     assert info.config["channels_3d"] == [8, 16, 16, 32]
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     inputs = {i.name: i.shape for i in session.get_inputs()}
@@ -148,6 +149,8 @@ def test_cli_random_init(tmp_path):
         (["{tmp}/corrupt.pt"], "not a valid PyTorch file"),
         ([str(FIXTURES / "paper_small.pt"), "--variant", "general"], "does not fit ICVP 'general'"),
         ([str(FIXTURES / "paper_small.pt"), "--max-disp", "100"], "multiple of 48"),
+        ([str(FIXTURES / "paper_small.pt"), "--max-disp", "48", "--regression-window", "48"],
+         "--regression-window must be in [0, 48)"),
         ([str(FIXTURES / "paper_small.pt"), "-o", "{tmp}/no/such/dir/m.onnx"], "does not exist"),
         ([str(FIXTURES / "paper_small.pt"), "-o", "{tmp}"], "must end in .onnx"),
         ([str(FIXTURES / "paper_small.pt"), "-o", "{tmp}/adir.onnx"], "it is a folder"),
@@ -184,3 +187,24 @@ def test_console_script_one_line_error(tmp_path):
     assert proc.returncode == 1
     assert proc.stderr.strip().count("\n") == 0
     assert proc.stderr.startswith("icvp-export: error: checkpoint not found")
+
+
+def test_windowed_regression_export(tmp_path):
+    """--regression-window: exported, validated against torch with the same window, recorded."""
+    out = tmp_path / "w.onnx"
+    result = runner.invoke(app, [str(FIXTURES / "paper_small.pt"), "--max-disp", "48", "--regression-window", "4",
+                                 "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "soft-argmax within 4 px of the argmax" in result.output and "check 96x144" in result.output
+    info = meta.ModelInfo.from_props({p.key: p.value for p in onnx.load(str(out)).metadata_props})
+    assert info.regression == "soft-argmax within 4 px of the argmax"
+    model = load_checkpoint(FIXTURES / "paper_small.pt", max_disp=48)
+    model.regression_window = 4
+    left, right = synthetic_pair(np.random.default_rng(5), 144, 192)
+    with torch.no_grad():
+        expected = model(torch.from_numpy(left), torch.from_numpy(right)).numpy()
+        authors = load_checkpoint(FIXTURES / "paper_small.pt", max_disp=48)(torch.from_numpy(left),
+                                                                            torch.from_numpy(right)).numpy()
+    got = run(out, left, right)
+    assert np.abs(got - expected).max() < 5e-3
+    assert np.abs(got - authors).max() > 0.1  # not the authors' regression

@@ -240,3 +240,22 @@ def test_chunked_regression_matches_whole(chunk):
     chunked = regress_disparity(cost, 19, 31, 48, chunk=chunk)
     assert torch.isfinite(chunked).all()
     assert (chunked - whole).abs().max() < 1e-4
+
+
+@pytest.mark.parametrize("chunk", [0, 7, 48])
+@pytest.mark.parametrize("window", [2, 5])
+def test_windowed_regression_is_soft_argmax_around_the_argmax(chunk, window):
+    """The opt-in regression: softmax expectation over the planes within ``window`` of the
+    argmax of the trilinearly upsampled volume, whether or not it runs in chunks."""
+    torch.manual_seed(2)
+    h, w = 19, 31
+    cost = torch.randn(2, 1, 16, 7, 11) * 5
+    volume = F.interpolate(cost, size=(48, h, w), mode="trilinear", align_corners=True)[:, 0]
+    planes = torch.arange(48.0)[None, :, None, None]
+    outside = (planes - volume.argmax(1, keepdim=True)).abs() > window
+    ref = (torch.softmax(volume.masked_fill(outside, -math.inf), 1) * planes).sum(1, keepdim=True)
+    ours = regress_disparity(cost, h, w, 48, chunk=chunk, window=window)
+    assert (ours - ref).abs().max() < 1e-3
+    full = regress_disparity(cost, h, w, 48)
+    assert (ours - full).abs().mean() > 0.5  # it is a different regression on a multi-modal volume
+    assert (regress_disparity(cost, h, w, 48, chunk=chunk, window=48) - full).abs().max() < 1e-3

@@ -97,19 +97,18 @@ def _windowed_soft_argmax(planes_at: Callable[[int], torch.Tensor], starts: rang
     peak = index = None
     for start in starts:
         part_peak, part_index = planes_at(start).max(dim=1, keepdim=True)
-        part_index = part_index + start
+        part_index = part_index.to(part_peak.dtype) + start  # float: no int64 tensors in the graph
         if peak is None:
             peak, index = part_peak, part_index
         else:
             better = part_peak > peak
             peak = torch.where(better, part_peak, peak)
             index = torch.where(better, part_index, index)
-    centre = index.to(peak.dtype)
     moments = None
     for start in starts:
         planes = planes_at(start)
         plane_k = weights[0, start: start + planes.shape[1]][None]  # (1, n, 1, 1) disparity of each plane
-        inside = ((plane_k - centre).abs() <= window).to(planes.dtype)
+        inside = ((plane_k - index).abs() <= window).to(planes.dtype)
         part = F.conv2d(torch.exp(planes - peak) * inside, weights[:, start: start + planes.shape[1]])
         moments = part if moments is None else moments + part
     return moments[:, :1] / moments[:, 1:]

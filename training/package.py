@@ -1,6 +1,6 @@
 """Package a trained tiny checkpoint as the bundled default model.
 
-    python -m training.package runs/tiny/last.pt [--max-disp 192]
+    python -m training.package runs/tiny/last.pt [--max-disp 192] [--regression-window 4]
 
 Writes into ``icvp_infer/models/``: the checkpoint in the authors' format (weights only,
 no optimizer), its validated fp32 ONNX export with training metadata, and a JSON card.
@@ -23,6 +23,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoint", type=Path)
     p.add_argument("--max-disp", type=int, default=192)
+    p.add_argument("--regression-window", type=int, default=0,
+                   help="0: the authors' soft-argmax; R > 0: soft-argmax within R px of the argmax")
     p.add_argument("--note", default="", help="how the run went (restarts, generator changes), for the card")
     args = p.parse_args()
 
@@ -46,11 +48,12 @@ def main() -> None:
     torch.save({"model_state_dict": raw["model_state_dict"], "epoch": raw.get("step", 0), "training": training},
                pt_path)
     model = load_checkpoint(pt_path, max_disp=args.max_disp)
+    model.regression_window = args.regression_window
     report = export_onnx(model, BUNDLED_DIR / DEFAULT_MODEL_NAME, source_sha256=sha256_file(pt_path),
                          extra_metadata={meta.TRAINING_INFO: json.dumps(training)})
     print(report.summary())
     card = {"model": DEFAULT_MODEL_NAME, "checkpoint": pt_path.name, "variant": model.cfg.name,
-            "max_disp": args.max_disp, "training": training,
+            "max_disp": args.max_disp, "regression": report.regression, "training": training,
             "statement": "demonstration-grade model trained on synthetic scenes; for benchmark accuracy "
                          "bring ICVP weights trained on real data"}
     (BUNDLED_DIR / f"{stem}.json").write_text(json.dumps(card, indent=2) + "\n")

@@ -7,18 +7,22 @@ For each ``ROOT PICTURE`` pair (``folder`` layout) it prints EPE / bad-2 / bad-3
 model (fed RGB and, as a check, BGR) and of OpenCV SGBM (raw and hole-filled, range = tightest
 multiple of 16 covering the ground truth), plus the network's EPE on exactly the pixels where
 raw SGBM gives a value, and the network made sparse by its own left-right check (1 px), the
-like-for-like comparison with raw SGBM.
+like-for-like comparison with raw SGBM. When the bundled graph does not use the authors'
+regression, the same weights with the authors' soft-argmax are exported to a temporary file
+and shown as well.
 """
 
 from __future__ import annotations
 
 import sys
+import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from icvp_infer import StereoMatcher, metrics
+from icvp_infer import metadata as meta
 from icvp_infer.datasets import iter_dataset
 from icvp_infer.evaluation import SGBMSettings, evaluate, fill_holes, sgbm_matcher
 from icvp_infer.io import colorize, read_image
@@ -30,13 +34,28 @@ def main() -> None:
     if not args or len(args) % 2:
         sys.exit("usage: python -m training.showcase ROOT PICTURE [ROOT PICTURE ...]")
     matcher = StereoMatcher(bundled_model(), providers=["cpu"])
-    for root, picture in zip(args[::2], args[1::2]):
-        print(f"\n## {root}\n")
-        showcase(matcher, Path(root), Path(picture))
+    with tempfile.TemporaryDirectory() as tmp:
+        authors = None
+        if matcher.info.regression != meta.SOFT_ARGMAX:
+            from icvp_infer.export import export_onnx, load_checkpoint
+
+            model = load_checkpoint(bundled_model().with_suffix(".pt"), max_disp=matcher.max_disp)
+            export_onnx(model, Path(tmp) / "soft_argmax.onnx", verify=False)
+            authors = StereoMatcher(Path(tmp) / "soft_argmax.onnx", providers=["cpu"])
+        for root, picture in zip(args[::2], args[1::2]):
+            print(f"\n## {root}\n")
+            showcase(matcher, Path(root), Path(picture), authors)
 
 
-def showcase(matcher: StereoMatcher, root: Path, picture: Path) -> None:
+def showcase(matcher: StereoMatcher, root: Path, picture: Path, authors: StereoMatcher | None = None) -> None:
+    """Print the table for one pair and write its picture. ``authors``: the same weights with
+    the authors' soft-argmax, for comparison rows."""
     samples = list(iter_dataset("folder", root))
+    extra = {} if authors is None else {
+        "same weights, authors' soft-argmax, RGB": evaluate(lambda a, b, _: authors.predict(a, b), samples),
+        "same weights, authors' soft-argmax, left-right check 1 px (sparse)": evaluate(
+            lambda a, b, _: authors.match(a, b, lr_check=1.0).disparity, samples),
+    }
     rows = {
         "ICVP tiny (bundled), RGB": evaluate(lambda a, b, _: matcher.predict(a, b), samples),
         "ICVP tiny (bundled), fed BGR": evaluate(lambda a, b, _: matcher.predict(a[:, :, ::-1], b[:, :, ::-1]),
@@ -45,6 +64,7 @@ def showcase(matcher: StereoMatcher, root: Path, picture: Path) -> None:
             lambda a, b, _: matcher.match(a, b, lr_check=1.0).disparity, samples),
         "ICVP tiny (bundled), RGB, left-right check 1 px + SGBM's hole filling": evaluate(
             lambda a, b, _: fill_holes(matcher.match(a, b, lr_check=1.0).disparity), samples),
+        **extra,
         "OpenCV SGBM raw": evaluate(sgbm_matcher(SGBMSettings()), samples),
         "OpenCV SGBM hole-filled": evaluate(sgbm_matcher(SGBMSettings(fill_holes=True)), samples),
     }

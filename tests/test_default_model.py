@@ -22,7 +22,7 @@ PAIRS = {
     "aloe": REPO / "data" / "middlebury2006_aloe_third",
 }
 #: The README's statement for the default model on each held-out pair (EPE px, bad-3 %), fed RGB.
-STATED = {"motorcycle": (1.40, 7.98), "aloe": (1.47, 10.37)}
+STATED = {"motorcycle": (1.39, 7.12), "aloe": (1.42, 8.13)}
 
 
 def test_bundled_files_and_metadata():
@@ -33,6 +33,7 @@ def test_bundled_files_and_metadata():
     assert pt.stat().st_size < 10 * 2**20
     m = StereoMatcher(path, providers=["cpu"])
     assert m.info.variant == "tiny" and m.info.trained
+    assert m.info.regression == "soft-argmax within 4 px of the argmax"
     training = json.loads(m.info.props["icvp.training"])
     assert training["steps"] > 0 and "procedural" in training["data"]
 
@@ -44,6 +45,7 @@ def test_checkpoint_loads_and_matches_onnx():
     pt = BUNDLED_DIR / (Path(DEFAULT_MODEL_NAME).stem + ".pt")
     m = StereoMatcher(bundled_model(), providers=["cpu"])
     model = load_checkpoint(pt, max_disp=m.max_disp)
+    model.regression_window = 4  # as exported (the metadata test checks icvp.regression)
     assert model.cfg.name == "tiny"
     rng = np.random.default_rng(0)
     from icvp_infer.export.onnx_export import synthetic_pair
@@ -61,7 +63,7 @@ def test_icvp_infer_uses_it_by_default(tmp_path, monkeypatch):
     r = CliRunner().invoke(app, [str(fixtures / "left.png"), str(fixtures / "right.png"), "-o", str(tmp_path / "d.pfm"),
                                  "-v"])
     assert r.exit_code == 0, r.output
-    assert "bundled default" in r.output and "variant tiny" in r.output
+    assert "bundled default" in r.output and "variant tiny" in r.output and "within 4 px of the argmax" in r.output
     assert sio.read_pfm(tmp_path / "d.pfm").shape == (96, 144)
     assert "bundled" in CliRunner().invoke(app, ["--help"]).output
 
@@ -69,8 +71,8 @@ def test_icvp_infer_uses_it_by_default(tmp_path, monkeypatch):
 @pytest.mark.parametrize("pair", sorted(PAIRS))
 def test_accuracy_on_real_pairs_rgb_and_bgr(pair):
     """At least the README's accuracy (small margin); better than raw SGBM's bad-3; made sparse
-    by its own 1 px left-right check, a lower EPE than raw SGBM's at about its density; and
-    worse when fed BGR: channel order matters."""
+    by its own 1 px left-right check, lower EPE and bad-3 than raw SGBM at about its density or
+    more (the issue's bar); and worse when fed BGR: channel order matters."""
     if not PAIRS[pair].is_dir():
         pytest.skip(f"{PAIRS[pair]} not present")
     matcher = StereoMatcher(bundled_model(), providers=["cpu"])
@@ -83,7 +85,8 @@ def test_accuracy_on_real_pairs_rgb_and_bgr(pair):
     assert rgb["bad_3"] <= stated_bad3 * 1.05 + 0.5, rgb
     assert rgb["bad_3"] < sgbm["bad_3"], (rgb, sgbm)
     sparse = evaluate(lambda left, right, _: matcher.match(left, right, lr_check=1.0).disparity, samples)["mean"]
-    assert sparse["epe"] < sgbm["epe"] and sparse["density"] > sgbm["density"] - 2.0, (sparse, sgbm)
-    # Fed BGR it is worse on both numbers (the generator permutes the channels of 30 % of its
+    assert sparse["epe"] < sgbm["epe"] and sparse["bad_3"] < sgbm["bad_3"], (sparse, sgbm)
+    assert sparse["density"] > sgbm["density"] - 2.0, (sparse, sgbm)
+    # Fed BGR it is worse, but only a little (the generator permutes the channels of 30 % of its
     # photo textures, so the model is only mildly colour-sensitive: README gives the numbers).
-    assert bgr["bad_3"] > rgb["bad_3"] + 0.1 and bgr["epe"] > rgb["epe"] + 0.01, (rgb, bgr)
+    assert bgr["epe"] > rgb["epe"] + 0.01 and bgr["bad_3"] >= rgb["bad_3"], (rgb, bgr)

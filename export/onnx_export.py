@@ -81,7 +81,7 @@ class ExportReport:
     opset: int
     precision: str
     trained: bool
-    regression: str = "soft-argmax"
+    regression: str = meta.SOFT_ARGMAX
     file_bytes: int = 0
     export_seconds: float = 0.0
     checks: list[dict[str, object]] = field(default_factory=list)

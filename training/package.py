@@ -18,6 +18,8 @@ from icvp_infer import metadata as meta
 from icvp_infer.export import export_onnx, load_checkpoint, sha256_file
 from icvp_infer.models import BUNDLED_DIR, DEFAULT_MODEL_NAME
 
+from .train import training_so_far
+
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -31,14 +33,13 @@ def main() -> None:
     raw = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
     log_path = args.checkpoint.parent / "log.txt"
     log = [json.loads(line) for line in log_path.read_text().splitlines()] if log_path.exists() else []
-    prior = raw.get("prior", {"steps": 0, "elapsed_s": 0.0})
+    so_far = training_so_far(raw)  # a fine-tune counts the run(s) it started from
     val = [entry["val_epe"] for entry in log if "val_epe" in entry]
     training = {
         "data": "procedural layered scenes (training/scenes.py): scikit-image photographs and procedural "
                 "textures, slanted planes, thin strips, see-through shapes, occlusions; never the held-out "
                 "test pairs",
-        "steps": prior["steps"] + raw.get("step", 0),  # a fine-tune counts the run(s) it started from
-        "wall_minutes": round((prior["elapsed_s"] + raw.get("elapsed_s", 0)) / 60, 1),
+        "steps": so_far["steps"], "wall_minutes": round(so_far["elapsed_s"] / 60, 1),
         "hardware": "2-core CPU, shared with other work at times", "note": args.note,
         "args": raw.get("train_args", {}), "final_val_epe_px": val[-1] if val else None,
         "loss": "smooth L1", "optimizer": "Adam, grad-clip 0.1",

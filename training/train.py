@@ -37,6 +37,13 @@ def to_batch(samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[
     return left, right, disp
 
 
+def training_so_far(ck: dict) -> dict[str, float]:
+    """Steps and seconds of training behind a checkpoint of this trainer: its own run plus the
+    ``prior`` run(s) an ``--init`` fine-tune started from."""
+    prior = ck.get("prior", {"steps": 0, "elapsed_s": 0.0})
+    return {"steps": prior["steps"] + ck.get("step", 0), "elapsed_s": prior["elapsed_s"] + ck.get("elapsed_s", 0.0)}
+
+
 def validation_epe(model: torch.nn.Module, batches: list[tuple[torch.Tensor, ...]]) -> float:
     model.eval()
     errors = []
@@ -85,9 +92,7 @@ def main() -> None:
     elif args.init:
         ck = torch.load(args.init, weights_only=True)
         load_state_dict(model, ck["model_state_dict"])
-        before = ck.get("prior", prior)
-        prior = {"steps": before["steps"] + ck.get("step", 0),
-                 "elapsed_s": before["elapsed_s"] + ck.get("elapsed_s", 0.0)}
+        prior = training_so_far(ck)
 
     photos = load_photographs()
     cfg = SceneConfig(height=args.height, width=args.width, max_disp=args.max_disp,

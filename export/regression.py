@@ -93,7 +93,10 @@ def _windowed_soft_argmax(planes_at: Callable[[int], torch.Tensor], starts: rang
                           window: int) -> torch.Tensor:
     """Two passes over the chunks of full-resolution planes: the first finds each pixel's
     peak value and its plane (the first one on ties), the second sums exp(V - peak) over
-    the planes within ``window`` of it."""
+    the planes within ``window`` of it. Unchunked, the planes are resized once, not twice."""
+    if len(starts) == 1:
+        whole = planes_at(starts[0])
+        planes_at = lambda start: whole  # noqa: E731
     peak = index = None
     for start in starts:
         part_peak, part_index = planes_at(start).max(dim=1, keepdim=True)

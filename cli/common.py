@@ -7,15 +7,12 @@ from typing import NoReturn
 
 import typer
 
+from icvp_infer.errors import one_line  # noqa: F401  (re-exported for the CLIs)
+
 
 def fail(program: str, message: str, code: int = 1) -> NoReturn:
     typer.echo(f"{program}: error: {message}", err=True)
     raise typer.Exit(code)
-
-
-def one_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return text[0] if text else type(exc).__name__
 
 
 def make_app(help_text: str) -> typer.Typer:

@@ -8,23 +8,17 @@ from typing import Annotated
 
 import typer
 
+from icvp_infer.config import MAX_DISP_MULTIPLE, PRESETS, check_max_disp
+
 from .common import fail, make_app, one_line, run_app
 
 PROG = "icvp-export"
 app = make_app(__doc__)
 
 
-class Variant(str, enum.Enum):
-    auto = "auto"
-    paper = "paper"
-    general = "general"
-    tiny = "tiny"
-
-
-class Preset(str, enum.Enum):
-    paper = "paper"
-    general = "general"
-    tiny = "tiny"
+#: Typer choices derived from the preset registry.
+Preset = enum.Enum("Preset", {name: name for name in PRESETS}, type=str)
+Variant = enum.Enum("Variant", {"auto": "auto", **{name: name for name in PRESETS}}, type=str)
 
 
 @app.command()
@@ -32,7 +26,8 @@ def main(
     checkpoint: Annotated[Path | None, typer.Argument(help="Checkpoint written by the authors' code (.pt).")] = None,
     output: Annotated[Path, typer.Option("-o", "--output", help="The .onnx file to write.")] = Path("icvp.onnx"),
     variant: Annotated[Variant, typer.Option(help="Preset the checkpoint must be; auto detects.")] = Variant.auto,
-    max_disp: Annotated[int, typer.Option(help="Max disparity in pixels, fixed in the graph; multiple of 48.")] = 192,
+    max_disp: Annotated[int, typer.Option(
+        help=f"Max disparity in pixels, fixed in the graph; multiple of {MAX_DISP_MULTIPLE}.")] = 192,
     opset: Annotated[int, typer.Option(min=13, max=21, help="ONNX opset.")] = 17,
     fp16: Annotated[bool, typer.Option("--fp16", help="Half-precision body for GPUs (I/O stays float32).")] = False,
     verify: Annotated[bool, typer.Option("--verify/--no-verify", help="Check ONNX Runtime against PyTorch.")] = True,
@@ -48,23 +43,34 @@ def main(
     """Export CHECKPOINT (or --random-init PRESET) to ONNX with dynamic batch, height and width."""
     if (checkpoint is None) == (random_init is None):
         fail(PROG, "give a CHECKPOINT or --random-init PRESET (one of them)", 2)
-    if max_disp <= 0 or max_disp % 48:
-        fail(PROG, f"--max-disp must be a positive multiple of 48, got {max_disp}", 2)
+    try:
+        check_max_disp(max_disp)
+    except ValueError as exc:
+        fail(PROG, f"--max-disp: {exc}", 2)
     if not 0 <= regression_window < max_disp:
         fail(PROG, f"--regression-window must be in [0, {max_disp}), got {regression_window}", 2)
     if output.suffix.lower() != ".onnx":
         fail(PROG, f"output must end in .onnx: {output}", 2)
 
-    from icvp_infer.export import CheckpointError, ExportError, build_model, export_onnx, load_checkpoint, sha256_file
+    from icvp_infer.export import (
+        CheckpointError,
+        ExportError,
+        GraphOptions,
+        build_model,
+        export_onnx,
+        load_checkpoint,
+        sha256_file,
+    )
 
+    options = GraphOptions(regression_window=regression_window)
     try:
         if random_init is not None:
-            model = build_model(random_init.value, max_disp=max_disp)
+            model = build_model(random_init.value, max_disp=max_disp, options=options)
             trained, digest = False, "none"
         else:
-            model = load_checkpoint(checkpoint, variant=variant.value, max_disp=max_disp, trusted=trust_checkpoint)
+            model = load_checkpoint(checkpoint, variant=variant.value, max_disp=max_disp, trusted=trust_checkpoint,
+                                    options=options)
             trained, digest = True, sha256_file(checkpoint)
-        model.regression_window = regression_window
         report = export_onnx(model, output, opset=opset, fp16=fp16, verify=verify, tolerance=tolerance,
                              trained=trained, source_sha256=digest)
     except (CheckpointError, ExportError) as exc:

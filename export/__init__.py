@@ -3,12 +3,13 @@
 Installed as ``icvp_infer.export``; needs the ``export`` extra (torch, onnx).
 """
 
+from icvp_infer.config import GENERAL, PAPER, PRESETS, TINY, GraphOptions, ICVPConfig, get_preset
+
 from .checkpoint import CheckpointError, infer_config, load_checkpoint, load_state_dict
-from .config import GENERAL, PAPER, PRESETS, TINY, ICVPConfig, get_preset
 from .model import ICVP, build_model, count_parameters
 
 __all__ = [
-    "CheckpointError", "GENERAL", "ICVP", "ICVPConfig", "PAPER", "PRESETS", "TINY",
+    "CheckpointError", "GENERAL", "GraphOptions", "ICVP", "ICVPConfig", "PAPER", "PRESETS", "TINY",
     "build_model", "count_parameters", "get_preset", "infer_config", "load_checkpoint",
     "load_state_dict",
 ]

@@ -30,17 +30,19 @@ class CNA(nn.Module):
     """
 
     def __init__(self, in_ch: int, out_ch: int, kernel_size: int = 3, stride: int = 1,
-                 dims: int = 2, deconv: bool = False) -> None:
+                 dims: int = 2, deconv: bool = False, *, crop: bool = True, deconv_chunk: int = 0) -> None:
         super().__init__()
+        if deconv and (kernel_size != 3 or stride != 1):
+            raise ValueError("a transposed CNA is always kernel 3, stride 2")
         self.deconv = deconv
         #: False when inputs are known to be multiples of the pad multiple (the exported
         #: graph): every upsampled map then already has its skip's size, and skipping the
-        #: no-op crop saves a full copy of the largest volume.
-        self.crop_to_reference = True
+        #: no-op crop saves a full copy of the volume.
+        self.crop = crop
         #: Output channels per transposed-conv call; 0 = all at once. ONNX Runtime's CPU
         #: ConvTranspose holds a column buffer of out_ch * 27 x input voxels (1.7 GB for the
         #: top 3D level at 576x960); computing 8 output channels at a time cuts it 4x.
-        self.deconv_chunk = 0
+        self.deconv_chunk = deconv_chunk
         if deconv:
             self.conv = _DECONV[dims](in_ch, out_ch, 3, stride=2, padding=1, output_padding=1, bias=False)
         else:
@@ -52,9 +54,7 @@ class CNA(nn.Module):
     def forward(self, x: torch.Tensor, like: torch.Tensor | None = None) -> torch.Tensor:
         x = self._chunked_deconv(x) if self.deconv and 0 < self.deconv_chunk < self.conv.out_channels \
             else self.conv(x)
-        if self.deconv and self.crop_to_reference:
-            if like is None:
-                raise ValueError("a transposed CNA needs the tensor whose size it upsamples to")
+        if self.deconv and self.crop and like is not None:
             x = crop_like(x, like)
         return self.act(self.norm(x))
 

@@ -14,7 +14,8 @@ from pathlib import Path
 
 import torch
 
-from .config import PRESETS, ICVPConfig, check_max_disp, get_preset
+from icvp_infer.config import PRESETS, GraphOptions, ICVPConfig, check_max_disp, get_preset
+
 from .model import ICVP
 
 _WRAPPER_KEYS = ("model_state_dict", "state_dict", "model")
@@ -115,12 +116,13 @@ def load_state_dict(model: ICVP, sd: Mapping[str, torch.Tensor]) -> None:
 
 
 def load_checkpoint(path: str | os.PathLike[str], *, variant: str = "auto", max_disp: int = 192,
-                    trusted: bool = False) -> ICVP:
+                    trusted: bool = False, options: GraphOptions = GraphOptions()) -> ICVP:
     """Load an ICVP checkpoint into a model in eval mode.
 
     ``variant``: ``"auto"`` (recognised from the key shapes; non-preset configurations are
     inferred) or a preset name (``paper``, ``general``, ``tiny``) that the file must match.
     ``trusted=True`` allows full unpickling for files whose extra entries need it.
+    ``options``: how the network computes (see ``GraphOptions``), e.g. the regression window.
     """
     try:
         check_max_disp(max_disp)
@@ -134,7 +136,9 @@ def load_checkpoint(path: str | os.PathLike[str], *, variant: str = "auto", max_
             cfg = get_preset(variant)
         except ValueError as exc:
             raise CheckpointError(str(exc)) from None
-    model = ICVP(cfg, max_disp)
+    try:
+        model = ICVP(cfg, max_disp, options)
+    except ValueError as exc:
+        raise CheckpointError(str(exc)) from None
     load_state_dict(model, sd)
-    model.source_checkpoint = str(path)
     return model.eval()

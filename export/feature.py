@@ -5,8 +5,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from icvp_infer.config import GraphOptions, ICVPConfig
+
 from .blocks import CNA
-from .config import ICVPConfig
 
 STEM_CHANNELS = (16, 32, 32)
 
@@ -20,7 +21,7 @@ def stem(out_channels: tuple[int, int, int]) -> nn.Sequential:
 class FeatureExtractor(nn.Module):
     """(N, 3, H, W) normalised image -> (N, feature_out_channels, ceil(H/3), ceil(W/3))."""
 
-    def __init__(self, cfg: ICVPConfig) -> None:
+    def __init__(self, cfg: ICVPConfig, options: GraphOptions) -> None:
         super().__init__()
         self.down = stem(STEM_CHANNELS)
         in_channels = [STEM_CHANNELS[-1], *cfg.feature_channels[:-1]]
@@ -34,7 +35,7 @@ class FeatureExtractor(nn.Module):
         skips = in_channels[::-1]
         ups_in = [cfg.feature_channels[-1]] + [out] * (len(skips) - 1)
         self.decoder_ups = nn.ModuleList(
-            CNA(cin, out - skip, deconv=True) for cin, skip in zip(ups_in, skips)
+            CNA(cin, out - skip, deconv=True, crop=not options.exact_sizes) for cin, skip in zip(ups_in, skips)
         )
         self.decoder_completes = nn.ModuleList(
             nn.Sequential(CNA(out, out), CNA(out, out)) for _ in skips

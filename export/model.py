@@ -5,12 +5,13 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .config import ICVPConfig, check_max_disp, get_preset
+from icvp_infer.config import GraphOptions, ICVPConfig, check_max_disp, get_preset
+
 from .correlation import groupwise_correlation
 from .feature import FeatureExtractor
 from .propagation2d import Propagation2D
 from .propagation3d import Propagation3D
-from .regression import regress_disparity
+from .regression import authors_regression, regress_disparity
 
 
 class ICVP(Propagation2D, Propagation3D):
@@ -22,19 +23,25 @@ class ICVP(Propagation2D, Propagation3D):
     of the authors' ``ICVP`` (``paper``) and ``ICVP_wo_1x1`` (``general``) checkpoints.
     """
 
-    def __init__(self, cfg: ICVPConfig, max_disp: int = 192) -> None:
+    def __init__(self, cfg: ICVPConfig, max_disp: int = 192, options: GraphOptions = GraphOptions()) -> None:
         super().__init__()
         self.cfg = cfg
         self.max_disp = check_max_disp(max_disp)
-        #: Disparity planes regressed at a time (0 = all); the exported graph uses 48.
-        self.regression_chunk = 0
-        #: 0: the authors' soft-argmax over all planes; r > 0: over the planes within r px of
-        #: the argmax (an inference-time option, see ``regress_disparity``; the export records it).
-        self.regression_window = 0
-        self.feature = FeatureExtractor(cfg)
+        if not 0 <= options.regression_window < self.max_disp:
+            raise ValueError(f"regression window must be in [0, {self.max_disp}), got {options.regression_window}")
+        if options.authors_regression and options.regression_window:
+            raise ValueError("the authors' regression has no window")
+        self.options = options
+        self.feature = FeatureExtractor(cfg, options)
         if cfg.use_2d_propagation:
-            self._build_propagation_2d(cfg)
-        self._build_propagation_3d(cfg)
+            self._build_propagation_2d(cfg, options)
+        self._build_propagation_3d(cfg, options)
+
+    def with_options(self, options: GraphOptions) -> ICVP:
+        """The same weights in a network built with other ``options`` (eval mode)."""
+        other = ICVP(self.cfg, self.max_disp, options)
+        other.load_state_dict(self.state_dict(), strict=True)
+        return other.eval()
 
     @property
     def num_planes(self) -> int:
@@ -49,18 +56,22 @@ class ICVP(Propagation2D, Propagation3D):
         feat_left, feat_right = features.chunk(2, dim=0)
         groups = self.cfg.correlation_channels
         volume = groupwise_correlation(feat_left, feat_right, self.num_planes, groups)
+
         if self.cfg.use_2d_propagation:
             encoder_gates, decoder_gates = self._propagate_2d(left)
         else:
             encoder_gates = decoder_gates = None
         cost = self._propagate_3d(volume, encoder_gates, decoder_gates)
-        return regress_disparity(cost, height, width, self.max_disp, self.regression_chunk, self.regression_window)
+        if self.options.authors_regression:
+            return authors_regression(cost, height, width, self.max_disp)
+        return regress_disparity(cost, height, width, self.max_disp, self.options.regression_chunk,
+                                 self.options.regression_window)
 
 
-def build_model(variant: str | ICVPConfig, max_disp: int = 192) -> ICVP:
+def build_model(variant: str | ICVPConfig, max_disp: int = 192, options: GraphOptions = GraphOptions()) -> ICVP:
     """A randomly initialised model in eval mode; no I/O."""
     cfg = get_preset(variant) if isinstance(variant, str) else variant
-    return ICVP(cfg, max_disp).eval()
+    return ICVP(cfg, max_disp, options).eval()
 
 
 def count_parameters(model: nn.Module) -> int:

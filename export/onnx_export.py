@@ -22,9 +22,10 @@ from torch import nn
 
 from icvp_infer import __version__
 from icvp_infer import metadata as meta
+from icvp_infer.config import GraphOptions
+from icvp_infer.errors import one_line
 from icvp_infer.io import sha256_file  # noqa: F401  (re-exported by icvp_infer.export)
 
-from .blocks import CNA
 from .model import ICVP
 
 INPUT_NAMES = ["left", "right"]
@@ -34,8 +35,10 @@ DYNAMIC_AXES = {name: {0: "batch", 2: "height", 3: "width"} for name in INPUT_NA
 DECONV_CHUNK = 8
 #: Disparity planes per soft-argmax chunk in the exported graph (see regress_disparity).
 REGRESSION_CHUNK = 48
+#: Horizontal strips of the top 3D level in the exported graph (see GraphOptions.strips).
+STRIPS = 4
 DEFAULT_OPSET = 17
-FP32_OPS = ["Resize", "Softmax", "ReduceSum", "Mul", "Div", "Add", "Sub", "Gather"]
+FP32_OPS = ["Resize", "ReduceSum", "Mul", "Div", "Add", "Sub", "Gather"]
 
 
 class ExportError(RuntimeError):
@@ -51,23 +54,22 @@ class ExportValidationError(ExportError):
                          f"{kind} |diff| {diff:.3g} px > tolerance {tolerance:.3g} px")
 
 
+def export_options(options: GraphOptions) -> GraphOptions:
+    """``options`` with the exported graph's memory settings (exact; see ``GraphOptions``):
+    no-op crops left out (the runtime pads), 3D transposed convs 8 output channels at a time,
+    the soft-argmax 48 disparity planes at a time, the top 3D level in 4 strips."""
+    return options.replace(exact_sizes=True, deconv_chunk=DECONV_CHUNK, regression_chunk=REGRESSION_CHUNK,
+                           strips=STRIPS)
+
+
 class StereoExportWrapper(nn.Module):
     """Fixes the graph's contract: positional inputs ``left``, ``right`` -> ``disparity``,
-    H and W multiples of ``pad_multiple`` (the runtime pads), so the upsampling crops,
-    which are no-ops at those sizes, are left out of the graph. 3D transposed convs run
-    8 output channels at a time (see ``CNA.deconv_chunk``) and the soft-argmax 48 disparity
-    planes at a time (see ``regress_disparity``): same values, less memory."""
+    H and W multiples of ``pad_multiple`` (the runtime pads). The network is rebuilt with
+    ``export_options`` of the model's own options (same weights, less memory)."""
 
-    def __init__(self, model: ICVP, deconv_chunk: int = DECONV_CHUNK,
-                 regression_chunk: int = REGRESSION_CHUNK) -> None:
+    def __init__(self, model: ICVP) -> None:
         super().__init__()
-        self.model = copy.deepcopy(model)
-        self.model.regression_chunk = regression_chunk
-        for module in self.model.modules():
-            if isinstance(module, CNA):
-                module.crop_to_reference = False
-                if module.deconv and isinstance(module.conv, torch.nn.ConvTranspose3d):
-                    module.deconv_chunk = deconv_chunk
+        self.model = model.with_options(export_options(model.options))
 
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         return self.model(left, right)
@@ -113,14 +115,15 @@ def _metadata(model: ICVP, trained: bool, source_sha256: str, precision: str,
         meta.TRAINED: "true" if trained else "false",
         meta.PRECISION: precision,
         meta.BATCH: "dynamic",
-        meta.REGRESSION: regression_name(model.regression_window),
+        meta.REGRESSION: regression_name(model.options.regression_window),
+        meta.OPTIONS: json.dumps(export_options(model.options).to_dict()),
     }
     props.update(extra or {})
     return props
 
 
 def regression_name(window: int) -> str:
-    """The ``icvp.regression`` value for ``ICVP.regression_window``."""
+    """The ``icvp.regression`` value for ``GraphOptions.regression_window``."""
     return meta.SOFT_ARGMAX if window <= 0 else f"{meta.SOFT_ARGMAX} within {window} px of the argmax"
 
 
@@ -248,7 +251,7 @@ def export_onnx(model: ICVP, output: str | os.PathLike[str], *, opset: int = DEF
     precision = "fp16" if fp16 else "fp32"
     tolerance = tolerance if tolerance is not None else (0.2 if fp16 else 5e-3)
     report = ExportReport(output, model.cfg.name, model.max_disp, opset, precision, trained,
-                          regression_name(model.regression_window))
+                          regression_name(model.options.regression_window))
     model = model.eval()
     start = time.time()
     with tempfile.TemporaryDirectory(dir=output.parent, prefix=".icvp-export-") as tmp:
@@ -263,8 +266,7 @@ def export_onnx(model: ICVP, output: str | os.PathLike[str], *, opset: int = DEF
         except ExportError:
             raise
         except Exception as exc:
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-            raise ExportError(f"export failed: {type(exc).__name__}: {first}") from exc
+            raise ExportError(f"export failed: {type(exc).__name__}: {one_line(exc)}") from exc
         report.export_seconds = time.time() - start
         if verify:
             report.checks = verify_onnx(tmp_path, model, tolerance, validation_sizes(model),

@@ -9,8 +9,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from icvp_infer.config import GraphOptions, ICVPConfig
+
 from .blocks import CNA, atrous_layers, conv, sequential
-from .config import ICVPConfig
 from .feature import stem
 
 STEM2D_CHANNELS = (16, 16, 16)
@@ -23,7 +24,7 @@ class Propagation2D(nn.Module):
     volume of the same level, broadcast over the disparity axis.
     """
 
-    def _build_propagation_2d(self, cfg: ICVPConfig) -> None:
+    def _build_propagation_2d(self, cfg: ICVPConfig, options: GraphOptions) -> None:
         channels = list(cfg.channels_3d)
         last = cfg.channel_3d_last
         branches = cfg.atrous_branches
@@ -41,7 +42,7 @@ class Propagation2D(nn.Module):
         ups_out = [*channels[-2::-1], last]
         skips = [*channels[-2::-1], stem_out]
         self.decoder2d_ups = nn.ModuleList(
-            CNA(cin, cout, deconv=True) for cin, cout in zip(ups_in, ups_out)
+            CNA(cin, cout, deconv=True, crop=not options.exact_sizes) for cin, cout in zip(ups_in, ups_out)
         )
         completes = []
         for cout, skip in zip(ups_out, skips):

@@ -10,12 +10,13 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from icvp_infer.config import GraphOptions, ICVPConfig
+
 from .blocks import CNA, NA, atrous_layers, conv, sequential
-from .config import ICVPConfig
 
 
 class Propagation3D(nn.Module):
-    def _build_propagation_3d(self, cfg: ICVPConfig) -> None:
+    def _build_propagation_3d(self, cfg: ICVPConfig, options: GraphOptions) -> None:
         channels = list(cfg.channels_3d)
         last = cfg.channel_3d_last
         b = cfg.atrous_branches
@@ -33,7 +34,8 @@ class Propagation3D(nn.Module):
         ups_in = channels[::-1]
         ups_out = [*channels[-2::-1], last]
         self.decoder3d_ups = nn.ModuleList(
-            CNA(cin, cout, dims=3, deconv=True) for cin, cout in zip(ups_in, ups_out)
+            CNA(cin, cout, dims=3, deconv=True, crop=not options.exact_sizes, deconv_chunk=options.deconv_chunk)
+            for cin, cout in zip(ups_in, ups_out)
         )
         fusions, dec_completes = [], []
         for c in ups_out[:-1]:
@@ -49,6 +51,7 @@ class Propagation3D(nn.Module):
         dec_completes.append(nn.Sequential(NA(last, 3), conv(last, 1, 3, dims=3)))
         self.decoder3d_fusions = nn.ModuleList(fusions)
         self.decoder3d_completes = nn.ModuleList(dec_completes)
+        self.top_level_strips = options.strips
 
     def _propagate_3d(self, volume: torch.Tensor, encoder_gates: list[torch.Tensor] | None,
                       decoder_gates: list[torch.Tensor] | None) -> torch.Tensor:
@@ -61,12 +64,60 @@ class Propagation3D(nn.Module):
                 v = v + encoder_gates[i][:, :, None]
             levels.append(complete(v))
         x = levels[-1]
-        for i, (up, fusion, complete) in enumerate(
-            zip(self.decoder3d_ups, self.decoder3d_fusions, self.decoder3d_completes)
-        ):
-            skip = levels[-2 - i]
-            x = fusion(torch.cat([up(x, like=skip), skip], dim=1))
-            if decoder_gates is not None:
-                x = x + decoder_gates[i][:, :, None]
-            x = complete(x)
-        return x
+        top = len(self.decoder3d_ups) - 1
+        for i in range(top):
+            x = self._decode(i, x, levels[-2 - i], decoder_gates[i] if decoder_gates is not None else None)
+        top_gate = decoder_gates[top] if decoder_gates is not None else None
+        if self.top_level_strips == 1:
+            return self._decode(top, x, volume, top_gate)
+        return self._top_level_in_strips(x, volume, top_gate)
+
+    def _decode(self, i: int, x: torch.Tensor, skip: torch.Tensor, gate: torch.Tensor | None) -> torch.Tensor:
+        """Decoder level i: upsample ``x`` to ``skip``, fuse, add the 2D gate, complete."""
+        x = self.decoder3d_fusions[i](torch.cat([self.decoder3d_ups[i](x, like=skip), skip], dim=1))
+        if gate is not None:
+            x = x + gate[:, :, None]
+        return self.decoder3d_completes[i](x)
+
+    def _top_level_in_strips(self, x: torch.Tensor, volume: torch.Tensor, gate: torch.Tensor | None) -> torch.Tensor:
+        """The top decoder level (1/3 resolution, the largest tensors of the network) in
+        horizontal strips, exactly: each strip is computed with a halo of 2 rows at 1/3
+        (the two 3x3x3 convs of the level each need one) and of 2 rows at 1/6 for the
+        transposed conv (1/3 row r uses 1/6 rows floor((r - 1) / 2) .. ceil(r / 2)), then
+        cropped; where a halo would cross the image border the convs' own zero padding
+        applies, as in the whole-image computation. Only one strip of the upsampled volume,
+        of its concatenation with the correlation volume and of the fused volume exists at a
+        time: the largest tensors of the network shrink by about the number of strips.
+        (Recomputing the correlation per strip instead of slicing it saved little more and
+        cost time.)
+
+        x: (N, C, D/2, h6, w6) volume at 1/6; volume: (N, G, D, h, w) correlation volume at
+        1/3 (h = 2 * h6, or 2 * h6 - 1 for odd sizes in eager mode). Strip boundaries are even
+        1/3 rows derived from the (symbolic, in the exported graph) h6, so one graph serves
+        every size.
+        """
+        top = len(self.decoder3d_ups) - 1
+        up, fusion, complete = self.decoder3d_ups[top], self.decoder3d_fusions[top], self.decoder3d_completes[top]
+        h6, height = x.shape[3], volume.shape[3]
+        strips = min(self.top_level_strips, h6) if isinstance(h6, int) else self.top_level_strips
+        parts = []
+        for k in range(strips):
+            a6, b6 = k * h6 // strips, (k + 1) * h6 // strips
+            lo6, hi6 = _clamp(a6 - 2, 0, h6), _clamp(b6 + 2, 0, h6)
+            lo, hi = _clamp(2 * a6 - 2, 0, height), _clamp(2 * b6 + 2, 0, height)
+            skip = volume[:, :, :, lo:hi]
+            upsampled = up(x[:, :, :, lo6:hi6])[:, :, :, lo - 2 * lo6: hi - 2 * lo6]
+            if up.crop:
+                upsampled = upsampled[..., : skip.shape[4]]
+            v = fusion(torch.cat([upsampled, skip], dim=1))
+            if gate is not None:
+                v = v + gate[:, :, None, lo:hi]
+            parts.append(complete(v)[:, :, :, 2 * a6 - lo: 2 * b6 - lo])
+        return torch.cat(parts, dim=3)
+
+
+def _clamp(value, low, high):
+    """min(max(value, low), high) for Python ints (eager) and traced sizes (export)."""
+    if isinstance(value, int) and isinstance(low, int) and isinstance(high, int):
+        return min(max(value, low), high)
+    return torch.clamp(torch.as_tensor(value), min=low, max=high)

@@ -38,6 +38,14 @@ def upsample_disparity_axis(cost: torch.Tensor, size_out: int) -> torch.Tensor:
     return a + (b - a) * w
 
 
+def authors_regression(cost: torch.Tensor, height: int, width: int, max_disp: int) -> torch.Tensor:
+    """The authors' formulation of ``regress_disparity`` (window 0): trilinear resize of the
+    (N, 1, D, h, w) volume to (max_disp, H, W), softmax over disparities, expectation."""
+    volume = F.interpolate(cost, size=(max_disp, height, width), mode="trilinear", align_corners=True)[:, 0]
+    planes = torch.arange(max_disp, dtype=cost.dtype, device=cost.device)[None, :, None, None]
+    return (torch.softmax(volume, dim=1) * planes).sum(dim=1, keepdim=True)
+
+
 def regress_disparity(cost: torch.Tensor, height: int, width: int, max_disp: int, chunk: int = 0,
                       window: int = 0) -> torch.Tensor:
     """cost: (N, 1, D, h, w) final volume, D = max_disp // 3. Returns (N, 1, H, W)

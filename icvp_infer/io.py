@@ -13,12 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import ImageError
+
 DISPARITY_FORMATS = (".pfm", ".png", ".npy")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
-
-
-class ImageError(ValueError):
-    """An image or disparity file that cannot be read or written; one-line message."""
 
 
 def read_image(path: str | os.PathLike[str]) -> np.ndarray:

@@ -22,6 +22,7 @@ PRECISION = PREFIX + "precision"
 BATCH = PREFIX + "batch"
 TRAINING_INFO = PREFIX + "training"
 REGRESSION = PREFIX + "regression"
+OPTIONS = PREFIX + "options"
 
 INPUT_CONTRACT = "left,right: float32 (N, 3, H, W), RGB, 0..255; H, W multiples of icvp.pad_multiple"
 OUTPUT_CONTRACT = "disparity: float32 (N, 1, H, W), pixels of the input resolution, >= 0"
@@ -45,10 +46,18 @@ class ModelInfo:
         missing = [k for k in REQUIRED if k not in props]
         if missing:
             raise ValueError(f"not an ICVP graph: metadata lacks {', '.join(missing)}")
+        numbers = {}
+        for key in (MAX_DISP, PAD_MULTIPLE):
+            try:
+                numbers[key] = int(props[key])
+            except ValueError:
+                raise ValueError(f"not an ICVP graph: {key} is {props[key]!r}, not an integer") from None
+            if numbers[key] <= 0:
+                raise ValueError(f"not an ICVP graph: {key} must be positive, got {numbers[key]}")
         return cls(
             variant=props[VARIANT],
-            max_disp=int(props[MAX_DISP]),
-            pad_multiple=int(props[PAD_MULTIPLE]),
+            max_disp=numbers[MAX_DISP],
+            pad_multiple=numbers[PAD_MULTIPLE],
             trained=props.get(TRAINED, "true") == "true",
             precision=props.get(PRECISION, "fp32"),
             props=dict(props),
@@ -62,3 +71,8 @@ class ModelInfo:
     @property
     def config(self) -> dict[str, object]:
         return json.loads(self.props.get(CONFIG, "{}"))
+
+    @property
+    def options(self) -> dict[str, object]:
+        """The graph's ``GraphOptions`` (empty for graphs exported before they were recorded)."""
+        return json.loads(self.props.get(OPTIONS, "{}"))

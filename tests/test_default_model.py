@@ -40,12 +40,12 @@ def test_bundled_files_and_metadata():
 
 def test_checkpoint_loads_and_matches_onnx():
     torch = pytest.importorskip("torch")
-    from icvp_infer.export import load_checkpoint
+    from icvp_infer.export import GraphOptions, load_checkpoint
 
     pt = BUNDLED_DIR / (Path(DEFAULT_MODEL_NAME).stem + ".pt")
     m = StereoMatcher(bundled_model(), providers=["cpu"])
-    model = load_checkpoint(pt, max_disp=m.max_disp)
-    model.regression_window = 4  # as exported (the metadata test checks icvp.regression)
+    # As exported (the metadata test checks icvp.regression).
+    model = load_checkpoint(pt, max_disp=m.max_disp, options=GraphOptions(regression_window=4))
     assert model.cfg.name == "tiny"
     rng = np.random.default_rng(0)
     from icvp_infer.export.onnx_export import synthetic_pair

@@ -16,7 +16,13 @@ from typer.testing import CliRunner  # noqa: E402
 
 from icvp_infer import metadata as meta  # noqa: E402
 from icvp_infer.cli.export import app  # noqa: E402
-from icvp_infer.export import ExportValidationError, build_model, export_onnx, load_checkpoint  # noqa: E402
+from icvp_infer.export import (  # noqa: E402
+    ExportValidationError,
+    GraphOptions,
+    build_model,
+    export_onnx,
+    load_checkpoint,
+)
 from icvp_infer.export.onnx_export import synthetic_pair, verify_onnx  # noqa: E402
 
 from .conftest import FIXTURES, MANIFEST, REFERENCE_MAX_DISP  # noqa: E402
@@ -198,8 +204,7 @@ def test_windowed_regression_export(tmp_path):
     assert "soft-argmax within 4 px of the argmax" in result.output and "check 96x144" in result.output
     info = meta.ModelInfo.from_props({p.key: p.value for p in onnx.load(str(out)).metadata_props})
     assert info.regression == "soft-argmax within 4 px of the argmax"
-    model = load_checkpoint(FIXTURES / "paper_small.pt", max_disp=48)
-    model.regression_window = 4
+    model = load_checkpoint(FIXTURES / "paper_small.pt", max_disp=48, options=GraphOptions(regression_window=4))
     left, right = synthetic_pair(np.random.default_rng(5), 144, 192)
     with torch.no_grad():
         expected = model(torch.from_numpy(left), torch.from_numpy(right)).numpy()

@@ -222,11 +222,11 @@ def test_chunked_transposed_conv_is_identical(dims):
     """The export computes transposed convs a few output channels at a time (memory): same values."""
     torch.manual_seed(0)
     block = CNA(6, 20, dims=dims, deconv=True).eval()
+    chunked = CNA(6, 20, dims=dims, deconv=True, deconv_chunk=8).eval()  # 8 + 8 + 4 channels
+    chunked.load_state_dict(block.state_dict())
     x = torch.randn(1, 6, *([3, 5, 7][:dims] if dims == 3 else [5, 7]))
     like = torch.empty(1, 20, *[2 * s - 1 for s in x.shape[2:]])
-    whole = block(x, like)
-    block.deconv_chunk = 8  # 8 + 8 + 4 channels
-    assert torch.equal(block(x, like), whole)
+    assert torch.equal(chunked(x, like), block(x, like))
 
 
 @pytest.mark.parametrize("chunk", [7, 16, 48])

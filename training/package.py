@@ -15,7 +15,7 @@ from pathlib import Path
 import torch
 
 from icvp_infer import metadata as meta
-from icvp_infer.export import export_onnx, load_checkpoint, sha256_file
+from icvp_infer.export import GraphOptions, export_onnx, load_checkpoint, sha256_file
 from icvp_infer.models import BUNDLED_DIR, DEFAULT_MODEL_NAME
 
 from .train import training_so_far
@@ -48,8 +48,8 @@ def main() -> None:
     pt_path = BUNDLED_DIR / f"{stem}.pt"
     torch.save({"model_state_dict": raw["model_state_dict"], "epoch": raw.get("step", 0), "training": training},
                pt_path)
-    model = load_checkpoint(pt_path, max_disp=args.max_disp)
-    model.regression_window = args.regression_window
+    options = GraphOptions(regression_window=args.regression_window)
+    model = load_checkpoint(pt_path, max_disp=args.max_disp, options=options)
     report = export_onnx(model, BUNDLED_DIR / DEFAULT_MODEL_NAME, source_sha256=sha256_file(pt_path),
                          extra_metadata={meta.TRAINING_INFO: json.dumps(training)})
     print(report.summary())

@@ -1,7 +1,8 @@
-"""Model configurations: one frozen dataclass per ICVP preset.
+"""Model configurations (one frozen dataclass per ICVP preset) and graph options.
 
-A config fully determines the network topology; together with ``max_disp`` it
-determines the exported graph. The same fields travel into the ONNX metadata.
+A config fully determines the network topology; together with ``max_disp`` and the
+``GraphOptions`` it determines the exported graph. Both travel into the ONNX metadata.
+Torch-free, so the runtime, the CLIs and the benchmarks read the same registry.
 """
 
 from __future__ import annotations
@@ -11,8 +12,11 @@ from dataclasses import dataclass
 
 #: Number of UNet levels of the 2D and 3D propagation parts.
 NUM_LEVELS = 4
-#: The stride-3 stem followed by NUM_LEVELS stride-2 levels.
+#: Input H and W: the stride-3 stem followed by NUM_LEVELS stride-2 levels.
 PAD_MULTIPLE = 3 * 2**NUM_LEVELS
+#: Max disparity: the cost volume has max_disp / 3 planes, halved at each of the NUM_LEVELS
+#: levels. Equal to PAD_MULTIPLE only because both are 3 * 2^4.
+MAX_DISP_MULTIPLE = 3 * 2**NUM_LEVELS
 
 
 @dataclass(frozen=True)
@@ -89,8 +93,51 @@ def get_preset(name: str) -> ICVPConfig:
         raise ValueError(f"unknown variant {name!r}; choose one of {', '.join(PRESETS)}") from None
 
 
+@dataclass(frozen=True)
+class GraphOptions:
+    """What changes how the graph computes, never its weights; passed at construction.
+
+    Only ``regression_window`` changes the output (it is not the authors' regression); the
+    other fields trade memory for nothing but float rounding, and are tested to be exact.
+    """
+
+    #: 0: the authors' soft-argmax over all planes. r > 0: soft-argmax over the planes within
+    #: r px of each pixel's argmax (see ``regress_disparity``).
+    regression_window: int = 0
+    #: Full-resolution disparity planes resized and reduced at a time (0 = all at once).
+    regression_chunk: int = 0
+    #: Output channels per 3D transposed-conv call (0 = all at once).
+    deconv_chunk: int = 0
+    #: True when H and W are multiples of the pad multiple (the exported graph, whose runtime
+    #: pads): every upsampled map then has its skip's size, and the no-op crops are left out.
+    exact_sizes: bool = False
+    #: Horizontal strips in which the top 3D level (1/3 resolution) is computed, with halos
+    #: that make the result equal to the whole-image computation (1 = whole image).
+    strips: int = 1
+    #: The authors' own regression code path: a 5-D trilinear resize of the whole volume and a
+    #: softmax (same values; eager benchmarks of their code; slow in ONNX Runtime, not exported).
+    authors_regression: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("regression_window", "regression_chunk", "deconv_chunk"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 1 <= self.strips <= MAX_STRIPS:
+            raise ValueError(f"strips must be in [1, {MAX_STRIPS}], got {self.strips}")
+
+    def replace(self, **changes: object) -> GraphOptions:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, object]:
+        return dataclasses.asdict(self)
+
+
+#: The smallest padded input (48 rows) has 8 rows at 1/6 resolution: one per strip at most.
+MAX_STRIPS = PAD_MULTIPLE // 6
+
+
 def check_max_disp(max_disp: int) -> int:
-    """The cost volume has max_disp // 3 planes, halved at each of the 4 levels."""
-    if max_disp <= 0 or max_disp % PAD_MULTIPLE:
-        raise ValueError(f"max disparity must be a positive multiple of {PAD_MULTIPLE}, got {max_disp}")
+    """``max_disp`` if it is a positive multiple of MAX_DISP_MULTIPLE, else ValueError."""
+    if max_disp <= 0 or max_disp % MAX_DISP_MULTIPLE:
+        raise ValueError(f"max disparity must be a positive multiple of {MAX_DISP_MULTIPLE}, got {max_disp}")
     return max_disp

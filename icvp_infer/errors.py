@@ -1,0 +1,25 @@
+"""The runtime's error types (each message is one line) and the one-line form of any exception."""
+
+from __future__ import annotations
+
+
+class ModelError(ValueError):
+    """A file that is not an ONNX model, or not an ICVP graph."""
+
+
+class ProviderUnavailableError(RuntimeError):
+    """A requested execution provider is not available (strict mode)."""
+
+
+class InputError(ValueError):
+    """Images that cannot be matched (size mismatch, bad shape)."""
+
+
+class ImageError(ValueError):
+    """An image or disparity file that cannot be read or written."""
+
+
+def one_line(exc: BaseException) -> str:
+    """The first line of an exception's message, or its type name when it has none."""
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import enum
 import re
 import sys
 import time
@@ -12,10 +13,13 @@ from typing import Annotated
 
 import typer
 
+from icvp_infer.backends import PRECISIONS
+
 from .common import fail, make_app, one_line, run_app
 
 PROG = "icvp-infer"
 app = make_app(__doc__)
+Precision = enum.Enum("Precision", {p: p for p in PRECISIONS}, type=str)
 
 
 @dataclass
@@ -91,8 +95,11 @@ def main(
         help="ICVP .onnx graph. Default: $ICVP_MODEL, else the bundled tiny model (trained on synthetic "
              "scenes; demonstration grade).")] = None,
     provider: Annotated[list[str] | None, typer.Option(
-        help="Execution provider in order of preference (cuda, tensorrt, cpu); repeatable. Default: CUDA if "
-             "available, else CPU.")] = None,
+        help="Provider in order of preference: openvino, cuda, tensorrt, cpu (ONNX Runtime CPU); repeatable. "
+             "Default: CUDA if available, else OpenVINO, else ONNX Runtime CPU.")] = None,
+    precision: Annotated[Precision, typer.Option(
+        help="OpenVINO precision: auto (bf16 where the CPU has native bf16, else f32), f32 or bf16.")]
+    = Precision.auto,
     strict_providers: Annotated[bool, typer.Option(help="Fail instead of falling back when a provider is missing.")]
     = False,
     threads: Annotated[int | None, typer.Option(min=1, help="CPU threads (default: one per core).")] = None,
@@ -137,9 +144,9 @@ def main(
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            matcher = StereoMatcher(model_path, providers=provider or None,
-                                    strict_providers=strict_providers, threads=threads)
-        except (ModelError, ProviderUnavailableError) as exc:
+            matcher = StereoMatcher(model_path, providers=provider or None, strict_providers=strict_providers,
+                                    threads=threads, precision=precision.value)
+        except (ModelError, ProviderUnavailableError, ValueError) as exc:
             fail(PROG, one_line(exc))
     for w in caught:
         typer.echo(f"{PROG}: warning: {w.message}", err=True)
@@ -147,7 +154,7 @@ def main(
         info = matcher.info
         typer.echo(f"model {model_path} ({source}): variant {info.variant}, max disparity {info.max_disp}, "
                    f"{info.precision}{'' if info.trained else ', UNTRAINED'}, {info.regression}; "
-                   f"providers {', '.join(matcher.providers)}",
+                   f"running on {matcher.describe()}",
                    err=True)
     vmin, vmax = crange or (0.0, float(matcher.max_disp))
     options = dict(scale=scale, size=target_size, lr_check=lr_check)

@@ -1,11 +1,16 @@
-"""icvp-infer: run ICVP stereo matching with ONNX Runtime (no torch needed).
+"""icvp-infer: run ICVP stereo matching with OpenVINO or ONNX Runtime (no torch needed).
 
     from icvp_infer import StereoMatcher
-    matcher = StereoMatcher("icvp.onnx", providers=("cuda", "cpu"))
+    matcher = StereoMatcher("icvp.onnx")            # OpenVINO on CPU, CUDA where available
     disparity = matcher.predict(left_rgb, right_rgb)   # (H, W) float32 px
 """
 
-__version__ = "0.1.0"
+from importlib.metadata import PackageNotFoundError, version
+
+try:
+    __version__ = version("icvp-infer")  # the one definition is pyproject.toml
+except PackageNotFoundError:  # a source tree that was never installed
+    __version__ = "0+unknown"
 
 from .runtime import (  # noqa: E402
     InputError,

@@ -16,6 +16,7 @@ import numpy as np
 
 from . import metrics
 from .datasets import Sample, iter_dataset
+from .errors import one_line
 from .io import read_image, write_disparity
 
 #: Matcher: (left, right, sample) -> (H, W) disparity px, inf = hole; left, right are
@@ -87,7 +88,7 @@ def evaluate(matcher: Matcher, samples: Iterable[Sample], *, max_disp: float | N
             pred = matcher(left, right, sample)
             seconds = time.perf_counter() - start
         except (ValueError, OSError) as exc:
-            failed.append({"name": sample.name, "error": str(exc).splitlines()[0] if str(exc) else type(exc).__name__})
+            failed.append({"name": sample.name, "error": one_line(exc)})
             continue
         row = {"name": sample.name, "seconds": seconds,
                **metrics.evaluate(pred, sample.gt, max_disp=max_disp, noc_mask=sample.noc_mask)}
@@ -114,11 +115,11 @@ def _write_submission(submission: tuple[str, Path], name: str, pred: np.ndarray,
         raise ValueError(f"unknown submission layout {kind!r}; use kitti or eth3d")
 
 
-def onnx_matcher(model_path: str | Path, providers: Sequence[str] | None = None,
+def onnx_matcher(model_path: str | Path, providers: Sequence[str] | None = None, precision: str = "auto",
                  **match_kwargs) -> tuple[Matcher, object]:
     from .runtime import StereoMatcher
 
-    sm = StereoMatcher(model_path, providers=providers)
+    sm = StereoMatcher(model_path, providers=providers, precision=precision)
     return (lambda left, right, sample: sm.match(left, right, **match_kwargs).disparity), sm
 
 
@@ -138,7 +139,7 @@ def sgbm_matcher(settings: SGBMSettings) -> Matcher:
 
 
 def evaluate_model(model_path: str | Path, dataset: str, root: str | Path, *, providers: Sequence[str] | None = None,
-                   limit: int | None = None) -> dict:
+                   precision: str = "auto", limit: int | None = None) -> dict:
     """Convenience: an ICVP .onnx over a dataset with default settings."""
-    matcher, _ = onnx_matcher(model_path, providers)
+    matcher, _ = onnx_matcher(model_path, providers, precision)
     return evaluate(matcher, iter_dataset(dataset, root), limit=limit)

@@ -1,86 +1,27 @@
-"""StereoMatcher: the one class that owns ONNX Runtime inference of an ICVP graph.
+"""StereoMatcher: the one class that owns inference of an exported ICVP graph.
 
-It owns the session and its providers, reads the graph's contract from its metadata,
-normalises inputs (RGB order, grayscale, alpha, 16-bit), pads to the model's multiple and
-crops back, optionally resizes (rescaling disparities), and runs the left-right check.
+It owns the engine (OpenVINO or ONNX Runtime, see ``backends``) and its providers, reads the
+graph's contract from its metadata, normalises inputs (RGB order, grayscale, alpha, 16-bit),
+pads to the model's multiple and crops back, optionally resizes (rescaling disparities), and
+runs the left-right check.
 """
 
 from __future__ import annotations
 
 import os
-import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from .backends import open_engine, resolve_backend
+from .errors import InputError, ModelError, ProviderUnavailableError
 from .io import read_image, to_rgb_float
 from .metadata import ModelInfo
 
-PROVIDER_ALIASES = {
-    "cpu": "CPUExecutionProvider",
-    "cuda": "CUDAExecutionProvider",
-    "tensorrt": "TensorrtExecutionProvider",
-    "trt": "TensorrtExecutionProvider",
-    "openvino": "OpenVINOExecutionProvider",
-    "coreml": "CoreMLExecutionProvider",
-    "dml": "DmlExecutionProvider",
-    "rocm": "ROCMExecutionProvider",
-}
-
-
-class ModelError(ValueError):
-    """A file that is not an ONNX model, or not an ICVP graph; one-line message."""
-
-
-class ProviderUnavailableError(RuntimeError):
-    """A requested execution provider is not available (strict mode)."""
-
-
-class InputError(ValueError):
-    """Images that cannot be matched (size mismatch, bad shape); one-line message."""
-
-
-AUTO_ORDER = ("CUDAExecutionProvider", "CPUExecutionProvider")
-
-
-def session_options(threads: int | None = None):
-    """ONNX Runtime session options used for ICVP graphs (also by icvp-bench).
-
-    Memory-pattern planning is off: with dynamic shapes it doubled the CPU peak from the
-    second run on (3.8 -> 7.8 GB for ``general`` at 576x960) and made runs no faster.
-    """
-    import onnxruntime as ort
-
-    options = ort.SessionOptions()
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    options.enable_mem_pattern = False
-    if threads:
-        options.intra_op_num_threads = threads
-    options.log_severity_level = 3
-    return options
-
-
-def resolve_providers(requested: Sequence[str] | None, available: Sequence[str], strict: bool = False) -> list[str]:
-    """Map short names ('cuda', 'cpu', ...) to ONNX Runtime names and keep the available
-    ones, in order. A missing one warns loudly (or raises with ``strict``); CPU is the
-    last resort when nothing requested is available. ``None``: CUDA if present, else CPU,
-    silently."""
-    if requested is None:
-        return [p for p in AUTO_ORDER if p in available] or ["CPUExecutionProvider"]
-    names = [PROVIDER_ALIASES.get(p.lower(), p) for p in requested]
-    chosen = [n for n in names if n in available]
-    missing = [n for n in names if n not in available]
-    if missing:
-        fallback = chosen or ["CPUExecutionProvider"]
-        msg = (f"execution provider(s) {', '.join(missing)} not available in this onnxruntime "
-               f"(available: {', '.join(available)}); running on {', '.join(fallback)}")
-        if strict:
-            raise ProviderUnavailableError(msg)
-        warnings.warn(msg, RuntimeWarning, stacklevel=3)
-        chosen = fallback
-    return chosen
+__all__ = ["InputError", "ModelError", "Padding", "Prediction", "ProviderUnavailableError", "StereoMatcher",
+           "left_right_consistent"]
 
 
 @dataclass(frozen=True)
@@ -116,41 +57,38 @@ class Prediction:
 
 
 class StereoMatcher:
-    """Run an exported ICVP graph with ONNX Runtime.
+    """Run an exported ICVP graph with OpenVINO or ONNX Runtime.
 
-    ``providers``: preference order, short names ('cuda', 'tensorrt', 'cpu') or ONNX Runtime
-    names, e.g. ``("cuda", "cpu")``; a requested one that is missing warns, naming what runs
-    instead. ``None`` (default): CUDA when available, else CPU, without warning.
-    ``strict_providers``: raise instead of falling back. ``threads``: intra-op
-    threads (None: ONNX Runtime's default, one per physical core).
-    ``self.providers`` is what the session actually runs on.
+    ``providers``: preference order of short names ('openvino', 'cuda', 'tensorrt', 'cpu') or
+    ONNX Runtime provider names, e.g. ``("cuda", "cpu")``; 'openvino' is the OpenVINO runtime,
+    'cpu' ONNX Runtime's CPU provider. A requested one that is missing warns, naming what runs
+    instead. ``None`` (default): CUDA when ONNX Runtime has it, else OpenVINO (the fastest CPU
+    path) when installed, else ONNX Runtime CPU, without warning. ``strict_providers``: raise
+    instead of falling back. ``precision`` (OpenVINO): ``auto`` (bf16 where the CPU computes it
+    natively, else f32), ``f32`` or ``bf16``. ``threads``: intra-op threads (None: one per
+    physical core). ``self.providers`` and ``self.precision`` are what actually runs.
     """
 
-    def __init__(self, model_path: str | os.PathLike[str], providers: Sequence[str] | None = None, *,
-                 strict_providers: bool = False, threads: int | None = None,
-                 provider_options: dict[str, dict[str, str]] | None = None) -> None:
-        import onnxruntime as ort
-
+    def __init__(self, model_path: str | os.PathLike[str], providers: str | Sequence[str] | None = None, *,
+                 strict_providers: bool = False, threads: int | None = None, precision: str = "auto") -> None:
         self.model_path = Path(model_path)
         if not self.model_path.is_file():
             raise ModelError(f"model not found: {self.model_path}")
-        chosen = resolve_providers(providers, ort.get_available_providers(), strict_providers)
-        options = session_options(threads)
-        provider_list = [(p, (provider_options or {}).get(p, {})) for p in chosen]
+        choice = resolve_backend(providers, strict_providers)
+        self._engine = open_engine(self.model_path, choice, precision, threads)
         try:
-            self.session = ort.InferenceSession(str(self.model_path), options, providers=provider_list)
-        except Exception as exc:
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise ModelError(f"not a loadable ONNX model: {self.model_path} ({first[:200]})") from exc
-        props = self.session.get_modelmeta().custom_metadata_map
-        try:
-            self.info = ModelInfo.from_props(props)
+            self.info = ModelInfo.from_props(self._engine.props)
         except ValueError as exc:
             raise ModelError(f"{self.model_path}: {exc}") from None
-        names = {i.name for i in self.session.get_inputs()}
-        if names != {"left", "right"}:
-            raise ModelError(f"{self.model_path}: not an ICVP graph (inputs {sorted(names)})")
-        self.providers: list[str] = self.session.get_providers()
+        if set(self._engine.inputs) != {"left", "right"}:
+            raise ModelError(f"{self.model_path}: not an ICVP graph (inputs {sorted(self._engine.inputs)})")
+        self.engine: str = self._engine.engine
+        self.providers: list[str] = list(self._engine.providers)
+        self.precision: str = self._engine.precision
+
+    def describe(self) -> str:
+        """One line: engine, providers and precision, e.g. ``openvino (OpenVINO CPU), bf16``."""
+        return f"{self.engine} ({', '.join(self.providers)}), {self.precision}"
 
     @property
     def max_disp(self) -> int:
@@ -158,9 +96,8 @@ class StereoMatcher:
 
     def _run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """(B, H', W', 3) padded float32 RGB -> (B, H', W') disparity."""
-        feed = {"left": np.ascontiguousarray(left.transpose(0, 3, 1, 2)),
-                "right": np.ascontiguousarray(right.transpose(0, 3, 1, 2))}
-        return self.session.run(["disparity"], feed)[0][:, 0]
+        return self._engine.run(np.ascontiguousarray(left.transpose(0, 3, 1, 2)),
+                                np.ascontiguousarray(right.transpose(0, 3, 1, 2)))[:, 0]
 
     def predict(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """Disparity (H, W) float32 in pixels of the input images.

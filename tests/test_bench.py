@@ -7,33 +7,35 @@ import json
 import pytest
 from typer.testing import CliRunner
 
-from icvp_infer.benchmarks.bench import app, markdown
+from icvp_infer.benchmarks.bench import markdown
+from icvp_infer.cli.bench import app
 
 pytest.importorskip("torch")
 
 
 def test_tiny_bench_json(tmp_path):
     out = tmp_path / "out.json"
-    result = CliRunner().invoke(app, ["--variant", "tiny", "--backend", "ort-cpu", "--backend", "torch-cpu",
-                                      "--backend", "ort-tensorrt", "--resolution", "48x96", "--resolution",
-                                      "144x240", "--runs", "1", "--warmup", "0", "--json", str(out),
-                                      "--csv", str(tmp_path / "out.csv")])
+    backends = ["ort-cpu", "openvino-f32", "torch-cpu", "torch-authors", "ort-tensorrt"]
+    result = CliRunner().invoke(app, ["--variant", "tiny", *[a for b in backends for a in ("--backend", b)],
+                                      "--resolution", "48x96", "--resolution", "144x240", "--runs", "1", "--warmup",
+                                      "0", "--json", str(out), "--csv", str(tmp_path / "out.csv")])
     assert result.exit_code == 0, result.output
     assert "| tiny | ort-cpu |" in result.output and "**Input 144x240**" in result.output
     data = json.loads(out.read_text())
     assert data["environment"]["onnxruntime"] and data["environment"]["cpu_count"] >= 1
     rows = {(r["backend"], r["resolution"]): r for r in data["rows"]}
-    assert len(rows) == 6
-    for backend in ("ort-cpu", "torch-cpu"):
+    assert len(rows) == 10
+    for backend in backends[:-1]:
         small, large = rows[(backend, "48x96")], rows[(backend, "144x240")]
         for r in (small, large):
             assert r["status"] == "ok", r["reason"]
-            assert r["median_s"] > 0 and r["min_s"] <= r["median_s"] <= r["p90_s"]
+            assert r["median_s"] > 0 and r["min_s"] <= r["median_s"] <= r["p90_s"] and r["first_s"] > 0
             assert len(r["model_sha256"]) == 64 or r["model_sha256"] == "random-init"
         assert large["memory_mb"] > small["memory_mb"] > 0
+    assert rows[("openvino-f32", "48x96")]["ran_on"] == "openvino (OpenVINO CPU), f32"
     skipped = rows[("ort-tensorrt", "48x96")]
     assert skipped["status"] == "skipped" and "TensorrtExecutionProvider" in skipped["reason"]
-    assert (tmp_path / "out.csv").read_text().count("\n") == 7
+    assert (tmp_path / "out.csv").read_text().count("\n") == 11
 
 
 def test_bad_arguments():
@@ -49,8 +51,9 @@ def test_bad_arguments():
 def test_markdown_shows_missing_accuracy_as_dash():
     from icvp_infer.benchmarks.bench import Row
 
-    row = Row("tiny", "ort-cpu", "48x96", padded_size="48x96", median_s=0.1, p90_s=0.1, min_s=0.1, memory_mb=5)
-    assert "| tiny | ort-cpu | 0.100 | 0.100 | 0.100 | 5 | - | - |" in markdown([row])
+    row = Row("tiny", "ort-cpu", "48x96", padded_size="48x96", first_s=1.5, median_s=0.1, p90_s=0.1, min_s=0.1,
+              memory_mb=5)
+    assert "| tiny | ort-cpu | 1.50 | 0.100 | 0.100 | 0.100 | 5 | - | - |" in markdown([row])
 
 
 def test_ablation_rows_run(tmp_path):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import shutil
 import subprocess
 import sys
@@ -45,7 +46,7 @@ def test_color_mask_and_verbose(tmp_path, model):
     r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, "--lr-check", "1", "--mask",
                tmp_path / "m.png", "--color", tmp_path / "c.png", "--color-range", "0:96", "-v")
     assert r.exit_code == 0, r.output
-    assert "providers CPUExecutionProvider" in r.output
+    assert re.search(r"running on openvino \(OpenVINO CPU\), (bf16|f32)", r.output), r.output
     import cv2
 
     mask = cv2.imread(str(tmp_path / "m.png"), cv2.IMREAD_UNCHANGED)

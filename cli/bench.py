@@ -1,0 +1,101 @@
+"""icvp-bench: seconds per pair and peak memory per (model, backend, input size), each row in a
+fresh process; prints a Markdown table like the paper's Tables 1-2."""
+
+from __future__ import annotations
+
+import re
+import tempfile
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from icvp_infer.benchmarks.bench import (
+    PAPER_SIZES,
+    Settings,
+    accuracy,
+    export_for_engine,
+    markdown,
+    measure,
+    parse_models,
+    plot,
+    write_csv,
+    write_json,
+)
+from icvp_infer.benchmarks.worker import BACKENDS
+from icvp_infer.config import PRESETS, check_max_disp
+
+from .common import fail, make_app, run_app
+
+PROG = "icvp-bench"
+app = make_app(__doc__)
+
+
+@app.command()
+def main(
+    variant: Annotated[list[str] | None, typer.Option(
+        help=f"{', '.join(PRESETS)}, PATH.pt or PATH.onnx; repeatable.")] = None,
+    backend: Annotated[list[str] | None, typer.Option(help=f"{', '.join(BACKENDS)}; repeatable.")] = None,
+    resolution: Annotated[list[str] | None, typer.Option(help="HxW input size; repeatable. Default: the paper's "
+                                                               "512x960 and 540x960.")] = None,
+    runs: Annotated[int, typer.Option(min=1, help="Timed runs per row.")] = 5,
+    warmup: Annotated[int, typer.Option(min=0, help="Untimed runs first (the first is reported apart).")] = 1,
+    max_disp: Annotated[int, typer.Option(help="Max disparity (multiple of 48).")] = 192,
+    threads: Annotated[int | None, typer.Option(min=1, help="CPU threads (default: all cores).")] = None,
+    fp16: Annotated[bool, typer.Option("--fp16", help="Half precision (GPU backends).")] = False,
+    ablation: Annotated[bool, typer.Option("--ablation", help="Table 1 rows: 2D / GWC / atrous on and off.")] = False,
+    gt: Annotated[Path | None, typer.Option(help="Dataset folder (plain 'folder' layout) for EPE / bad-2.")] = None,
+    json_path: Annotated[Path | None, typer.Option("--json", help="Write rows and environment as JSON.")] = None,
+    csv_path: Annotated[Path | None, typer.Option("--csv", help="Write rows as CSV.")] = None,
+    plot_path: Annotated[Path | None, typer.Option("--plot", help="Runtime vs memory plot (needs matplotlib).")]
+    = None,
+) -> None:
+    """Measure seconds per pair (first run apart) and peak memory; prints a Markdown table."""
+    backends = backend or ["default", "torch-authors"]
+    for b in backends:
+        if b not in BACKENDS:
+            fail(PROG, f"unknown backend {b!r}; choose from {', '.join(BACKENDS)}", 2)
+    sizes = resolution or list(PAPER_SIZES)
+    for s in sizes:
+        if not re.fullmatch(r"\d+[xX]\d+", s):
+            fail(PROG, f"--resolution must be HxW, got {s!r}", 2)
+    try:
+        check_max_disp(max_disp)
+        models = parse_models(variant or ["tiny"], ablation)
+    except ValueError as exc:
+        fail(PROG, str(exc), 2)
+    for m in models:
+        for p in (m.checkpoint, m.onnx):
+            if p is not None and not p.is_file():
+                fail(PROG, f"model file not found: {p}")
+    settings = Settings(runs=runs, warmup=warmup, max_disp=max_disp, threads=threads, fp16=fp16)
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="icvp-bench-") as tmp:
+        for size in sizes:
+            for m in models:
+                for b in backends:
+                    row = measure(m, b, size, settings, Path(tmp))
+                    if gt is not None and row.status == "ok" and BACKENDS[b].kind == "engine":
+                        row.accuracy = accuracy(export_for_engine(m, max_disp, fp16, Path(tmp)), gt, b)
+                    typer.echo(f"{row.model} | {b} | {size}: "
+                               + (f"first {row.first_s:.2f} s, {row.median_s:.3f} s, {row.memory_mb:.0f} MB"
+                                  if row.status == "ok" else f"{row.status} ({row.reason})"), err=True)
+                    rows.append(row)
+    typer.echo(markdown(rows))
+    if json_path:
+        write_json(json_path, rows, settings)
+    if csv_path:
+        write_csv(csv_path, rows)
+    if plot_path:
+        try:
+            plot(rows, plot_path)
+        except ImportError:
+            fail(PROG, "--plot needs matplotlib (pip install 'icvp-infer[plot]')")
+
+
+def entry() -> None:
+    run_app(app, PROG)
+
+
+if __name__ == "__main__":
+    entry()

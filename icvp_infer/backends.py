@@ -1,0 +1,211 @@
+"""The engines that run an exported ICVP graph: OpenVINO and ONNX Runtime, behind one interface.
+
+Both read the same ``.onnx`` file. ``StereoMatcher`` picks one with ``resolve_backend`` and
+never touches an engine directly; an engine takes padded float32 (B, 3, H, W) RGB 0..255 and
+returns (B, 1, H, W) disparity in px.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ModelError, ProviderUnavailableError, one_line
+
+#: Short provider names -> ONNX Runtime execution providers. ``openvino`` is not among them:
+#: it names the OpenVINO runtime itself (``OPENVINO``), which reads the same ONNX file.
+ORT_PROVIDERS = {
+    "cpu": "CPUExecutionProvider",
+    "cuda": "CUDAExecutionProvider",
+    "tensorrt": "TensorrtExecutionProvider",
+    "trt": "TensorrtExecutionProvider",
+    "coreml": "CoreMLExecutionProvider",
+    "dml": "DmlExecutionProvider",
+    "rocm": "ROCMExecutionProvider",
+}
+OPENVINO = "openvino"
+#: OpenVINO inference precisions: ``auto`` is bf16 where the CPU computes bf16 natively
+#: (AVX512-BF16 or AMX), else f32.
+PRECISIONS = ("auto", "f32", "bf16")
+#: Compiled OpenVINO models kept per input shape (B, H, W): a new shape compiles once (about a
+#: second), a batch or video of same-size pairs never recompiles. Each compiled model holds its
+#: own activation memory, so only the most recent shapes stay.
+OPENVINO_CACHED_SHAPES = 2
+
+
+def openvino_installed() -> bool:
+    return importlib.util.find_spec("openvino") is not None
+
+
+def ort_available_providers() -> list[str]:
+    import onnxruntime as ort
+
+    return list(ort.get_available_providers())
+
+
+@dataclass(frozen=True)
+class BackendChoice:
+    """What to run: ``engine`` is ``openvino`` or ``onnxruntime``; ``ort_providers`` the ONNX
+    Runtime providers in order (empty for OpenVINO)."""
+
+    engine: str
+    ort_providers: tuple[str, ...] = ()
+
+
+def resolve_backend(requested: str | Sequence[str] | None, strict: bool = False) -> BackendChoice:
+    """Choose the engine from a preference list of short names ('openvino', 'cuda', 'cpu', ...)
+    or ONNX Runtime provider names.
+
+    ``None``: CUDA through ONNX Runtime when it is available, else OpenVINO (the fastest CPU
+    path) when installed, else ONNX Runtime CPU. A list: its first available entry decides the
+    engine; for ONNX Runtime every available requested provider is kept, in order. A missing one
+    warns, naming what runs instead, or raises ``ProviderUnavailableError`` with ``strict``.
+    """
+    available = ort_available_providers()
+    if requested is None:
+        if "CUDAExecutionProvider" in available:
+            return BackendChoice("onnxruntime", ("CUDAExecutionProvider", "CPUExecutionProvider"))
+        if openvino_installed():
+            return BackendChoice(OPENVINO)
+        return BackendChoice("onnxruntime", ("CPUExecutionProvider",))
+    names = [requested] if isinstance(requested, str) else list(requested)
+    if not names:
+        raise ValueError("providers is empty; give at least one name or None")
+    wanted = [OPENVINO if n.lower() == OPENVINO else ORT_PROVIDERS.get(n.lower(), n) for n in names]
+    usable = {n for n in wanted if (n == OPENVINO and openvino_installed()) or n in available}
+    missing = [n for n in wanted if n not in usable]
+    if missing:
+        what = ", ".join("openvino (pip install openvino)" if n == OPENVINO else n for n in missing)
+        if strict:
+            raise ProviderUnavailableError(f"requested provider(s) not available: {what} "
+                                           f"(onnxruntime has {', '.join(available)})")
+    first = next((n for n in wanted if n in usable), None)
+    if first == OPENVINO:
+        choice = BackendChoice(OPENVINO)
+    else:
+        providers = tuple(n for n in wanted if n in usable and n != OPENVINO) or ("CPUExecutionProvider",)
+        choice = BackendChoice("onnxruntime", providers)
+    if missing:
+        runs = "OpenVINO" if choice.engine == OPENVINO else ", ".join(choice.ort_providers)
+        warnings.warn(f"provider(s) {what} not available; running on {runs}", RuntimeWarning, stacklevel=3)
+    return choice
+
+
+def cpu_has_native_bf16() -> bool:
+    """True where OpenVINO's CPU plugin computes bf16 in hardware (AVX512-BF16 or AMX)."""
+    import openvino as ov
+
+    return "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+
+
+class OrtEngine:
+    """ONNX Runtime session on an ICVP graph."""
+
+    engine = "onnxruntime"
+
+    def __init__(self, path: Path, providers: Sequence[str], threads: int | None) -> None:
+        import onnxruntime as ort
+
+        try:
+            self.session = ort.InferenceSession(str(path), session_options(threads), providers=list(providers))
+        except Exception as exc:
+            raise ModelError(f"not a loadable ONNX model: {path} ({one_line(exc)[:200]})") from exc
+        self.props = dict(self.session.get_modelmeta().custom_metadata_map)
+        self.inputs = {i.name: (i.type, list(i.shape)) for i in self.session.get_inputs()}
+        self.outputs = {o.name: list(o.shape) for o in self.session.get_outputs()}
+        self.providers: list[str] = self.session.get_providers()
+        self.precision = self.props.get("icvp.precision", "fp32")
+
+    def run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        return self.session.run(["disparity"], {"left": left, "right": right})[0]
+
+
+class OpenVinoEngine:
+    """OpenVINO CPU on an ICVP graph, compiled for each input shape (static shapes are 1.5x
+    faster and need 2.5x less memory than one dynamic-shape compilation here)."""
+
+    engine = OPENVINO
+
+    def __init__(self, path: Path, precision: str, threads: int | None) -> None:
+        import openvino as ov
+
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+        self.core = ov.Core()
+        try:
+            self.model = self.core.read_model(str(path))
+        except Exception as exc:
+            raise ModelError(f"not a loadable ONNX model: {path} ({one_line(exc)[:200]})") from exc
+        # The ONNX frontend keeps metadata_props under rt_info["framework"].
+        framework = self.model.get_rt_info()["framework"] if self.model.has_rt_info(["framework"]) else {}
+        self.props = {k: str(v.astype(str)) for k, v in dict(framework).items()}
+        self.inputs = {p.get_any_name(): (_ov_type(p.get_element_type()), _ov_shape(p.get_partial_shape()))
+                       for p in self.model.inputs}
+        self.outputs = {p.get_any_name(): _ov_shape(p.get_partial_shape()) for p in self.model.outputs}
+        self.precision = ("bf16" if cpu_has_native_bf16() else "f32") if precision == "auto" else precision
+        self.config = {"INFERENCE_PRECISION_HINT": self.precision, "PERFORMANCE_HINT": "LATENCY"}
+        if threads:
+            self.config["INFERENCE_NUM_THREADS"] = int(threads)
+        self.providers = ["OpenVINO CPU"]
+        self._compiled: dict[tuple[int, ...], object] = {}
+
+    def _request(self, shape: tuple[int, ...]):
+        if shape in self._compiled:
+            self._compiled[shape] = self._compiled.pop(shape)  # most recently used last
+            return self._compiled[shape]
+        while len(self._compiled) >= OPENVINO_CACHED_SHAPES:
+            self._compiled.pop(next(iter(self._compiled)))
+        self.model.reshape({"left": list(shape), "right": list(shape)})
+        compiled = self.core.compile_model(self.model, "CPU", self.config)
+        self._compiled[shape] = compiled.create_infer_request()
+        return self._compiled[shape]
+
+    def run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        request = self._request(tuple(left.shape))
+        request.infer({"left": left, "right": right})
+        return np.array(request.get_tensor("disparity").data, copy=True)
+
+
+def session_options(threads: int | None = None):
+    """ONNX Runtime session options used for ICVP graphs (also by icvp-bench).
+
+    Memory-pattern planning is off: with dynamic shapes it doubled the CPU peak from the
+    second run on (3.8 -> 7.8 GB for ``general`` at 576x960) and made runs no faster.
+    """
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.enable_mem_pattern = False
+    if threads:
+        options.intra_op_num_threads = threads
+    options.log_severity_level = 3
+    return options
+
+
+def open_engine(path: str | os.PathLike[str], choice: BackendChoice, precision: str = "auto",
+                threads: int | None = None) -> OrtEngine | OpenVinoEngine:
+    """The engine for ``choice`` on the graph at ``path``."""
+    path = Path(path)
+    if choice.engine == OPENVINO:
+        return OpenVinoEngine(path, precision, threads)
+    if precision not in ("auto", "f32"):
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+        raise ValueError(f"precision {precision} needs the openvino provider (ONNX Runtime runs the graph's own)")
+    return OrtEngine(path, choice.ort_providers, threads)
+
+
+def _ov_shape(shape) -> list[int | str]:
+    return [d.get_length() if d.is_static else "?" for d in shape]
+
+
+def _ov_type(element_type) -> str:
+    return {"f32": "tensor(float)", "f16": "tensor(float16)"}.get(element_type.get_type_name(),
+                                                                   element_type.get_type_name())

@@ -1,13 +1,10 @@
-"""icvp-infer: disparity from a rectified stereo pair (or folders of pairs) with ONNX Runtime."""
+"""icvp-infer: disparity from a rectified stereo pair (or folders / globs of pairs)."""
 
 from __future__ import annotations
 
 import enum
-import re
 import sys
-import time
-from dataclasses import dataclass
-from glob import glob
+import warnings
 from pathlib import Path
 from typing import Annotated
 
@@ -20,68 +17,6 @@ from .common import fail, make_app, one_line, run_app
 PROG = "icvp-infer"
 app = make_app(__doc__)
 Precision = enum.Enum("Precision", {p: p for p in PRECISIONS}, type=str)
-
-
-@dataclass
-class Pair:
-    left: Path
-    right: Path
-    name: str  # output stem, mirrors the left input
-
-
-def _glob_regex(pattern: str) -> re.Pattern[str]:
-    parts = [re.escape(p) for p in pattern.split("*")]
-    return re.compile("^" + "(.*)".join(parts).replace(r"\?", ".") + "$")
-
-
-def find_pairs(left: str, right: str) -> tuple[list[Pair], list[str]]:
-    """Pairs from two folders (matched by file name) or two globs (matched by what the
-    wildcards stand for). Returns (pairs, problems)."""
-    from icvp_infer.io import IMAGE_EXTENSIONS
-
-    problems: list[str] = []
-    if Path(left).is_dir() and Path(right).is_dir():
-        lefts = {p.name: p for p in sorted(Path(left).iterdir()) if p.suffix.lower() in IMAGE_EXTENSIONS}
-        rights = {p.name: p for p in sorted(Path(right).iterdir()) if p.suffix.lower() in IMAGE_EXTENSIONS}
-        pairs = [Pair(lefts[n], rights[n], Path(n).stem) for n in lefts if n in rights]
-        problems += [f"{lefts[n]}: no right image named {n} in {right}" for n in lefts if n not in rights]
-        return pairs, problems
-    lre, rre = _glob_regex(left), _glob_regex(right)
-    lefts = {m.groups(): Path(p) for p in sorted(glob(left)) if (m := lre.match(p))}
-    rights = {m.groups(): Path(p) for p in sorted(glob(right)) if (m := rre.match(p))}
-    pairs = [Pair(path, rights[key], path.stem) for key, path in lefts.items() if key in rights]
-    problems += [f"{path}: no matching right image for {right}" for key, path in lefts.items() if key not in rights]
-    return pairs, problems
-
-
-def _parse_size(text: str | None) -> tuple[int, int] | None:
-    if text is None:
-        return None
-    m = re.fullmatch(r"(\d+)[xX](\d+)", text.strip())
-    if not m:
-        fail(PROG, f"--size must be HxW (e.g. 540x960), got {text!r}", 2)
-    return int(m.group(1)), int(m.group(2))
-
-
-def _parse_range(text: str | None) -> tuple[float, float] | None:
-    if text is None:
-        return None
-    m = re.fullmatch(r"\s*([-+]?[\d.]+)\s*:\s*([-+]?[\d.]+)\s*", text)
-    if not m or float(m.group(1)) >= float(m.group(2)):
-        fail(PROG, f"--color-range must be MIN:MAX with MIN < MAX, got {text!r}", 2)
-    return float(m.group(1)), float(m.group(2))
-
-
-def _resolve_model(model: Path | None) -> tuple[Path, str]:
-    from icvp_infer.models import ENV_VAR, default_model
-
-    if model is not None:
-        return model, "--model"
-    path, source = default_model()
-    if path is None:
-        fail(PROG, f"no model: pass --model M.onnx, set ${ENV_VAR}, or export one with "
-                   "`icvp-export CHECKPOINT -o M.onnx`")
-    return path, source
 
 
 @app.command()
@@ -117,30 +52,26 @@ def main(
     color_range: Annotated[str | None, typer.Option(
         help="Colour range MIN:MAX in px (default 0:max disparity of the model).")] = None,
     fmt: Annotated[str, typer.Option("--format", help="Output format in batch mode: pfm, png or npy.")] = "pfm",
+    skip_existing: Annotated[bool, typer.Option(help="Batch: leave pairs whose outputs all exist.")] = False,
     verbose: Annotated[bool, typer.Option("-v", "--verbose", help="Print model, provider and timings.")] = False,
 ) -> None:
     """Compute disparity for LEFT/RIGHT, e.g. `icvp-infer left.png right.png -o disp.pfm`."""
-    target_size = _parse_size(size)
-    crange = _parse_range(color_range)
-    if scale is not None and target_size is not None:
-        fail(PROG, "give --scale or --size, not both", 2)
-    batch = Path(left).is_dir() or any(c in left for c in "*?")
-    from icvp_infer.io import DISPARITY_FORMATS
-
-    if not batch:
-        if output.suffix.lower() not in DISPARITY_FORMATS:
-            fail(PROG, f"unknown output format {output.suffix or '(none)'!r} for {output}; use .pfm, .png or .npy", 2)
-        for p in (output, mask, color):
-            if p is not None and not (p.parent if str(p.parent) else Path(".")).is_dir():
-                fail(PROG, f"cannot write {p}: folder {p.parent} does not exist")
-    elif f".{fmt}" not in DISPARITY_FORMATS:
-        fail(PROG, f"--format must be pfm, png or npy, got {fmt!r}", 2)
-
-    model_path, source = _resolve_model(model)
-    import warnings
-
     from icvp_infer import ModelError, ProviderUnavailableError, StereoMatcher
+    from icvp_infer.batch import MatchOptions, is_batch, parse_range, parse_size, plan, process_pair, run_batch
+    from icvp_infer.errors import ImageError, InputError, UsageError
+    from icvp_infer.models import resolve_model
 
+    try:  # every input and output is checked before the model is loaded
+        model_path, source = resolve_model(model)
+        if not model_path.is_file():
+            raise ModelError(f"model not found: {model_path}")
+        if scale is not None and size is not None:
+            raise UsageError("give --scale or --size, not both")
+        options = MatchOptions(scale=scale, size=parse_size(size) if size else None, lr_check=lr_check,
+                               color_range=parse_range(color_range) if color_range else None)
+        jobs, problems = plan(left, right, output, fmt, mask, color)
+    except (InputError, ImageError, ModelError) as exc:
+        fail(PROG, one_line(exc), 2 if isinstance(exc, UsageError) else 1)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
@@ -154,58 +85,26 @@ def main(
         info = matcher.info
         typer.echo(f"model {model_path} ({source}): variant {info.variant}, max disparity {info.max_disp}, "
                    f"{info.precision}{'' if info.trained else ', UNTRAINED'}, {info.regression}; "
-                   f"running on {matcher.describe()}",
-                   err=True)
-    vmin, vmax = crange or (0.0, float(matcher.max_disp))
-    options = dict(scale=scale, size=target_size, lr_check=lr_check)
+                   f"running on {matcher.describe()}", err=True)
 
-    def process(left_path: Path, right_path: Path, out: Path, mask_out: Path | None, color_out: Path | None):
-        from icvp_infer.io import write_color, write_disparity, write_mask
-
-        start = time.perf_counter()
-        pred = matcher.predict_files(left_path, right_path, **options)
-        seconds = time.perf_counter() - start
-        write_disparity(out, pred.disparity)
-        if mask_out is not None:
-            write_mask(mask_out, pred.valid)
-        if color_out is not None:
-            write_color(color_out, pred.disparity, vmin, vmax)
-        return seconds
-
-    errors = (OSError, ValueError)  # ImageError and InputError are ValueErrors
-    if not batch:
+    if not is_batch(left):
         try:
-            seconds = process(Path(left), Path(right), output, mask, color)
-        except errors as exc:
+            seconds = process_pair(matcher, jobs[0], options)
+        except (OSError, ValueError, MemoryError, RuntimeError) as exc:
             fail(PROG, one_line(exc))
         if verbose:
             typer.echo(f"{left}: {seconds:.3f} s -> {output}", err=True)
         return
 
-    pairs, problems = find_pairs(left, right)
-    if not pairs:
-        fail(PROG, f"no image pairs found for {left} and {right}")
-    for folder in (output, mask, color):
-        if folder is not None:
-            try:
-                folder.mkdir(parents=True, exist_ok=True)
-            except OSError as exc:
-                fail(PROG, f"cannot create folder {folder}: {exc.strerror}")
-    failures = list(problems)
-    times = []
-    with typer.progressbar(pairs, label="matching", file=sys.stderr) as bar:
-        for pair in bar:
-            try:
-                times.append(process(pair.left, pair.right, output / f"{pair.name}.{fmt}",
-                                     mask / f"{pair.name}.png" if mask else None,
-                                     color / f"{pair.name}.png" if color else None))
-            except errors as exc:
-                failures.append(f"{pair.left}: {one_line(exc)}")
-    for f in failures:
+    def progress(items):
+        with typer.progressbar(items, label="matching", file=sys.stderr) as bar:
+            yield from bar
+
+    report = run_batch(matcher, jobs, options, skip_existing=skip_existing, problems=problems, progress=progress)
+    for f in report.failures:
         typer.echo(f"{PROG}: failed: {f}", err=True)
-    mean = f", {sum(times) / len(times):.3f} s/pair" if times else ""
-    typer.echo(f"{len(times)} of {len(times) + len(failures)} pairs written to {output}{mean}", err=True)
-    if failures:
+    typer.echo(report.summary(output), err=True)
+    if not report.ok:
         raise typer.Exit(1)
 
 

@@ -14,6 +14,16 @@ __all__ = [
     "load_state_dict",
 ]
 
-from .onnx_export import ExportError, ExportReport, ExportValidationError, export_onnx, sha256_file  # noqa: E402
+from .onnx_export import (  # noqa: E402
+    ExportCheck,
+    ExportError,
+    ExportReport,
+    ExportRuntimeError,
+    ExportShapeError,
+    ExportValidationError,
+    export_onnx,
+    sha256_file,
+)
 
-__all__ += ["ExportError", "ExportReport", "ExportValidationError", "export_onnx", "sha256_file"]
+__all__ += ["ExportCheck", "ExportError", "ExportReport", "ExportRuntimeError", "ExportShapeError",
+            "ExportValidationError", "export_onnx", "sha256_file"]

@@ -45,13 +45,42 @@ class ExportError(RuntimeError):
     """Export failed; the message is one line."""
 
 
-class ExportValidationError(ExportError):
-    """ONNX Runtime disagrees with PyTorch beyond the tolerance."""
+class ExportRuntimeError(ExportError):
+    """The exported file fails ``onnx.checker`` or an engine cannot load or run it."""
 
-    def __init__(self, size: tuple[int, int], diff: float, tolerance: float, kind: str = "max") -> None:
-        self.size, self.diff, self.tolerance, self.kind = size, diff, tolerance, kind
-        super().__init__(f"ONNX Runtime differs from PyTorch at {size[0]}x{size[1]}: "
+
+class ExportShapeError(ExportError):
+    """An engine's output shape differs from PyTorch's."""
+
+
+class ExportValidationError(ExportError):
+    """An engine's output differs from PyTorch's beyond the tolerance."""
+
+    def __init__(self, engine: str, size: tuple[int, int], diff: float, tolerance: float, kind: str = "max") -> None:
+        self.engine, self.size, self.diff, self.tolerance, self.kind = engine, size, diff, tolerance, kind
+        super().__init__(f"{engine} differs from PyTorch at {size[0]}x{size[1]}: "
                          f"{kind} |diff| {diff:.3g} px > tolerance {tolerance:.3g} px")
+
+
+@dataclass(frozen=True)
+class ExportCheck:
+    """One engine against PyTorch fp32 at one size (px of the input resolution). ``kind``:
+    which statistic is held to ``bound`` (``max`` for fp32 engines, ``mean`` for half-width
+    ones, where rounding moves isolated near-tie pixels of an untrained network by pixels).
+    ``fp32_noise``: max |torch fp32 - torch fp64| at this size."""
+
+    engine: str
+    size: tuple[int, int]
+    max_diff: float
+    mean_diff: float
+    bound: float
+    kind: str
+    fp32_noise: float
+
+    def line(self) -> str:
+        return (f"  check {self.engine} {self.size[0]}x{self.size[1]}: |diff| max {self.max_diff:.2e} px, "
+                f"mean {self.mean_diff:.2e} px ({self.kind} bound {self.bound:.1e}; "
+                f"torch fp32 vs fp64 {self.fp32_noise:.1e})")
 
 
 def export_options(options: GraphOptions) -> GraphOptions:
@@ -86,16 +115,13 @@ class ExportReport:
     regression: str = meta.SOFT_ARGMAX
     file_bytes: int = 0
     export_seconds: float = 0.0
-    checks: list[dict[str, object]] = field(default_factory=list)
+    checks: list[ExportCheck] = field(default_factory=list)
 
     def summary(self) -> str:
         lines = [f"exported {self.variant} (max disparity {self.max_disp}, opset {self.opset}, "
                  f"{self.precision}{'' if self.trained else ', untrained'}, {self.regression}) to {self.path}",
                  f"  file size {self.file_bytes / 2**20:.1f} MiB, export {self.export_seconds:.1f} s"]
-        for c in self.checks:
-            lines.append(f"  check {c['size']}: |onnx - torch| max {c['max_diff']:.2e} px, "
-                         f"mean {c['mean_diff']:.2e} px (torch fp32 vs fp64: {c['fp32_noise']:.1e})"
-                         + (f" (fp16 vs fp32 max {c['fp16_vs_fp32']:.2e} px)" if "fp16_vs_fp32" in c else ""))
+        lines += [c.line() for c in self.checks]
         if not self.checks:
             lines.append("  validation skipped (--no-verify)")
         return "\n".join(lines)
@@ -196,20 +222,46 @@ def synthetic_pair(rng: np.random.Generator, h: int, w: int, shift: int = 6) -> 
     return np.ascontiguousarray(left), np.ascontiguousarray(right)
 
 
-def verify_onnx(path: Path, model: ICVP, tolerance: float, sizes: list[tuple[int, int]],
-                fp32_path: Path | None = None, seed: int = 0) -> list[dict[str, object]]:
-    """onnx.checker, then ONNX Runtime (CPU) vs PyTorch on image-like pairs at each size.
+#: Mean |diff| bound of the bf16 OpenVINO check, as a fraction of the max disparity (1.92 px
+#: at 192). bf16 keeps 8 mantissa bits (fp16: 11): on image-like pairs the bundled model moves
+#: by 0.2 px mean, random weights with perturbed BatchNorm statistics by up to 0.9 px.
+BF16_MEAN_FRACTION = 0.01
 
-    The bound is ``tolerance`` or twice the float32 noise floor of the network itself
-    (torch float32 vs float64 on the same input), whichever is larger: with random or
-    perturbed weights a few near-tie pixels move by ~1e-3 px under any float32 rounding.
+
+def validation_engines(precision: str) -> list[tuple[str, object, str]]:
+    """(label, BackendChoice, precision) of each engine the export is checked on: ONNX Runtime
+    CPU, and OpenVINO f32 and bf16 (where the CPU computes bf16 natively) when installed."""
+    from icvp_infer.backends import OPENVINO, BackendChoice, cpu_has_native_bf16, openvino_installed
+
+    engines = [(f"onnxruntime {precision}", BackendChoice("onnxruntime", ("CPUExecutionProvider",)), "auto")]
+    if openvino_installed():
+        engines.append(("openvino f32", BackendChoice(OPENVINO), "f32"))
+        if cpu_has_native_bf16():
+            engines.append(("openvino bf16", BackendChoice(OPENVINO), "bf16"))
+    return engines
+
+
+def verify_onnx(path: Path, model: ICVP, tolerance: float, sizes: list[tuple[int, int]], seed: int = 0,
+                fp16: bool = False) -> list[ExportCheck]:
+    """onnx.checker, then every engine of ``validation_engines`` against PyTorch fp32 on
+    image-like pairs at each size.
+
+    fp32 engines: max |diff| within ``tolerance`` or twice the float32 noise floor of the
+    network itself (torch float32 vs float64 on the same input), whichever is larger: with
+    random or perturbed weights a few near-tie pixels move by ~1e-3 px under any float32
+    rounding. Half-width runs (an fp16 graph, OpenVINO bf16): mean |diff| within ``tolerance``
+    (fp16) or ``BF16_MEAN_FRACTION`` of the max disparity.
     """
     import onnx
-    import onnxruntime as ort
 
-    onnx.checker.check_model(str(path))
-    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    ref_session = ort.InferenceSession(str(fp32_path), providers=["CPUExecutionProvider"]) if fp32_path else None
+    from icvp_infer.backends import open_engine
+
+    try:
+        onnx.checker.check_model(str(path))
+        engines = [(label, open_engine(path, choice, precision)) for label, choice, precision
+                   in validation_engines("fp16" if fp16 else "fp32")]
+    except Exception as exc:
+        raise ExportRuntimeError(f"exported graph does not load: {type(exc).__name__}: {one_line(exc)}") from exc
     model64 = copy.deepcopy(model).double()
     rng = np.random.default_rng(seed)
     checks = []
@@ -218,24 +270,24 @@ def verify_onnx(path: Path, model: ICVP, tolerance: float, sizes: list[tuple[int
         with torch.no_grad():
             expected = model(torch.from_numpy(left), torch.from_numpy(right)).numpy()
             exact = model64(torch.from_numpy(left).double(), torch.from_numpy(right).double()).numpy()
-        got = session.run(OUTPUT_NAMES, {"left": left, "right": right})[0]
-        if got.shape != expected.shape:
-            raise ExportError(f"ONNX output shape {got.shape} != torch {expected.shape} at {h}x{w}")
-        diff = np.abs(got - expected)
         noise = float(np.abs(expected - exact).max())
-        check: dict[str, object] = {"size": f"{h}x{w}", "max_diff": float(diff.max()),
-                                    "mean_diff": float(diff.mean()), "fp32_noise": noise}
-        if ref_session is not None:
-            fp32 = ref_session.run(OUTPUT_NAMES, {"left": left, "right": right})[0]
-            check["fp16_vs_fp32"] = float(np.abs(got - fp32).max())
-            # fp16 rounding moves isolated pixels of an untrained network by whole pixels,
-            # so half precision is held to a mean bound.
-            kind, measured, bound = "mean", check["mean_diff"], tolerance
-        else:
-            kind, measured, bound = "max", check["max_diff"], max(tolerance, 2 * noise)
-        if measured > bound:
-            raise ExportValidationError((h, w), measured, bound, kind)
-        checks.append(check)
+        for label, engine in engines:
+            try:
+                got = engine.run(left, right)
+            except Exception as exc:
+                raise ExportRuntimeError(f"{label} fails at {h}x{w}: {type(exc).__name__}: {one_line(exc)}") from exc
+            if got.shape != expected.shape:
+                raise ExportShapeError(f"{label} output shape {got.shape} != torch {expected.shape} at {h}x{w}")
+            diff = np.abs(got - expected)
+            if label.endswith("bf16") or fp16:
+                kind, bound = "mean", BF16_MEAN_FRACTION * model.max_disp if label.endswith("bf16") else tolerance
+            else:
+                kind, bound = "max", max(tolerance, 2 * noise)
+            check = ExportCheck(label, (h, w), float(diff.max()), float(diff.mean()), bound, kind, noise)
+            measured = check.max_diff if kind == "max" else check.mean_diff
+            if measured > bound:
+                raise ExportValidationError(label, (h, w), measured, bound, kind)
+            checks.append(check)
     return checks
 
 
@@ -244,8 +296,8 @@ def export_onnx(model: ICVP, output: str | os.PathLike[str], *, opset: int = DEF
                 trained: bool = True, source_sha256: str = "none",
                 extra_metadata: dict[str, str] | None = None) -> ExportReport:
     """Export ``model`` to ``output`` atomically: nothing is left there unless the export
-    (and, by default, validation) succeeded. ``tolerance`` defaults to a max of 5e-3 px
-    (fp32) or a mean of 0.2 px (fp16)."""
+    (and, by default, validation on every engine, see ``verify_onnx``) succeeded.
+    ``tolerance`` defaults to a max of 5e-3 px (fp32) or a mean of 0.2 px (fp16)."""
     output = Path(output)
     _check_writable(output)
     precision = "fp16" if fp16 else "fp32"
@@ -256,11 +308,9 @@ def export_onnx(model: ICVP, output: str | os.PathLike[str], *, opset: int = DEF
     start = time.time()
     with tempfile.TemporaryDirectory(dir=output.parent, prefix=".icvp-export-") as tmp:
         tmp_path = Path(tmp) / "model.onnx"
-        fp32_path = Path(tmp) / "fp32.onnx"
         try:
             _trace(model, tmp_path, opset)
             if fp16:
-                fp32_path.write_bytes(tmp_path.read_bytes())
                 _to_fp16(tmp_path)
             _write_metadata(tmp_path, _metadata(model, trained, source_sha256, precision, extra_metadata))
         except ExportError:
@@ -269,8 +319,7 @@ def export_onnx(model: ICVP, output: str | os.PathLike[str], *, opset: int = DEF
             raise ExportError(f"export failed: {type(exc).__name__}: {one_line(exc)}") from exc
         report.export_seconds = time.time() - start
         if verify:
-            report.checks = verify_onnx(tmp_path, model, tolerance, validation_sizes(model),
-                                        fp32_path if fp16 else None)
+            report.checks = verify_onnx(tmp_path, model, tolerance, validation_sizes(model), fp16=fp16)
         os.replace(tmp_path, output)
     report.file_bytes = output.stat().st_size
     return report

@@ -15,6 +15,10 @@ class InputError(ValueError):
     """Images that cannot be matched (size mismatch, bad shape)."""
 
 
+class UsageError(InputError):
+    """A bad option value or combination (exit code 2 on the command line)."""
+
+
 class ImageError(ValueError):
     """An image or disparity file that cannot be read or written."""
 

@@ -103,13 +103,15 @@ class StereoMatcher:
         """Disparity (H, W) float32 in pixels of the input images.
 
         left, right: (H, W, 3) **RGB** (or grey, RGBA), uint8, uint16 or float 0..255, same
-        size. Use ``predict_files`` for image files (it handles OpenCV's BGR order).
+        size. Use ``match_files`` for image files (it handles OpenCV's BGR order).
         """
         return self.match(left, right).disparity
 
-    def predict_files(self, left: str | os.PathLike[str], right: str | os.PathLike[str], **kwargs) -> Prediction:
+    def match_files(self, left: str | os.PathLike[str], right: str | os.PathLike[str], *,
+                    scale: float | None = None, size: tuple[int, int] | None = None,
+                    lr_check: float | None = None) -> Prediction:
         """Read two image files (BGR on disk via OpenCV -> RGB) and ``match`` them."""
-        return self.match(read_image(left), read_image(right), **kwargs)
+        return self.match(read_image(left), read_image(right), scale=scale, size=size, lr_check=lr_check)
 
     def match(self, left: np.ndarray, right: np.ndarray, *, scale: float | None = None,
               size: tuple[int, int] | None = None, lr_check: float | None = None) -> Prediction:

@@ -53,7 +53,8 @@ def nchw(img):
 @pytest.mark.parametrize("variant", ["paper", "general"])
 def test_onnx_reproduces_reference(exported, variant, reference_pair):
     _, path, report = exported[variant]
-    assert len(report.checks) == 2 and report.checks[0]["size"] != report.checks[1]["size"]
+    assert {c.size for c in report.checks} == {(96, 144), (144, 96)}
+    assert {c.engine for c in report.checks} >= {"onnxruntime fp32", "openvino f32"}
     left, right = reference_pair
     disp = run(path, nchw(left), nchw(right))[0, 0]
     err = np.abs(disp - np.load(FIXTURES / MANIFEST["variants"][variant]["expected_disparity"]))
@@ -110,7 +111,7 @@ def test_validation_error_is_typed(exported):
     other = load_checkpoint(FIXTURES / "general_small.pt", max_disp=REFERENCE_MAX_DISP)
     with pytest.raises(ExportValidationError) as info:
         verify_onnx(path, other, 5e-3, [(96, 144)])
-    assert info.value.diff > 5e-3 and "96x144" in str(info.value)
+    assert info.value.diff > 5e-3 and "96x144" in str(info.value) and "onnxruntime fp32" in str(info.value)
 
 
 def test_failed_validation_leaves_no_file(tmp_path, monkeypatch):
@@ -129,7 +130,7 @@ def test_fp16_export(tmp_path):
     model = load_checkpoint(FIXTURES / "paper_small.pt", max_disp=48)
     report = export_onnx(model, tmp_path / "h.onnx", fp16=True)
     assert report.precision == "fp16"
-    assert all("fp16_vs_fp32" in c for c in report.checks)
+    assert all(c.kind == "mean" for c in report.checks if c.engine == "onnxruntime fp16")
     props = {p.key: p.value for p in onnx.load(str(tmp_path / "h.onnx")).metadata_props}
     assert props[meta.PRECISION] == "fp16"
     session = ort.InferenceSession(str(tmp_path / "h.onnx"), providers=["CPUExecutionProvider"])
@@ -143,7 +144,7 @@ def test_cli_random_init(tmp_path):
     out = tmp_path / "tiny.onnx"
     result = runner.invoke(app, ["--random-init", "tiny", "--max-disp", "48", "-o", str(out)])
     assert result.exit_code == 0, result.output
-    assert "untrained" in result.output and "check 96x144" in result.output
+    assert "untrained" in result.output and "check onnxruntime fp32 96x144" in result.output and "check openvino f32 96x144" in result.output
     props = {p.key: p.value for p in onnx.load(str(out)).metadata_props}
     assert props[meta.TRAINED] == "false" and props[meta.VARIANT] == "tiny"
 
@@ -201,7 +202,7 @@ def test_windowed_regression_export(tmp_path):
     result = runner.invoke(app, [str(FIXTURES / "paper_small.pt"), "--max-disp", "48", "--regression-window", "4",
                                  "-o", str(out)])
     assert result.exit_code == 0, result.output
-    assert "soft-argmax within 4 px of the argmax" in result.output and "check 96x144" in result.output
+    assert "soft-argmax within 4 px of the argmax" in result.output and "check onnxruntime fp32 96x144" in result.output and "check openvino f32 96x144" in result.output
     info = meta.ModelInfo.from_props({p.key: p.value for p in onnx.load(str(out)).metadata_props})
     assert info.regression == "soft-argmax within 4 px of the argmax"
     model = load_checkpoint(FIXTURES / "paper_small.pt", max_disp=48, options=GraphOptions(regression_window=4))

@@ -52,7 +52,7 @@ def test_rgb_matches_torch_and_bgr_differs(matcher, torch_model, reference_pair)
     expected = torch_disp(torch_model, left, right)
     assert np.abs(rgb - expected).max() < 5e-3
     assert np.abs(bgr - expected).mean() > 0.1
-    from_files = matcher.predict_files(FIXTURES / "left.png", FIXTURES / "right.png").disparity
+    from_files = matcher.match_files(FIXTURES / "left.png", FIXTURES / "right.png").disparity
     assert np.array_equal(from_files, rgb)
 
 

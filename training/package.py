@@ -1,9 +1,12 @@
 """Package a trained tiny checkpoint as the bundled default model.
 
     python -m training.package runs/tiny/last.pt [--max-disp 192] [--regression-window 4]
+    python -m training.package --reexport [--regression-window 4]   # same weights, current graph
 
-Writes into ``icvp_infer/models/``: the checkpoint in the authors' format (weights only,
-no optimizer), its validated fp32 ONNX export with training metadata, and a JSON card.
+Writes into this checkout's ``icvp_infer/models/`` (never an installed copy): the checkpoint
+in the authors' format (weights only, no optimizer), its validated fp32 ONNX export with
+training metadata, and a JSON card. ``--reexport`` exports the bundled checkpoint again (after
+a change of the exported graph's form) with the training record of its card.
 """
 
 from __future__ import annotations
@@ -16,22 +19,38 @@ import torch
 
 from icvp_infer import metadata as meta
 from icvp_infer.export import GraphOptions, export_onnx, load_checkpoint, sha256_file
-from icvp_infer.models import BUNDLED_DIR, DEFAULT_MODEL_NAME
+from icvp_infer.models import DEFAULT_MODEL_NAME
 
 from .train import training_so_far
 
+#: The checkout's model folder, whatever copy of icvp_infer is installed.
+MODELS_DIR = Path(__file__).resolve().parents[1] / "icvp_infer" / "models"
+STEM = Path(DEFAULT_MODEL_NAME).stem
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("checkpoint", type=Path)
+    p.add_argument("checkpoint", type=Path, nargs="?")
+    p.add_argument("--reexport", action="store_true", help="export the bundled checkpoint again")
     p.add_argument("--max-disp", type=int, default=192)
     p.add_argument("--regression-window", type=int, default=0,
                    help="0: the authors' soft-argmax; R > 0: soft-argmax within R px of the argmax")
     p.add_argument("--note", default="", help="how the run went (restarts, generator changes), for the card")
     args = p.parse_args()
+    if args.reexport == (args.checkpoint is not None):
+        p.error("give a CHECKPOINT or --reexport")
+    pt_path = MODELS_DIR / f"{STEM}.pt"
+    if args.reexport:
+        training = json.loads((MODELS_DIR / f"{STEM}.json").read_text())["training"]
+    else:
+        training = package_checkpoint(args.checkpoint, args.note, pt_path)
+    export_bundled(pt_path, training, args.max_disp, args.regression_window)
 
-    raw = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
-    log_path = args.checkpoint.parent / "log.txt"
+
+def package_checkpoint(checkpoint: Path, note: str, pt_path: Path) -> dict:
+    """Write the trainer's checkpoint's weights to ``pt_path`` in the authors' format; returns
+    its training record."""
+    raw = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    log_path = checkpoint.parent / "log.txt"
     log = [json.loads(line) for line in log_path.read_text().splitlines()] if log_path.exists() else []
     so_far = training_so_far(raw)  # a fine-tune counts the run(s) it started from
     val = [entry["val_epe"] for entry in log if "val_epe" in entry]
@@ -40,24 +59,27 @@ def main() -> None:
                 "textures, slanted planes, thin strips, see-through shapes, occlusions; never the held-out "
                 "test pairs",
         "steps": so_far["steps"], "wall_minutes": round(so_far["elapsed_s"] / 60, 1),
-        "hardware": "2-core CPU, shared with other work at times", "note": args.note,
+        "hardware": "2-core CPU, shared with other work at times", "note": note,
         "args": raw.get("train_args", {}), "final_val_epe_px": val[-1] if val else None,
         "loss": "smooth L1", "optimizer": "Adam, grad-clip 0.1",
     }
-    stem = Path(DEFAULT_MODEL_NAME).stem
-    pt_path = BUNDLED_DIR / f"{stem}.pt"
     torch.save({"model_state_dict": raw["model_state_dict"], "epoch": raw.get("step", 0), "training": training},
                pt_path)
-    options = GraphOptions(regression_window=args.regression_window)
-    model = load_checkpoint(pt_path, max_disp=args.max_disp, options=options)
-    report = export_onnx(model, BUNDLED_DIR / DEFAULT_MODEL_NAME, source_sha256=sha256_file(pt_path),
+    return training
+
+
+def export_bundled(pt_path: Path, training: dict, max_disp: int, regression_window: int) -> None:
+    """The validated ONNX export of ``pt_path`` with its training record, and the card."""
+    options = GraphOptions(regression_window=regression_window)
+    model = load_checkpoint(pt_path, max_disp=max_disp, options=options)
+    report = export_onnx(model, MODELS_DIR / DEFAULT_MODEL_NAME, source_sha256=sha256_file(pt_path),
                          extra_metadata={meta.TRAINING_INFO: json.dumps(training)})
     print(report.summary())
     card = {"model": DEFAULT_MODEL_NAME, "checkpoint": pt_path.name, "variant": model.cfg.name,
-            "max_disp": args.max_disp, "regression": report.regression, "training": training,
+            "max_disp": max_disp, "regression": report.regression, "training": training,
             "statement": "demonstration-grade model trained on synthetic scenes; for benchmark accuracy "
                          "bring ICVP weights trained on real data"}
-    (BUNDLED_DIR / f"{stem}.json").write_text(json.dumps(card, indent=2) + "\n")
+    (MODELS_DIR / f"{STEM}.json").write_text(json.dumps(card, indent=2) + "\n")
 
 
 if __name__ == "__main__":

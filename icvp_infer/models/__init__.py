@@ -23,3 +23,17 @@ def default_model() -> tuple[Path | None, str]:
         return Path(env), f"${ENV_VAR}"
     path = bundled_model()
     return (path, "bundled default") if path else (None, "none")
+
+
+def resolve_model(path: str | os.PathLike[str] | None) -> tuple[Path, str]:
+    """``path`` if given, else ``default_model()``; (path, where it came from). ModelError when
+    there is none."""
+    from ..errors import ModelError
+
+    if path is not None:
+        return Path(path), "--model"
+    found, source = default_model()
+    if found is None:
+        raise ModelError(f"no model: pass --model M.onnx, set ${ENV_VAR}, or export one with "
+                         "`icvp-export CHECKPOINT -o M.onnx`")
+    return found, source

@@ -1,0 +1,260 @@
+"""Batches of stereo pairs: pairing folders or globs, planning every output path before any
+inference, and the per-pair pipeline (read -> match -> write atomically) with a failure report.
+
+The CLI (local loop) and any distributed engine share ``plan_batch`` and ``process_pair``.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from glob import glob
+from pathlib import Path
+
+from .errors import ImageError, InputError, UsageError, one_line
+from .io import DISPARITY_FORMATS, IMAGE_EXTENSIONS, write_color, write_disparity, write_mask
+
+GLOB_CHARS = "*?["
+
+
+@dataclass(frozen=True)
+class Pair:
+    left: Path
+    right: Path
+    name: str  # output stem, mirrors the left input
+
+
+@dataclass(frozen=True)
+class Outputs:
+    """Where one pair's results go; None: not written."""
+
+    disparity: Path
+    mask: Path | None = None
+    color: Path | None = None
+
+    def paths(self) -> list[Path]:
+        return [p for p in (self.disparity, self.mask, self.color) if p is not None]
+
+
+@dataclass(frozen=True)
+class Job:
+    pair: Pair
+    outputs: Outputs
+
+
+@dataclass(frozen=True)
+class MatchOptions:
+    """Per-pair settings of ``StereoMatcher.match`` and of the colour view."""
+
+    scale: float | None = None
+    size: tuple[int, int] | None = None
+    lr_check: float | None = None
+    color_range: tuple[float, float] | None = None  # None: 0..the model's max disparity
+
+
+@dataclass
+class BatchReport:
+    written: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)  # outputs already there (skip_existing)
+    failures: list[str] = field(default_factory=list)  # "PATH: reason", pairing problems included
+    seconds: list[float] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.failures
+
+    def summary(self, output: Path) -> str:
+        mean = f", {sum(self.seconds) / len(self.seconds):.3f} s/pair" if self.seconds else ""
+        skipped = f", {len(self.skipped)} already there" if self.skipped else ""
+        total = len(self.written) + len(self.skipped) + len(self.failures)
+        return f"{len(self.written)} of {total} pairs written to {output}{skipped}{mean}"
+
+
+def is_batch(left: str) -> bool:
+    """A folder or a glob (``*``, ``?``, ``[...]``) rather than one image file."""
+    return Path(left).is_dir() or any(c in left for c in GLOB_CHARS)
+
+
+def glob_regex(pattern: str) -> re.Pattern[str]:
+    """A regex matching what ``glob(pattern)`` matches, with one group per wildcard (``*``,
+    ``?``, ``[...]``), so that left and right files pair by what their wildcards stand for."""
+    out, i = [], 0
+    while i < len(pattern):
+        c = pattern[i]
+        if c == "*":
+            out.append("([^/]*)")
+        elif c == "?":
+            out.append("([^/])")
+        elif c == "[" and (end := pattern.find("]", i + 2 if pattern[i + 1: i + 2] in ("!", "]") else i + 1)) > 0:
+            body = pattern[i + 1: end]
+            body = "^" + body[1:] if body.startswith("!") else body
+            out.append("([" + body.replace("\\", "\\\\") + "])")
+            i = end
+        else:
+            out.append(re.escape(c))
+        i += 1
+    return re.compile("^" + "".join(out) + "$")
+
+
+def find_pairs(left: str, right: str) -> tuple[list[Pair], list[str]]:
+    """Pairs from two folders (matched by file name) or two globs (matched by what the
+    wildcards stand for). Returns (pairs, problems), problems naming left-only and right-only
+    files."""
+    if Path(left).is_dir() != Path(right).is_dir():
+        folder, other = (left, right) if Path(left).is_dir() else (right, left)
+        raise UsageError(f"{folder} is a folder but {other} is not: give two folders, two globs or two images")
+    if Path(left).is_dir():
+        lefts = {p.name: p for p in sorted(Path(left).iterdir()) if p.suffix.lower() in IMAGE_EXTENSIONS}
+        rights = {p.name: p for p in sorted(Path(right).iterdir()) if p.suffix.lower() in IMAGE_EXTENSIONS}
+        where = (f"named {{name}} in {right}", f"named {{name}} in {left}")
+    else:
+        lre, rre = glob_regex(left), glob_regex(right)
+        if lre.groups != rre.groups:
+            raise UsageError(f"{left} and {right} have different wildcards: pairs match by what they stand for")
+        lefts = {m.groups(): Path(p) for p in sorted(glob(left)) if (m := lre.match(p))}
+        rights = {m.groups(): Path(p) for p in sorted(glob(right)) if (m := rre.match(p))}
+        where = (f"for {right}", f"for {left}")  # no {name}: the patterns say which
+    pairs = [Pair(path, rights[key], path.stem) for key, path in lefts.items() if key in rights]
+    problems = [f"{path}: no right image " + where[0].format(name=path.name) for key, path in lefts.items()
+                if key not in rights]
+    problems += [f"{path}: no left image " + where[1].format(name=path.name) for key, path in rights.items()
+                 if key not in lefts]
+    return pairs, problems
+
+
+def check_output_suffix(path: Path, kinds: tuple[str, ...], what: str) -> None:
+    if path.suffix.lower() not in kinds:
+        raise UsageError(f"unknown {what} format {path.suffix or '(none)'!r} for {path}; use {', '.join(kinds)}")
+
+
+def plan_single(pair: Pair, disparity: Path, mask: Path | None = None, color: Path | None = None) -> Job:
+    """The job of one pair, with every output path checked before any inference."""
+    outputs = Outputs(disparity, mask, color)
+    _check_plan([Job(pair, outputs)])
+    return Job(pair, outputs)
+
+
+def plan_batch(pairs: Iterable[Pair], folder: Path, fmt: str, mask_dir: Path | None = None,
+               color_dir: Path | None = None) -> list[Job]:
+    """One job per pair: ``folder/NAME.fmt`` (+ ``mask_dir/NAME.png``, ``color_dir/NAME.png``).
+    Refused before any inference: two pairs that map to one output (``a.png`` and ``a.jpg``),
+    an output that is an input or another output of the run (``--color`` folder = ``-o`` folder)."""
+    if f".{fmt}" not in DISPARITY_FORMATS:
+        raise UsageError(f"--format must be one of {', '.join(f[1:] for f in DISPARITY_FORMATS)}, got {fmt!r}")
+    jobs = [Job(p, Outputs(folder / f"{p.name}.{fmt}", mask_dir / f"{p.name}.png" if mask_dir else None,
+                           color_dir / f"{p.name}.png" if color_dir else None)) for p in pairs]
+    _check_plan(jobs)
+    return jobs
+
+
+def _check_plan(jobs: list[Job]) -> None:
+    inputs = {p.resolve(): p for job in jobs for p in (job.pair.left, job.pair.right)}
+    owner: dict[Path, Path] = {}
+    for job in jobs:
+        check_output_suffix(job.outputs.disparity, DISPARITY_FORMATS, "output")
+        if job.outputs.mask is not None:
+            check_output_suffix(job.outputs.mask, (".png",), "mask")
+        if job.outputs.color is not None:
+            check_output_suffix(job.outputs.color, (".png", ".jpg", ".jpeg"), "colour view")
+        for out in job.outputs.paths():
+            key = out.resolve()
+            if key in inputs:
+                raise UsageError(f"output {out} is an input image: refusing to overwrite it")
+            if key in owner:
+                first = owner[key]
+                raise UsageError(f"{first} and {job.pair.left} would both write {out}" if first != job.pair.left
+                                 else f"{out} is given for two outputs of {job.pair.left}")
+            owner[key] = job.pair.left
+
+
+def plan(left: str, right: str, output: Path, fmt: str = "pfm", mask: Path | None = None,
+         color: Path | None = None) -> tuple[list[Job], list[str]]:
+    """All jobs of one run (a single pair, or a batch of folders / globs) and the pairing
+    problems; every input is found and every output folder made and checked writable first.
+    InputError (or ImageError for a missing image) when the run cannot start."""
+    if not is_batch(left):
+        for image in (left, right):
+            if not Path(image).is_file():
+                raise ImageError(f"image not found: {image}")
+        jobs = [plan_single(Pair(Path(left), Path(right), Path(left).stem), output, mask, color)]
+        for path in jobs[0].outputs.paths():
+            check_folder(path.parent if str(path.parent) else Path("."), create=False)
+        return jobs, []
+    pairs, problems = find_pairs(left, right)
+    if not pairs:
+        raise InputError(f"no image pairs found for {left} and {right}" + (f" ({problems[0]})" if problems else ""))
+    jobs = plan_batch(pairs, output, fmt, mask, color)
+    for folder in (output, mask, color):
+        if folder is not None:
+            check_folder(folder, create=True)
+    return jobs, problems
+
+
+def check_folder(path: Path, create: bool) -> None:
+    """InputError unless ``path`` is (or, with ``create``, can be made) a writable folder."""
+    if create:
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise InputError(f"cannot create folder {path}: {exc.strerror}") from None
+    elif not path.is_dir():
+        raise InputError(f"cannot write into {path}: folder does not exist")
+    if not os.access(path, os.W_OK):
+        raise InputError(f"cannot write into {path}: folder is not writable")
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``HxW`` -> (H, W)."""
+    m = re.fullmatch(r"\s*(\d+)[xX](\d+)\s*", text)
+    if not m or int(m.group(1)) <= 0 or int(m.group(2)) <= 0:
+        raise UsageError(f"--size must be HxW (e.g. 540x960), got {text!r}")
+    return int(m.group(1)), int(m.group(2))
+
+
+def parse_range(text: str) -> tuple[float, float]:
+    """``MIN:MAX`` -> (MIN, MAX), MIN < MAX."""
+    number = r"\s*([-+]?(?:\d+\.?\d*|\.\d+))\s*"
+    m = re.fullmatch(number + ":" + number, text)
+    if not m or float(m.group(1)) >= float(m.group(2)):
+        raise UsageError(f"--color-range must be MIN:MAX with MIN < MAX, got {text!r}")
+    return float(m.group(1)), float(m.group(2))
+
+
+def process_pair(matcher, job: Job, options: MatchOptions) -> float:
+    """Read, match and write one pair (each file atomically); returns the matching seconds."""
+    start = time.perf_counter()
+    pred = matcher.match_files(job.pair.left, job.pair.right, scale=options.scale, size=options.size,
+                                 lr_check=options.lr_check)
+    seconds = time.perf_counter() - start
+    write_disparity(job.outputs.disparity, pred.disparity)
+    if job.outputs.mask is not None:
+        write_mask(job.outputs.mask, pred.valid)
+    if job.outputs.color is not None:
+        vmin, vmax = options.color_range or (0.0, float(matcher.max_disp))
+        write_color(job.outputs.color, pred.disparity, vmin, vmax)
+    return seconds
+
+
+def done(job: Job) -> bool:
+    """All of the job's outputs exist (``--skip-existing``)."""
+    return all(p.is_file() for p in job.outputs.paths())
+
+
+def run_batch(matcher, jobs: list[Job], options: MatchOptions, *, skip_existing: bool = False,
+              problems: Iterable[str] = (), progress: Callable[[Iterable[Job]], Iterator[Job]] = iter) -> BatchReport:
+    """Every job in turn; a pair that fails (unreadable, wrong size, out of memory) is reported
+    and the batch goes on. ``progress`` wraps the iteration (a progress bar)."""
+    report = BatchReport(failures=list(problems))
+    for job in progress(jobs):
+        if skip_existing and done(job):
+            report.skipped.append(str(job.pair.left))
+            continue
+        try:
+            report.seconds.append(process_pair(matcher, job, options))
+            report.written.append(str(job.pair.left))
+        except (OSError, ValueError, MemoryError, RuntimeError) as exc:
+            report.failures.append(f"{job.pair.left}: {one_line(exc)}")
+    return report

@@ -1,0 +1,51 @@
+"""Peak-memory rule of an ICVP graph on a CPU engine, measured by ``benchmarks/memory_rule.py``.
+
+Peak resident memory of one inference (model load and compilation included), for padded input
+H x W and max disparity D: ``base + H * W / 1e6 * (per_mpx + per_mpx_disp * D)`` MB. The 2D
+features grow with H * W, the cost volumes with H * W * D. A batch (the left-right check runs
+two pairs) multiplies the variable part.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+
+RULES_PATH = Path(__file__).with_name("memory_rules.json")
+
+
+def engine_key(engine: str, precision: str) -> str:
+    """``openvino-bf16``, ``openvino-f32`` or ``onnxruntime`` (ONNX Runtime CPU)."""
+    return f"openvino-{precision}" if engine == "openvino" else engine
+
+
+@dataclass(frozen=True)
+class MemoryRule:
+    base_mb: float
+    mb_per_mpx: float
+    mb_per_mpx_disp: float
+
+    def estimate_mb(self, height: int, width: int, max_disp: int, batch: int = 1) -> float:
+        """Peak MB for a padded (batch, 3, height, width) input."""
+        return self.base_mb + batch * height * width / 1e6 * (self.mb_per_mpx + self.mb_per_mpx_disp * max_disp)
+
+
+@cache
+def _rules() -> dict[str, dict]:
+    return json.loads(RULES_PATH.read_text()) if RULES_PATH.is_file() else {}
+
+
+def rule_for(variant: str, engine: str, precision: str) -> MemoryRule | None:
+    """The measured rule of a preset on an engine; for other configurations the largest of the
+    presets' rules on that engine (an upper bound for anything not wider than ``paper`` or
+    ``general``); None where nothing was measured (GPU providers)."""
+    key = engine_key(engine, precision)
+    rules = {k.split("/")[0]: v for k, v in _rules().items() if k.endswith("/" + key)}
+    if not rules:
+        return None
+    fields = ("base_mb", "mb_per_mpx", "mb_per_mpx_disp")
+    if variant in rules:
+        return MemoryRule(*(rules[variant][f] for f in fields))
+    return MemoryRule(*(max(r[f] for r in rules.values()) for f in fields))

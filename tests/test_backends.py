@@ -1,0 +1,96 @@
+"""Engine choice (OpenVINO by default on CPU, ONNX Runtime one option away), precision, and the
+OpenVINO engine's agreement with ONNX Runtime and its per-shape compilation."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from icvp_infer import StereoMatcher, backends
+from icvp_infer.backends import BackendChoice, ProviderUnavailableError, resolve_backend
+
+pytest.importorskip("openvino")
+
+
+@pytest.fixture
+def no_cuda(monkeypatch):
+    monkeypatch.setattr(backends, "ort_available_providers", lambda: ["CPUExecutionProvider"])
+
+
+def test_default_is_openvino_on_cpu(no_cuda):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no warning when nothing was asked for
+        assert resolve_backend(None) == BackendChoice("openvino")
+
+
+def test_default_is_cuda_where_onnxruntime_has_it(monkeypatch):
+    monkeypatch.setattr(backends, "ort_available_providers", lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"])
+    assert resolve_backend(None) == BackendChoice("onnxruntime", ("CUDAExecutionProvider", "CPUExecutionProvider"))
+
+
+def test_default_without_openvino_is_onnxruntime_cpu(no_cuda, monkeypatch):
+    monkeypatch.setattr(backends, "openvino_installed", lambda: False)
+    assert resolve_backend(None) == BackendChoice("onnxruntime", ("CPUExecutionProvider",))
+
+
+def test_named_providers(no_cuda):
+    assert resolve_backend(["cpu"]) == BackendChoice("onnxruntime", ("CPUExecutionProvider",))
+    assert resolve_backend("cpu") == BackendChoice("onnxruntime", ("CPUExecutionProvider",))  # not c, p, u
+    assert resolve_backend(["openvino", "cpu"]) == BackendChoice("openvino")
+    assert resolve_backend(["cpu", "openvino"]) == BackendChoice("onnxruntime", ("CPUExecutionProvider",))
+
+
+def test_missing_provider_warns_or_raises(no_cuda):
+    with pytest.warns(RuntimeWarning, match="CUDAExecutionProvider not available; running on OpenVINO"):
+        assert resolve_backend(["cuda", "openvino"]) == BackendChoice("openvino")
+    with pytest.warns(RuntimeWarning, match="running on CPUExecutionProvider"):
+        assert resolve_backend(["cuda"]) == BackendChoice("onnxruntime", ("CPUExecutionProvider",))
+    with pytest.raises(ProviderUnavailableError) as info:
+        resolve_backend(["cuda", "cpu"], strict=True)
+    assert "CUDAExecutionProvider" in str(info.value) and "running on" not in str(info.value)
+
+
+def test_auto_precision_follows_the_cpu(reference_onnx, monkeypatch):
+    monkeypatch.setattr(backends, "cpu_has_native_bf16", lambda: False)
+    assert StereoMatcher(reference_onnx["paper"], providers=["openvino"]).precision == "f32"
+    monkeypatch.setattr(backends, "cpu_has_native_bf16", lambda: True)
+    assert StereoMatcher(reference_onnx["paper"], providers=["openvino"]).precision == "bf16"
+    m = StereoMatcher(reference_onnx["paper"], providers=["openvino"], precision="f32")
+    assert (m.engine, m.providers, m.precision) == ("openvino", ["OpenVINO CPU"], "f32")
+    assert m.describe() == "openvino (OpenVINO CPU), f32"
+
+
+def test_precision_errors(reference_onnx):
+    with pytest.raises(ValueError, match="needs the openvino provider"):
+        StereoMatcher(reference_onnx["paper"], providers=["cpu"], precision="bf16")
+    with pytest.raises(ValueError, match="precision must be one of"):
+        StereoMatcher(reference_onnx["paper"], providers=["openvino"], precision="int4")
+
+
+def test_openvino_matches_onnxruntime(reference_onnx, reference_pair):
+    """Same file, two engines: f32 agrees to float rounding, at the reference size and an odd one
+    (padded by the matcher), and with the left-right check (batch of two)."""
+    left, right = reference_pair
+    ort_m = StereoMatcher(reference_onnx["general"], providers=["cpu"])
+    ov_m = StereoMatcher(reference_onnx["general"], providers=["openvino"], precision="f32")
+    for crop in (np.s_[:, :], np.s_[5:90, 3:131]):
+        a, b = ort_m.predict(left[crop], right[crop]), ov_m.predict(left[crop], right[crop])
+        assert a.shape == b.shape and np.abs(a - b).max() < 1e-2
+    a, b = ort_m.match(left, right, lr_check=1.0), ov_m.match(left, right, lr_check=1.0)
+    assert (a.valid != b.valid).mean() < 1e-3
+
+
+def test_openvino_compiles_once_per_shape(reference_onnx, reference_pair, monkeypatch):
+    m = StereoMatcher(reference_onnx["paper"], providers=["openvino"], precision="f32")
+    compiled = []
+    real = m._engine.core.compile_model
+    monkeypatch.setattr(m._engine.core, "compile_model", lambda *a, **k: compiled.append(1) or real(*a, **k))
+    left, right = reference_pair
+    first = m.predict(left, right)
+    for _ in range(3):
+        assert np.array_equal(m.predict(left, right), first)  # a video of same-size frames
+    m.predict(left[:48], right[:48])
+    m.predict(left, right)  # back to the first size: still cached
+    assert len(compiled) == 2

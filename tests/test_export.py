@@ -144,7 +144,8 @@ def test_cli_random_init(tmp_path):
     out = tmp_path / "tiny.onnx"
     result = runner.invoke(app, ["--random-init", "tiny", "--max-disp", "48", "-o", str(out)])
     assert result.exit_code == 0, result.output
-    assert "untrained" in result.output and "check onnxruntime fp32 96x144" in result.output and "check openvino f32 96x144" in result.output
+    assert "untrained" in result.output
+    assert all(f"check {e} 96x144" in result.output for e in ("onnxruntime fp32", "openvino f32"))
     props = {p.key: p.value for p in onnx.load(str(out)).metadata_props}
     assert props[meta.TRAINED] == "false" and props[meta.VARIANT] == "tiny"
 
@@ -202,7 +203,8 @@ def test_windowed_regression_export(tmp_path):
     result = runner.invoke(app, [str(FIXTURES / "paper_small.pt"), "--max-disp", "48", "--regression-window", "4",
                                  "-o", str(out)])
     assert result.exit_code == 0, result.output
-    assert "soft-argmax within 4 px of the argmax" in result.output and "check onnxruntime fp32 96x144" in result.output and "check openvino f32 96x144" in result.output
+    assert "soft-argmax within 4 px of the argmax" in result.output
+    assert all(f"check {e} 96x144" in result.output for e in ("onnxruntime fp32", "openvino f32"))
     info = meta.ModelInfo.from_props({p.key: p.value for p in onnx.load(str(out)).metadata_props})
     assert info.regression == "soft-argmax within 4 px of the argmax"
     model = load_checkpoint(FIXTURES / "paper_small.pt", max_disp=48, options=GraphOptions(regression_window=4))

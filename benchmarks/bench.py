@@ -289,4 +289,4 @@ def accuracy(onnx_path: Path, root: Path, backend: str) -> dict:
 
     spec = BACKENDS[backend]
     summary = evaluate_model(onnx_path, "folder", root, providers=spec.providers, precision=spec.precision)
-    return {"epe": summary["mean"]["epe"], "bad_2": summary["mean"]["bad_2"]}
+    return {"epe": summary.mean["epe"], "bad_2": summary.mean["bad_2"]}

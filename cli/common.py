@@ -34,6 +34,7 @@ def run_app(app: typer.Typer, program: str) -> None:
         typer.echo(f"{program}: error: {exc.format_message()} (see {program} --help)", err=True)
         sys.exit(exc.exit_code)
     except (typer.Abort, KeyboardInterrupt):
+        code = 130
+    if code == 130:  # typer turns Ctrl-C into exit code 130 without a word
         typer.echo(f"{program}: interrupted", err=True)
-        sys.exit(130)
     sys.exit(code if isinstance(code, int) else 0)

@@ -52,6 +52,10 @@ def main(
     color_range: Annotated[str | None, typer.Option(
         help="Colour range MIN:MAX in px (default 0:max disparity of the model).")] = None,
     fmt: Annotated[str, typer.Option("--format", help="Output format in batch mode: pfm, png or npy.")] = "pfm",
+    max_memory: Annotated[str | None, typer.Option(
+        help="Default: a pair whose estimated peak memory does not fit the available memory fails with the "
+             "scale to use. auto: downscale such pairs to fit (with a warning); N or NGB: the same within N MB.")]
+    = None,
     skip_existing: Annotated[bool, typer.Option(help="Batch: leave pairs whose outputs all exist.")] = False,
     verbose: Annotated[bool, typer.Option("-v", "--verbose", help="Print model, provider and timings.")] = False,
 ) -> None:
@@ -59,28 +63,30 @@ def main(
     from icvp_infer import ModelError, ProviderUnavailableError, StereoMatcher
     from icvp_infer.batch import MatchOptions, is_batch, parse_range, parse_size, plan, process_pair, run_batch
     from icvp_infer.errors import ImageError, InputError, UsageError
+    from icvp_infer.memory import parse_max_memory
     from icvp_infer.models import resolve_model
 
+    warnings.showwarning = lambda message, *_, **__: typer.echo(f"{PROG}: warning: {message}", err=True)
     try:  # every input and output is checked before the model is loaded
         model_path, source = resolve_model(model)
         if not model_path.is_file():
             raise ModelError(f"model not found: {model_path}")
         if scale is not None and size is not None:
             raise UsageError("give --scale or --size, not both")
+        try:
+            budget = parse_max_memory(max_memory)
+        except ValueError as exc:
+            raise UsageError(f"--{exc}") from None
         options = MatchOptions(scale=scale, size=parse_size(size) if size else None, lr_check=lr_check,
                                color_range=parse_range(color_range) if color_range else None)
         jobs, problems = plan(left, right, output, fmt, mask, color)
     except (InputError, ImageError, ModelError) as exc:
         fail(PROG, one_line(exc), 2 if isinstance(exc, UsageError) else 1)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        try:
-            matcher = StereoMatcher(model_path, providers=provider or None, strict_providers=strict_providers,
-                                    threads=threads, precision=precision.value)
-        except (ModelError, ProviderUnavailableError, ValueError) as exc:
-            fail(PROG, one_line(exc))
-    for w in caught:
-        typer.echo(f"{PROG}: warning: {w.message}", err=True)
+    try:
+        matcher = StereoMatcher(model_path, providers=provider or None, strict_providers=strict_providers,
+                                threads=threads, precision=precision.value, max_memory=budget)
+    except (ModelError, ProviderUnavailableError, ValueError) as exc:
+        fail(PROG, one_line(exc))
     if verbose:
         info = matcher.info
         typer.echo(f"model {model_path} ({source}): variant {info.variant}, max disparity {info.max_disp}, "

@@ -3,6 +3,11 @@
 Installed as ``icvp_infer.export``; needs the ``export`` extra (torch, onnx).
 """
 
+if __name__ != "icvp_infer.export":  # installed under icvp_infer; not a top-level package
+    raise ImportError("this folder is the package icvp_infer.export: install the project (pip install -e .) and "
+                      "import icvp_infer.export")
+
+
 from icvp_infer.config import GENERAL, PAPER, PRESETS, TINY, GraphOptions, ICVPConfig, get_preset
 
 from .checkpoint import CheckpointError, infer_config, load_checkpoint, load_state_dict

@@ -33,11 +33,13 @@ def read_checkpoint(path: str | os.PathLike[str], *, trusted: bool = False) -> o
     try:
         return torch.load(path, map_location="cpu", weights_only=not trusted)
     except pickle.UnpicklingError as exc:
-        refused = [line.strip() for line in str(exc).splitlines() if "Unsupported global" in line]
+        # Safe loading names what it refused: "Unsupported global: GLOBAL x.Y ..." for a class,
+        # "Trying to load unsupported GLOBAL posix.system ..." for a blocked module.
+        refused = [line.strip() for line in str(exc).splitlines() if "GLOBAL" in line or "Unsupported global" in line]
         if refused and not trusted:
             raise CheckpointError(
-                f"{path} holds objects that safe loading refuses ({refused[0]}); if you trust the "
-                "file, load it with trusted=True (CLI: --trust-checkpoint)"
+                f"{path} holds objects that safe loading refuses ({refused[0][:120]}); loading them can run "
+                "code: only if you trust the file, load it with trusted=True (CLI: --trust-checkpoint)"
             ) from exc
         raise CheckpointError(f"cannot read checkpoint {path}: not a valid PyTorch file") from exc
     except Exception as exc:  # zip/pickle/EOF errors of a corrupt file

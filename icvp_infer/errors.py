@@ -19,6 +19,10 @@ class UsageError(InputError):
     """A bad option value or combination (exit code 2 on the command line)."""
 
 
+class MemoryLimitError(InputError):
+    """A pair whose estimated peak memory does not fit what the process may use."""
+
+
 class ImageError(ValueError):
     """An image or disparity file that cannot be read or written."""
 

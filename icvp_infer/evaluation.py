@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -70,34 +70,85 @@ def fill_holes(disp: np.ndarray) -> np.ndarray:
     return filled
 
 
+@dataclass(frozen=True)
+class PairResult:
+    """One pair's metrics (``metrics.pair_metrics`` names: ``epe``, ``bad_2``, ``d1``, ...)."""
+
+    name: str
+    seconds: float
+    metrics: dict[str, float]
+
+
+@dataclass(frozen=True)
+class Failure:
+    name: str
+    error: str
+
+
+@dataclass
+class EvaluationResult:
+    """Per-pair results of one method, the pairs it failed on, and the means."""
+
+    pairs: list[PairResult] = field(default_factory=list)
+    failed: list[Failure] = field(default_factory=list)
+
+    @property
+    def mean(self) -> dict[str, float]:
+        """Mean of each metric over the pairs, and ``seconds`` per pair."""
+        if not self.pairs:
+            return {}
+        keys = [*self.pairs[0].metrics, "seconds"]
+        return {k: float(np.nanmean([p.seconds if k == "seconds" else p.metrics[k] for p in self.pairs]))
+                for k in keys}
+
+    def to_dict(self) -> dict:
+        return {"pairs": [{"name": p.name, "seconds": p.seconds, **p.metrics} for p in self.pairs],
+                "mean": self.mean, "failed": [asdict(f) for f in self.failed]}
+
+
+#: Layouts ``evaluate`` can write predictions in (``submission``).
+SUBMISSION_LAYOUTS = ("kitti", "eth3d")
+SHOWN = ("epe", "bad_1", "bad_2", "bad_3", "d1", "density")
+
+
+def markdown_table(results: dict[str, EvaluationResult]) -> str:
+    """One row per method: pairs, mean EPE / bad-n / D1 / density, seconds per pair."""
+    lines = ["| method | pairs | EPE (px) | bad-1 (%) | bad-2 (%) | bad-3 (%) | D1 (%) | density (%) | s/pair |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for method, r in results.items():
+        m = r.mean
+        if not m:
+            lines.append(f"| {method} | 0 |" + " - |" * (len(SHOWN) + 1))
+            continue
+        cells = " | ".join(f"{m[k]:.3f}" if k == "epe" else f"{m[k]:.2f}" for k in SHOWN)
+        lines.append(f"| {method} | {len(r.pairs)} | {cells} | {m['seconds']:.3f} |")
+    return "\n".join(lines)
+
+
 def evaluate(matcher: Matcher, samples: Iterable[Sample], *, max_disp: float | None = None, limit: int | None = None,
              submission: tuple[str, Path] | None = None, progress: Callable[[Iterable], Iterable] | None = None,
-             ) -> dict:
-    """Run ``matcher`` on each sample; returns {"pairs": [...], "mean": {...}, "failed": [...]}.
+             ) -> EvaluationResult:
+    """Run ``matcher`` on each sample; a pair that fails is recorded and the others go on.
 
     ``submission``: ("kitti", DIR) writes DIR/disp_0/<name>.png; ("eth3d", DIR) writes
     DIR/low_res_two_view/<name>.pfm and <name>.txt with the runtime.
     """
     samples = list(samples)[:limit] if limit else list(samples)
-    rows, failed = [], []
-    iterator = progress(samples) if progress else samples
-    for sample in iterator:
+    result = EvaluationResult()
+    for sample in progress(samples) if progress else samples:
         try:
             left, right = read_image(sample.left), read_image(sample.right)
             start = time.perf_counter()
             pred = matcher(left, right, sample)
             seconds = time.perf_counter() - start
-        except (ValueError, OSError) as exc:
-            failed.append({"name": sample.name, "error": one_line(exc)})
+        except (ValueError, OSError, MemoryError, RuntimeError) as exc:
+            result.failed.append(Failure(sample.name, one_line(exc)))
             continue
-        row = {"name": sample.name, "seconds": seconds,
-               **metrics.evaluate(pred, sample.gt, max_disp=max_disp, noc_mask=sample.noc_mask)}
-        rows.append(row)
+        scores = metrics.pair_metrics(pred, sample.gt, max_disp=max_disp, noc_mask=sample.noc_mask)
+        result.pairs.append(PairResult(sample.name, seconds, scores))
         if submission is not None:
             _write_submission(submission, sample.name, pred, seconds)
-    keys = [k for k in rows[0] if k != "name"] if rows else []
-    mean = {k: float(np.nanmean([r[k] for r in rows])) for k in keys}
-    return {"pairs": rows, "mean": mean, "failed": failed}
+    return result
 
 
 def _write_submission(submission: tuple[str, Path], name: str, pred: np.ndarray, seconds: float) -> None:
@@ -139,7 +190,7 @@ def sgbm_matcher(settings: SGBMSettings) -> Matcher:
 
 
 def evaluate_model(model_path: str | Path, dataset: str, root: str | Path, *, providers: Sequence[str] | None = None,
-                   precision: str = "auto", limit: int | None = None) -> dict:
+                   precision: str = "auto", limit: int | None = None) -> EvaluationResult:
     """Convenience: an ICVP .onnx over a dataset with default settings."""
     matcher, _ = onnx_matcher(model_path, providers, precision)
     return evaluate(matcher, iter_dataset(dataset, root), limit=limit)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -43,7 +44,11 @@ def read_image(path: str | os.PathLike[str]) -> np.ndarray:
 
 def to_rgb_float(img: np.ndarray) -> np.ndarray:
     """An in-memory image (H, W), (H, W, 1), (H, W, 3) RGB or (H, W, 4) RGBA, uint8, uint16 or
-    float in 0..255 -> (H, W, 3) float32 RGB in 0..255."""
+    float -> (H, W, 3) float32 RGB in 0..255.
+
+    Float images are taken as 0..255, except that a float image whose values all lie in
+    [0, 1] (a float TIFF, an image from a 0..1 pipeline) is scaled by 255, with a warning.
+    """
     img = np.asarray(img)
     if img.ndim == 3 and img.shape[2] == 1:
         img = img[:, :, 0]
@@ -56,7 +61,15 @@ def to_rgb_float(img: np.ndarray) -> np.ndarray:
         return img.astype(np.float32) / 257.0
     if img.dtype == np.uint8:
         return img.astype(np.float32)
-    if np.issubdtype(img.dtype, np.floating) or np.issubdtype(img.dtype, np.integer):
+    if np.issubdtype(img.dtype, np.floating):
+        img = img.astype(np.float32)
+        finite = img[np.isfinite(img)]
+        if finite.size and finite.min() >= 0.0 and 0.0 < finite.max() <= 1.0:
+            warnings.warn("float image with values in [0, 1]: scaled by 255 (the model expects 0..255)",
+                          RuntimeWarning, stacklevel=2)
+            return img * 255.0
+        return img
+    if np.issubdtype(img.dtype, np.integer):
         return img.astype(np.float32)
     raise ImageError(f"unsupported image dtype {img.dtype}")
 
@@ -87,10 +100,17 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], None]) ->
     tmp = Path(tmp_name)
     try:
         write(tmp)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; a new file gets the umask's mode
         os.replace(tmp, path)
-    except Exception:
+    except BaseException:  # Ctrl-C included: no temporary file is left behind
         tmp.unlink(missing_ok=True)
         raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def write_pfm(path: str | os.PathLike[str], disp: np.ndarray) -> None:
@@ -127,12 +147,21 @@ def read_pfm(path: str | os.PathLike[str]) -> np.ndarray:
     return np.ascontiguousarray(img, dtype=np.float32)
 
 
+#: The largest disparity a KITTI-style 16-bit PNG holds (px).
+PNG16_MAX_DISPARITY = 65535 / 256.0
+
+
 def write_png16(path: str | os.PathLike[str], disp: np.ndarray) -> None:
-    """KITTI-style 16-bit PNG: round(disparity * 256), 0 = invalid (max 255.99 px)."""
+    """KITTI-style 16-bit PNG: round(disparity * 256), 0 = invalid, at most 255.996 px: larger
+    values are clipped, with a warning that counts them (use PFM or NPY for those)."""
     import cv2
 
     disp = np.asarray(disp, dtype=np.float32)
     valid = np.isfinite(disp) & (disp > 0)
+    clipped = int((disp[valid] > PNG16_MAX_DISPARITY).sum())
+    if clipped:
+        warnings.warn(f"{path}: {clipped} pixels above {PNG16_MAX_DISPARITY:.3f} px clipped (the 16-bit PNG limit; "
+                      "use .pfm or .npy)", RuntimeWarning, stacklevel=2)
     encoded = np.zeros(disp.shape, np.uint16)
     encoded[valid] = np.clip(np.round(disp[valid] * 256.0), 1, 65535).astype(np.uint16)
 

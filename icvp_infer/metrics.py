@@ -64,7 +64,7 @@ def density(pred: np.ndarray, valid: np.ndarray) -> float:
     return float(100.0 * np.isfinite(p).mean()) if p.size else float("nan")
 
 
-def evaluate(pred: np.ndarray, gt: np.ndarray, *, max_disp: float | None = None, noc_mask: np.ndarray | None = None,
+def pair_metrics(pred: np.ndarray, gt: np.ndarray, *, max_disp: float | None = None, noc_mask: np.ndarray | None = None,
              thresholds: tuple[float, ...] = DEFAULT_THRESHOLDS) -> dict[str, float]:
     """All metrics for one pair: ``epe``, ``bad_<t>`` (%), ``d1`` (%), ``density`` (%), and,
     with a non-occlusion mask, the same with a ``_noc`` suffix (the plain ones are "all")."""

@@ -8,7 +8,9 @@ runs the left-right check.
 
 from __future__ import annotations
 
+import math
 import os
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,8 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from .backends import open_engine, resolve_backend
-from .errors import InputError, ModelError, ProviderUnavailableError
+from .errors import InputError, MemoryLimitError, ModelError, ProviderUnavailableError, one_line
 from .io import read_image, to_rgb_float
+from .memory import available_mb, rule_for
 from .metadata import ModelInfo
 
 __all__ = ["InputError", "ModelError", "Padding", "Prediction", "ProviderUnavailableError", "StereoMatcher",
@@ -67,10 +70,20 @@ class StereoMatcher:
     instead of falling back. ``precision`` (OpenVINO): ``auto`` (bf16 where the CPU computes it
     natively, else f32), ``f32`` or ``bf16``. ``threads``: intra-op threads (None: one per
     physical core). ``self.providers`` and ``self.precision`` are what actually runs.
+
+    ``max_memory``: before a pair runs, its peak memory is estimated from the graph's measured
+    rule (``icvp_infer.memory``, CPU engines). ``None``: a pair that does not fit the memory
+    this process may use (RAM, cgroup, ``ulimit -v``) raises ``MemoryLimitError`` naming the
+    estimate and a scale that fits; ``"auto"``: such a pair is downscaled to fit, with a
+    warning; a number: the same within that many MB.
     """
 
     def __init__(self, model_path: str | os.PathLike[str], providers: str | Sequence[str] | None = None, *,
-                 strict_providers: bool = False, threads: int | None = None, precision: str = "auto") -> None:
+                 strict_providers: bool = False, threads: int | None = None, precision: str = "auto",
+                 max_memory: float | str | None = None) -> None:
+        if not (max_memory is None or max_memory == "auto" or (isinstance(max_memory, (int, float))
+                                                                 and max_memory > 0)):
+            raise ValueError(f"max_memory must be None, 'auto' or a positive number of MB, got {max_memory!r}")
         self.model_path = Path(model_path)
         if not self.model_path.is_file():
             raise ModelError(f"model not found: {self.model_path}")
@@ -80,11 +93,15 @@ class StereoMatcher:
             self.info = ModelInfo.from_props(self._engine.props)
         except ValueError as exc:
             raise ModelError(f"{self.model_path}: {exc}") from None
-        if set(self._engine.inputs) != {"left", "right"}:
-            raise ModelError(f"{self.model_path}: not an ICVP graph (inputs {sorted(self._engine.inputs)})")
+        problem = _graph_problem(self._engine.inputs, self._engine.outputs)
+        if problem:
+            raise ModelError(f"{self.model_path}: not an ICVP graph: {problem}")
         self.engine: str = self._engine.engine
         self.providers: list[str] = list(self._engine.providers)
         self.precision: str = self._engine.precision
+        self.max_memory = max_memory
+        cpu = self.engine == "openvino" or self.providers[0] == "CPUExecutionProvider"
+        self.memory_rule = rule_for(self.info.variant, self.engine, self.precision) if cpu else None
 
     def describe(self) -> str:
         """One line: engine, providers and precision, e.g. ``openvino (OpenVINO CPU), bf16``."""
@@ -96,8 +113,55 @@ class StereoMatcher:
 
     def _run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """(B, H', W', 3) padded float32 RGB -> (B, H', W') disparity."""
-        return self._engine.run(np.ascontiguousarray(left.transpose(0, 3, 1, 2)),
-                                np.ascontiguousarray(right.transpose(0, 3, 1, 2)))[:, 0]
+        try:
+            out = self._engine.run(np.ascontiguousarray(left.transpose(0, 3, 1, 2)),
+                                   np.ascontiguousarray(right.transpose(0, 3, 1, 2)))
+        except Exception as exc:  # engines raise their own types; allocation failures become MemoryError
+            message = one_line(exc)
+            if isinstance(exc, MemoryError) or "alloc" in message.lower():
+                raise MemoryError(f"out of memory at {left.shape[2]}x{left.shape[1]} ({self.engine}: "
+                                  f"{message[:160]}); try a smaller --scale") from None
+            raise RuntimeError(f"{self.engine} failed: {message[:200]}") from None
+        return out[:, 0]
+
+    def estimate_memory_mb(self, height: int, width: int, batch: int = 1) -> float | None:
+        """Estimated peak MB of matching an (H, W) pair (padded here); None without a rule (GPU)."""
+        if self.memory_rule is None:
+            return None
+        return self.memory_rule.estimate_mb(*Padding(height, width, self.info.pad_multiple).padded,
+                                            self.max_disp, batch)
+
+    def _fit_memory(self, h: int, w: int, target: tuple[int, int], batch: int) -> tuple[int, int]:
+        """``target`` if its estimated peak fits the budget, else a smaller size that does
+        (``max_memory`` given) or ``MemoryLimitError`` with the scale to use."""
+        need = self.estimate_memory_mb(*target, batch)
+        auto = self.max_memory is not None
+        budget = self.max_memory if isinstance(self.max_memory, (int, float)) else available_mb()
+        if need is None or budget is None or need <= budget:
+            return target
+        fixed = self.memory_rule.estimate_mb(0, 0, self.max_disp, batch)
+        ratio = math.sqrt(max(budget - fixed, 0.0) / max(need - fixed, 1e-9))
+        fitted = None
+        while ratio > 0.02:
+            candidate = max(1, int(target[0] * ratio)), max(1, int(target[1] * ratio))
+            if self.estimate_memory_mb(*candidate, batch) <= budget:
+                fitted = candidate
+                break
+            ratio *= 0.95
+        where = f"{budget:.0f} MB " + ("allowed" if isinstance(self.max_memory, (int, float)) else "available")
+        resized = f" resized to {target[1]}x{target[0]}" if target != (h, w) else ""
+        check = ", left-right check" if batch > 1 else ""
+        message = (f"a {w}x{h} pair{resized} needs about {need:.0f} MB (max disparity {self.max_disp}{check}); "
+                   f"{where}")
+        if fitted is None:
+            raise MemoryLimitError(message + ": too little even for a small image")
+        scale = fitted[1] / w
+        if not auto:
+            raise MemoryLimitError(message + f"; use --scale {math.floor(scale * 100) / 100:.2f} or less, or "
+                                   "--max-memory auto")
+        warnings.warn(message + f": matching at {fitted[1]}x{fitted[0]} (scale {scale:.2f})", RuntimeWarning,
+                      stacklevel=3)
+        return fitted
 
     def predict(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """Disparity (H, W) float32 in pixels of the input images.
@@ -124,7 +188,7 @@ class StereoMatcher:
             raise InputError(f"left and right differ in size: {left.shape[1]}x{left.shape[0]} "
                              f"vs {right.shape[1]}x{right.shape[0]}")
         h, w = left.shape[:2]
-        target = self._target_size(h, w, scale, size)
+        target = self._fit_memory(h, w, self._target_size(h, w, scale, size), 2 if lr_check is not None else 1)
         if target != (h, w):
             left, right = _resize(left, target), _resize(right, target)
         pad = Padding(*target, self.info.pad_multiple)
@@ -159,6 +223,22 @@ class StereoMatcher:
                 raise InputError(f"scale must be in (0, 8], got {scale}")
             return max(1, round(h * scale)), max(1, round(w * scale))
         return h, w
+
+
+def _graph_problem(inputs: dict[str, tuple[str, list]], outputs: dict[str, list]) -> str | None:
+    """What breaks the contract (inputs ``left``, ``right`` float32 (N, 3, H, W); output
+    ``disparity`` (N, 1, H, W)), or None."""
+    if set(inputs) != {"left", "right"}:
+        return f"inputs are {', '.join(sorted(inputs)) or 'none'}, not left and right"
+    for name, (dtype, shape) in sorted(inputs.items()):
+        if dtype != "tensor(float)" or len(shape) != 4 or shape[1] != 3:
+            return f"input {name} is {dtype} {shape}, not float32 (N, 3, H, W)"
+    if "disparity" not in outputs:
+        return f"outputs are {', '.join(sorted(outputs)) or 'none'}, not disparity"
+    shape = outputs["disparity"]
+    if len(shape) != 4 or shape[1] != 1:
+        return f"output disparity has shape {shape}, not (N, 1, H, W)"
+    return None
 
 
 def _resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:

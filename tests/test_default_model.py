@@ -77,14 +77,14 @@ def test_accuracy_on_real_pairs_rgb_and_bgr(pair):
         pytest.skip(f"{PAIRS[pair]} not present")
     matcher = StereoMatcher(bundled_model(), providers=["cpu"])
     samples = list(iter_dataset("folder", PAIRS[pair]))
-    rgb = evaluate(lambda left, right, _: matcher.predict(left, right), samples)["mean"]
-    bgr = evaluate(lambda left, right, _: matcher.predict(left[:, :, ::-1], right[:, :, ::-1]), samples)["mean"]
-    sgbm = evaluate(sgbm_matcher(SGBMSettings()), samples)["mean"]
+    rgb = evaluate(lambda left, right, _: matcher.predict(left, right), samples).mean
+    bgr = evaluate(lambda left, right, _: matcher.predict(left[:, :, ::-1], right[:, :, ::-1]), samples).mean
+    sgbm = evaluate(sgbm_matcher(SGBMSettings()), samples).mean
     stated_epe, stated_bad3 = STATED[pair]
     assert rgb["epe"] <= stated_epe * 1.05 + 0.05, rgb
     assert rgb["bad_3"] <= stated_bad3 * 1.05 + 0.5, rgb
     assert rgb["bad_3"] < sgbm["bad_3"], (rgb, sgbm)
-    sparse = evaluate(lambda left, right, _: matcher.match(left, right, lr_check=1.0).disparity, samples)["mean"]
+    sparse = evaluate(lambda left, right, _: matcher.match(left, right, lr_check=1.0).disparity, samples).mean
     assert sparse["epe"] < sgbm["epe"] and sparse["bad_3"] < sgbm["bad_3"], (sparse, sgbm)
     assert sparse["density"] > sgbm["density"] - 2.0, (sparse, sgbm)
     # Fed BGR it is worse, but only a little (the generator permutes the channels of 30 % of its

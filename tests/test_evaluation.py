@@ -31,9 +31,9 @@ def test_metrics_by_hand():
     # D1: > 3 px and > 5 %: 10 px on gt 100 is 10 % -> bad; the hole is bad.
     assert metrics.d1(pred, gt) == pytest.approx(100 * 2 / 5)
     assert metrics.density(pred, valid) == pytest.approx(80.0)
-    cut = metrics.evaluate(pred, gt, max_disp=50)
+    cut = metrics.pair_metrics(pred, gt, max_disp=50)
     assert cut["valid_px"] == 4 and cut["bad_0.5"] == pytest.approx(100 * 2 / 4)
-    noc = metrics.evaluate(pred, gt, noc_mask=np.array([[1, 0, 1, 1], [1, 1, 1, 0]], bool))
+    noc = metrics.pair_metrics(pred, gt, noc_mask=np.array([[1, 0, 1, 1], [1, 1, 1, 0]], bool))
     assert noc["epe_noc"] == pytest.approx((0.5 + 0.2 + 10) / 3) and noc["valid_px_noc"] == 3
 
 
@@ -138,6 +138,7 @@ def test_eval_middlebury_sgbm_end_to_end(tmp_path):
     assert r.exit_code == 0, r.output
     res = json.loads(out.read_text())
     raw, filled = res["SGBM raw"]["mean"], res["SGBM hole-filled"]["mean"]
+    assert res["SGBM raw"]["pairs"][0]["name"] == "middlebury2014_motorcycle_q"
     assert raw["valid_px"] == pytest.approx(500 * 741 * (1 - 0.073), rel=0.01)  # 7.3 % has no ground truth
     assert filled["density"] == 100.0 and raw["density"] < 95
     assert 5 < filled["bad_3"] < 12 and filled["bad_3"] < raw["bad_3"]

@@ -8,8 +8,9 @@ x_r = x_l - d(x_l, y)  =>  x_l = (x_r + a + c*y) / (1 - b). Near layers drawn la
 occlude far ones in both views, so occlusions are geometrically consistent.
 
 Shapes: ellipses, polygons, boxes (half of them see-through: lattices or holes) and thin
-curved strips. Textures: crops of the photographs that ship inside scikit-image (never the Middlebury
-motorcycle pair, which is the held-out test) and procedural noise, stripes and checks.
+curved strips. Textures: crops of the photographs that ship inside scikit-image (never its
+Middlebury motorcycle pair, one of the held-out test pairs of ../shared/data and data/) and
+procedural noise, stripes and checks.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-#: Files of skimage/data never used: the held-out Middlebury pair and non-photographs.
+#: Files of skimage/data never used: its copy of a held-out test pair (Middlebury Motorcycle).
 EXCLUDED = {"motorcycle_left.png", "motorcycle_right.png", "motorcycle_disp.npz"}
 
 

@@ -71,7 +71,7 @@ def showcase(matcher: StereoMatcher, root: Path, picture: Path, authors: StereoM
     print("| method | EPE (px) | bad-2 (%) | bad-3 (%) | density (%) | s/pair |")
     print("|---|---|---|---|---|---|")
     for name, r in rows.items():
-        m = r["mean"]
+        m = r.mean
         print(f"| {name} | {m['epe']:.3f} | {m['bad_2']:.2f} | {m['bad_3']:.2f} | {m['density']:.1f} | "
               f"{m['seconds']:.2f} |")
     sample = samples[0]

@@ -1,0 +1,315 @@
+"""Misuse a demanding user hits: memory, globs, clobbered outputs, formats, late checks, messages.
+
+Each case ends in one line and a non-zero exit, or in a correct result, never in a traceback, a
+lost output or a clobbered file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import stat
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+import icvp_infer.runtime as runtime
+from icvp_infer import StereoMatcher
+from icvp_infer import io as sio
+from icvp_infer.cli.infer import app
+from icvp_infer.errors import MemoryLimitError, ModelError
+from icvp_infer.memory import parse_max_memory
+
+from .conftest import FIXTURES, write_rgb
+
+runner = CliRunner()
+LEFT, RIGHT = str(FIXTURES / "left.png"), str(FIXTURES / "right.png")
+
+
+@pytest.fixture(scope="module")
+def model(reference_onnx):
+    return str(reference_onnx["general"])
+
+
+def invoke(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def one_line_error(result, code: int = 1) -> str:
+    assert result.exit_code == code, result.output
+    assert "Traceback" not in result.output
+    errors = [line for line in result.output.splitlines() if "error:" in line]
+    assert len(errors) == 1, result.output
+    return errors[0]
+
+
+# --- Memory ---
+
+def test_pair_beyond_memory_fails_before_inference_with_a_scale(tmp_path, model, monkeypatch):
+    monkeypatch.setattr(runtime, "available_mb", lambda: 400.0)
+    big = np.zeros((960, 1440, 3), np.uint8)
+    left, right = write_rgb(tmp_path / "l.png", big), write_rgb(tmp_path / "r.png", big)
+    line = one_line_error(invoke(left, right, "-o", tmp_path / "d.pfm", "--model", model))
+    assert "needs about" in line and "400 MB available" in line and "--scale 0." in line
+    assert not list(tmp_path.glob("*.pfm"))
+
+
+def test_max_memory_auto_downscales_with_a_warning(tmp_path, model, monkeypatch):
+    monkeypatch.setattr(runtime, "available_mb", lambda: 400.0)
+    big = np.zeros((960, 1440, 3), np.uint8)
+    left, right = write_rgb(tmp_path / "l.png", big), write_rgb(tmp_path / "r.png", big)
+    r = invoke(left, right, "-o", tmp_path / "d.pfm", "--model", model, "--max-memory", "auto")
+    assert r.exit_code == 0, r.output
+    assert "warning:" in r.output and "matching at" in r.output
+    assert sio.read_pfm(tmp_path / "d.pfm").shape == (960, 1440)
+
+
+def test_scale_suggested_fits(reference_onnx, monkeypatch):
+    monkeypatch.setattr(runtime, "available_mb", lambda: 350.0)
+    m = StereoMatcher(reference_onnx["general"], providers=["cpu"])
+    with pytest.raises(MemoryLimitError) as info:
+        m.match(np.zeros((960, 1440, 3), np.uint8), np.zeros((960, 1440, 3), np.uint8))
+    scale = float(str(info.value).split("--scale ")[1].split()[0])
+    assert m.estimate_memory_mb(round(960 * scale), round(1440 * scale)) <= 350 < m.estimate_memory_mb(960, 1440)
+
+
+def test_batch_goes_on_past_a_pair_beyond_memory(tmp_path, model, reference_pair, monkeypatch):
+    monkeypatch.setattr(runtime, "available_mb", lambda: 400.0)
+    (tmp_path / "L").mkdir()
+    (tmp_path / "R").mkdir()
+    for name, img in (("a.png", reference_pair), ("big.png", (np.zeros((960, 1440, 3), np.uint8),) * 2)):
+        write_rgb(tmp_path / "L" / name, img[0])
+        write_rgb(tmp_path / "R" / name, img[1])
+    r = invoke(tmp_path / "L", tmp_path / "R", "-o", tmp_path / "out", "--model", model)
+    assert r.exit_code == 1 and "big.png: a 1440x960 pair needs about" in r.output
+    assert "1 of 2 pairs written" in r.output and (tmp_path / "out" / "a.pfm").is_file()
+
+
+def test_allocation_failure_is_one_line(tmp_path, model, monkeypatch):
+    def fail(self, left, right):
+        raise RuntimeError("[ONNXRuntimeError] : 6 : RUNTIME_EXCEPTION : Failed to allocate memory for buffer\n...")
+
+    monkeypatch.setattr("icvp_infer.backends.OpenVinoEngine.run", fail)
+    monkeypatch.setattr("icvp_infer.backends.OrtEngine.run", fail)
+    line = one_line_error(invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model))
+    assert "out of memory" in line and "--scale" in line
+
+
+def test_max_memory_values():
+    assert parse_max_memory("4GB") == 4096 and parse_max_memory("1500") == 1500 and parse_max_memory("auto") == "auto"
+    with pytest.raises(ValueError, match="max-memory must be"):
+        parse_max_memory("lots")
+
+
+# --- Pairing ---
+
+def test_question_mark_and_bracket_globs_pair_everything(tmp_path, model, reference_pair):
+    for i in range(3):
+        write_rgb(tmp_path / f"f{i}_left.png", reference_pair[0])
+        write_rgb(tmp_path / f"f{i}_right.png", reference_pair[1])
+    write_rgb(tmp_path / "f9_right.png", reference_pair[1])  # right only
+    r = invoke(tmp_path / "f?_left.png", tmp_path / "f?_right.png", "-o", tmp_path / "q", "--model", model)
+    assert r.exit_code == 1 and "3 of 4 pairs written" in r.output
+    assert "f9_right.png: no left image" in r.output
+    assert sorted(p.name for p in (tmp_path / "q").iterdir()) == [f"f{i}_left.pfm" for i in range(3)]
+    r = invoke(tmp_path / "f[01]_left.png", tmp_path / "f[01]_right.png", "-o", tmp_path / "b", "--model", model)
+    assert r.exit_code == 0, r.output
+    assert sorted(p.name for p in (tmp_path / "b").iterdir()) == ["f0_left.pfm", "f1_left.pfm"]
+
+
+def test_two_inputs_mapping_to_one_output_are_refused(tmp_path, model, reference_pair):
+    for side, img in (("L", reference_pair[0]), ("R", reference_pair[1])):
+        (tmp_path / side).mkdir()
+        write_rgb(tmp_path / side / "a.png", img)
+        sio.atomic_write(tmp_path / side / "a.jpg", lambda p, img=img: write_rgb(p, img))
+    line = one_line_error(invoke(tmp_path / "L", tmp_path / "R", "-o", tmp_path / "out", "--model", model), 2)
+    assert "a.jpg" in line and "a.png" in line and "a.pfm" in line
+    assert not (tmp_path / "out").exists() or not list((tmp_path / "out").iterdir())
+
+
+@pytest.mark.parametrize("case", ["color_is_output", "output_is_input", "batch_color_is_output"])
+def test_outputs_never_clobber_each_other_or_inputs(tmp_path, model, reference_pair, case):
+    left = write_rgb(tmp_path / "left.png", reference_pair[0])
+    right = write_rgb(tmp_path / "right.png", reference_pair[1])
+    before = left.read_bytes()
+    if case == "color_is_output":
+        args = [left, right, "-o", tmp_path / "x.png", "--color", tmp_path / "x.png"]
+    elif case == "output_is_input":
+        args = [left, right, "-o", left]
+    else:
+        (tmp_path / "L").mkdir()
+        (tmp_path / "R").mkdir()
+        write_rgb(tmp_path / "L" / "a.png", reference_pair[0])
+        write_rgb(tmp_path / "R" / "a.png", reference_pair[1])
+        args = [tmp_path / "L", tmp_path / "R", "-o", tmp_path / "o", "--format", "png", "--color", tmp_path / "o"]
+    line = one_line_error(invoke(*args, "--model", model), 2)
+    assert "refusing" in line or "would both write" in line or "two outputs" in line
+    assert left.read_bytes() == before and not (tmp_path / "x.png").exists()
+    assert not list((tmp_path / "o").glob("*")) if (tmp_path / "o").exists() else True
+
+
+def test_folder_with_a_file_is_explained(tmp_path, model):
+    (tmp_path / "L").mkdir()
+    line = one_line_error(invoke(tmp_path / "L", RIGHT, "-o", tmp_path / "o", "--model", model), 2)
+    assert "is a folder but" in line
+
+
+# --- Formats ---
+
+def test_png16_clipping_warns_with_a_count(tmp_path):
+    disp = np.full((4, 5), 10.0, np.float32)
+    disp[0, :3] = 300.0
+    with pytest.warns(RuntimeWarning, match="3 pixels above 255.996 px clipped"):
+        sio.write_png16(tmp_path / "d.png", disp)
+    assert sio.read_png16(tmp_path / "d.png")[0, 0] == pytest.approx(255.996, abs=1e-3)
+
+
+def test_float_image_in_unit_range_is_scaled(tmp_path):
+    rgb = np.random.default_rng(0).random((6, 7, 3)).astype(np.float32)
+    with pytest.warns(RuntimeWarning, match=r"\[0, 1\]: scaled by 255"):
+        out = sio.to_rgb_float(rgb)
+    assert np.allclose(out, rgb * 255)
+    assert np.array_equal(sio.to_rgb_float(rgb * 200), rgb * 200)  # 0..255 floats stay
+
+
+def test_outputs_get_the_umask_mode(tmp_path, model):
+    old = os.umask(0o022)
+    try:
+        r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, "--mask", tmp_path / "m.png")
+    finally:
+        os.umask(old)
+    assert r.exit_code == 0, r.output
+    for name in ("d.pfm", "m.png"):
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o644
+
+
+# --- Checks before inference ---
+
+@pytest.mark.parametrize("args,message", [
+    (["--color-range", "0:1.2.3"], "--color-range must be MIN:MAX"),
+    (["--mask", "MASK.jpg"], "unknown mask format '.jpg'"),
+    (["--color", "C.tif"], "unknown colour view format '.tif'"),
+    (["--max-memory", "lots"], "--max-memory must be"),
+])
+def test_bad_options_fail_before_anything_is_written(tmp_path, model, args, message):
+    args = [str(tmp_path / a) if a.isupper() else a for a in args]
+    line = one_line_error(invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, *args), 2)
+    assert message in line
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_unwritable_output_folder_is_found_first(tmp_path, model, monkeypatch):
+    ro = tmp_path / "ro"
+    ro.mkdir(mode=0o555)
+    real_access = os.access  # root may write anywhere: the folder is made unwritable for the check
+    monkeypatch.setattr(os, "access", lambda p, mode: False if str(p) == str(ro) else real_access(p, mode))
+    monkeypatch.setattr(StereoMatcher, "__init__", lambda *a, **k: pytest.fail("model loaded before the check"))
+    line = one_line_error(invoke(LEFT, RIGHT, "-o", ro / "d.pfm", "--model", model))
+    assert "not writable" in line
+
+
+# --- Models that only claim to be ICVP graphs ---
+
+def fake_icvp_graph(path, *, out_name="disparity", out_channels=1, pad_multiple="48"):
+    import onnx
+    from onnx import TensorProto, helper
+
+    dims = ["N", 3, "H", "W"]
+    inputs = [helper.make_tensor_value_info(n, TensorProto.FLOAT, dims) for n in ("left", "right")]
+    nodes = [helper.make_node("Sub", ["left", "right"], ["d3"])]
+    if out_channels == 1:
+        nodes.append(helper.make_node("ReduceMean", ["d3"], [out_name], keepdims=1, axes=[1]))
+    else:
+        nodes.append(helper.make_node("Identity", ["d3"], [out_name]))
+    out = helper.make_tensor_value_info(out_name, TensorProto.FLOAT, ["N", out_channels, "H", "W"])
+    model = helper.make_model(helper.make_graph(nodes, "g", inputs, [out]), opset_imports=[helper.make_opsetid("", 13)])
+    for k, v in {"icvp.variant": "custom", "icvp.max_disp": "48", "icvp.pad_multiple": pad_multiple,
+                 "icvp.input": "RGB 0..255"}.items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = k, v
+    onnx.save(model, str(path))
+    return path
+
+
+@pytest.mark.parametrize("kwargs,message", [
+    ({"pad_multiple": "0"}, "icvp.pad_multiple must be positive"),
+    ({"pad_multiple": "x"}, "icvp.pad_multiple is 'x', not an integer"),
+    ({"out_name": "depth"}, "outputs are depth, not disparity"),
+    ({"out_channels": 3}, "output disparity has shape"),
+])
+@pytest.mark.parametrize("provider", ["cpu", "openvino"])
+def test_graphs_breaking_the_contract_are_refused(tmp_path, kwargs, message, provider):
+    pytest.importorskip("onnx")
+    path = fake_icvp_graph(tmp_path / "fake.onnx", **kwargs)
+    with pytest.raises(ModelError, match="not an ICVP graph") as info:
+        StereoMatcher(path, providers=[provider])
+    assert message in str(info.value)
+
+
+# --- Messages ---
+
+def test_ctrl_c_says_interrupted_and_leaves_no_temp_file(tmp_path, model):
+    img = np.random.default_rng(0).integers(0, 255, (240, 480, 3), np.uint8)
+    for side in ("L", "R"):
+        (tmp_path / side).mkdir()
+        for i in range(200):
+            (tmp_path / side / f"{i:03d}.png").write_bytes(write_rgb(tmp_path / "one.png", img).read_bytes())
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "icvp_infer.cli.infer", str(tmp_path / "L"), str(tmp_path / "R"),
+                             "-o", str(out), "--model", model, "--provider", "cpu", "--color", str(out)],
+                            stderr=subprocess.PIPE, text=True)
+    while not out.is_dir() or len(list(out.iterdir())) < 4:  # a few pairs written, the batch under way
+        assert proc.poll() is None
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines()[-1].endswith("icvp-infer: interrupted")
+    assert "Traceback" not in err
+    written = sorted(p.name for p in out.iterdir())
+    assert written and not any(name.startswith(".") for name in written)  # no temporary file left
+    for name in written:
+        if name.endswith(".pfm"):
+            assert sio.read_pfm(out / name).shape == (240, 480)  # whole files only
+
+
+def test_eval_checks_its_outputs_before_evaluating(tmp_path):
+    from icvp_infer.cli.evaluate import app as eval_app
+
+    scene = tmp_path / "scene"
+    scene.mkdir()
+    img = np.zeros((48, 96, 3), np.uint8)
+    write_rgb(scene / "left.png", img)
+    write_rgb(scene / "right.png", img)
+    sio.write_pfm(scene / "disp.pfm", np.full((48, 96), 3.0, np.float32))
+    r = runner.invoke(eval_app, ["--dataset", "folder", "--root", str(scene), "--baseline", "sgbm",
+                                 "--only-baseline", "--json", str(tmp_path / "nodir" / "x.json")])
+    assert r.exit_code == 1 and "nodir" in r.output and "does not exist" in r.output and "SGBM" not in r.output
+    (tmp_path / "file").write_text("")
+    r = runner.invoke(eval_app, ["--dataset", "folder", "--root", str(scene), "--submission", "eth3d",
+                                 "--submission-dir", str(tmp_path / "file")])
+    assert r.exit_code == 1 and "cannot create folder" in r.output and "Traceback" not in r.output
+    r = runner.invoke(eval_app, ["--dataset", "folder", "--root", str(scene), "--baseline", "sgbm",
+                                 "--only-baseline", "--json", str(tmp_path / "r.json")])
+    assert r.exit_code == 0 and json.loads((tmp_path / "r.json").read_text())["SGBM raw"]["pairs"]
+
+
+class _Evil:
+    def __reduce__(self):
+        return (os.system, ("echo this must never run",))
+
+
+def test_malicious_pickle_names_trust_checkpoint(tmp_path):
+    torch = pytest.importorskip("torch")
+    from icvp_infer.cli.export import app as export_app
+
+    torch.save({"model_state_dict": {}, "x": _Evil()}, tmp_path / "evil.pt")
+    r = runner.invoke(export_app, [str(tmp_path / "evil.pt"), "-o", str(tmp_path / "m.onnx")])
+    line = one_line_error(r)
+    assert "safe loading refuses" in line and "posix.system" in line and "--trust-checkpoint" in line
+    assert not (tmp_path / "m.onnx").exists()

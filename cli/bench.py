@@ -1,5 +1,6 @@
 """icvp-bench: seconds per pair and peak memory per (model, backend, input size), each row in a
-fresh process; prints a Markdown table like the paper's Tables 1-2."""
+fresh process (icvp_infer.benchmarks.bench); prints a Markdown table like the paper's Tables 1-2.
+Just over 100 lines for its 14 option declarations with help text."""
 
 from __future__ import annotations
 

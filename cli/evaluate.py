@@ -1,4 +1,8 @@
-"""icvp-eval: EPE, bad-n and D1 of an ICVP model (or OpenCV SGBM) on a stereo dataset."""
+"""icvp-eval: EPE, bad-n and D1 of an ICVP model (or OpenCV SGBM) on a stereo dataset.
+
+Over 100 lines for its 14 option declarations with help text and its per-pair printout; the
+evaluation itself is icvp_infer.evaluation.
+"""
 
 from __future__ import annotations
 

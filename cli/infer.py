@@ -1,4 +1,8 @@
-"""icvp-infer: disparity from a rectified stereo pair (or folders / globs of pairs)."""
+"""icvp-infer: disparity from a rectified stereo pair (or folders / globs of pairs).
+
+Over 100 lines only for its 25 option declarations with their help text; the pairing, checks and
+the batch loop live in icvp_infer.batch, depth and point clouds in icvp_infer.geometry.
+"""
 
 from __future__ import annotations
 
@@ -17,6 +21,11 @@ from .common import fail, make_app, one_line, run_app
 PROG = "icvp-infer"
 app = make_app(__doc__)
 Precision = enum.Enum("Precision", {p: p for p in PRECISIONS}, type=str)
+
+
+class Engine(str, enum.Enum):
+    local = "local"
+    ray = "ray"
 
 
 @app.command()
@@ -56,13 +65,38 @@ def main(
         help="Default: a pair whose estimated peak memory does not fit the available memory fails with the "
              "scale to use. auto: downscale such pairs to fit (with a warning); N or NGB: the same within N MB.")]
     = None,
+    calib: Annotated[Path | None, typer.Option(
+        help="Calibration for --depth / --ply: a Middlebury calib.txt or a KITTI calibration (P2/P3).")] = None,
+    focal: Annotated[float | None, typer.Option(help="Plain calibration: focal length (px).")] = None,
+    baseline: Annotated[float | None, typer.Option(help="Plain calibration: baseline (m).")] = None,
+    doffs: Annotated[float | None, typer.Option(help="Plain calibration: disparity offset (px, default 0).")] = None,
+    cx: Annotated[float | None, typer.Option(help="Plain calibration: principal point x (px, default centre).")]
+    = None,
+    cy: Annotated[float | None, typer.Option(help="Plain calibration: principal point y (px, default centre).")]
+    = None,
+    depth: Annotated[Path | None, typer.Option(
+        help="Write depth: .pfm/.npy metres, .png uint16 millimetres (0 = invalid); a folder for a batch.")]
+    = None,
+    ply: Annotated[Path | None, typer.Option(
+        help="Write a coloured point cloud (.ply, binary, metres, left camera frame); a folder for a batch.")]
+    = None,
+    max_depth: Annotated[float | None, typer.Option(min=0.0, help="Depth and points beyond this (m) are invalid.")]
+    = None,
     skip_existing: Annotated[bool, typer.Option(help="Batch: leave pairs whose outputs all exist.")] = False,
+    engine: Annotated[Engine, typer.Option(help="Batch engine: local (this process) or ray (an actor pool on a "
+                                                "local or existing Ray cluster; pip install \"icvp-infer[ray]\")."
+                                           )] = Engine.local,
+    workers: Annotated[int | None, typer.Option(min=1, help="Ray workers (default: one per GPU, else cores / 4).")]
+    = None,
+    ray_address: Annotated[str | None, typer.Option(help="Ray cluster to join (default: $RAY_ADDRESS, else a local "
+                                                         "Ray for this run).")] = None,
     verbose: Annotated[bool, typer.Option("-v", "--verbose", help="Print model, provider and timings.")] = False,
 ) -> None:
     """Compute disparity for LEFT/RIGHT, e.g. `icvp-infer left.png right.png -o disp.pfm`."""
     from icvp_infer import ModelError, ProviderUnavailableError, StereoMatcher
-    from icvp_infer.batch import MatchOptions, is_batch, parse_range, parse_size, plan, process_pair, run_batch
+    from icvp_infer.batch import Outputs, PairOptions, is_batch, parse_range, parse_size, plan, process_pair, run_batch
     from icvp_infer.errors import ImageError, InputError, UsageError
+    from icvp_infer.geometry import calibration_from_options
     from icvp_infer.memory import parse_max_memory
     from icvp_infer.models import resolve_model
 
@@ -77,9 +111,17 @@ def main(
             budget = parse_max_memory(max_memory)
         except ValueError as exc:
             raise UsageError(f"--{exc}") from None
-        options = MatchOptions(scale=scale, size=parse_size(size) if size else None, lr_check=lr_check,
-                               color_range=parse_range(color_range) if color_range else None)
-        jobs, problems = plan(left, right, output, fmt, mask, color)
+        calibration = calibration_from_options(calib, focal=focal, baseline=baseline, doffs=doffs, cx=cx, cy=cy)
+        if (depth or ply) and calibration is None:
+            raise UsageError("--depth and --ply need a calibration: --calib FILE or --focal F --baseline B")
+        options = PairOptions(scale=scale, size=parse_size(size) if size else None, lr_check=lr_check,
+                              color_range=parse_range(color_range) if color_range else None,
+                              calibration=calibration, max_depth=max_depth)
+        jobs, problems = plan(left, right, Outputs(output, mask, color, depth, ply), fmt)
+        if engine == Engine.ray and is_batch(left):
+            from icvp_infer.distributed import RayOptions, import_ray, run_batch_ray
+
+            import_ray()
     except (InputError, ImageError, ModelError) as exc:
         fail(PROG, one_line(exc), 2 if isinstance(exc, UsageError) else 1)
     try:
@@ -106,7 +148,14 @@ def main(
         with typer.progressbar(items, label="matching", file=sys.stderr) as bar:
             yield from bar
 
-    report = run_batch(matcher, jobs, options, skip_existing=skip_existing, problems=problems, progress=progress)
+    if engine == Engine.ray:
+        kwargs = dict(providers=provider or None, strict_providers=strict_providers, precision=precision.value,
+                      max_memory=budget)
+        del matcher  # checked here; each worker loads its own
+        report = run_batch_ray(str(model_path), jobs, options, RayOptions(ray_address, workers, threads, kwargs),
+                               skip_existing=skip_existing, problems=problems, progress=progress)
+    else:
+        report = run_batch(matcher, jobs, options, skip_existing=skip_existing, problems=problems, progress=progress)
     for f in report.failures:
         typer.echo(f"{PROG}: failed: {f}", err=True)
     typer.echo(report.summary(output), err=True)

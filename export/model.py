@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import torch
 from torch import nn
 
@@ -11,16 +13,42 @@ from .correlation import groupwise_correlation
 from .feature import FeatureExtractor
 from .propagation2d import Propagation2D
 from .propagation3d import Propagation3D
-from .regression import authors_regression, regress_disparity
+from .regression import DisparityRegression
+
+#: Our module tree -> the authors' flat state-dict keys: the 2D and 3D propagation parts are
+#: modules here, their keys sit at the top of the authors' state dict.
+AUTHORS_KEY_MAP = {"propagation_2d.": ("stem2d.", "encoder2d", "decoder2d"),
+                   "propagation_3d.": ("encoder3d", "decoder3d")}
 
 
-class ICVP(Propagation2D, Propagation3D):
-    """Image-Coupled Volume Propagation (Kwon & Zell), one class for all presets.
+def to_authors_keys(keys: Iterable[str]) -> dict[str, str]:
+    """{our key: the authors' key} (prefixes dropped; order kept)."""
+    out = {}
+    for key in keys:
+        prefix = next((p for p in AUTHORS_KEY_MAP if key.startswith(p)), "")
+        out[key] = key[len(prefix):]
+    return out
+
+
+def from_authors_keys(keys: Iterable[str]) -> dict[str, str]:
+    """{the authors' key: our key} (the inverse of ``to_authors_keys``)."""
+    out = {}
+    for key in keys:
+        prefix = next((p for p, starts in AUTHORS_KEY_MAP.items() if key.startswith(starts)), "")
+        out[key] = prefix + key
+    return out
+
+
+class ICVP(nn.Module):
+    """Image-Coupled Volume Propagation (Kwon & Zell), one class for all presets: feature
+    extraction, group-wise correlation, 2D propagation over the left image, 3D propagation over
+    the cost volume fused with it, regression.
 
     ``forward(left, right)``: float32 (N, 3, H, W) RGB images in 0..255, any H and W
     (multiples of ``cfg.pad_multiple`` are the cleanest). Returns (N, 1, H, W) disparity
-    in pixels of the input resolution, in [0, max_disp - 1]. The state-dict keys are those
-    of the authors' ``ICVP`` (``paper``) and ``ICVP_wo_1x1`` (``general``) checkpoints.
+    in pixels of the input resolution, in [0, max_disp - 1]. ``state_dict()`` and
+    ``load_state_dict()`` use the keys of the authors' ``ICVP`` (``paper``) and
+    ``ICVP_wo_1x1`` (``general``) checkpoints (``AUTHORS_KEY_MAP``).
     """
 
     def __init__(self, cfg: ICVPConfig, max_disp: int = 192, options: GraphOptions = GraphOptions()) -> None:
@@ -33,9 +61,11 @@ class ICVP(Propagation2D, Propagation3D):
             raise ValueError("the authors' regression has no window")
         self.options = options
         self.feature = FeatureExtractor(cfg, options)
-        if cfg.use_2d_propagation:
-            self._build_propagation_2d(cfg, options)
-        self._build_propagation_3d(cfg, options)
+        self.propagation_2d = Propagation2D(cfg, options) if cfg.use_2d_propagation else None
+        self.propagation_3d = Propagation3D(cfg, options)
+        self.regression = DisparityRegression(self.max_disp, options)
+        self.register_state_dict_post_hook(_to_authors_layout)
+        self.register_load_state_dict_pre_hook(_from_authors_layout)
 
     def with_options(self, options: GraphOptions) -> ICVP:
         """The same weights in a network built with other ``options`` (eval mode)."""
@@ -54,18 +84,27 @@ class ICVP(Propagation2D, Propagation3D):
         right = 2 * (right / 255) - 1
         features = self.feature(torch.cat([left, right], dim=0))
         feat_left, feat_right = features.chunk(2, dim=0)
-        groups = self.cfg.correlation_channels
-        volume = groupwise_correlation(feat_left, feat_right, self.num_planes, groups)
+        volume = groupwise_correlation(feat_left, feat_right, self.num_planes, self.cfg.correlation_channels)
+        gates = self.propagation_2d(left) if self.propagation_2d is not None else (None, None)
+        cost = self.propagation_3d(volume, *gates)
+        return self.regression(cost, height, width)
 
-        if self.cfg.use_2d_propagation:
-            encoder_gates, decoder_gates = self._propagate_2d(left)
-        else:
-            encoder_gates = decoder_gates = None
-        cost = self._propagate_3d(volume, encoder_gates, decoder_gates)
-        if self.options.authors_regression:
-            return authors_regression(cost, height, width, self.max_disp)
-        return regress_disparity(cost, height, width, self.max_disp, self.options.regression_chunk,
-                                 self.options.regression_window)
+
+def _rename(state_dict: dict, prefix: str, mapping) -> None:
+    """Rename the keys under ``prefix`` in place, keeping their order."""
+    items = list(state_dict.items())
+    names = mapping(k[len(prefix):] for k, _ in items if k.startswith(prefix))
+    state_dict.clear()
+    for key, value in items:
+        state_dict[prefix + names[key[len(prefix):]] if key.startswith(prefix) else key] = value
+
+
+def _to_authors_layout(module, state_dict, prefix, local_metadata) -> None:
+    _rename(state_dict, prefix, to_authors_keys)
+
+
+def _from_authors_layout(module, state_dict, prefix, *args) -> None:
+    _rename(state_dict, prefix, from_authors_keys)
 
 
 def build_model(variant: str | ICVPConfig, max_disp: int = 192, options: GraphOptions = GraphOptions()) -> ICVP:

@@ -1,7 +1,7 @@
 """2D propagation: a 4-level UNet over the left image whose levels feed the 3D part.
 
-Its modules live at the top of the model's state dict (``stem2d``, ``encoder2ds``, ...),
-as in the authors' checkpoints, so this part is a mixin of the model class.
+Its modules are ``ICVP.propagation_2d``; in the authors' checkpoints their keys sit at the top
+of the state dict (``stem2d``, ``encoder2ds``, ...), which ``model.AUTHORS_KEY_MAP`` bridges.
 """
 
 from __future__ import annotations
@@ -18,13 +18,14 @@ STEM2D_CHANNELS = (16, 16, 16)
 
 
 class Propagation2D(nn.Module):
-    """Builds and runs the 2D UNet; contributes ``(encoder_gates, decoder_gates)``.
+    """The 2D UNet over the left image; ``forward`` returns ``(encoder_gates, decoder_gates)``.
 
     Each gate is a 2D map (N, C_level, h_level, w_level) that the 3D part adds to its
     volume of the same level, broadcast over the disparity axis.
     """
 
-    def _build_propagation_2d(self, cfg: ICVPConfig, options: GraphOptions) -> None:
+    def __init__(self, cfg: ICVPConfig, options: GraphOptions) -> None:
+        super().__init__()
         channels = list(cfg.channels_3d)
         last = cfg.channel_3d_last
         branches = cfg.atrous_branches
@@ -56,7 +57,7 @@ class Propagation2D(nn.Module):
         gates.append(conv(last, last, 3, dims=2))
         self.decoder2d_gates = nn.ModuleList(gates)
 
-    def _propagate_2d(self, left: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    def forward(self, left: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         """left: normalised (N, 3, H, W). Returns the encoder and decoder gates, coarse last /
         coarse first respectively (matching the order the 3D UNet consumes them)."""
         levels = [self.stem2d(left)]

@@ -2,7 +2,8 @@
 
 Fusion is a broadcast sum ``v + f[:, :, None]`` placed before normalisation, which the
 paper shows equals a 3D conv over the concatenation of volume and image features.
-Modules live at the top of the state dict (``encoder3d_downs``, ...), hence a mixin.
+Its modules are ``ICVP.propagation_3d``; in the authors' checkpoints their keys sit at the top
+of the state dict (``encoder3d_downs``, ...), which ``model.AUTHORS_KEY_MAP`` bridges.
 """
 
 from __future__ import annotations
@@ -16,7 +17,11 @@ from .blocks import CNA, NA, atrous_layers, conv, sequential
 
 
 class Propagation3D(nn.Module):
-    def _build_propagation_3d(self, cfg: ICVPConfig, options: GraphOptions) -> None:
+    """The 3D UNet over the cost volume; ``forward(volume, encoder_gates, decoder_gates)``
+    returns the (N, 1, D, h, w) matching costs."""
+
+    def __init__(self, cfg: ICVPConfig, options: GraphOptions) -> None:
+        super().__init__()
         channels = list(cfg.channels_3d)
         last = cfg.channel_3d_last
         b = cfg.atrous_branches
@@ -53,8 +58,8 @@ class Propagation3D(nn.Module):
         self.decoder3d_completes = nn.ModuleList(dec_completes)
         self.top_level_strips = options.strips
 
-    def _propagate_3d(self, volume: torch.Tensor, encoder_gates: list[torch.Tensor] | None,
-                      decoder_gates: list[torch.Tensor] | None) -> torch.Tensor:
+    def forward(self, volume: torch.Tensor, encoder_gates: list[torch.Tensor] | None,
+                decoder_gates: list[torch.Tensor] | None) -> torch.Tensor:
         """volume: (N, G, D, h, w) cost volume. Returns (N, 1, D, h, w) matching costs.
         Gates are None when 2D propagation is switched off."""
         levels = [volume]

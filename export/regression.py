@@ -6,6 +6,9 @@ from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
+from torch import nn
+
+from icvp_infer.config import GraphOptions
 
 
 def _linear_weights(size_in: int, size_out: int) -> tuple[list[int], list[int], list[float]]:
@@ -123,3 +126,18 @@ def _windowed_soft_argmax(planes_at: Callable[[int], torch.Tensor], starts: rang
         part = F.conv2d(torch.exp(planes - peak) * inside, weights[:, start: start + planes.shape[1]])
         moments = part if moments is None else moments + part
     return moments[:, :1] / moments[:, 1:]
+
+
+class DisparityRegression(nn.Module):
+    """(N, 1, D, h, w) final volume -> (N, 1, H, W) disparity px, as ``options`` say: the
+    authors' formulation, or ``regress_disparity`` with its chunk and window (no weights)."""
+
+    def __init__(self, max_disp: int, options: GraphOptions) -> None:
+        super().__init__()
+        self.max_disp, self.options = max_disp, options
+
+    def forward(self, cost: torch.Tensor, height: int, width: int) -> torch.Tensor:
+        if self.options.authors_regression:
+            return authors_regression(cost, height, width, self.max_disp)
+        return regress_disparity(cost, height, width, self.max_disp, self.options.regression_chunk,
+                                 self.options.regression_window)

@@ -12,6 +12,7 @@ import os
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -33,10 +34,11 @@ OPENVINO = "openvino"
 #: OpenVINO inference precisions: ``auto`` is bf16 where the CPU computes bf16 natively
 #: (AVX512-BF16 or AMX), else f32.
 PRECISIONS = ("auto", "f32", "bf16")
-#: Compiled OpenVINO models kept per input shape (B, H, W): a new shape compiles once (about a
-#: second), a batch or video of same-size pairs never recompiles. Each compiled model holds its
-#: own activation memory, so only the most recent shapes stay.
-OPENVINO_CACHED_SHAPES = 2
+#: Compiled OpenVINO models kept per input shape (B, 3, H, W): a new shape compiles once (1-3 s
+#: for the presets at 576x960), a batch or video of same-size pairs never recompiles. Each
+#: compiled model holds its own activation memory, so only the latest is kept: the memory rule
+#: (``icvp_infer.memory``) then holds, and going back to an earlier size compiles again.
+OPENVINO_CACHED_SHAPES = 1
 
 
 def openvino_installed() -> bool:
@@ -97,6 +99,7 @@ def resolve_backend(requested: str | Sequence[str] | None, strict: bool = False)
     return choice
 
 
+@cache
 def cpu_has_native_bf16() -> bool:
     """True where OpenVINO's CPU plugin computes bf16 in hardware (AVX512-BF16 or AMX)."""
     import openvino as ov

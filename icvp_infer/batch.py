@@ -15,7 +15,8 @@ from glob import glob
 from pathlib import Path
 
 from .errors import ImageError, InputError, UsageError, one_line
-from .io import DISPARITY_FORMATS, IMAGE_EXTENSIONS, write_color, write_disparity, write_mask
+from .geometry import DEPTH_FORMATS, Calibration, write_depth, write_ply
+from .io import DISPARITY_FORMATS, IMAGE_EXTENSIONS, read_image, write_color, write_disparity, write_mask
 
 GLOB_CHARS = "*?["
 
@@ -34,9 +35,20 @@ class Outputs:
     disparity: Path
     mask: Path | None = None
     color: Path | None = None
+    depth: Path | None = None
+    ply: Path | None = None
 
     def paths(self) -> list[Path]:
-        return [p for p in (self.disparity, self.mask, self.color) if p is not None]
+        return [p for p in (self.disparity, self.mask, self.color, self.depth, self.ply) if p is not None]
+
+
+#: Extensions of each kind of output ("what" in error messages, allowed suffixes).
+OUTPUT_KINDS = {"disparity": ("output", DISPARITY_FORMATS), "mask": ("mask", (".png",)),
+                "color": ("colour view", (".png", ".jpg", ".jpeg")), "depth": ("depth", DEPTH_FORMATS),
+                "ply": ("point cloud", (".ply",))}
+#: The file each kind of output gets in a batch folder, by pair name ("{fmt}": --format).
+BATCH_NAMES = {"disparity": "{name}.{fmt}", "mask": "{name}.png", "color": "{name}.png", "depth": "{name}.pfm",
+               "ply": "{name}.ply"}
 
 
 @dataclass(frozen=True)
@@ -46,13 +58,17 @@ class Job:
 
 
 @dataclass(frozen=True)
-class MatchOptions:
-    """Per-pair settings of ``StereoMatcher.match`` and of the colour view."""
+class PairOptions:
+    """Per-pair settings: of ``StereoMatcher.match``, of the colour view, and the calibration
+    for depth and point clouds (it describes the input images; the disparity comes back in
+    their pixels whatever ``scale`` or ``size`` the network ran at)."""
 
     scale: float | None = None
     size: tuple[int, int] | None = None
     lr_check: float | None = None
     color_range: tuple[float, float] | None = None  # None: 0..the model's max disparity
+    calibration: Calibration | None = None
+    max_depth: float | None = None  # metres; farther points are invalid
 
 
 @dataclass
@@ -61,6 +77,7 @@ class BatchReport:
     skipped: list[str] = field(default_factory=list)  # outputs already there (skip_existing)
     failures: list[str] = field(default_factory=list)  # "PATH: reason", pairing problems included
     seconds: list[float] = field(default_factory=list)
+    nodes: dict[str, int] = field(default_factory=dict)  # pairs written per Ray node (engine ray)
 
     @property
     def ok(self) -> bool:
@@ -70,7 +87,8 @@ class BatchReport:
         mean = f", {sum(self.seconds) / len(self.seconds):.3f} s/pair" if self.seconds else ""
         skipped = f", {len(self.skipped)} already there" if self.skipped else ""
         total = len(self.written) + len(self.skipped) + len(self.failures)
-        return f"{len(self.written)} of {total} pairs written to {output}{skipped}{mean}"
+        nodes = f", on {len(self.nodes)} Ray node{'s' if len(self.nodes) > 1 else ''}" if self.nodes else ""
+        return f"{len(self.written)} of {total} pairs written to {output}{skipped}{mean}{nodes}"
 
 
 def is_batch(left: str) -> bool:
@@ -130,22 +148,24 @@ def check_output_suffix(path: Path, kinds: tuple[str, ...], what: str) -> None:
         raise UsageError(f"unknown {what} format {path.suffix or '(none)'!r} for {path}; use {', '.join(kinds)}")
 
 
-def plan_single(pair: Pair, disparity: Path, mask: Path | None = None, color: Path | None = None) -> Job:
+def plan_single(pair: Pair, outputs: Outputs) -> Job:
     """The job of one pair, with every output path checked before any inference."""
-    outputs = Outputs(disparity, mask, color)
     _check_plan([Job(pair, outputs)])
     return Job(pair, outputs)
 
 
-def plan_batch(pairs: Iterable[Pair], folder: Path, fmt: str, mask_dir: Path | None = None,
-               color_dir: Path | None = None) -> list[Job]:
-    """One job per pair: ``folder/NAME.fmt`` (+ ``mask_dir/NAME.png``, ``color_dir/NAME.png``).
+def plan_batch(pairs: Iterable[Pair], folders: Outputs, fmt: str) -> list[Job]:
+    """One job per pair: ``folders.disparity/NAME.fmt``, and for each other kind of output
+    given a folder, ``NAME.png`` (mask, colour), ``NAME.pfm`` (depth) or ``NAME.ply``.
     Refused before any inference: two pairs that map to one output (``a.png`` and ``a.jpg``),
     an output that is an input or another output of the run (``--color`` folder = ``-o`` folder)."""
     if f".{fmt}" not in DISPARITY_FORMATS:
         raise UsageError(f"--format must be one of {', '.join(f[1:] for f in DISPARITY_FORMATS)}, got {fmt!r}")
-    jobs = [Job(p, Outputs(folder / f"{p.name}.{fmt}", mask_dir / f"{p.name}.png" if mask_dir else None,
-                           color_dir / f"{p.name}.png" if color_dir else None)) for p in pairs]
+    jobs = []
+    for p in pairs:
+        paths = {kind: getattr(folders, kind) / BATCH_NAMES[kind].format(name=p.name, fmt=fmt)
+                 for kind in OUTPUT_KINDS if getattr(folders, kind) is not None}
+        jobs.append(Job(p, Outputs(**paths)))
     _check_plan(jobs)
     return jobs
 
@@ -154,11 +174,9 @@ def _check_plan(jobs: list[Job]) -> None:
     inputs = {p.resolve(): p for job in jobs for p in (job.pair.left, job.pair.right)}
     owner: dict[Path, Path] = {}
     for job in jobs:
-        check_output_suffix(job.outputs.disparity, DISPARITY_FORMATS, "output")
-        if job.outputs.mask is not None:
-            check_output_suffix(job.outputs.mask, (".png",), "mask")
-        if job.outputs.color is not None:
-            check_output_suffix(job.outputs.color, (".png", ".jpg", ".jpeg"), "colour view")
+        for kind, (what, suffixes) in OUTPUT_KINDS.items():
+            if getattr(job.outputs, kind) is not None:
+                check_output_suffix(getattr(job.outputs, kind), suffixes, what)
         for out in job.outputs.paths():
             key = out.resolve()
             if key in inputs:
@@ -170,26 +188,25 @@ def _check_plan(jobs: list[Job]) -> None:
             owner[key] = job.pair.left
 
 
-def plan(left: str, right: str, output: Path, fmt: str = "pfm", mask: Path | None = None,
-         color: Path | None = None) -> tuple[list[Job], list[str]]:
-    """All jobs of one run (a single pair, or a batch of folders / globs) and the pairing
-    problems; every input is found and every output folder made and checked writable first.
-    InputError (or ImageError for a missing image) when the run cannot start."""
+def plan(left: str, right: str, outputs: Outputs, fmt: str = "pfm") -> tuple[list[Job], list[str]]:
+    """All jobs of one run and the pairing problems. ``outputs``: files for a single pair, or
+    folders for a batch of folders / globs. Every input is found and every output folder made
+    and checked writable first. InputError (or ImageError for a missing image) when the run
+    cannot start."""
     if not is_batch(left):
         for image in (left, right):
             if not Path(image).is_file():
                 raise ImageError(f"image not found: {image}")
-        jobs = [plan_single(Pair(Path(left), Path(right), Path(left).stem), output, mask, color)]
-        for path in jobs[0].outputs.paths():
+        jobs = [plan_single(Pair(Path(left), Path(right), Path(left).stem), outputs)]
+        for path in outputs.paths():
             check_folder(path.parent if str(path.parent) else Path("."), create=False)
         return jobs, []
     pairs, problems = find_pairs(left, right)
     if not pairs:
         raise InputError(f"no image pairs found for {left} and {right}" + (f" ({problems[0]})" if problems else ""))
-    jobs = plan_batch(pairs, output, fmt, mask, color)
-    for folder in (output, mask, color):
-        if folder is not None:
-            check_folder(folder, create=True)
+    jobs = plan_batch(pairs, outputs, fmt)
+    for folder in outputs.paths():
+        check_folder(folder, create=True)
     return jobs, problems
 
 
@@ -223,18 +240,24 @@ def parse_range(text: str) -> tuple[float, float]:
     return float(m.group(1)), float(m.group(2))
 
 
-def process_pair(matcher, job: Job, options: MatchOptions) -> float:
+def process_pair(matcher, job: Job, options: PairOptions) -> float:
     """Read, match and write one pair (each file atomically); returns the matching seconds."""
+    left, right = read_image(job.pair.left), read_image(job.pair.right)
+    calibration = options.calibration.for_image(left.shape[1], left.shape[0]) if options.calibration else None
     start = time.perf_counter()
-    pred = matcher.match_files(job.pair.left, job.pair.right, scale=options.scale, size=options.size,
-                                 lr_check=options.lr_check)
+    pred = matcher.match(left, right, scale=options.scale, size=options.size, lr_check=options.lr_check)
     seconds = time.perf_counter() - start
-    write_disparity(job.outputs.disparity, pred.disparity)
-    if job.outputs.mask is not None:
-        write_mask(job.outputs.mask, pred.valid)
-    if job.outputs.color is not None:
+    out = job.outputs
+    write_disparity(out.disparity, pred.disparity)
+    if out.mask is not None:
+        write_mask(out.mask, pred.valid)
+    if out.color is not None:
         vmin, vmax = options.color_range or (0.0, float(matcher.max_disp))
-        write_color(job.outputs.color, pred.disparity, vmin, vmax)
+        write_color(out.color, pred.disparity, vmin, vmax)
+    if out.depth is not None:
+        write_depth(out.depth, calibration.depth(pred.disparity, options.max_depth))
+    if out.ply is not None:
+        write_ply(out.ply, *calibration.points(pred.disparity, left, options.max_depth))
     return seconds
 
 
@@ -243,7 +266,7 @@ def done(job: Job) -> bool:
     return all(p.is_file() for p in job.outputs.paths())
 
 
-def run_batch(matcher, jobs: list[Job], options: MatchOptions, *, skip_existing: bool = False,
+def run_batch(matcher, jobs: list[Job], options: PairOptions, *, skip_existing: bool = False,
               problems: Iterable[str] = (), progress: Callable[[Iterable[Job]], Iterator[Job]] = iter) -> BatchReport:
     """Every job in turn; a pair that fails (unreadable, wrong size, out of memory) is reported
     and the batch goes on. ``progress`` wraps the iteration (a progress bar)."""

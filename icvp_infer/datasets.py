@@ -6,21 +6,24 @@ Layouts (``root`` is the folder given to ``icvp-eval --root``):
 - ``kitti2015``: ``[training/]image_2/*_10.png``, ``image_3``, ``disp_occ_0`` (all) and
   ``disp_noc_0`` (non-occluded), 16-bit PNG (disparity x 256, 0 = invalid).
 - ``kitti2012``: ``[training/]colored_0/*_10.png``, ``colored_1``, ``disp_occ``, ``disp_noc``.
-- ``middlebury``: ``<scene>/im0.png``, ``im1.png``, ``disp0GT.pfm``, ``calib.txt`` (ndisp),
-  optional ``mask0nocc.png`` (255 = non-occluded).
-- ``eth3d``: ``<scene>/im0.png``, ``im1.png``, ``disp0GT.pfm``, ``mask0nocc.png``.
+- ``middlebury``: ``<scene>/im0.png``, ``im1.png``, ``disp0GT.pfm``, ``calib.txt`` (ndisp,
+  calibration), optional ``mask0nocc.png`` (255 = non-occluded).
+- ``eth3d``: ``<scene>/im0.png``, ``im1.png``, ``disp0GT.pfm``, ``mask0nocc.png``, ``calib.txt``.
 - ``folder``: ``root`` or its subfolders, each with ``left.png``, ``right.png`` and
-  ``disp.pfm``, ``disp.npy`` or ``disp.png`` (16-bit KITTI).
+  ``disp.pfm``, ``disp.npy`` or ``disp.png`` (16-bit KITTI); a calibration from ``calib.txt``
+  or from ``meta.json``'s ``calib`` (f, cx, cy, doffs px, baseline_mm).
 """
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from .geometry import Calibration, calibration_entries
 from .io import ImageError, read_disparity, read_pfm, read_png16
 
 DATASETS = ("sceneflow", "kitti2015", "kitti2012", "middlebury", "eth3d", "folder")
@@ -34,16 +37,18 @@ class Sample:
     gt: np.ndarray  # (H, W) float32 px; inf where invalid
     noc_mask: np.ndarray | None = None  # (H, W) bool, True = non-occluded
     info: dict[str, str] = field(default_factory=dict)
+    calibration: Calibration | None = None  # for depth errors, where the dataset has one
 
 
-def read_calib(path: Path) -> dict[str, str]:
-    """Middlebury ``calib.txt``: ``key=value`` lines (cam0, doffs, baseline, ndisp, ...)."""
-    out = {}
-    for line in path.read_text().splitlines():
-        if "=" in line:
-            k, v = line.split("=", 1)
-            out[k.strip()] = v.strip()
-    return out
+def _calibration(scene: Path) -> Calibration | None:
+    """``calib.txt`` of the scene, else ``meta.json``'s ``calib`` entry, else None."""
+    if (scene / "calib.txt").is_file():
+        return Calibration.from_file(scene / "calib.txt")
+    if (scene / "meta.json").is_file():
+        c = json.loads((scene / "meta.json").read_text()).get("calib")
+        if c:
+            return Calibration(c["f"], c["cx"], c["cy"], c["baseline_mm"] / 1000.0, c.get("doffs", 0.0))
+    return None
 
 
 def _mask_png(path: Path) -> np.ndarray | None:
@@ -80,9 +85,9 @@ def _scene_folders(root: Path, left: str, right: str, gt: str, mask: str | None)
         gt_path = scene / gt
         if not gt_path.is_file():
             continue
-        info = read_calib(scene / "calib.txt") if (scene / "calib.txt").is_file() else {}
+        info = calibration_entries((scene / "calib.txt").read_text()) if (scene / "calib.txt").is_file() else {}
         noc = _mask_png(scene / mask) if mask else None
-        yield Sample(scene.name, scene / left, scene / right, read_pfm(gt_path), noc, info)
+        yield Sample(scene.name, scene / left, scene / right, read_pfm(gt_path), noc, info, _calibration(scene))
 
 
 def _sceneflow(root: Path) -> Iterator[Sample]:
@@ -111,7 +116,8 @@ def _folder(root: Path) -> Iterator[Sample]:
         if gt_path is None:
             continue
         noc = _mask_png(scene / "mask_noc.png")
-        yield Sample(scene.name, scene / "left.png", scene / "right.png", read_disparity(gt_path), noc)
+        yield Sample(scene.name, scene / "left.png", scene / "right.png", read_disparity(gt_path), noc,
+                     calibration=_calibration(scene))
 
 
 def iter_dataset(name: str, root: str | Path) -> Iterator[Sample]:

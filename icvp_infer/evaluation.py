@@ -97,8 +97,8 @@ class EvaluationResult:
         """Mean of each metric over the pairs, and ``seconds`` per pair."""
         if not self.pairs:
             return {}
-        keys = [*self.pairs[0].metrics, "seconds"]
-        return {k: float(np.nanmean([p.seconds if k == "seconds" else p.metrics[k] for p in self.pairs]))
+        keys = [*dict.fromkeys(k for p in self.pairs for k in p.metrics), "seconds"]
+        return {k: float(np.nanmean([p.seconds if k == "seconds" else p.metrics.get(k, np.nan) for p in self.pairs]))
                 for k in keys}
 
     def to_dict(self) -> dict:
@@ -112,15 +112,20 @@ SHOWN = ("epe", "bad_1", "bad_2", "bad_3", "d1", "density")
 
 
 def markdown_table(results: dict[str, EvaluationResult]) -> str:
-    """One row per method: pairs, mean EPE / bad-n / D1 / density, seconds per pair."""
-    lines = ["| method | pairs | EPE (px) | bad-1 (%) | bad-2 (%) | bad-3 (%) | D1 (%) | density (%) | s/pair |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    """One row per method: pairs, mean EPE / bad-n / D1 / density, depth errors where the
+    dataset has a calibration, seconds per pair."""
+    depth = any("depth_rmse" in r.mean for r in results.values())
+    shown = SHOWN + (("depth_abs_rel", "depth_rmse") if depth else ())
+    lines = ["| method | pairs | EPE (px) | bad-1 (%) | bad-2 (%) | bad-3 (%) | D1 (%) | density (%) |"
+             + (" depth AbsRel | depth RMSE (m) |" if depth else "") + " s/pair |",
+             "|---" * (len(shown) + 3) + "|"]
     for method, r in results.items():
         m = r.mean
         if not m:
-            lines.append(f"| {method} | 0 |" + " - |" * (len(SHOWN) + 1))
+            lines.append(f"| {method} | 0 |" + " - |" * (len(shown) + 1))
             continue
-        cells = " | ".join(f"{m[k]:.3f}" if k == "epe" else f"{m[k]:.2f}" for k in SHOWN)
+        cells = " | ".join(f"{m.get(k, float('nan')):.3f}" if k in ("epe", "depth_abs_rel", "depth_rmse")
+                           else f"{m[k]:.2f}" for k in shown)
         lines.append(f"| {method} | {len(r.pairs)} | {cells} | {m['seconds']:.3f} |")
     return "\n".join(lines)
 
@@ -144,7 +149,9 @@ def evaluate(matcher: Matcher, samples: Iterable[Sample], *, max_disp: float | N
         except (ValueError, OSError, MemoryError, RuntimeError) as exc:
             result.failed.append(Failure(sample.name, one_line(exc)))
             continue
-        scores = metrics.pair_metrics(pred, sample.gt, max_disp=max_disp, noc_mask=sample.noc_mask)
+        calibration = sample.calibration.for_image(left.shape[1], left.shape[0]) if sample.calibration else None
+        scores = metrics.pair_metrics(pred, sample.gt, max_disp=max_disp, noc_mask=sample.noc_mask,
+                                      calibration=calibration)
         result.pairs.append(PairResult(sample.name, seconds, scores))
         if submission is not None:
             _write_submission(submission, sample.name, pred, seconds)

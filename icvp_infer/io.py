@@ -154,21 +154,33 @@ PNG16_MAX_DISPARITY = 65535 / 256.0
 def write_png16(path: str | os.PathLike[str], disp: np.ndarray) -> None:
     """KITTI-style 16-bit PNG: round(disparity * 256), 0 = invalid, at most 255.996 px: larger
     values are clipped, with a warning that counts them (use PFM or NPY for those)."""
-    import cv2
-
     disp = np.asarray(disp, dtype=np.float32)
     valid = np.isfinite(disp) & (disp > 0)
     clipped = int((disp[valid] > PNG16_MAX_DISPARITY).sum())
     if clipped:
         warnings.warn(f"{path}: {clipped} pixels above {PNG16_MAX_DISPARITY:.3f} px clipped (the 16-bit PNG limit; "
                       "use .pfm or .npy)", RuntimeWarning, stacklevel=2)
-    encoded = np.zeros(disp.shape, np.uint16)
-    encoded[valid] = np.clip(np.round(disp[valid] * 256.0), 1, 65535).astype(np.uint16)
+    write_uint16_png(path, disp, 256.0)
+
+
+def write_uint16_png(path: str | os.PathLike[str], values: np.ndarray, factor: float) -> None:
+    """16-bit PNG of round(values * factor), clipped to 1..65535; 0 where values are not
+    finite and positive (invalid)."""
+    values = np.asarray(values, dtype=np.float32)
+    valid = np.isfinite(values) & (values > 0)
+    encoded = np.zeros(values.shape, np.uint16)
+    encoded[valid] = np.clip(np.round(values[valid] * factor), 1, 65535).astype(np.uint16)
+    write_encoded(path, encoded, ".png")
+
+
+def write_encoded(path: str | os.PathLike[str], image: np.ndarray, suffix: str) -> None:
+    """Encode ``image`` with OpenCV as ``suffix`` (.png, .jpg) and write it atomically."""
+    import cv2
 
     def write(tmp: Path) -> None:
-        ok, buf = cv2.imencode(".png", encoded)
+        ok, buf = cv2.imencode(suffix, image)
         if not ok:
-            raise ImageError(f"cannot encode PNG for {path}")
+            raise ImageError(f"cannot encode {path}")
         tmp.write_bytes(buf.tobytes())
 
     atomic_write(path, write)
@@ -229,32 +241,14 @@ def colorize(disp: np.ndarray, vmin: float, vmax: float) -> np.ndarray:
 
 
 def write_color(path: str | os.PathLike[str], disp: np.ndarray, vmin: float, vmax: float) -> None:
-    import cv2
-
     suffix = Path(path).suffix.lower()
     if suffix not in (".png", ".jpg", ".jpeg"):
         raise ImageError(f"colour view must be .png or .jpg: {path}")
-
-    def write(tmp: Path) -> None:
-        ok, buf = cv2.imencode(suffix, colorize(disp, vmin, vmax))
-        if not ok:
-            raise ImageError(f"cannot encode {path}")
-        tmp.write_bytes(buf.tobytes())
-
-    atomic_write(path, write)
+    write_encoded(path, colorize(disp, vmin, vmax), suffix)
 
 
 def write_mask(path: str | os.PathLike[str], valid: np.ndarray) -> None:
     """8-bit PNG, 255 = valid, 0 = invalid."""
-    import cv2
-
     if Path(path).suffix.lower() != ".png":
         raise ImageError(f"mask must be .png: {path}")
-
-    def write(tmp: Path) -> None:
-        ok, buf = cv2.imencode(".png", np.where(valid, 255, 0).astype(np.uint8))
-        if not ok:
-            raise ImageError(f"cannot encode {path}")
-        tmp.write_bytes(buf.tobytes())
-
-    atomic_write(path, write)
+    write_encoded(path, np.where(valid, 255, 0).astype(np.uint8), ".png")

@@ -64,10 +64,22 @@ def density(pred: np.ndarray, valid: np.ndarray) -> float:
     return float(100.0 * np.isfinite(p).mean()) if p.size else float("nan")
 
 
+def depth_errors(pred: np.ndarray, gt: np.ndarray, calibration, valid: np.ndarray) -> dict[str, float]:
+    """Depth errors where both disparities give a depth: ``depth_abs_rel`` (mean |Zp - Zg| / Zg)
+    and ``depth_rmse`` (m). ``calibration``: an ``icvp_infer.geometry.Calibration``."""
+    zp, zg = calibration.depth(pred), calibration.depth(gt)
+    both = valid & np.isfinite(zp) & np.isfinite(zg)
+    if not both.any():
+        return {"depth_abs_rel": float("nan"), "depth_rmse": float("nan")}
+    diff = zp[both].astype(np.float64) - zg[both]
+    return {"depth_abs_rel": float(np.mean(np.abs(diff) / zg[both])), "depth_rmse": float(np.sqrt(np.mean(diff**2)))}
+
+
 def pair_metrics(pred: np.ndarray, gt: np.ndarray, *, max_disp: float | None = None, noc_mask: np.ndarray | None = None,
-             thresholds: tuple[float, ...] = DEFAULT_THRESHOLDS) -> dict[str, float]:
+             thresholds: tuple[float, ...] = DEFAULT_THRESHOLDS, calibration=None) -> dict[str, float]:
     """All metrics for one pair: ``epe``, ``bad_<t>`` (%), ``d1`` (%), ``density`` (%), and,
-    with a non-occlusion mask, the same with a ``_noc`` suffix (the plain ones are "all")."""
+    with a non-occlusion mask, the same with a ``_noc`` suffix (the plain ones are "all");
+    with a calibration, ``depth_abs_rel`` and ``depth_rmse`` (m) over all valid pixels."""
     if pred.shape != gt.shape:
         raise ValueError(f"prediction {pred.shape} and ground truth {gt.shape} differ in shape")
     out: dict[str, float] = {}
@@ -81,4 +93,6 @@ def pair_metrics(pred: np.ndarray, gt: np.ndarray, *, max_disp: float | None = N
         out[f"d1{suffix}"] = d1(pred, gt, valid)
         out[f"density{suffix}"] = density(pred, valid)
         out[f"valid_px{suffix}"] = float(valid.sum())
+    if calibration is not None:
+        out.update(depth_errors(pred, gt, calibration, regions[""]))
     return out

@@ -91,6 +91,9 @@ def test_openvino_compiles_once_per_shape(reference_onnx, reference_pair, monkey
     first = m.predict(left, right)
     for _ in range(3):
         assert np.array_equal(m.predict(left, right), first)  # a video of same-size frames
+    assert len(compiled) == 1
+    m.predict(left[:48], right[:48])  # a new size compiles once...
     m.predict(left[:48], right[:48])
-    m.predict(left, right)  # back to the first size: still cached
     assert len(compiled) == 2
+    m.predict(left, right)  # ...and only the latest size stays compiled (memory)
+    assert len(compiled) == 3

@@ -90,3 +90,17 @@ def test_accuracy_on_real_pairs_rgb_and_bgr(pair):
     # Fed BGR it is worse, but only a little (the generator permutes the channels of 30 % of its
     # photo textures, so the model is only mildly colour-sensitive: README gives the numbers).
     assert bgr["epe"] > rgb["epe"] + 0.01 and bgr["bad_3"] >= rgb["bad_3"], (rgb, bgr)
+
+
+@pytest.mark.parametrize("pair", sorted(PAIRS))
+def test_default_path_is_as_accurate_as_fp32(pair):
+    """With no provider named the CPU path is OpenVINO, in bf16 where the CPU has it: EPE within
+    0.05 px of ONNX Runtime fp32 (the README's numbers)."""
+    if not PAIRS[pair].is_dir():
+        pytest.skip(f"{PAIRS[pair]} not present")
+    samples = list(iter_dataset("folder", PAIRS[pair]))
+    fp32, default = StereoMatcher(bundled_model(), providers=["cpu"]), StereoMatcher(bundled_model())
+    assert default.engine == "openvino"
+    epe_fp32 = evaluate(lambda left, right, _: fp32.predict(left, right), samples).mean["epe"]
+    epe_default = evaluate(lambda left, right, _: default.predict(left, right), samples).mean["epe"]
+    assert abs(epe_default - epe_fp32) <= 0.05, (epe_default, epe_fp32, default.describe())

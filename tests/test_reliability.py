@@ -126,7 +126,7 @@ def test_two_inputs_mapping_to_one_output_are_refused(tmp_path, model, reference
     for side, img in (("L", reference_pair[0]), ("R", reference_pair[1])):
         (tmp_path / side).mkdir()
         write_rgb(tmp_path / side / "a.png", img)
-        sio.atomic_write(tmp_path / side / "a.jpg", lambda p, img=img: write_rgb(p, img))
+        write_rgb(tmp_path / side / "a.jpg", img)
     line = one_line_error(invoke(tmp_path / "L", tmp_path / "R", "-o", tmp_path / "out", "--model", model), 2)
     assert "a.jpg" in line and "a.png" in line and "a.pfm" in line
     assert not (tmp_path / "out").exists() or not list((tmp_path / "out").iterdir())

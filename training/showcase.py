@@ -33,7 +33,9 @@ def main() -> None:
     args = sys.argv[1:]
     if not args or len(args) % 2:
         sys.exit("usage: python -m training.showcase ROOT PICTURE [ROOT PICTURE ...]")
-    matcher = StereoMatcher(bundled_model(), providers=["cpu"])
+    matcher = StereoMatcher(bundled_model(), providers=["cpu"])  # fp32: the reference numbers
+    default = StereoMatcher(bundled_model())  # what icvp-infer runs with no provider named
+    print(f"default path: {default.describe()}")
     with tempfile.TemporaryDirectory() as tmp:
         authors = None
         if matcher.info.regression != meta.SOFT_ARGMAX:
@@ -44,12 +46,13 @@ def main() -> None:
             authors = StereoMatcher(Path(tmp) / "soft_argmax.onnx", providers=["cpu"])
         for root, picture in zip(args[::2], args[1::2]):
             print(f"\n## {root}\n")
-            showcase(matcher, Path(root), Path(picture), authors)
+            showcase(matcher, default, Path(root), Path(picture), authors)
 
 
-def showcase(matcher: StereoMatcher, root: Path, picture: Path, authors: StereoMatcher | None = None) -> None:
-    """Print the table for one pair and write its picture. ``authors``: the same weights with
-    the authors' soft-argmax, for comparison rows."""
+def showcase(matcher: StereoMatcher, default: StereoMatcher, root: Path, picture: Path,
+             authors: StereoMatcher | None = None) -> None:
+    """Print the table for one pair and write its picture. ``default``: the same graph on the
+    default CPU path; ``authors``: the same weights with the authors' soft-argmax."""
     samples = list(iter_dataset("folder", root))
     extra = {} if authors is None else {
         "same weights, authors' soft-argmax, RGB": evaluate(lambda a, b, _: authors.predict(a, b), samples),
@@ -58,6 +61,8 @@ def showcase(matcher: StereoMatcher, root: Path, picture: Path, authors: StereoM
     }
     rows = {
         "ICVP tiny (bundled), RGB": evaluate(lambda a, b, _: matcher.predict(a, b), samples),
+        f"ICVP tiny (bundled), RGB, default path ({default.describe()})": evaluate(
+            lambda a, b, _: default.predict(a, b), samples),
         "ICVP tiny (bundled), fed BGR": evaluate(lambda a, b, _: matcher.predict(a[:, :, ::-1], b[:, :, ::-1]),
                                                  samples),
         "ICVP tiny (bundled), RGB, left-right check 1 px (sparse)": evaluate(

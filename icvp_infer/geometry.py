@@ -1,0 +1,235 @@
+"""Camera calibration, depth and coloured point clouds from disparity (torch-free).
+
+Depth ``Z = f * B / (d + doffs)`` in metres for a disparity ``d`` in px of the left image, focal
+length ``f`` (px), baseline ``B`` (m) and disparity offset ``doffs`` (px; the difference of the
+two principal points, 0 for most rigs). Points are in the left camera's OpenCV frame: x right,
+y down, z forward, ``X = (u - cx) Z / f``, ``Y = (v - cy) Z / f``.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError, UsageError
+from .io import atomic_write, write_npy, write_pfm, write_uint16_png
+
+
+class CalibrationError(InputError):
+    """A calibration that cannot be read or does not fit the images."""
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Rectified stereo calibration of the left camera: focal length, principal point and
+    disparity offset in px, baseline in metres. ``cx``/``cy`` None: the image centre (see
+    ``for_image``). ``width``/``height``: the image size it describes, None where unknown."""
+
+    focal: float
+    cx: float | None
+    cy: float | None
+    baseline: float
+    doffs: float = 0.0
+    width: int | None = None
+    height: int | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("focal", "cx", "cy", "baseline", "doffs"):
+            value = getattr(self, name)
+            if value is not None and not np.isfinite(value):
+                raise CalibrationError(f"calibration {name} is not a finite number")
+        if self.focal <= 0:
+            raise CalibrationError(f"calibration focal length must be positive, got {self.focal}")
+        if self.baseline <= 0:
+            raise CalibrationError(f"calibration baseline must be positive, got {self.baseline} m")
+
+
+    @classmethod
+    def from_file(cls, path: str | os.PathLike[str]) -> Calibration:
+        """A Middlebury ``calib.txt`` or a KITTI calibration (``P2:``/``P3:`` of the object and
+        odometry sets, or ``P_rect_02``/``P_rect_03`` of ``calib_cam_to_cam.txt``)."""
+        path = Path(path)
+        try:
+            entries = calibration_entries(path.read_text())
+        except (OSError, UnicodeDecodeError) as exc:
+            raise CalibrationError(f"cannot read calibration {path}: {getattr(exc, 'strerror', None) or exc}") from None
+        try:
+            if "cam0" in entries:
+                return cls._middlebury(entries)
+            if ("P2" in entries and "P3" in entries) or ("P_rect_02" in entries and "P_rect_03" in entries):
+                return cls._kitti(entries)
+        except CalibrationError as exc:
+            raise CalibrationError(f"{path}: {exc}") from None
+        raise CalibrationError(f"{path} is neither a Middlebury calib.txt (cam0=, baseline=) nor a KITTI "
+                               "calibration (P2:/P3: or P_rect_02:/P_rect_03:)")
+
+    @classmethod
+    def _middlebury(cls, entries: dict[str, str]) -> Calibration:
+        missing = [k for k in ("cam0", "baseline") if k not in entries]
+        if missing:
+            raise CalibrationError(f"Middlebury calibration lacks {', '.join(missing)}")
+        k = _numbers(entries["cam0"], 9, "cam0")
+        size = {d: int(_numbers(entries[d], 1, d)[0]) for d in ("width", "height") if d in entries}
+        return cls(k[0], k[2], k[5], _numbers(entries["baseline"], 1, "baseline")[0] / 1000.0,
+                   _numbers(entries["doffs"], 1, "doffs")[0] if "doffs" in entries else 0.0,
+                   size.get("width"), size.get("height"))
+
+    @classmethod
+    def _kitti(cls, entries: dict[str, str]) -> Calibration:
+        left, right = ("P2", "P3") if "P2" in entries else ("P_rect_02", "P_rect_03")
+        p2 = _numbers(entries[left], 12, left).reshape(3, 4)
+        p3 = _numbers(entries[right], 12, right).reshape(3, 4)
+        focal = p2[0, 0]
+        if focal <= 0:
+            raise CalibrationError(f"{left} has focal length {focal}")
+        size = None
+        if "S_rect_02" in entries:
+            size = _numbers(entries["S_rect_02"], 2, "S_rect_02").astype(int)
+        # P = K [I | t] with t_x = -B_x * f: the colour cameras 2 and 3 sit at t_x / f from camera 0.
+        return cls(focal, p2[0, 2], p2[1, 2], (p2[0, 3] - p3[0, 3]) / focal, p3[0, 2] - p2[0, 2],
+                   int(size[0]) if size is not None else None, int(size[1]) if size is not None else None)
+
+    def resized(self, width: int, height: int) -> Calibration:
+        """The same cameras for images resized to (width, height): f, cx, cy and doffs scale
+        with the image (pixel-centre convention ignored, as in the Middlebury downsampled sets)."""
+        if self.width is None or self.height is None or self.cx is None or self.cy is None:
+            raise CalibrationError("the calibration does not say its image size, so it cannot be resized")
+        sx, sy = width / self.width, height / self.height
+        if abs(sx - sy) > 0.01 * sx:
+            raise CalibrationError(f"resizing {self.width}x{self.height} to {width}x{height} changes the aspect ratio")
+        return replace(self, focal=self.focal * sx, cx=self.cx * sx, cy=self.cy * sy, doffs=self.doffs * sx,
+                       width=width, height=height)
+
+    def for_image(self, width: int, height: int) -> Calibration:
+        """This calibration for (width, height) images: CalibrationError if it says it is for
+        another size; a missing principal point becomes the image centre."""
+        if self.width is not None and self.height is not None and (self.width, self.height) != (width, height):
+            raise CalibrationError(f"calibration is for {self.width}x{self.height} images, the pair is "
+                                   f"{width}x{height}")
+        return replace(self, cx=(width - 1) / 2 if self.cx is None else self.cx,
+                       cy=(height - 1) / 2 if self.cy is None else self.cy, width=width, height=height)
+
+    def depth(self, disparity: np.ndarray, max_depth: float | None = None) -> np.ndarray:
+        """(H, W) disparity px -> (H, W) float32 depth in metres; ``inf`` where the disparity is
+        invalid (inf), ``d + doffs <= 0`` or the depth exceeds ``max_depth``."""
+        d = np.asarray(disparity, dtype=np.float64) + self.doffs
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = np.where(np.isfinite(d) & (d > 0), self.focal * self.baseline / d, np.inf)
+        if max_depth is not None:
+            z[z > max_depth] = np.inf
+        return z.astype(np.float32)
+
+    def points(self, disparity: np.ndarray, image: np.ndarray,
+               max_depth: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Valid pixels as points: (N, 3) float32 x, y, z in metres and (N, 3) uint8 R, G, B of
+        ``image`` ((H, W, 3) RGB 0..255, the left image), in row-major pixel order."""
+        if self.cx is None or self.cy is None:
+            raise CalibrationError("points need the principal point: use for_image(width, height) first")
+        z = self.depth(disparity, max_depth)
+        if image.shape[:2] != z.shape:
+            raise CalibrationError(f"image {image.shape[1]}x{image.shape[0]} and disparity {z.shape[1]}x{z.shape[0]} "
+                                   "differ in size")
+        v, u = np.nonzero(np.isfinite(z))
+        zs = z[v, u].astype(np.float64)
+        xyz = np.stack([(u - self.cx) * zs / self.focal, (v - self.cy) * zs / self.focal, zs], axis=1)
+        colours = np.clip(np.asarray(image)[v, u, :3], 0, 255).astype(np.uint8)
+        return xyz.astype(np.float32), colours
+
+
+def calibration_entries(text: str) -> dict[str, str]:
+    """``key=value`` (Middlebury, ETH3D) or ``key: value`` (KITTI) lines -> {key: value}."""
+    entries = {}
+    for line in text.splitlines():
+        key, sep, value = line.partition("=") if "=" in line.split(":")[0] else line.partition(":")
+        if sep and key.strip():
+            entries[key.strip()] = value.strip()
+    return entries
+
+
+def calibration_from_options(path: str | os.PathLike[str] | None = None, *, focal: float | None = None,
+                             baseline: float | None = None, doffs: float | None = None, cx: float | None = None,
+                             cy: float | None = None) -> Calibration | None:
+    """A calibration file, or plain values (focal px, baseline m, optional doffs, cx, cy px);
+    None when neither is given. CalibrationError for a bad file, UsageError for a bad mix."""
+    plain = {"--focal": focal, "--baseline": baseline, "--doffs": doffs, "--cx": cx, "--cy": cy}
+    given = [k for k, v in plain.items() if v is not None]
+    if path is not None:
+        if given:
+            raise UsageError(f"give --calib or plain values ({', '.join(given)}), not both")
+        return Calibration.from_file(path)
+    if not given:
+        return None
+    if focal is None or baseline is None:
+        raise UsageError("plain calibration values need --focal and --baseline")
+    return Calibration(focal, cx, cy, baseline, doffs or 0.0)
+
+
+def _numbers(text: str, count: int, key: str) -> np.ndarray:
+    values = [v for v in re.split(r"[\s,;\[\]]+", text) if v]
+    try:
+        numbers = np.array([float(v) for v in values], dtype=np.float64)
+    except ValueError:
+        raise CalibrationError(f"{key} is not a list of numbers: {text[:60]!r}") from None
+    if numbers.size != count:
+        raise CalibrationError(f"{key} needs {count} numbers, has {numbers.size}")
+    return numbers
+
+
+#: One PLY vertex as written by ``write_ply``.
+PLY_VERTEX = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+
+
+def write_ply(path: str | os.PathLike[str], points: np.ndarray, colours: np.ndarray) -> None:
+    """Binary little-endian PLY, atomically: one vertex per point, float x, y, z (m) and uchar
+    red, green, blue."""
+    points, colours = np.asarray(points, np.float32), np.asarray(colours, np.uint8)
+    if points.ndim != 2 or points.shape[1] != 3 or colours.shape != points.shape:
+        raise InputError(f"points and colours must both be (N, 3), got {points.shape} and {colours.shape}")
+    data = np.empty(len(points), PLY_VERTEX)
+    for i, axis in enumerate("xyz"):
+        data[axis] = points[:, i]
+    for i, channel in enumerate(("red", "green", "blue")):
+        data[channel] = colours[:, i]
+    header = ("ply\nformat binary_little_endian 1.0\ncomment icvp-infer point cloud, left camera frame, metres\n"
+              f"element vertex {len(points)}\nproperty float x\nproperty float y\nproperty float z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
+            f.write(header.encode("ascii"))
+            f.write(data.tobytes())
+
+    atomic_write(path, write)
+
+
+def read_ply(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
+    """A PLY written by ``write_ply`` -> (N, 3) float32 points, (N, 3) uint8 RGB colours."""
+    raw = Path(path).read_bytes()
+    end = raw.find(b"end_header\n")
+    if not raw.startswith(b"ply\nformat binary_little_endian 1.0\n") or end < 0:
+        raise InputError(f"not a binary little-endian PLY: {path}")
+    data = np.frombuffer(raw[end + len(b"end_header\n"):], dtype=PLY_VERTEX)
+    return (np.stack([data["x"], data["y"], data["z"]], 1),
+            np.stack([data["red"], data["green"], data["blue"]], 1))
+
+
+DEPTH_FORMATS = (".pfm", ".npy", ".png")
+
+
+def write_depth(path: str | os.PathLike[str], depth: np.ndarray) -> None:
+    """Depth in metres as PFM or NPY (``inf`` = invalid), or as a uint16 PNG in millimetres
+    (0 = invalid, at most 65.535 m), the convention of RGB-D datasets."""
+    suffix = Path(path).suffix.lower()
+    depth = np.asarray(depth, np.float32)
+    if suffix == ".pfm":
+        write_pfm(path, depth)
+    elif suffix == ".npy":
+        write_npy(path, depth)
+    elif suffix == ".png":
+        write_uint16_png(path, depth, 1000.0)
+    else:
+        raise InputError(f"unknown depth format {suffix or '(none)'!r} for {path}; use .pfm, .npy or .png")

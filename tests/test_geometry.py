@@ -1,0 +1,194 @@
+"""Depth and coloured point clouds from Middlebury, KITTI and plain calibrations."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from icvp_infer import io as sio
+from icvp_infer.cli.infer import app
+from icvp_infer.geometry import Calibration, CalibrationError, write_depth, write_ply
+
+from .conftest import FIXTURES
+
+runner = CliRunner()
+LEFT, RIGHT = str(FIXTURES / "left.png"), str(FIXTURES / "right.png")
+MOTORCYCLE = FIXTURES.parents[2] / "shared" / "data" / "middlebury2014_motorcycle_q"
+
+# Middlebury 2014 Motorcycle's calib.txt (full size) and KITTI calibration files.
+MIDDLEBURY_CALIB = """cam0=[3979.911 0 1244.772; 0 3979.911 1019.507; 0 0 1]
+cam1=[3979.911 0 1369.115; 0 3979.911 1019.507; 0 0 1]
+doffs=124.343
+baseline=193.001
+width=2964
+height=1988
+ndisp=270
+isint=0
+vmin=23
+vmax=245
+dyavg=0
+dymax=0
+"""
+KITTI_CALIB = """P0: 7.215377e+02 0.000000e+00 6.095593e+02 0.000000e+00 0.000000e+00 7.215377e+02 1.728540e+02 0.000000e+00 0.000000e+00 0.000000e+00 1.000000e+00 0.000000e+00
+P1: 7.215377e+02 0.000000e+00 6.095593e+02 -3.875744e+02 0.000000e+00 7.215377e+02 1.728540e+02 0.000000e+00 0.000000e+00 0.000000e+00 1.000000e+00 0.000000e+00
+P2: 7.215377e+02 0.000000e+00 6.095593e+02 4.485728e+01 0.000000e+00 7.215377e+02 1.728540e+02 2.163791e-01 0.000000e+00 0.000000e+00 1.000000e+00 2.745884e-03
+P3: 7.215377e+02 0.000000e+00 6.095593e+02 -3.395242e+02 0.000000e+00 7.215377e+02 1.728540e+02 2.199936e+00 0.000000e+00 0.000000e+00 1.000000e+00 2.729905e-03
+R0_rect: 9.999239e-01 9.837760e-03 -7.445048e-03 -9.869795e-03 9.999421e-01 -4.278459e-03 7.402527e-03 4.351614e-03 9.999631e-01
+"""
+KITTI_RAW = """calib_time: 09-Jan-2012 13:57:47
+S_rect_02: 1.242000e+03 3.750000e+02
+P_rect_02: 7.215377e+02 0.000000e+00 6.095593e+02 4.485728e+01 0.000000e+00 7.215377e+02 1.728540e+02 2.163791e-01 0.000000e+00 0.000000e+00 1.000000e+00 2.745884e-03
+S_rect_03: 1.242000e+03 3.750000e+02
+P_rect_03: 7.215377e+02 0.000000e+00 6.095593e+02 -3.395242e+02 0.000000e+00 7.215377e+02 1.728540e+02 2.199936e+00 0.000000e+00 0.000000e+00 1.000000e+00 2.729905e-03
+"""
+
+
+def read_ply(path: Path) -> np.ndarray:
+    """An independent reader: the header's properties -> a structured array."""
+    raw = path.read_bytes()
+    end = raw.index(b"end_header\n") + len(b"end_header\n")
+    header = raw[:end].decode("ascii").splitlines()
+    assert header[0] == "ply" and header[1] == "format binary_little_endian 1.0"
+    count = next(int(line.split()[2]) for line in header if line.startswith("element vertex"))
+    types = {"float": "<f4", "uchar": "u1"}
+    dtype = [(line.split()[2], types[line.split()[1]]) for line in header if line.startswith("property")]
+    data = np.frombuffer(raw[end:], dtype=np.dtype(dtype))
+    assert len(data) == count
+    return data
+
+
+def test_middlebury_depth_is_f_b_over_d_plus_doffs(tmp_path):
+    (tmp_path / "calib.txt").write_text(MIDDLEBURY_CALIB)
+    c = Calibration.from_file(tmp_path / "calib.txt")
+    assert (c.focal, c.cx, c.cy, c.doffs, c.width, c.height) == (3979.911, 1244.772, 1019.507, 124.343, 2964, 1988)
+    assert c.baseline == pytest.approx(0.193001)
+    d = np.array([[100.0, 200.0], [np.inf, 50.0]], np.float32)
+    z = c.depth(d)
+    assert z[0, 0] == pytest.approx(3979.911 * 0.193001 / (100 + 124.343), rel=1e-6)
+    assert z[1, 1] == pytest.approx(3979.911 * 0.193001 / (50 + 124.343), rel=1e-6)
+    assert np.isinf(z[1, 0])
+
+
+@pytest.mark.parametrize("text", [KITTI_CALIB, KITTI_RAW])
+def test_kitti_depth_uses_the_colour_pair(tmp_path, text):
+    (tmp_path / "calib.txt").write_text(text)
+    c = Calibration.from_file(tmp_path / "calib.txt")
+    baseline = (4.485728e01 + 3.395242e02) / 7.215377e02
+    assert c.focal == 7.215377e02 and c.cx == 6.095593e02 and c.cy == 1.728540e02 and c.doffs == 0
+    assert c.baseline == pytest.approx(baseline, rel=1e-9) and 0.53 < c.baseline < 0.54
+    assert c.depth(np.array([[40.0]]))[0, 0] == pytest.approx(7.215377e02 * baseline / 40.0, rel=1e-6)
+    assert (c.width, c.height) == ((1242, 375) if "S_rect" in text else (None, None))
+
+
+def test_points_give_back_the_pixel_grid_and_colours(tmp_path):
+    rng = np.random.default_rng(0)
+    disp = rng.uniform(5, 60, (12, 17)).astype(np.float32)
+    disp[3, 4] = np.inf
+    image = rng.integers(0, 256, (12, 17, 3)).astype(np.float32)
+    c = Calibration(500.0, 8.5, 5.5, 0.12, 2.0).for_image(17, 12)
+    write_ply(tmp_path / "p.ply", *c.points(disp, image))
+    v = read_ply(tmp_path / "p.ply")
+    assert len(v) == 12 * 17 - 1
+    u = c.focal * v["x"] / v["z"] + c.cx
+    row = c.focal * v["y"] / v["z"] + c.cy
+    uu, vv = np.round(u).astype(int), np.round(row).astype(int)
+    assert np.abs(u - uu).max() < 1e-3 and np.abs(row - vv).max() < 1e-3
+    assert np.allclose(v["z"], c.focal * c.baseline / (disp[vv, uu] + c.doffs), rtol=1e-6)
+    assert np.array_equal(np.stack([v["red"], v["green"], v["blue"]], 1), image[vv, uu].astype(np.uint8))
+
+
+def test_max_depth_removes_points():
+    c = Calibration(100.0, 0.0, 0.0, 1.0).for_image(3, 1)
+    xyz, rgb = c.points(np.array([[10.0, 50.0, 200.0]]), np.zeros((1, 3, 3)), max_depth=5.0)
+    assert np.allclose(xyz[:, 2], [2.0, 0.5])  # 100 * 1 / 10 = 10 m is beyond 5 m
+
+
+def test_resized_calibration_scales_with_the_image(tmp_path):
+    (tmp_path / "calib.txt").write_text(MIDDLEBURY_CALIB)
+    quarter = Calibration.from_file(tmp_path / "calib.txt").resized(741, 497)
+    assert quarter.focal == pytest.approx(3979.911 / 4, rel=1e-3) and quarter.doffs == pytest.approx(124.343 / 4,
+                                                                                                      rel=1e-3)
+    with pytest.raises(CalibrationError, match="aspect ratio"):
+        quarter.resized(741, 300)
+
+
+def test_depth_png_is_millimetres(tmp_path):
+    write_depth(tmp_path / "d.png", np.array([[1.2345, np.inf]], np.float32))
+    import cv2
+
+    raw = cv2.imread(str(tmp_path / "d.png"), cv2.IMREAD_UNCHANGED)
+    assert raw.dtype == np.uint16 and raw.tolist() == [[1234 if raw[0, 0] == 1234 else 1235, 0]]
+
+
+# --- icvp-infer --depth / --ply ---
+
+@pytest.fixture(scope="module")
+def model(reference_onnx):
+    return str(reference_onnx["general"])
+
+
+def test_cli_writes_depth_and_ply_matching_the_disparity(tmp_path, model):
+    r = runner.invoke(app, [LEFT, RIGHT, "-o", str(tmp_path / "d.pfm"), "--model", model, "--focal", "300",
+                            "--baseline", "0.1", "--depth", str(tmp_path / "z.npy"), "--ply", str(tmp_path / "p.ply"),
+                            "--lr-check", "1", "--provider", "cpu"])
+    assert r.exit_code == 0, r.output
+    disp, z = sio.read_pfm(tmp_path / "d.pfm"), np.load(tmp_path / "z.npy")
+    valid = np.isfinite(disp)
+    assert 0 < valid.sum() < disp.size  # the left-right check removed some pixels
+    assert np.allclose(z[valid], 300 * 0.1 / disp[valid], rtol=1e-5) and np.isinf(z[~valid]).all()
+    assert len(read_ply(tmp_path / "p.ply")) == int((valid & (disp > 0)).sum())
+
+
+def test_cli_resized_run_keeps_the_input_calibration(tmp_path, model):
+    """--scale changes what the network sees; disparity, and so depth, stay in input pixels."""
+    (tmp_path / "calib.txt").write_text("cam0=[300 0 71.5; 0 300 47.5; 0 0 1]\ndoffs=2\nbaseline=100\n"
+                                        "width=144\nheight=96\n")
+    r = runner.invoke(app, [LEFT, RIGHT, "-o", str(tmp_path / "d.npy"), "--model", model, "--calib",
+                            str(tmp_path / "calib.txt"), "--depth", str(tmp_path / "z.pfm"), "--scale", "0.5"])
+    assert r.exit_code == 0, r.output
+    disp, z = np.load(tmp_path / "d.npy"), sio.read_pfm(tmp_path / "z.pfm")
+    assert disp.shape == z.shape == (96, 144)
+    assert np.allclose(z, 300 * 0.1 / (disp + 2), rtol=1e-5)
+
+
+@pytest.mark.parametrize("content,message", [
+    ("", "neither a Middlebury calib.txt"),
+    ("hello world\n", "neither a Middlebury calib.txt"),
+    ("cam0=[300 0 71.5; 0 300 47.5; 0 0 1]\n", "lacks baseline"),
+    ("cam0=[300 0 71.5; 0 300 47.5; 0 0 1]\nbaseline=100\nwidth=640\nheight=480\n", "is for 640x480 images"),
+    ("cam0=[300 0 71.5; 0 300 47.5; 0 0 1]\nbaseline=0\n", "baseline must be positive"),
+    ("cam0=[300 0 71.5; 0 300]\nbaseline=100\n", "cam0 needs 9 numbers"),
+    ("P2: 1 2 3\nP3: 4 5 6\n", "P2 needs 12 numbers"),
+])
+def test_bad_calibration_is_one_line_and_writes_nothing(tmp_path, model, content, message):
+    calib = tmp_path / "calib.txt"
+    calib.write_bytes(content.encode())
+    out = tmp_path / "out"
+    out.mkdir()
+    r = runner.invoke(app, [LEFT, RIGHT, "-o", str(out / "d.pfm"), "--model", model, "--calib", str(calib),
+                            "--depth", str(out / "z.pfm"), "--ply", str(out / "p.ply")])
+    assert r.exit_code != 0 and "Traceback" not in r.output
+    assert [line for line in r.output.splitlines() if "error:" in line] == [
+        next(line for line in r.output.splitlines() if message in line)]
+    assert list(out.iterdir()) == []
+
+
+def test_depth_without_calibration_is_a_usage_error(tmp_path, model):
+    r = runner.invoke(app, [LEFT, RIGHT, "-o", str(tmp_path / "d.pfm"), "--model", model, "--depth",
+                            str(tmp_path / "z.pfm")])
+    assert r.exit_code == 2 and "need a calibration" in r.output and not list(tmp_path.iterdir())
+
+
+@pytest.mark.skipif(not MOTORCYCLE.is_dir(), reason="shared Middlebury pair not present")
+def test_motorcycle_depth_from_its_calibration():
+    """The pair's own calibration (meta.json, quarter size): ground-truth disparity gives depths
+    of 2-8 m, the range of the scene (a motorcycle a few metres in front of the rig)."""
+    c = json.loads((MOTORCYCLE / "meta.json").read_text())["calib"]
+    cal = Calibration(c["f"], c["cx"], c["cy"], c["baseline_mm"] / 1000, c["doffs"])
+    z = cal.depth(np.load(MOTORCYCLE / "disp.npy"))
+    finite = z[np.isfinite(z)]
+    assert 1.5 < np.percentile(finite, 1) and np.percentile(finite, 99) < 8.0

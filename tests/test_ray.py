@@ -1,0 +1,78 @@
+"""--engine ray on a local Ray with 2 CPUs (one instance for the module): the same files as the
+local engine, failures reported, --skip-existing rewrites nothing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from icvp_infer import io as sio
+from icvp_infer.cli.infer import app
+
+from .conftest import write_rgb
+
+ray = pytest.importorskip("ray")
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    yield
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def model(reference_onnx):
+    return str(reference_onnx["general"])
+
+
+def pair_folders(root, reference_pair):
+    """Four good pairs of three sizes, one corrupt right image, one left image without a right."""
+    left, right = reference_pair
+    (root / "L").mkdir()
+    (root / "R").mkdir()
+    crops = {"a": np.s_[:, :], "b": np.s_[:80, :120], "c": np.s_[10:90, :], "d": np.s_[:, 20:140],
+             "bad": np.s_[:, :], "lonely": np.s_[:, :]}
+    for name, crop in crops.items():
+        write_rgb(root / "L" / f"{name}.png", left[crop])
+        if name != "lonely":
+            write_rgb(root / "R" / f"{name}.png", right[crop])
+    (root / "R" / "bad.png").write_bytes(b"not a png")
+    return root / "L", root / "R"
+
+
+def test_ray_writes_what_local_writes(tmp_path, model, reference_pair, local_ray):
+    left_dir, right_dir = pair_folders(tmp_path, reference_pair)
+    common = [str(left_dir), str(right_dir), "--model", model, "--provider", "cpu", "--lr-check", "1"]
+    local = runner.invoke(app, [*common, "-o", str(tmp_path / "local"), "--mask", str(tmp_path / "lm")])
+    on_ray = runner.invoke(app, [*common, "-o", str(tmp_path / "ray"), "--mask", str(tmp_path / "rm"),
+                                 "--engine", "ray", "--workers", "2"])
+    for r in (local, on_ray):
+        assert r.exit_code == 1, r.output
+        assert "bad.png: cannot decode" in r.output and "lonely.png: no right image" in r.output
+        assert "4 of 6 pairs written" in r.output and "Traceback" not in r.output
+    assert "on 1 Ray node" in on_ray.output
+    names = sorted(p.name for p in (tmp_path / "local").iterdir())
+    assert names == ["a.pfm", "b.pfm", "c.pfm", "d.pfm"] == sorted(p.name for p in (tmp_path / "ray").iterdir())
+    for name in names:
+        assert np.array_equal(sio.read_pfm(tmp_path / "local" / name), sio.read_pfm(tmp_path / "ray" / name),
+                              equal_nan=True)
+        png = name.replace(".pfm", ".png")
+        assert (tmp_path / "lm" / png).read_bytes() == (tmp_path / "rm" / png).read_bytes()
+
+    before = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "ray").iterdir()}
+    again = runner.invoke(app, [*common, "-o", str(tmp_path / "ray"), "--mask", str(tmp_path / "rm"),
+                                "--engine", "ray", "--skip-existing"])
+    assert again.exit_code == 1 and "0 of 6 pairs written" in again.output and "4 already there" in again.output
+    assert {p.name: p.stat().st_mtime_ns for p in (tmp_path / "ray").iterdir()} == before
+
+
+def test_ray_plan_fills_the_cores_without_oversubscribing():
+    from icvp_infer.distributed import plan_workers
+
+    assert plan_workers(2, 0, False, None, None) == (1, 2)
+    assert plan_workers(64, 0, False, None, None) == (16, 4)
+    assert plan_workers(16, 0, False, 2, None) == (2, 8)
+    assert plan_workers(32, 4, True, None, None) == (4, 8)

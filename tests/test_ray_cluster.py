@@ -1,0 +1,33 @@
+"""--engine ray on a two-node cluster on this machine: the work lands on both nodes."""
+
+from __future__ import annotations
+
+import pytest
+
+from icvp_infer.batch import Outputs, PairOptions, plan
+from icvp_infer.distributed import RayOptions, run_batch_ray
+
+from .conftest import write_rgb
+
+ray = pytest.importorskip("ray")
+cluster_utils = pytest.importorskip("ray.cluster_utils")
+
+
+def test_work_lands_on_both_nodes(tmp_path, reference_onnx, reference_pair):
+    cluster = cluster_utils.Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
+    cluster.add_node(num_cpus=1)
+    try:
+        ray.init(address=cluster.address, log_to_driver=False, configure_logging=False)
+        for side, img in (("L", reference_pair[0]), ("R", reference_pair[1])):
+            (tmp_path / side).mkdir()
+            for i in range(6):
+                write_rgb(tmp_path / side / f"{i}.png", img)
+        jobs, problems = plan(str(tmp_path / "L"), str(tmp_path / "R"), Outputs(tmp_path / "out"))
+        report = run_batch_ray(str(reference_onnx["general"]), jobs, PairOptions(),
+                               RayOptions(workers=2, threads=1, matcher_kwargs={"providers": ["cpu"]}),
+                               problems=problems)
+    finally:
+        ray.shutdown()
+        cluster.shutdown()
+    assert report.ok and len(report.written) == 6
+    assert len(report.nodes) == 2 and all(n >= 1 for n in report.nodes.values()), report.nodes

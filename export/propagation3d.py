@@ -93,8 +93,8 @@ class Propagation3D(nn.Module):
         applies, as in the whole-image computation. Only one strip of the upsampled volume,
         of its concatenation with the correlation volume and of the fused volume exists at a
         time: the largest tensors of the network shrink by about the number of strips.
-        (Recomputing the correlation per strip instead of slicing it saved little more and
-        cost time.)
+        (Recomputing the correlation per strip instead of slicing it was worse on OpenVINO in
+        both memory and time; see benchmarks/README.md.)
 
         x: (N, C, D/2, h6, w6) volume at 1/6; volume: (N, G, D, h, w) correlation volume at
         1/3 (h = 2 * h6, or 2 * h6 - 1 for odd sizes in eager mode). Strip boundaries are even

@@ -192,3 +192,15 @@ def test_motorcycle_depth_from_its_calibration():
     z = cal.depth(np.load(MOTORCYCLE / "disp.npy"))
     finite = z[np.isfinite(z)]
     assert 1.5 < np.percentile(finite, 1) and np.percentile(finite, 99) < 8.0
+
+
+@pytest.mark.skipif(not MOTORCYCLE.is_dir(), reason="shared Middlebury pair not present")
+def test_eval_reports_depth_errors_where_there_is_a_calibration(tmp_path):
+    from icvp_infer.cli.evaluate import app as eval_app
+
+    r = runner.invoke(eval_app, ["--dataset", "folder", "--root", str(MOTORCYCLE), "--baseline", "sgbm",
+                                 "--only-baseline", "--json", str(tmp_path / "r.json")])
+    assert r.exit_code == 0, r.output
+    assert "depth AbsRel | depth RMSE (m)" in r.output
+    filled = json.loads((tmp_path / "r.json").read_text())["SGBM hole-filled"]["mean"]
+    assert 0 < filled["depth_abs_rel"] < 0.2 and 0 < filled["depth_rmse"] < 1.0

@@ -76,3 +76,14 @@ def test_ray_plan_fills_the_cores_without_oversubscribing():
     assert plan_workers(64, 0, False, None, None) == (16, 4)
     assert plan_workers(16, 0, False, 2, None) == (2, 8)
     assert plan_workers(32, 4, True, None, None) == (4, 8)
+
+
+def test_missing_ray_names_the_extra(tmp_path, model, reference_pair, monkeypatch):
+    import sys
+
+    left_dir, right_dir = pair_folders(tmp_path, reference_pair)
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    r = runner.invoke(app, [str(left_dir), str(right_dir), "-o", str(tmp_path / "o"), "--model", model,
+                            "--engine", "ray"])
+    assert r.exit_code == 2 and 'pip install "icvp-infer[ray]"' in r.output and "Traceback" not in r.output
+    assert not any((tmp_path / "o").iterdir())

@@ -13,6 +13,7 @@ import stat
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -98,6 +99,27 @@ def test_allocation_failure_is_one_line(tmp_path, model, monkeypatch):
     monkeypatch.setattr("icvp_infer.backends.OrtEngine.run", fail)
     line = one_line_error(invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model))
     assert "out of memory" in line and "--scale" in line
+
+
+def test_huge_size_option_fails_before_resizing(tmp_path, model):
+    line = one_line_error(invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, "--size", "20000x20000"))
+    assert "resized to 20000x20000 needs about" in line and "--scale" in line
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("size", [(144, 240), (240, 384)])
+def test_memory_rule_holds_at_small_sizes(size):
+    """The peak the runtime estimates is what a fresh process measures (bundled tiny model,
+    default path), within 15 % + 40 MB; icvp-bench measures it the same way at large sizes."""
+    from icvp_infer.benchmarks.bench import Model, Settings, measure
+    from icvp_infer.models import bundled_model
+
+    matcher = StereoMatcher(bundled_model())
+    row = measure(Model("bundled", onnx=bundled_model()), "default", f"{size[0]}x{size[1]}",
+                  Settings(runs=1, warmup=0), Path("."))
+    assert row.status == "ok", row.reason
+    estimate = matcher.estimate_memory_mb(*size)
+    assert abs(row.memory_mb - estimate) <= 0.15 * estimate + 40, (row.memory_mb, estimate)
 
 
 def test_max_memory_values():

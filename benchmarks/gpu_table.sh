@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The GPU table in one prepared run (fits in 10 minutes on one H100/RTX-class GPU):
-# torch-cuda, ort-cuda and ort-tensorrt (where present), fp32 and fp16, at the paper's sizes.
+# the authors' eager code path and ours on CUDA, ort-cuda and ort-tensorrt (where present), fp32 and
+# fp16, at the paper's sizes.
 # Usage on a machine with an NVIDIA GPU, from the repository root:
 #   bash benchmarks/gpu_table.sh [OUT_DIR]
 # It installs onnxruntime-gpu in place of onnxruntime (and pynvml for device memory) when
@@ -17,7 +18,7 @@ nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$out
 for precision in fp32 fp16; do
   flag=""; [ "$precision" = fp16 ] && flag="--fp16"
   icvp-bench --variant paper --variant general --variant tiny \
-    --backend torch-cuda --backend ort-cuda --backend ort-tensorrt \
+    --backend torch-authors-cuda --backend torch-cuda --backend ort-cuda --backend ort-tensorrt \
     --resolution 512x960 --resolution 540x960 --runs 10 --warmup 3 $flag \
     --json "$out/gpu_$precision.json" > "$out/gpu_$precision.md"
   cat "$out/gpu_$precision.md"

@@ -39,6 +39,7 @@ class BenchBackend:
 BACKENDS: dict[str, BenchBackend] = {
     "torch-authors": BenchBackend("torch", "the authors' eager code path (5-D trilinear resize + softmax)",
                                   authors=True),
+    "torch-authors-cuda": BenchBackend("torch", "the authors' eager code path on CUDA", device="cuda", authors=True),
     "torch-cpu": BenchBackend("torch", "this package's eager model on CPU"),
     "torch-cuda": BenchBackend("torch", "this package's eager model on CUDA", device="cuda"),
     "default": BenchBackend("engine", "StereoMatcher with no provider named (what icvp-infer runs)"),

@@ -92,7 +92,10 @@ def _run(ray, model_path, jobs, options, ray_options, skip_existing, problems, p
     report = BatchReport(failures=list(problems))
     todo = []
     for job in jobs:
-        (report.skipped.append(str(job.pair.left)) if skip_existing and done(job) else todo.append(job))
+        if skip_existing and done(job):
+            report.skipped.append(str(job.pair.left))
+        else:
+            todo.append(job)
     if not todo:
         return report
     resources = ray.cluster_resources()

@@ -43,6 +43,24 @@ def reference_onnx(tmp_path_factory) -> dict[str, Path]:
     return out
 
 
+@pytest.fixture(scope="session")
+def model(reference_onnx) -> str:
+    """The small ``general`` reference graph: the CLI tests' model (fast, max disparity 96)."""
+    return str(reference_onnx["general"])
+
+
+LEFT, RIGHT = str(FIXTURES / "left.png"), str(FIXTURES / "right.png")
+
+
+def invoke_infer(*args):
+    """``icvp-infer`` in process (Typer's CliRunner), every argument as a string."""
+    from typer.testing import CliRunner
+
+    from icvp_infer.cli.infer import app
+
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
 def write_rgb(path: Path, rgb: np.ndarray) -> Path:
     import cv2
 

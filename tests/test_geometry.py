@@ -13,10 +13,9 @@ from icvp_infer import io as sio
 from icvp_infer.cli.infer import app
 from icvp_infer.geometry import Calibration, CalibrationError, write_depth, write_ply
 
-from .conftest import FIXTURES
+from .conftest import FIXTURES, LEFT, RIGHT
 
 runner = CliRunner()
-LEFT, RIGHT = str(FIXTURES / "left.png"), str(FIXTURES / "right.png")
 MOTORCYCLE = FIXTURES.parents[2] / "shared" / "data" / "middlebury2014_motorcycle_q"
 
 # Middlebury 2014 Motorcycle's calib.txt (full size) and KITTI calibration files.
@@ -125,11 +124,6 @@ def test_depth_png_is_millimetres(tmp_path):
 
 
 # --- icvp-infer --depth / --ply ---
-
-@pytest.fixture(scope="module")
-def model(reference_onnx):
-    return str(reference_onnx["general"])
-
 
 def test_cli_writes_depth_and_ply_matching_the_disparity(tmp_path, model):
     r = runner.invoke(app, [LEFT, RIGHT, "-o", str(tmp_path / "d.pfm"), "--model", model, "--focal", "300",

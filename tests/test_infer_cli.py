@@ -12,21 +12,12 @@ import pytest
 from typer.testing import CliRunner
 
 from icvp_infer import io as sio
-from icvp_infer.cli.infer import app
 
-from .conftest import FIXTURES, write_rgb
+from .conftest import FIXTURES, LEFT, RIGHT, write_rgb
+from .conftest import invoke_infer as invoke
 
 runner = CliRunner()
-LEFT, RIGHT = str(FIXTURES / "left.png"), str(FIXTURES / "right.png")
 
-
-@pytest.fixture(scope="module")
-def model(reference_onnx):
-    return str(reference_onnx["general"])
-
-
-def invoke(*args):
-    return runner.invoke(app, [str(a) for a in args])
 
 
 def test_formats_agree(tmp_path, model):

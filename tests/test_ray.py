@@ -23,11 +23,6 @@ def local_ray():
     ray.shutdown()
 
 
-@pytest.fixture(scope="module")
-def model(reference_onnx):
-    return str(reference_onnx["general"])
-
-
 def pair_folders(root, reference_pair):
     """Four good pairs of three sizes, one corrupt right image, one left image without a right."""
     left, right = reference_pair

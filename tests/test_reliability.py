@@ -22,23 +22,14 @@ from typer.testing import CliRunner
 import icvp_infer.runtime as runtime
 from icvp_infer import StereoMatcher
 from icvp_infer import io as sio
-from icvp_infer.cli.infer import app
 from icvp_infer.errors import MemoryLimitError, ModelError
 from icvp_infer.memory import parse_max_memory
 
-from .conftest import FIXTURES, write_rgb
+from .conftest import LEFT, RIGHT, write_rgb
+from .conftest import invoke_infer as invoke
 
 runner = CliRunner()
-LEFT, RIGHT = str(FIXTURES / "left.png"), str(FIXTURES / "right.png")
 
-
-@pytest.fixture(scope="module")
-def model(reference_onnx):
-    return str(reference_onnx["general"])
-
-
-def invoke(*args):
-    return runner.invoke(app, [str(a) for a in args])
 
 
 def one_line_error(result, code: int = 1) -> str:

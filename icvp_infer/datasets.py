@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .geometry import Calibration, calibration_entries
+from .geometry import Calibration, CalibrationError, calibration_entries
 from .io import ImageError, read_disparity, read_pfm, read_png16
 
 DATASETS = ("sceneflow", "kitti2015", "kitti2012", "middlebury", "eth3d", "folder")
@@ -40,10 +40,17 @@ class Sample:
     calibration: Calibration | None = None  # for depth errors, where the dataset has one
 
 
-def _calibration(scene: Path) -> Calibration | None:
-    """``calib.txt`` of the scene, else ``meta.json``'s ``calib`` entry, else None."""
-    if (scene / "calib.txt").is_file():
-        return Calibration.from_file(scene / "calib.txt")
+def _calibration(scene: Path, entries: dict[str, str] | None = None) -> Calibration | None:
+    """The scene's calibration: from its ``calib.txt`` (``entries``, when already read), else from
+    ``meta.json``'s ``calib`` entry; None where there is none or it is unusable (the scene is
+    then evaluated without depth errors)."""
+    if entries is None and (scene / "calib.txt").is_file():
+        entries = calibration_entries((scene / "calib.txt").read_text())
+    if entries:
+        try:
+            return Calibration.from_entries(entries, scene / "calib.txt")
+        except CalibrationError:
+            return None
     if (scene / "meta.json").is_file():
         c = json.loads((scene / "meta.json").read_text()).get("calib")
         if c:
@@ -87,7 +94,7 @@ def _scene_folders(root: Path, left: str, right: str, gt: str, mask: str | None)
             continue
         info = calibration_entries((scene / "calib.txt").read_text()) if (scene / "calib.txt").is_file() else {}
         noc = _mask_png(scene / mask) if mask else None
-        yield Sample(scene.name, scene / left, scene / right, read_pfm(gt_path), noc, info, _calibration(scene))
+        yield Sample(scene.name, scene / left, scene / right, read_pfm(gt_path), noc, info, _calibration(scene, info))
 
 
 def _sceneflow(root: Path) -> Iterator[Sample]:

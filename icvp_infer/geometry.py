@@ -57,6 +57,11 @@ class Calibration:
             entries = calibration_entries(path.read_text())
         except (OSError, UnicodeDecodeError) as exc:
             raise CalibrationError(f"cannot read calibration {path}: {getattr(exc, 'strerror', None) or exc}") from None
+        return cls.from_entries(entries, path)
+
+    @classmethod
+    def from_entries(cls, entries: dict[str, str], path: str | os.PathLike[str] = "calibration") -> Calibration:
+        """The calibration in a file's ``calibration_entries`` (``path`` names it in errors)."""
         try:
             if "cam0" in entries:
                 return cls._middlebury(entries)

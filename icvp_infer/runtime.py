@@ -139,7 +139,7 @@ class StereoMatcher:
         budget = self.max_memory if isinstance(self.max_memory, (int, float)) else available_mb()
         if need is None or budget is None or need <= budget:
             return target
-        fixed = self.memory_rule.estimate_mb(0, 0, self.max_disp, batch)
+        fixed = self.memory_rule.base_mb
         ratio = math.sqrt(max(budget - fixed, 0.0) / max(need - fixed, 1e-9))
         fitted = None
         while ratio > 0.02:

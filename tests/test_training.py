@@ -11,9 +11,11 @@ import pytest
 
 from icvp_infer.io import read_image, read_pfm
 from training.prepare_aloe import third_size
-from training.scenes import SceneConfig, SceneGenerator
+from training.scenes import Layer, SceneConfig, SceneGenerator
 
 ALOE = Path(__file__).resolve().parents[1] / "data" / "middlebury2006_aloe_third"
+#: Layered scenes of textured matte layers only: the ones a warp test can check everywhere.
+TEXTURED = {"driving": 0.0, "plain": 0.0, "glossy": 0.0}
 
 
 def _photo() -> list[np.ndarray]:
@@ -56,25 +58,109 @@ def test_near_range_sets_how_near_scenes_are():
 def test_ground_truth_is_exact_for_a_single_plane():
     """One slanted, textured plane and no augmentation: the right view warped by the ground truth
     reproduces the left view (up to interpolation) better than disparities 0.5 or 2 px off."""
-    cfg = SceneConfig(height=64, width=96, max_disp=32, min_layers=0, max_layers=0, augment=False)
+    cfg = SceneConfig(height=64, width=96, max_disp=32, min_layers=0, max_layers=0, augment=False, **TEXTURED)
     gen = SceneGenerator(cfg, seed=7, photos=_photo())
     for _ in range(8):
         left, right, disp = gen.sample()
         exact = np.nanmedian(_warp_error(left, right, disp))
         half = np.nanmedian(_warp_error(left, right, disp + 0.5))
         off = np.nanmedian(_warp_error(left, right, disp + 2.0))
-        assert exact < 2.5 and exact < 0.75 * half and off > 2 * exact + 2.0, (exact, half, off)
+        # 4 grey levels: the right view is interpolated once when rendered and once when warped back
+        assert exact < 4.0 and exact < 0.75 * half and off > 2 * exact + 2.0, (exact, half, off)
 
 
-def test_ground_truth_is_exact_off_occlusions_with_layers():
-    """Many layers (occlusions, thin strips): most pixels match exactly under the ground truth."""
-    cfg = SceneConfig(height=96, width=128, max_disp=48, min_layers=6, max_layers=9, augment=False)
-    gen = SceneGenerator(cfg, seed=11, photos=_photo())
-    left, right, disp = gen.sample()
-    err = _warp_error(left, right, disp)
-    good = np.nanmean(err < 4.0)
-    assert good > 0.8, good
-    assert np.nanmean(_warp_error(left, right, disp + 3.0) < 4.0) < good - 0.2
+def _visible(disp: np.ndarray, disp_right: np.ndarray) -> np.ndarray:
+    """Left pixels the right view sees: the right disparity at x - d is d (within 1 px)."""
+    h, w = disp.shape
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    seen = cv2.remap(disp_right, xx - disp, yy, cv2.INTER_NEAREST, borderValue=-1)
+    return (np.abs(seen - disp) < 1.0) & (xx - disp >= 0)
+
+
+def test_nearest_surface_wins_in_both_views():
+    """Z-buffer: two crossing planes, either drawing order; each view shows the nearer one."""
+    cfg = SceneConfig(height=32, width=64, max_disp=32, augment=False)
+    gen = SceneGenerator(cfg, seed=0, photos=_photo())
+    h, lw = 32, 64 + 32
+    full = np.ones((h, lw), np.float32)
+    flat = Layer(np.full((h, lw, 3), 50, np.float32), full, (10.0, 0.0, 0.0))
+    slanted = Layer(np.full((h, lw, 3), 200, np.float32), full, (4.0, 0.2, 0.0))  # crosses d = 10 at x = 30
+    yy, xx = np.mgrid[0:h, 0:64].astype(np.float32)
+    for layers in ([flat, slanted], [slanted, flat]):
+        left, right, disp, disp_right = gen.render(layers)
+        np.testing.assert_allclose(disp, np.maximum(10.0, 4.0 + 0.2 * xx), atol=1e-4)
+        off_tie = np.abs(4.0 + 0.2 * xx - 10.0) > 1e-3
+        assert (left[..., 0] == np.where(4.0 + 0.2 * xx > 10.0, 200, 50))[off_tie].all()
+        # right view: the slanted plane at right x has d = (4 + 0.2 x_r) / 0.8
+        np.testing.assert_allclose(disp_right, np.maximum(10.0, (4.0 + 0.2 * xx) / 0.8), atol=1e-3)
+
+
+def test_driving_scenes_are_exact_where_visible():
+    """Road scenes (ground plane, walls, poles, cars, sky): where the right view sees a left pixel,
+    the right view warped by the ground truth reproduces it; the ground recedes to a horizon."""
+    cfg = SceneConfig(height=96, width=160, max_disp=64, augment=False, driving=1.0, plain=0.0, glossy=0.0)
+    gen = SceneGenerator(cfg, seed=5, photos=_photo())
+    exact, shifted = [], []
+    for _ in range(4):
+        left, right, disp, disp_right = gen.render(gen.layers())
+        assert np.isfinite(disp).all() and disp.min() >= 0 and disp.max() < 63
+        visible = _visible(disp, disp_right)
+        err = _warp_error(left, right, disp)[visible]
+        # below 4 grey levels off the edges of strongly slanted, aliased textures (walls)
+        assert visible.mean() > 0.5 and np.nanmedian(err) < 1.5 and np.nanmean(err < 4.0) > 0.75
+        exact.append(np.nanmedian(err))
+        shifted.append(np.nanmedian(_warp_error(left, right, disp + 3.0)[visible]))
+        rows = np.median(disp, axis=1)
+        assert rows[-1] > rows[len(rows) // 4] + 5  # the bottom of the image is the nearest ground
+    assert np.mean(shifted) > 2 * np.mean(exact) + 1.0, (exact, shifted)
+
+
+def test_layered_scenes_are_exact_where_visible():
+    """Layered scenes with thin structures in front: exact on every pixel the right view sees."""
+    cfg = SceneConfig(height=96, width=128, max_disp=48, min_layers=6, max_layers=9, augment=False,
+                      thin_front=1.0, **TEXTURED)
+    gen = SceneGenerator(cfg, seed=2, photos=_photo())
+    for _ in range(4):
+        left, right, disp, disp_right = gen.render(gen.layers())
+        visible = _visible(disp, disp_right)
+        err = _warp_error(left, right, disp)[visible]
+        assert np.nanmedian(err) < 3.0 and np.nanmean(err < 4.0) > 0.8
+        assert np.nanmedian(_warp_error(left, right, disp + 3.0)[visible]) > np.nanmedian(err) + 5.0
+
+
+def test_thin_structures_reach_large_disparities():
+    """With far layers only (near_range 0.15..0.3), the thin structure in front lies at 0.4..0.97 x
+    max disparity, and it is thin: most of it is within 3 px of its edge."""
+    cfg = SceneConfig(height=96, width=160, max_disp=96, near_range=(0.15, 0.3), thin_front=1.0, driving=0.0)
+    gen = SceneGenerator(cfg, seed=4, photos=_photo())
+    found = 0
+    for _ in range(8):
+        near = gen.sample()[2] > 0.35 * 96
+        if near.sum() > 20:
+            found += 1
+            eroded = cv2.erode(near.astype(np.uint8), np.ones((7, 7), np.uint8))
+            assert eroded.sum() < 0.5 * near.sum()
+    assert found >= 4
+
+
+def test_specular_highlight_follows_its_own_disparity():
+    """A glossy plane: the highlight changes the views, not the ground truth, and it sits at a
+    smaller disparity than the surface under it (0.2..1.0 x), so on other surface points."""
+    cfg = SceneConfig(height=64, width=128, max_disp=64, augment=False)
+    h, lw = 64, 128 + 64
+    full = np.ones((h, lw), np.float32)
+    texture = np.full((h, lw, 3), 40, np.float32)
+    for seed in range(4):
+        matte = SceneGenerator(cfg, seed=seed, photos=_photo()).render([Layer(texture, full, (30.0, 0.0, 0.0))])
+        glossy = SceneGenerator(cfg, seed=seed, photos=_photo()).render(
+            [Layer(texture, full, (30.0, 0.0, 0.0), gloss=150.0)])
+        np.testing.assert_array_equal(glossy[2], matte[2])
+        bump_l, bump_r = (glossy[i][..., 0] - matte[i][..., 0] for i in (0, 1))
+        assert bump_l.max() > 50 and bump_r.max() > 50
+        x_l = np.unravel_index(bump_l.argmax(), bump_l.shape)[1]
+        x_r = np.unravel_index(bump_r.argmax(), bump_r.shape)[1]
+        if 0 < x_r < 127:  # peak inside the right view
+            assert 0.2 * 30 - 1 <= x_l - x_r <= 30 + 1
 
 
 def test_third_size_block_mean():

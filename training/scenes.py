@@ -1,16 +1,25 @@
 """Procedural stereo scenes with exact ground truth.
 
-A scene is a stack of layers in left-image coordinates: a slanted background plane and
-textured shapes, each with a planar disparity d(x, y) = a + b*x + c*y (pixels). Layers are
-composited far to near (painter's algorithm). The right view is rendered by mapping each
-right pixel back to its left coordinate, which for a planar layer is exact:
-x_r = x_l - d(x_l, y)  =>  x_l = (x_r + a + c*y) / (1 - b). Near layers drawn later
-occlude far ones in both views, so occlusions are geometrically consistent.
+A scene is a set of opaque planar layers in left-image coordinates, each with a texture, a
+mask and a planar disparity d(x, y) = a + b*x + c*y (pixels). The right view of a layer maps
+each right pixel back to its left coordinate, which for a plane is exact:
+x_r = x_l - d(x_l, y)  =>  x_l = (x_r + a + c*y) / (1 - b). Both views are composited with a
+z-buffer on disparity (the nearest surface wins in each view), so occlusions, intersections of
+slanted layers and the ground truth are geometrically consistent.
 
-Shapes: ellipses, polygons, boxes (half of them see-through: lattices or holes) and thin
-curved strips. Textures: crops of the photographs that ship inside scikit-image (never its
-Middlebury motorcycle pair, one of the held-out test pairs of ../shared/data and data/) and
-procedural noise, stripes and checks.
+Scene kinds:
+- ``layered``: a slanted background and 3..9 shapes (ellipses, polygons, boxes, half of them
+  see-through: lattices or holes; thin curved strips), sometimes a thin branching structure or
+  a fine lattice in front at up to the full max disparity.
+- ``driving``: a ground plane receding to a horizon, an untextured sky, side walls receding to
+  the vanishing point, vertical poles and cars as slanted boxes, standing on the ground.
+
+Textures: crops of the photographs that ship inside scikit-image (never its Middlebury
+motorcycle pair, one of the held-out test pairs of ../shared/data and data/), procedural noise,
+stripes and checks, smoothly shaded untextured surfaces and low-contrast versions of the others.
+Glossy layers carry a specular highlight whose disparity differs from the surface's, so it sits
+on different surface points in the two views. Photometric augmentation: exposure, white balance,
+gamma, blur and sensor noise, different between the views; occlusion patches (HITNet).
 """
 
 from __future__ import annotations
@@ -54,11 +63,30 @@ class SceneConfig:
     #: max disparity 192 should mostly see the smaller disparities of real scenes too.
     near_range: tuple[float, float] = (0.3, 0.95)
     augment: bool = True  # photometric and occlusion-patch augmentation (off: views exactly consistent)
+    #: Share of ``driving`` scenes; the rest are ``layered``.
+    driving: float = 0.2
+    #: Share of layered scenes with a thin branching structure or fine lattice in front.
+    thin_front: float = 0.3
+    #: Share of layers with an untextured (smoothly shaded) or low-contrast texture.
+    plain: float = 0.25
+    #: Share of layers with a view-dependent specular highlight.
+    glossy: float = 0.2
+
+
+@dataclass
+class Layer:
+    """One opaque planar surface in left-image coordinates (the layer is ``margin`` px wider
+    than the image, so the right view has content at its right border)."""
+
+    texture: np.ndarray  # (H, W + margin, 3) float32 RGB, 0..255
+    mask: np.ndarray  # (H, W + margin) float32, 1 inside
+    plane: tuple[float, float, float]  # (a, b, c): d = a + b*x + c*y, px
+    gloss: float = 0.0  # peak grey levels of the specular highlight added in each view (0: matte)
 
 
 class SceneGenerator:
     """``sample()`` -> (left, right, disparity): (H, W, 3) uint8 RGB views and (H, W) float32
-    left disparity in pixels (finite everywhere; < max_disp)."""
+    left disparity in pixels (finite everywhere; in [0, max_disp - 1))."""
 
     def __init__(self, cfg: SceneConfig, seed: int, photos: list[np.ndarray] | None = None) -> None:
         self.cfg = cfg
@@ -105,16 +133,43 @@ class SceneGenerator:
             crop = crop[:, ::-1]
         tex = cv2.resize(crop, (w, h), interpolation=cv2.INTER_LINEAR).astype(np.float32)
         if rng.random() < 0.3:
-            tex = tex[:, :, rng.permutation(3)]
+            tex = np.ascontiguousarray(tex[:, :, rng.permutation(3)])
         return tex
 
-    def _texture(self, h: int, w: int) -> np.ndarray:
+    def _shaded(self, h: int, w: int) -> np.ndarray:
+        """An untextured surface: one colour under smooth shading (a linear ramp and a soft
+        radial falloff), with faint grain only."""
+        rng = self.rng
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        colour = rng.uniform(20, 235, 3).astype(np.float32)
+        angle = rng.uniform(0, 2 * np.pi)
+        ramp = (xx * np.cos(angle) + yy * np.sin(angle)) / max(h, w)
+        cx, cy, r = rng.uniform(0, w), rng.uniform(0, h), rng.uniform(0.5, 2.0) * max(h, w)
+        falloff = np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / r**2)
+        shade = 1 + rng.uniform(-0.4, 0.4) * ramp + rng.uniform(0, 0.4) * (falloff - 0.5)
+        tex = colour * shade[..., None] + rng.normal(0, rng.uniform(0.3, 2.0), (h, w, 3))
+        return np.clip(tex, 0, 255).astype(np.float32)
+
+    def _textured(self, h: int, w: int) -> np.ndarray:
         r = self.rng.random()
         if r < 0.6:
             return self._photo(h, w)
         if r < 0.85:
             return self._noise(h, w)
         return self._pattern(h, w)
+
+    def _texture(self, h: int, w: int) -> np.ndarray:
+        rng = self.rng
+        if rng.random() >= self.cfg.plain:
+            return self._textured(h, w)
+        if rng.random() < 0.6:
+            return self._shaded(h, w)
+        tex = self._textured(h, w)  # low contrast: 5..30 % of the texture's contrast
+        mean = tex.mean(axis=(0, 1))
+        return np.clip(mean + (tex - mean) * rng.uniform(0.05, 0.3), 0, 255).astype(np.float32)
+
+    def _gloss(self) -> float:
+        return float(self.rng.uniform(60, 200)) if self.rng.random() < self.cfg.glossy else 0.0
 
     # -- shapes -----------------------------------------------------------------------
     def _mask(self, h: int, w: int) -> np.ndarray:
@@ -149,13 +204,14 @@ class SceneGenerator:
             self._cut_holes(mask)
         return mask.astype(np.float32)
 
-    def _cut_holes(self, mask: np.ndarray) -> None:
+    def _cut_holes(self, mask: np.ndarray, fine: bool = False) -> None:
         """See-through shapes (fences, chairs, spoked wheels): the background shows through holes
-        or between the bars of a lattice, so occlusion boundaries are everywhere (in place)."""
+        or between the bars of a lattice, so occlusion boundaries are everywhere (in place).
+        ``fine``: a lattice of 1..3 px bars every 4..14 px (mesh, grilles)."""
         rng = self.rng
         h, w = mask.shape
-        if rng.random() < 0.5:  # lattice: keep bars of width `bar` every `period` px, one or two ways
-            period, bar = rng.uniform(8, 40), rng.uniform(2, 10)
+        if fine or rng.random() < 0.5:  # lattice: keep bars of width `bar` every `period` px, one or two ways
+            period, bar = (rng.uniform(4, 14), rng.uniform(1, 3)) if fine else (rng.uniform(8, 40), rng.uniform(2, 10))
             angle = rng.uniform(0, np.pi)
             yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
             u = xx * np.cos(angle) + yy * np.sin(angle)
@@ -173,6 +229,34 @@ class SceneGenerator:
                 axes = (int(rng.integers(3, 25)), int(rng.integers(3, 25)))
                 cv2.ellipse(mask, (int(xs[i]), int(ys[i])), axes, rng.uniform(0, 180), 0, 360, 0, -1)
 
+    def _branches(self, h: int, w: int) -> np.ndarray:
+        """A thin branching structure (twigs, a bare tree, cables): a trunk that forks 3..5
+        times, each fork thinner (down to 1 px) and shorter."""
+        rng = self.rng
+        mask = np.zeros((h, w), np.uint8)
+        start = np.array([rng.uniform(0, w), rng.uniform(0.5, 1.1) * h])
+        stack = [(start, rng.uniform(-np.pi * 0.85, -np.pi * 0.15), rng.uniform(0.25, 0.6) * h,
+                  rng.uniform(2, 8), int(rng.integers(3, 6)))]
+        while stack:
+            p, ang, length, width, depth = stack.pop()
+            q = p + length * np.array([np.cos(ang), np.sin(ang)])
+            cv2.line(mask, tuple(int(v) for v in p), tuple(int(v) for v in q), 1, max(1, int(round(width))))
+            if depth > 1:
+                for _ in range(int(rng.integers(2, 4))):
+                    stack.append((q, ang + rng.uniform(-0.9, 0.9), length * rng.uniform(0.5, 0.85),
+                                  width * rng.uniform(0.55, 0.8), depth - 1))
+        return mask.astype(np.float32)
+
+    def _thin_front(self, h: int, w: int) -> np.ndarray:
+        if self.rng.random() < 0.65:
+            return self._branches(h, w)
+        mask = np.zeros((h, w), np.uint8)
+        x0, y0 = self.rng.uniform(0, 0.6, 2) * (w, h)
+        x1, y1 = x0 + self.rng.uniform(0.3, 0.8) * w, y0 + self.rng.uniform(0.4, 1.0) * h
+        cv2.rectangle(mask, (int(x0), int(y0)), (int(x1), int(y1)), 1, -1)
+        self._cut_holes(mask, fine=True)
+        return mask.astype(np.float32)
+
     def _plane(self, near: float, mask: np.ndarray) -> tuple[float, float, float]:
         """Planar disparity, ``near`` at the centre of ``mask`` (H x W), slanted up to 0.3 px/px."""
         rng = self.rng
@@ -183,61 +267,180 @@ class SceneGenerator:
         a = near - b * cx - c * cy
         return a, b, c
 
-    # -- scene ------------------------------------------------------------------------
-    def sample(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _in_range(self, plane: tuple[float, float, float], mask: np.ndarray, near: float) -> tuple[float, float, float]:
+        """``plane``, or the fronto-parallel plane at ``near`` where the visible part of the layer
+        (``mask``, H x W) would leave [0, max_disp - 1)."""
+        h, w = mask.shape
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        a, b, c = plane
+        inside = (a + b * xx + c * yy)[mask > 0]
+        if inside.size and (inside.min() < 0 or inside.max() >= self.cfg.max_disp - 1):
+            return near, 0.0, 0.0
+        return plane
+
+    # -- scenes -----------------------------------------------------------------------
+    def _layered(self) -> list[Layer]:
         cfg, rng = self.cfg, self.rng
         h, w = cfg.height, cfg.width
-        # Layers extend beyond the right border so the right view has content there.
-        margin = cfg.max_disp
-        lw = w + margin
-        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        lw = w + cfg.max_disp
         hi = cfg.max_disp * rng.uniform(*cfg.near_range)
         lo = rng.uniform(0, hi * 0.5)
         n_layers = int(rng.integers(cfg.min_layers, cfg.max_layers + 1))
         levels = np.sort(rng.uniform(lo, hi, n_layers))
-        left = np.zeros((h, w, 3), np.float32)
-        right = np.zeros((h, w, 3), np.float32)
-        disp = np.zeros((h, w), np.float32)
+        layers = []
         for i, near in enumerate([lo, *levels]):
-            tex = self._texture(h, lw)
             mask = np.ones((h, lw), np.float32) if i == 0 else self._mask(h, lw)
-            a, b, c = self._plane(near, mask[:, :w])
-            d_left = (a + b * xx + c * yy).astype(np.float32)
-            inside = d_left[mask[:, :w] > 0]  # only the visible part of the layer must be in range
-            if inside.size and (inside.min() < 0 or inside.max() >= cfg.max_disp - 1):
-                b = c = 0.0
-                d_left = np.full_like(xx, near)
-                a = near
-            # Left view: identity mapping. Right view: x_l = (x_r + a + c*y) / (1 - b).
-            map_x_right = ((xx + a + c * yy) / (1 - b)).astype(np.float32)
-            m_l = mask[:, :w]
-            m_r = cv2.remap(mask, map_x_right, yy, cv2.INTER_NEAREST, borderValue=0)
-            t_r = cv2.remap(tex, map_x_right, yy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-            left = np.where(m_l[..., None] > 0, tex[:, :w], left)
-            right = np.where(m_r[..., None] > 0, t_r, right)
-            disp = np.where(m_l > 0, d_left, disp)
+            plane = self._in_range(self._plane(near, mask[:, :w]), mask[:, :w], near)
+            layers.append(Layer(self._texture(h, lw), mask, plane, self._gloss()))
+        if n_layers and rng.random() < cfg.thin_front:  # thin structure in front, up to the full range
+            near = cfg.max_disp * rng.uniform(max(0.4, cfg.near_range[0]), 0.97)
+            mask = self._thin_front(h, lw)
+            plane = self._in_range(self._plane(near, mask[:, :w]), mask[:, :w], near)
+            layers.append(Layer(self._textured(h, lw), mask, plane))
+        return layers
+
+    def _driving(self) -> list[Layer]:
+        """A road scene: sky, ground plane, side walls, poles and cars (all planes)."""
+        cfg, rng = self.cfg, self.rng
+        h, w = cfg.height, cfg.width
+        lw = w + cfg.max_disp
+        top = cfg.max_disp - 1.5
+        horizon = rng.uniform(0.25, 0.5) * h
+        d_bottom = min(top, cfg.max_disp * rng.uniform(0.15, 0.5))
+        slope = d_bottom / (h - horizon)  # ground: d = slope * (y - horizon), px per row
+        vanish_x = rng.uniform(0.25, 0.75) * w
+        rows = np.arange(h, dtype=np.float32)[:, None]
+        full = np.ones((h, lw), np.float32)
+        layers = [Layer(self._shaded(h, lw), full, (rng.uniform(0, 1.0), 0.0, 0.0))]  # sky at infinity
+        if rng.random() < 0.7:  # a far skyline (buildings, trees) just above the horizon
+            skyline = np.zeros((h, lw), np.float32)
+            heights = cv2.resize(rng.uniform(0.05, 0.3, (1, 12)).astype(np.float32), (lw, 1))[0] * h
+            skyline[rows[:, 0][:, None] > horizon - heights[None, :]] = 1
+            layers.append(Layer(self._textured(h, lw), skyline, (rng.uniform(1, 3), 0.0, 0.0)))
+        ground = np.broadcast_to((rows > horizon).astype(np.float32), (h, lw)).copy()
+        road = self._textured(h, lw) * rng.uniform(0.3, 0.7) if rng.random() < 0.5 else self._shaded(h, lw)
+        for _ in range(int(rng.integers(0, 4))):  # lane markings converging to the vanishing point
+            x_bottom = vanish_x + rng.uniform(-1.5, 1.5) * w
+            cv2.line(road, (int(vanish_x), int(horizon)), (int(x_bottom), h), (230, 230, 230), int(rng.integers(2, 6)))
+        layers.append(Layer(road, ground, (-slope * horizon, 0.0, slope), self._gloss()))
+        for side in (-1, 1):  # walls receding to the vanishing point: d = a + b*x
+            if rng.random() < 0.5:
+                continue
+            edge = 0.0 if side < 0 else float(w - 1)
+            d_edge = min(top, cfg.max_disp * rng.uniform(0.3, 0.7))
+            d_far = rng.uniform(1, 8)
+            inner = vanish_x + side * rng.uniform(0.03, 0.2) * w
+            b = (d_far - d_edge) / (inner - edge)
+            wall = np.zeros((h, lw), np.uint8)
+            height = rng.uniform(0.3, 1.0)
+            pts = np.array([[edge, -h], [inner, horizon - height * 0.3 * h], [inner, horizon + 4],
+                            [edge, horizon + d_edge / slope]], np.int32)
+            cv2.fillPoly(wall, [pts], 1)
+            if side > 0:
+                wall[:, w:] = wall[:, w - 1: w]  # the wall goes on beyond the right border
+            plane = self._in_range((d_edge - b * edge, b, 0.0), wall[:, :w].astype(np.float32), d_edge)
+            layers.append(Layer(self._texture(h, lw), wall.astype(np.float32), plane))
+        for _ in range(int(rng.integers(0, 6))):  # poles and cars standing on the ground
+            foot = rng.uniform(horizon + 3, h * 1.05)
+            d = slope * (foot - horizon)
+            if d >= top:
+                continue
+            x = rng.uniform(0, w)
+            obj = np.zeros((h, lw), np.uint8)
+            if rng.random() < 0.5:  # pole: 0.05..0.2 m wide, a few m tall (scaled with disparity)
+                width = max(1, int(d * rng.uniform(0.05, 0.2)))
+                cv2.rectangle(obj, (int(x), int(foot - d * rng.uniform(4, 12))), (int(x) + width, int(foot)), 1, -1)
+                plane = (d, 0.0, 0.0)
+                texture = self._texture(h, lw)
+            else:  # car: a box 1.5 m tall, 2..4.5 m wide, slanted away from the camera
+                bw, bh = d * rng.uniform(2, 4.5), d * rng.uniform(1.3, 1.7)
+                cv2.rectangle(obj, (int(x - bw / 2), int(foot - bh)), (int(x + bw / 2), int(foot)), 1, -1)
+                b = rng.uniform(-0.15, 0.15)
+                plane = self._in_range((d - b * x, b, 0.0), obj[:, :w].astype(np.float32), d)
+                texture = self._texture(h, lw)
+            layers.append(Layer(texture, obj.astype(np.float32), plane, self._gloss()))
+        return layers
+
+    def sample(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        cfg, rng = self.cfg, self.rng
+        left, right, disp, _ = self.render(self.layers())
         if not cfg.augment:
             left, right = (np.clip(np.rint(v), 0, 255).astype(np.uint8) for v in (left, right))
             return left, right, disp
         left, right = self._photometric(left), self._photometric(right, partner=True)
         if rng.random() < 0.5:
             right = self._occlusion_patch(right)
-        return left, right, disp.astype(np.float32)
+        return left, right, disp
+
+    def layers(self) -> list[Layer]:
+        """The layers of one scene (no rendering)."""
+        return self._driving() if self.rng.random() < self.cfg.driving else self._layered()
+
+    def render(self, layers: list[Layer]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(left, right, left disparity, right disparity): float32 RGB views 0..255 (H, W, 3) and
+        disparities (H, W) px, z-buffered on disparity (the nearest surface wins in each view)."""
+        h, w = self.cfg.height, self.cfg.width
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        left = np.zeros((h, w, 3), np.float32)
+        right = np.zeros((h, w, 3), np.float32)
+        disp = np.full((h, w), -np.inf, np.float32)
+        disp_right = np.full((h, w), -np.inf, np.float32)
+        for layer in layers:
+            a, b, c = layer.plane
+            d_left = (a + b * xx + c * yy).astype(np.float32)
+            map_x_right = ((xx + a + c * yy) / (1 - b)).astype(np.float32)  # left x seen at each right pixel
+            d_right = (a + b * map_x_right + c * yy).astype(np.float32)
+            m_l = (layer.mask[:, :w] > 0) & (d_left > disp)
+            seen_right = cv2.remap(layer.mask, map_x_right, yy, cv2.INTER_NEAREST, borderValue=0) > 0
+            m_r = seen_right & (d_right > disp_right)
+            t_l = layer.texture[:, :w]
+            t_r = cv2.remap(layer.texture, map_x_right, yy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+            if layer.gloss:
+                t_l, t_r = self._highlight(layer, d_left, t_l, t_r)
+            left[m_l], right[m_r] = t_l[m_l], t_r[m_r]
+            disp[m_l], disp_right[m_r] = d_left[m_l], d_right[m_r]
+        return left, right, disp, disp_right
+
+    def _highlight(self, layer: Layer, d_left: np.ndarray, t_l: np.ndarray,
+                   t_r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A specular highlight (soft ellipse, saturating) at the disparity of what it mirrors
+        (0.2..1.0 x the surface's at that point), so it lands on different surface points in
+        the two views."""
+        rng = self.rng
+        h, w = d_left.shape
+        ys, xs = np.nonzero(layer.mask[:, :w])
+        if not len(xs):
+            return t_l, t_r
+        i = rng.integers(len(xs))
+        hx, hy = float(xs[i]), float(ys[i])
+        d_mirror = d_left[ys[i], xs[i]] * rng.uniform(0.2, 1.0)
+        sx, sy = rng.uniform(3, 0.15 * w), rng.uniform(3, 0.15 * h)
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+
+        def blob(cx: float) -> np.ndarray:
+            return (layer.gloss * np.exp(-0.5 * (((xx - cx) / sx) ** 2 + ((yy - hy) / sy) ** 2)))[..., None]
+
+        return np.minimum(t_l + blob(hx), 255), np.minimum(t_r + blob(hx - d_mirror), 255)
 
     def _photometric(self, img: np.ndarray, partner: bool = False) -> np.ndarray:
-        """Brightness, contrast, gamma, noise and blur; asymmetric between the views."""
+        """Exposure, contrast, gamma, white balance, blur and sensor noise (read and shot noise).
+        The right view (``partner``) takes the left's settings with an exposure and white-balance
+        difference, and now and then entirely different ones; blur and noise are per view."""
         rng = self.rng
         if not partner or rng.random() < 0.2:
             self._photo_params = (rng.uniform(0.7, 1.3), rng.uniform(0.7, 1.3), rng.uniform(0.75, 1.35),
                                   rng.uniform(0.9, 1.1, 3))
         bright, contrast, gamma, colour = self._photo_params
+        if partner and rng.random() < 0.5:
+            bright, colour = bright * rng.uniform(0.85, 1.15), colour * rng.uniform(0.95, 1.05, 3)
         x = img / 255.0
         x = (x - x.mean()) * contrast + x.mean()
         x = np.clip(x * bright * colour, 0, 1) ** gamma
         if rng.random() < 0.3:
-            k = int(rng.choice([3, 5]))
+            k = int(rng.choice([3, 5, 7]))
             x = cv2.GaussianBlur(x.astype(np.float32), (k, k), 0)
-        x = x + rng.normal(0, rng.uniform(0, 0.03), x.shape)
+        shot = rng.uniform(0, 0.03) if rng.random() < 0.5 else 0.0
+        x = x + rng.normal(0, 1, x.shape) * (rng.uniform(0, 0.03) + shot * np.sqrt(np.clip(x, 0, 1)))
         return np.clip(x * 255, 0, 255).astype(np.uint8)
 
     def _occlusion_patch(self, img: np.ndarray) -> np.ndarray:

@@ -38,8 +38,11 @@ def to_batch(samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[
 
 
 def training_so_far(ck: dict) -> dict[str, float]:
-    """Steps and seconds of training behind a checkpoint of this trainer: its own run plus the
-    ``prior`` run(s) an ``--init`` fine-tune started from."""
+    """Steps and seconds of training behind a checkpoint of this trainer (its own run plus the
+    ``prior`` run(s) an ``--init`` fine-tune started from) or of a packaged model (its card's
+    ``training`` record)."""
+    if "training" in ck:
+        return {"steps": ck["training"]["steps"], "elapsed_s": ck["training"]["wall_minutes"] * 60}
     prior = ck.get("prior", {"steps": 0, "elapsed_s": 0.0})
     return {"steps": prior["steps"] + ck.get("step", 0), "elapsed_s": prior["elapsed_s"] + ck.get("elapsed_s", 0.0)}
 
@@ -72,6 +75,8 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--val-every", type=int, default=200)
+    p.add_argument("--snapshot-minutes", type=float, default=0.0,
+                   help="also keep OUT/step_N.pt every this many minutes (candidates for selection; 0: off)")
     args = p.parse_args()
 
     torch.set_num_threads(args.threads)
@@ -103,14 +108,14 @@ def main() -> None:
 
     budget = args.minutes * 60
     start = time.time()
-    last_save = start
+    last_save = last_snapshot = start
 
-    def save() -> None:
-        tmp = ckpt_path.with_suffix(".tmp")
+    def save(path: Path = ckpt_path) -> None:
+        tmp = path.with_suffix(".tmp")
         torch.save({"model_state_dict": model.state_dict(), "epoch": step, "optimizer": optim.state_dict(),
                     "step": step, "elapsed_s": elapsed_before + time.time() - start, "prior": prior,
                     "train_args": {k: str(v) for k, v in vars(args).items()}}, tmp)
-        tmp.replace(ckpt_path)
+        tmp.replace(path)
 
     stop_requested = []
 
@@ -146,6 +151,9 @@ def main() -> None:
             if time.time() - last_save > 300:
                 save()
                 last_save = time.time()
+            if args.snapshot_minutes and time.time() - last_snapshot > args.snapshot_minutes * 60:
+                save(args.out / f"step_{step}.pt")
+                last_snapshot = time.time()
         if stop_requested:
             log.write(json.dumps({"step": step, "interrupted": True}) + "\n")
         save()

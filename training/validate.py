@@ -1,0 +1,106 @@
+"""The fixed generated validation set that chooses which checkpoint ships (never the real pairs).
+
+    python -m training.validate runs/shipped_v1.pt runs/v2/step_*.pt runs/v2/last.pt
+
+Scores each checkpoint (trainer checkpoints or packaged ``.pt`` files) with the regression the
+bundled model is exported with, on ``VALIDATION``: scenes of the current generator at 192x384,
+max disparity 192, drawn from seeds no training run uses, in two fixed subsets (layered and
+driving scenes). Prints EPE (px) and bad-3 (%) per subset and over all scenes, and the
+checkpoint that ``SELECTION_RULE`` picks.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from icvp_infer import metrics
+from icvp_infer.export import GraphOptions, build_model, load_state_dict
+
+from .scenes import SceneConfig, SceneGenerator, load_photographs
+
+SELECTION_RULE = ("lowest EPE over all validation scenes; it ships only if both its EPE and its bad-3 are "
+                  "below those of the model shipped before")
+
+
+@dataclass(frozen=True)
+class ValidationSet:
+    height: int = 192
+    width: int = 384
+    max_disp: int = 192
+    near_range: tuple[float, float] = (0.15, 0.95)
+    #: (subset name, share of driving scenes, number of scenes, seed)
+    subsets: tuple[tuple[str, float, int, int], ...] = (("layered", 0.0, 32, 40_000_003),
+                                                        ("driving", 1.0, 16, 40_000_009))
+    regression_window: int = 4  # as the bundled model is exported (training/package.py)
+
+
+VALIDATION = ValidationSet()
+
+
+def scenes(vset: ValidationSet = VALIDATION,
+           photos: list[np.ndarray] | None = None) -> dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]]:
+    """{subset: [(left, right, disparity)]}: uint8 RGB (H, W, 3) views, float32 (H, W) px."""
+    photos = photos if photos is not None else load_photographs()
+    out = {}
+    for name, driving, count, seed in vset.subsets:
+        cfg = SceneConfig(height=vset.height, width=vset.width, max_disp=vset.max_disp,
+                          near_range=vset.near_range, driving=driving)
+        gen = SceneGenerator(cfg, seed=seed, photos=photos)
+        out[name] = [gen.sample() for _ in range(count)]
+    return out
+
+
+def score(checkpoint: str, data: dict[str, list], vset: ValidationSet = VALIDATION) -> dict[str, dict[str, float]]:
+    """{subset or "all": {"epe": px, "bad_3": %}} of one checkpoint, means over scenes."""
+    ck = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    model = build_model("tiny", max_disp=vset.max_disp, options=GraphOptions(regression_window=vset.regression_window))
+    load_state_dict(model, ck["model_state_dict"])
+    model.eval()
+    rows: dict[str, list[tuple[float, float]]] = {}
+    with torch.no_grad():
+        for name, samples in data.items():
+            for left, right, gt in samples:
+                to = lambda a: torch.from_numpy(a).permute(2, 0, 1)[None].float()  # noqa: E731
+                pred = model(to(left), to(right))[0, 0].numpy()
+                valid = metrics.valid_gt(gt, max_disp=vset.max_disp - 1)
+                rows.setdefault(name, []).append((metrics.epe(pred, gt, valid),
+                                                  metrics.bad_pixel_rate(pred, gt, 3.0, valid)))
+    out = {name: {"epe": float(np.mean([r[0] for r in v])), "bad_3": float(np.mean([r[1] for r in v]))}
+           for name, v in rows.items()}
+    every = [r for v in rows.values() for r in v]
+    out["all"] = {"epe": float(np.mean([r[0] for r in every])), "bad_3": float(np.mean([r[1] for r in every]))}
+    return out
+
+
+def select(results: dict[str, dict[str, dict[str, float]]], baseline: str) -> str:
+    """``SELECTION_RULE``: the candidate to ship, or ``baseline`` when none beats it."""
+    candidates = [k for k in results if k != baseline]
+    if not candidates:
+        return baseline
+    best = min(candidates, key=lambda k: results[k]["all"]["epe"])
+    b, base = results[best]["all"], results[baseline]["all"]
+    return best if b["epe"] < base["epe"] and b["bad_3"] < base["bad_3"] else baseline
+
+
+def main() -> None:
+    paths = sys.argv[1:]
+    if not paths:
+        sys.exit("usage: python -m training.validate BASELINE.pt [CANDIDATE.pt ...]")
+    torch.set_num_threads(2)
+    data = scenes()
+    results = {}
+    print("| checkpoint | " + " | ".join(f"{n} EPE | {n} bad-3" for n in [*data, "all"]) + " |")
+    print("|---|" + "---|---|" * (len(data) + 1))
+    for path in paths:
+        results[path] = score(path, data)
+        cells = " | ".join(f"{r['epe']:.3f} | {r['bad_3']:.2f}" for r in results[path].values())
+        print(f"| {path} | {cells} |", flush=True)
+    print(f"\nselected ({SELECTION_RULE}): {select(results, paths[0])}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,18 +1,21 @@
 """The fixed generated validation set that chooses which checkpoint ships (never the real pairs).
 
-    python -m training.validate runs/shipped_v1.pt runs/v2/step_*.pt runs/v2/last.pt
+    python -m training.validate runs/shipped_v1.pt runs/v2/step_*.pt runs/v2/last.pt [--cache runs/validation.json]
 
 Scores each checkpoint (trainer checkpoints or packaged ``.pt`` files) with the regression the
 bundled model is exported with, on ``VALIDATION``: scenes of the current generator at 192x384,
 max disparity 192, drawn from seeds no training run uses, in two fixed subsets (layered and
 driving scenes). Prints EPE (px) and bad-3 (%) per subset and over all scenes, and the
-checkpoint that ``SELECTION_RULE`` picks.
+checkpoint that ``SELECTION_RULE`` picks (the first checkpoint is the baseline). ``--cache``
+keeps the scores by file (path, size, modification time), so a checkpoint is scored once.
 """
 
 from __future__ import annotations
 
-import sys
+import argparse
+import json
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -87,19 +90,29 @@ def select(results: dict[str, dict[str, dict[str, float]]], baseline: str) -> st
 
 
 def main() -> None:
-    paths = sys.argv[1:]
-    if not paths:
-        sys.exit("usage: python -m training.validate BASELINE.pt [CANDIDATE.pt ...]")
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("checkpoints", type=Path, nargs="+", help="the baseline first, then the candidates")
+    p.add_argument("--cache", type=Path, help="JSON file of scores already computed")
+    args = p.parse_args()
     torch.set_num_threads(2)
-    data = scenes()
+    cache = json.loads(args.cache.read_text()) if args.cache and args.cache.is_file() else {}
+    data = None
     results = {}
-    print("| checkpoint | " + " | ".join(f"{n} EPE | {n} bad-3" for n in [*data, "all"]) + " |")
-    print("|---|" + "---|---|" * (len(data) + 1))
-    for path in paths:
-        results[path] = score(path, data)
-        cells = " | ".join(f"{r['epe']:.3f} | {r['bad_3']:.2f}" for r in results[path].values())
-        print(f"| {path} | {cells} |", flush=True)
-    print(f"\nselected ({SELECTION_RULE}): {select(results, paths[0])}")
+    for path in args.checkpoints:
+        stat = path.stat()
+        key = f"{path.resolve()}:{stat.st_size}:{stat.st_mtime_ns}"
+        if key not in cache:
+            data = data if data is not None else scenes()
+            cache[key] = score(str(path), data)
+            if args.cache:
+                args.cache.write_text(json.dumps(cache, indent=1))
+        results[str(path)] = cache[key]
+    subsets = [*next(iter(results.values()))]
+    print("| checkpoint | " + " | ".join(f"{n} EPE | {n} bad-3" for n in subsets) + " |")
+    print("|---|" + "---|---|" * len(subsets))
+    for path, r in results.items():
+        print(f"| {path} | " + " | ".join(f"{r[n]['epe']:.3f} | {r[n]['bad_3']:.2f}" for n in subsets) + " |")
+    print(f"\nselected ({SELECTION_RULE}): {select(results, str(args.checkpoints[0]))}")
 
 
 if __name__ == "__main__":

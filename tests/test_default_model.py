@@ -23,6 +23,17 @@ PAIRS = {
 }
 #: The README's statement for the default model on each held-out pair (EPE px, bad-3 %), fed RGB.
 STATED = {"motorcycle": (1.39, 7.12), "aloe": (1.42, 8.13)}
+#: The README's table of every real pair (``python -m training.showcase``), default path:
+#: {folder: (EPE px, bad-3 %, bad-3 below hole-filled SGBM's)}.
+EVERY_PAIR = {
+    "flyingthings3d_test_A_0000_0006": (1.95, 6.72, True),
+    "kitti2015_000000": (1.55, 9.69, False),
+    "middlebury2003_cones": (1.01, 6.62, True),
+    "middlebury2005_laundry": (1.78, 16.05, True),
+    "middlebury2006_aloe_third": (1.42, 8.15, True),
+    "middlebury2006_plastic": (11.03, 37.36, False),
+    "middlebury2014_motorcycle_q": (1.39, 7.14, True),
+}
 
 
 def test_bundled_files_and_metadata():
@@ -90,6 +101,23 @@ def test_accuracy_on_real_pairs_rgb_and_bgr(pair):
     # Fed BGR it is worse, but only a little (the generator permutes the channels of 30 % of its
     # photo textures, so the model is only mildly colour-sensitive: README gives the numbers).
     assert bgr["epe"] > rgb["epe"] + 0.01 and bgr["bad_3"] >= rgb["bad_3"], (rgb, bgr)
+
+
+@pytest.mark.parametrize("pair", sorted(EVERY_PAIR))
+def test_every_real_pair_as_stated(pair):
+    """The README's table: on the default path at least the stated accuracy (small margin), and
+    bad-3 below hole-filled SGBM's wherever the table says so."""
+    root = (REPO / "data" if (REPO / "data" / pair).is_dir() else REPO.parent / "shared" / "data") / pair
+    if not root.is_dir():
+        pytest.skip(f"{root} not present")
+    samples = list(iter_dataset("folder", root))
+    default = StereoMatcher(bundled_model())
+    m = evaluate(lambda left, right, _: default.predict(left, right), samples).mean
+    epe, bad3, beats_sgbm = EVERY_PAIR[pair]
+    assert m["epe"] <= epe * 1.05 + 0.05 and m["bad_3"] <= bad3 * 1.05 + 0.5, (m, EVERY_PAIR[pair])
+    if beats_sgbm:
+        filled = evaluate(sgbm_matcher(SGBMSettings(fill_holes=True)), samples).mean
+        assert m["bad_3"] < filled["bad_3"], (m, filled)
 
 
 @pytest.mark.parametrize("pair", sorted(PAIRS))

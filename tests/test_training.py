@@ -215,3 +215,9 @@ def test_fine_tune_records_the_training_it_started_from(monkeypatch, tmp_path):
     log = [json.loads(line) for line in (tmp_path / "b" / "log.txt").read_text().splitlines()]
     assert [e["done"] for e in log if "done" in e] == [True, True] and all(e["val_epe"] > 0 for e in log
                                                                           if "val_epe" in e)
+
+
+def test_scene_workers_feed_the_trainer(monkeypatch, tmp_path):
+    """``--workers 1``: scenes come from a DataLoader process; the checkpoint holds CPU weights."""
+    ck = _train(monkeypatch, "--out", str(tmp_path / "w"), "--workers", "1")
+    assert ck["step"] >= 1 and all(v.device.type == "cpu" for v in ck["model_state_dict"].values())

@@ -3,12 +3,15 @@
     python -m training.train --out runs/tiny --minutes 90 [--resume]
     python -m training.train --out runs/tiny192 --init runs/tiny/last.pt --max-disp 192 \
         --width 288 --near-min 0.15 --lr 2.5e-4     # fine-tune at the shipped max disparity
+    python -m training.train ... --device cuda --workers 12 --batch 8   # on a GPU (training/gpu_train.sh)
 
 Loss: smooth L1 (paper), Adam, gradient clipping at max norm 0.1 (paper), learning rate
 halved at 60/75/85/93 % of this run's time budget (a resumed run starts again at ``--lr``).
 Checkpoints are written in the authors' format (``model_state_dict``, ``epoch``,
-``optimizer``) to ``OUT/last.pt`` every 5 minutes and on SIGTERM/Ctrl-C; the log with
-validation EPE on held-out generated scenes goes to ``OUT/log.txt``.
+``optimizer``; weights on the CPU, so any machine reads them) to ``OUT/last.pt`` every 5 minutes
+and on SIGTERM/Ctrl-C; the log with validation EPE on held-out generated scenes goes to
+``OUT/log.txt``. ``--workers N`` generates scenes in N processes (each with its own seed), for a
+GPU that would otherwise wait for them.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import signal
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -35,6 +39,22 @@ def to_batch(samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[
     right = torch.from_numpy(np.stack([s[1] for s in samples])).permute(0, 3, 1, 2).float()
     disp = torch.from_numpy(np.stack([s[2] for s in samples]))[:, None]
     return left, right, disp
+
+
+class SceneStream(torch.utils.data.IterableDataset):
+    """Endless training batches (``to_batch`` tensors) of ``batch`` scenes; each DataLoader
+    worker draws from its own seed (``seed + 7919 * worker``; worker 0 is the main process's)."""
+
+    def __init__(self, cfg: SceneConfig, seed: int, batch: int, photos: list[np.ndarray]) -> None:
+        self.cfg, self.seed, self.batch, self.photos = cfg, seed, batch, photos
+
+    def __iter__(self):
+        worker = torch.utils.data.get_worker_info()
+        if worker is not None:
+            cv2.setNumThreads(1)
+        gen = SceneGenerator(self.cfg, seed=self.seed + 7919 * (worker.id if worker else 0), photos=self.photos)
+        while True:
+            yield to_batch([gen.sample() for _ in range(self.batch)])
 
 
 def training_so_far(ck: dict) -> dict[str, float]:
@@ -73,6 +93,8 @@ def main() -> None:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--clip", type=float, default=0.1)
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1, ...")
+    p.add_argument("--workers", type=int, default=0, help="scene-generating processes (0: in the training process)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--val-every", type=int, default=200)
     p.add_argument("--snapshot-minutes", type=float, default=0.0,
@@ -84,27 +106,31 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     ckpt_path, log_path = args.out / "last.pt", args.out / "log.txt"
 
-    model = build_model("tiny", max_disp=args.max_disp).train()
+    device = torch.device(args.device)
+    model = build_model("tiny", max_disp=args.max_disp).train().to(device)
     optim = torch.optim.Adam(model.parameters(), lr=args.lr)
     step, elapsed_before = 0, 0.0
     prior = {"steps": 0, "elapsed_s": 0.0}  # training of the weights an --init fine-tune started from
     if args.resume and ckpt_path.exists():
-        ck = torch.load(ckpt_path, weights_only=True)
+        ck = torch.load(ckpt_path, map_location=device, weights_only=True)
         load_state_dict(model, ck["model_state_dict"])
         optim.load_state_dict(ck["optimizer"])
         step, elapsed_before = ck["step"], ck["elapsed_s"]
         prior = ck.get("prior", prior)
     elif args.init:
-        ck = torch.load(args.init, weights_only=True)
+        ck = torch.load(args.init, map_location=device, weights_only=True)
         load_state_dict(model, ck["model_state_dict"])
         prior = training_so_far(ck)
 
     photos = load_photographs()
     cfg = SceneConfig(height=args.height, width=args.width, max_disp=args.max_disp,
                       near_range=(args.near_min, 0.95))
-    train_gen = SceneGenerator(cfg, seed=args.seed * 1_000_003 + step, photos=photos)
+    stream = SceneStream(cfg, seed=args.seed * 1_000_003 + step, batch=args.batch, photos=photos)
+    # spawn, not fork: a forked child of a process whose OpenCV / OpenMP thread pools ran can deadlock
+    batches = iter(torch.utils.data.DataLoader(stream, batch_size=None, num_workers=args.workers,
+                                               multiprocessing_context="spawn" if args.workers else None))
     val_gen = SceneGenerator(cfg, seed=VAL_SEED, photos=photos)
-    val_batches = [to_batch([val_gen.sample() for _ in range(2)]) for _ in range(16)]
+    val_batches = [tuple(t.to(device) for t in to_batch([val_gen.sample() for _ in range(2)])) for _ in range(16)]
 
     budget = args.minutes * 60
     start = time.time()
@@ -112,7 +138,8 @@ def main() -> None:
 
     def save(path: Path = ckpt_path) -> None:
         tmp = path.with_suffix(".tmp")
-        torch.save({"model_state_dict": model.state_dict(), "epoch": step, "optimizer": optim.state_dict(),
+        weights = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+        torch.save({"model_state_dict": weights, "epoch": step, "optimizer": optim.state_dict(),
                     "step": step, "elapsed_s": elapsed_before + time.time() - start, "prior": prior,
                     "train_args": {k: str(v) for k, v in vars(args).items()}}, tmp)
         tmp.replace(path)
@@ -131,7 +158,7 @@ def main() -> None:
             lr = args.lr * 0.5 ** sum(frac > m for m in (0.6, 0.75, 0.85, 0.93))
             for group in optim.param_groups:
                 group["lr"] = lr
-            left, right, gt = to_batch([train_gen.sample() for _ in range(args.batch)])
+            left, right, gt = (t.to(device, non_blocking=True) for t in next(batches))
             pred = model(left, right)
             valid = gt < args.max_disp - 1
             loss = F.smooth_l1_loss(pred[valid], gt[valid])

@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# One prepared GPU visit for the default model (issue 18): fine-tune a checkpoint on the device
+# for MINUTES (default 8, so the visit fits its 10-minute command limit with start-up), then put
+# the weights (authors' format, no optimizer, ~7 MB) and the log under OUT_DIR to bring back.
+#
+#   device run, carry ["runs/v2/last.pt"]:
+#     bash training/gpu_train.sh runs/v2/last.pt 8 "$OUT"
+#   back here:  python -m training.validate runs/shipped_v1.pt <files_at>/gpu_weights.pt
+#
+# Needs only what the device image has (torch with CUDA, opencv, scikit-image, numpy): the
+# repository is put on PYTHONPATH, nothing is installed. Scenes come from 12 worker processes.
+set -euo pipefail
+init="$1"; minutes="${2:-8}"; out="${3:-${OUT:-runs/gpu}}"
+export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
+mkdir -p "$out"
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/gpu_device.txt"
+python -m training.train --out /tmp/gpu_run --init "$init" --minutes "$minutes" --device cuda \
+    --workers 12 --threads 4 --batch 8 --height 192 --width 384 --max-disp 192 --near-min 0.15 \
+    --lr 2e-4 --val-every 500 --snapshot-minutes 0
+cp /tmp/gpu_run/log.txt "$out/gpu_log.txt"
+python - "$out/gpu_weights.pt" <<'PY'
+import sys, torch
+ck = torch.load("/tmp/gpu_run/last.pt", map_location="cpu", weights_only=True)
+ck.pop("optimizer")  # 3x the weights' size; the device's files come back only under 16 MB each
+torch.save(ck, sys.argv[1])
+PY
+ls -la "$out"

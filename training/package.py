@@ -55,9 +55,10 @@ def package_checkpoint(checkpoint: Path, note: str, pt_path: Path) -> dict:
     so_far = training_so_far(raw)  # a fine-tune counts the run(s) it started from
     val = [entry["val_epe"] for entry in log if "val_epe" in entry]
     training = {
-        "data": "procedural layered scenes (training/scenes.py): scikit-image photographs and procedural "
-                "textures, slanted planes, thin strips, see-through shapes, occlusions; never the held-out "
-                "test pairs",
+        "data": "procedural scenes (training/scenes.py): z-buffered slanted planes with scikit-image photographs, "
+                "procedural, untextured, low-contrast and glossy textures; thin strips, see-through shapes, thin "
+                "branches and fine lattices up to the full max disparity; driving layouts; per-view photometry; "
+                "never the held-out test pairs",
         "steps": so_far["steps"], "wall_minutes": round(so_far["elapsed_s"] / 60, 1),
         "hardware": "2-core CPU, shared with other work at times", "note": note,
         "args": raw.get("train_args", {}), "final_val_epe_px": val[-1] if val else None,

@@ -28,7 +28,7 @@ import numpy as np
 from icvp_infer import StereoMatcher
 from icvp_infer import metadata as meta
 from icvp_infer.datasets import Sample, iter_dataset
-from icvp_infer.evaluation import EvaluationResult, SGBMSettings, evaluate, fill_holes, sgbm_matcher
+from icvp_infer.evaluation import SGBMSettings, evaluate, fill_holes, sgbm_matcher
 from icvp_infer.io import colorize, read_image
 from icvp_infer.models import bundled_model
 
@@ -52,9 +52,9 @@ def real_pairs(roots: tuple[Path, ...] = PAIR_ROOTS) -> list[Sample]:
     return sorted(samples, key=lambda s: PAIR_NAMES.get(s.name, s.name))
 
 
-def pairs_table(model: StereoMatcher, samples: list[Sample]) -> tuple[str, dict[str, EvaluationResult]]:
+def pairs_table(model: StereoMatcher, samples: list[Sample]) -> str:
     """The markdown table of ``model`` against raw and hole-filled SGBM, one row per pair and
-    the mean; returns it with the three results."""
+    the mean, and a line counting the pairs it wins."""
     results = {
         "model": evaluate(lambda a, b, _: model.predict(a, b), samples),
         "raw": evaluate(sgbm_matcher(SGBMSettings()), samples),
@@ -76,7 +76,7 @@ def pairs_table(model: StereoMatcher, samples: list[Sample]) -> tuple[str, dict[
     lines.append(f"\nbad-3 below hole-filled SGBM on {wins} of {len(samples)}; "
                  f"mean bad-3 {m['bad_3'] / filled['bad_3']:.2f}x hole-filled SGBM's, "
                  f"mean EPE {m['epe']:.2f} against {filled['epe']:.2f} px")
-    return "\n".join(lines), results
+    return "\n".join(lines)
 
 
 def pairs_picture(model: StereoMatcher, samples: list[Sample], path: Path, row_height: int = 160) -> None:
@@ -133,8 +133,7 @@ def main() -> None:
     print(f"default path: {default.describe()}\n")
     if not args.detail:
         samples = real_pairs()
-        table, _ = pairs_table(default, samples)
-        print(table)
+        print(pairs_table(default, samples))
         pairs_picture(default, samples, args.picture)
         print(f"\nwrote {args.picture}: left image | default model | ground truth, one row per pair")
         return

@@ -21,9 +21,10 @@ import numpy as np
 import torch
 
 from icvp_infer import metrics
-from icvp_infer.export import GraphOptions, build_model, load_state_dict
+from icvp_infer.export import GraphOptions, load_checkpoint
 
 from .scenes import SceneConfig, SceneGenerator, load_photographs
+from .train import to_batch
 
 SELECTION_RULE = ("lowest EPE over all validation scenes; it ships only if both its EPE and its bad-3 are "
                   "below those of the model shipped before")
@@ -59,16 +60,15 @@ def scenes(vset: ValidationSet = VALIDATION,
 
 def score(checkpoint: str, data: dict[str, list], vset: ValidationSet = VALIDATION) -> dict[str, dict[str, float]]:
     """{subset or "all": {"epe": px, "bad_3": %}} of one checkpoint, means over scenes."""
-    ck = torch.load(checkpoint, map_location="cpu", weights_only=True)
-    model = build_model("tiny", max_disp=vset.max_disp, options=GraphOptions(regression_window=vset.regression_window))
-    load_state_dict(model, ck["model_state_dict"])
-    model.eval()
+    model = load_checkpoint(checkpoint, variant="tiny", max_disp=vset.max_disp,
+                            options=GraphOptions(regression_window=vset.regression_window))
     rows: dict[str, list[tuple[float, float]]] = {}
     with torch.no_grad():
         for name, samples in data.items():
-            for left, right, gt in samples:
-                to = lambda a: torch.from_numpy(a).permute(2, 0, 1)[None].float()  # noqa: E731
-                pred = model(to(left), to(right))[0, 0].numpy()
+            for sample in samples:
+                left, right, _ = to_batch([sample])
+                gt = sample[2]
+                pred = model(left, right)[0, 0].numpy()
                 valid = metrics.valid_gt(gt, max_disp=vset.max_disp - 1)
                 rows.setdefault(name, []).append((metrics.epe(pred, gt, valid),
                                                   metrics.bad_pixel_rate(pred, gt, 3.0, valid)))

@@ -15,7 +15,7 @@ from training.scenes import Layer, SceneConfig, SceneGenerator
 
 ALOE = Path(__file__).resolve().parents[1] / "data" / "middlebury2006_aloe_third"
 #: Layered scenes of textured matte layers only: the ones a warp test can check everywhere.
-TEXTURED = {"driving": 0.0, "plain": 0.0, "glossy": 0.0}
+TEXTURED = {"driving": 0.0, "plain": 0.0, "glossy": 0.0, "large_plain": 0.0}
 
 
 def _photo() -> list[np.ndarray]:
@@ -143,6 +143,25 @@ def test_thin_structures_reach_large_disparities():
     assert found >= 4
 
 
+def test_large_untextured_objects():
+    """``large_plain`` scenes: 1..3 large objects on a background, all untextured or of low
+    contrast (little image gradient), the objects covering a good part of the view."""
+    cfg = SceneConfig(height=96, width=160, max_disp=64, augment=False, driving=0.0, thin_front=0.0,
+                      large_plain=1.0)
+    gen = SceneGenerator(cfg, seed=6, photos=_photo())
+    cover, gradient = [], []
+    for _ in range(8):
+        layers = gen.layers()
+        assert 2 <= len(layers) <= 4
+        left, right, disp, disp_right = gen.render(layers)
+        assert np.isfinite(disp).all() and disp.min() >= 0 and disp.max() < 63
+        objects = np.any([layer.mask[:, :160] > 0 for layer in layers[1:]], axis=0)
+        cover.append(objects.mean())
+        grey = left.mean(axis=2)
+        gradient.append(np.median(np.hypot(cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1))))
+    assert np.mean(cover) > 0.25 and np.median(gradient) < 8.0, (cover, gradient)
+
+
 def test_specular_highlight_follows_its_own_disparity():
     """A glossy plane: the highlight changes the views, not the ground truth, and it sits at a
     smaller disparity than the surface under it (0.2..1.0 x), so on other surface points."""
@@ -221,3 +240,18 @@ def test_scene_workers_feed_the_trainer(monkeypatch, tmp_path):
     """``--workers 1``: scenes come from a DataLoader process; the checkpoint holds CPU weights."""
     ck = _train(monkeypatch, "--out", str(tmp_path / "w"), "--workers", "1")
     assert ck["step"] >= 1 and all(v.device.type == "cpu" for v in ck["model_state_dict"].values())
+
+
+def test_selection_rule_guards_every_subset():
+    """A candidate better over all scenes ships only if no subset got more than 5 % worse."""
+    from training.validate import select
+
+    def scores(layered: float, driving: float) -> dict[str, dict[str, float]]:
+        return {"layered": {"epe": layered, "bad_3": 30.0}, "driving": {"epe": driving, "bad_3": 30.0},
+                "all": {"epe": (layered + driving) / 2, "bad_3": 29.0 if layered + driving < 20 else 31.0}}
+
+    base = {"v1": scores(10.0, 10.0)}
+    assert select({**base, "good": scores(9.5, 9.0), "better": scores(9.0, 8.0)}, "v1") == "better"
+    assert select({**base, "lopsided": scores(10.6, 8.0)}, "v1") == "v1"  # layered 6 % worse
+    assert select({**base, "worse": scores(10.2, 10.4)}, "v1") == "v1"
+    assert select(base, "v1") == "v1"

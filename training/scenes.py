@@ -71,6 +71,10 @@ class SceneConfig:
     plain: float = 0.25
     #: Share of layers with a view-dependent specular highlight.
     glossy: float = 0.2
+    #: Share of layered scenes made of 1..3 large untextured objects, mostly glossy, on an
+    #: untextured background (only their outlines and highlights can be matched). At 0 no
+    #: random number is drawn for it, so seeds give the scenes they gave before it existed.
+    large_plain: float = 0.2
 
 
 @dataclass
@@ -159,25 +163,30 @@ class SceneGenerator:
         return self._pattern(h, w)
 
     def _texture(self, h: int, w: int) -> np.ndarray:
+        return self._textured(h, w) if self.rng.random() >= self.cfg.plain else self._untextured(h, w)
+
+    def _gloss(self, share: float | None = None) -> float:
+        share = self.cfg.glossy if share is None else share
+        return float(self.rng.uniform(60, 200)) if self.rng.random() < share else 0.0
+
+    def _untextured(self, h: int, w: int) -> np.ndarray:
+        """Mostly a smoothly shaded colour, else a texture at 5..30 % of its contrast."""
         rng = self.rng
-        if rng.random() >= self.cfg.plain:
-            return self._textured(h, w)
         if rng.random() < 0.6:
             return self._shaded(h, w)
-        tex = self._textured(h, w)  # low contrast: 5..30 % of the texture's contrast
+        tex = self._textured(h, w)
         mean = tex.mean(axis=(0, 1))
         return np.clip(mean + (tex - mean) * rng.uniform(0.05, 0.3), 0, 255).astype(np.float32)
 
-    def _gloss(self) -> float:
-        return float(self.rng.uniform(60, 200)) if self.rng.random() < self.cfg.glossy else 0.0
-
     # -- shapes -----------------------------------------------------------------------
-    def _mask(self, h: int, w: int) -> np.ndarray:
+    def _mask(self, h: int, w: int, large: bool = False) -> np.ndarray:
+        """A shape (ellipse, polygon, box, possibly see-through, or thin strips); ``large``: a
+        solid ellipse, polygon or box 0.5..1.2 x the image height across."""
         rng = self.rng
         mask = np.zeros((h, w), np.uint8)
         cx, cy = rng.uniform(0, w), rng.uniform(0, h)
-        size = rng.uniform(0.08, 0.45) * min(h, w) * 1.5
-        kind = rng.integers(5)
+        size = rng.uniform(*((0.35, 0.8) if large else (0.08, 0.45))) * min(h, w) * 1.5
+        kind = rng.integers(3 if large else 5)
         if kind >= 3:  # thin strips (leaves, poles, wires): a curved polyline, 2..14 px wide
             for _ in range(int(rng.integers(1, 5))):
                 n = int(rng.integers(2, 5))
@@ -200,7 +209,7 @@ class SceneGenerator:
             rw, rh = size * rng.uniform(0.2, 1), size * rng.uniform(0.2, 1)
             box = cv2.boxPoints(((cx, cy), (rw * 2, rh * 2), rng.uniform(0, 90))).astype(np.int32)
             cv2.fillPoly(mask, [box], 1)
-        if kind < 3 and rng.random() < 0.5:
+        if not large and kind < 3 and rng.random() < 0.5:
             self._cut_holes(mask)
         return mask.astype(np.float32)
 
@@ -285,13 +294,18 @@ class SceneGenerator:
         lw = w + cfg.max_disp
         hi = cfg.max_disp * rng.uniform(*cfg.near_range)
         lo = rng.uniform(0, hi * 0.5)
-        n_layers = int(rng.integers(cfg.min_layers, cfg.max_layers + 1))
+        objects = cfg.large_plain > 0 and rng.random() < cfg.large_plain  # large untextured objects
+        n_layers = int(rng.integers(1, 4)) if objects else int(rng.integers(cfg.min_layers, cfg.max_layers + 1))
         levels = np.sort(rng.uniform(lo, hi, n_layers))
         layers = []
         for i, near in enumerate([lo, *levels]):
-            mask = np.ones((h, lw), np.float32) if i == 0 else self._mask(h, lw)
+            mask = np.ones((h, lw), np.float32) if i == 0 else self._mask(h, lw, large=objects)
             plane = self._in_range(self._plane(near, mask[:, :w]), mask[:, :w], near)
-            layers.append(Layer(self._texture(h, lw), mask, plane, self._gloss()))
+            if objects:
+                texture, gloss = self._untextured(h, lw), self._gloss(share=0.6)
+            else:
+                texture, gloss = self._texture(h, lw), self._gloss()
+            layers.append(Layer(texture, mask, plane, gloss))
         if n_layers and rng.random() < cfg.thin_front:  # thin structure in front, up to the full range
             near = cfg.max_disp * rng.uniform(max(0.4, cfg.near_range[0]), 0.97)
             mask = self._thin_front(h, lw)

@@ -6,7 +6,8 @@
     python -m training.train ... --device cuda --workers 12 --batch 8   # on a GPU (training/gpu_train.sh)
 
 Loss: smooth L1 (paper), Adam, gradient clipping at max norm 0.1 (paper), learning rate
-halved at 60/75/85/93 % of this run's time budget (a resumed run starts again at ``--lr``).
+halved at 60/75/85/93 % of this run's time budget (a resumed run starts again at ``--lr``),
+optionally ramped up over the first ``--warmup-steps`` of the run.
 Checkpoints are written in the authors' format (``model_state_dict``, ``epoch``,
 ``optimizer``; weights on the CPU, so any machine reads them) to ``OUT/last.pt`` every 5 minutes
 and on SIGTERM/Ctrl-C; the log with validation EPE on held-out generated scenes goes to
@@ -91,6 +92,8 @@ def main() -> None:
     p.add_argument("--init", type=Path, help="start from these weights (a fine-tune; ignored with --resume "
                                               "when OUT/last.pt exists)")
     p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--warmup-steps", type=int, default=0,
+                   help="raise the learning rate linearly over this run's first N steps (Adam starts afresh)")
     p.add_argument("--clip", type=float, default=0.1)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1, ...")
@@ -133,7 +136,7 @@ def main() -> None:
     val_batches = [tuple(t.to(device) for t in to_batch([val_gen.sample() for _ in range(2)])) for _ in range(16)]
 
     budget = args.minutes * 60
-    start = time.time()
+    start, first_step = time.time(), step
     last_save = last_snapshot = start
 
     def save(path: Path = ckpt_path) -> None:
@@ -156,6 +159,8 @@ def main() -> None:
             elapsed = elapsed_before + time.time() - start
             frac = (time.time() - start) / budget  # a resumed run restarts the schedule (warm restart)
             lr = args.lr * 0.5 ** sum(frac > m for m in (0.6, 0.75, 0.85, 0.93))
+            if args.warmup_steps:
+                lr *= min(1.0, (step - first_step + 1) / args.warmup_steps)
             for group in optim.param_groups:
                 group["lr"] = lr
             left, right, gt = (t.to(device, non_blocking=True) for t in next(batches))

@@ -4,9 +4,10 @@
 
 Scores each checkpoint (trainer checkpoints or packaged ``.pt`` files) with the regression the
 bundled model is exported with, on ``VALIDATION``: scenes of the current generator at 192x384,
-max disparity 192, drawn from seeds no training run uses, in two fixed subsets (layered and
-driving scenes). Prints EPE (px) and bad-3 (%) per subset and over all scenes, and the
-checkpoint that ``SELECTION_RULE`` picks (the first checkpoint is the baseline). ``--cache``
+max disparity 192, drawn from seeds no training run uses, in three fixed subsets (layered
+scenes, large untextured objects, driving scenes). Prints EPE (px) and bad-3 (%) per subset and
+over all scenes, and the checkpoint that ``SELECTION_RULE`` picks (the first checkpoint is the
+baseline). ``--cache``
 keeps the scores by file (path, size, modification time), so a checkpoint is scored once.
 """
 
@@ -26,8 +27,22 @@ from icvp_infer.export import GraphOptions, load_checkpoint
 from .scenes import SceneConfig, SceneGenerator, load_photographs
 from .train import to_batch
 
-SELECTION_RULE = ("lowest EPE over all validation scenes; it ships only if both its EPE and its bad-3 are "
-                  "below those of the model shipped before")
+SELECTION_RULE = ("lowest EPE over all validation scenes; it ships only if both its EPE and its bad-3 over all "
+                  "scenes are below those of the model shipped before, and its EPE on no subset is more than "
+                  "5 % above that model's")
+#: How much worse than the baseline a candidate may be on one subset (EPE ratio).
+SUBSET_TOLERANCE = 1.05
+
+
+@dataclass(frozen=True)
+class Subset:
+    """``count`` scenes from ``seed`` with these scene-kind shares (``SceneConfig`` fields)."""
+
+    name: str
+    count: int
+    seed: int
+    driving: float = 0.0
+    large_plain: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -36,9 +51,11 @@ class ValidationSet:
     width: int = 384
     max_disp: int = 192
     near_range: tuple[float, float] = (0.15, 0.95)
-    #: (subset name, share of driving scenes, number of scenes, seed)
-    subsets: tuple[tuple[str, float, int, int], ...] = (("layered", 0.0, 32, 40_000_003),
-                                                        ("driving", 1.0, 16, 40_000_009))
+    #: The first 32 layered and 16 driving scenes are the whole set v2 was chosen on (large_plain
+    #: 0 draws no random number, so those seeds give the same scenes).
+    subsets: tuple[Subset, ...] = (Subset("layered", 64, 40_000_003),
+                                   Subset("objects", 32, 40_000_017, large_plain=1.0),
+                                   Subset("driving", 32, 40_000_009, driving=1.0))
     regression_window: int = 4  # as the bundled model is exported (training/package.py)
 
 
@@ -50,11 +67,11 @@ def scenes(vset: ValidationSet = VALIDATION,
     """{subset: [(left, right, disparity)]}: uint8 RGB (H, W, 3) views, float32 (H, W) px."""
     photos = photos if photos is not None else load_photographs()
     out = {}
-    for name, driving, count, seed in vset.subsets:
+    for sub in vset.subsets:
         cfg = SceneConfig(height=vset.height, width=vset.width, max_disp=vset.max_disp,
-                          near_range=vset.near_range, driving=driving)
-        gen = SceneGenerator(cfg, seed=seed, photos=photos)
-        out[name] = [gen.sample() for _ in range(count)]
+                          near_range=vset.near_range, driving=sub.driving, large_plain=sub.large_plain)
+        gen = SceneGenerator(cfg, seed=sub.seed, photos=photos)
+        out[sub.name] = [gen.sample() for _ in range(sub.count)]
     return out
 
 
@@ -86,7 +103,9 @@ def select(results: dict[str, dict[str, dict[str, float]]], baseline: str) -> st
         return baseline
     best = min(candidates, key=lambda k: results[k]["all"]["epe"])
     b, base = results[best]["all"], results[baseline]["all"]
-    return best if b["epe"] < base["epe"] and b["bad_3"] < base["bad_3"] else baseline
+    no_subset_worse = all(results[best][n]["epe"] <= SUBSET_TOLERANCE * results[baseline][n]["epe"]
+                          for n in results[baseline] if n != "all")
+    return best if b["epe"] < base["epe"] and b["bad_3"] < base["bad_3"] and no_subset_worse else baseline
 
 
 def main() -> None:

@@ -15,14 +15,17 @@ from icvp_infer.cli.infer import app
 from icvp_infer.datasets import iter_dataset
 from icvp_infer.evaluation import SGBMSettings, evaluate, sgbm_matcher
 from icvp_infer.models import BUNDLED_DIR, DEFAULT_MODEL_NAME, bundled_model
+from training.showcase import PAIR_ROOTS
 
-REPO = Path(__file__).resolve().parents[1]
-PAIRS = {
-    "motorcycle": REPO.parent / "shared" / "data" / "middlebury2014_motorcycle_q",
-    "aloe": REPO / "data" / "middlebury2006_aloe_third",
-}
-#: The README's statement for the default model on each held-out pair (EPE px, bad-3 %), fed RGB.
-STATED = {"motorcycle": (1.39, 7.12), "aloe": (1.42, 8.13)}
+
+def pair_root(folder: str) -> Path:
+    """Where a real pair's folder is (``training.showcase.PAIR_ROOTS``: ../shared/data, data/)."""
+    return next((root / folder for root in PAIR_ROOTS if (root / folder).is_dir()), PAIR_ROOTS[0] / folder)
+
+
+PAIRS = {"motorcycle": pair_root("middlebury2014_motorcycle_q"), "aloe": pair_root("middlebury2006_aloe_third")}
+#: The README's per-pair tables, ONNX Runtime fp32 row (EPE px, bad-3 %), fed RGB.
+STATED_FP32 = {"motorcycle": (1.39, 7.12), "aloe": (1.42, 8.13)}
 #: The README's table of every real pair (``python -m training.showcase``), default path:
 #: {folder: (EPE px, bad-3 %, bad-3 below hole-filled SGBM's)}.
 EVERY_PAIR = {
@@ -91,7 +94,7 @@ def test_accuracy_on_real_pairs_rgb_and_bgr(pair):
     rgb = evaluate(lambda left, right, _: matcher.predict(left, right), samples).mean
     bgr = evaluate(lambda left, right, _: matcher.predict(left[:, :, ::-1], right[:, :, ::-1]), samples).mean
     sgbm = evaluate(sgbm_matcher(SGBMSettings()), samples).mean
-    stated_epe, stated_bad3 = STATED[pair]
+    stated_epe, stated_bad3 = STATED_FP32[pair]
     assert rgb["epe"] <= stated_epe * 1.05 + 0.05, rgb
     assert rgb["bad_3"] <= stated_bad3 * 1.05 + 0.5, rgb
     assert rgb["bad_3"] < sgbm["bad_3"], (rgb, sgbm)
@@ -107,7 +110,7 @@ def test_accuracy_on_real_pairs_rgb_and_bgr(pair):
 def test_every_real_pair_as_stated(pair):
     """The README's table: on the default path at least the stated accuracy (small margin), and
     bad-3 below hole-filled SGBM's wherever the table says so."""
-    root = (REPO / "data" if (REPO / "data" / pair).is_dir() else REPO.parent / "shared" / "data") / pair
+    root = pair_root(pair)
     if not root.is_dir():
         pytest.skip(f"{root} not present")
     samples = list(iter_dataset("folder", root))

@@ -3,8 +3,8 @@
 # for MINUTES (default 8, so the visit fits its 10-minute command limit with start-up), then put
 # the weights (authors' format, no optimizer, ~7 MB) and the log under OUT_DIR to bring back.
 #
-#   device run, carry ["runs/v2/last.pt"]:
-#     bash training/gpu_train.sh runs/v2/last.pt 8 "$OUT"
+#   device run (the bundled checkpoint is tracked, so nothing needs carrying):
+#     bash training/gpu_train.sh icvp_infer/models/icvp_tiny_synthetic.pt 8 "$OUT"
 #   back here:  python -m training.validate runs/shipped_v1.pt <files_at>/gpu_weights.pt
 #
 # Needs only what the device image has (torch with CUDA, opencv, scikit-image, numpy): the
@@ -16,7 +16,7 @@ mkdir -p "$out"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/gpu_device.txt"
 python -m training.train --out /tmp/gpu_run --init "$init" --minutes "$minutes" --device cuda \
     --workers 12 --threads 4 --batch 8 --height 192 --width 384 --max-disp 192 --near-min 0.15 \
-    --lr 2e-4 --val-every 500 --snapshot-minutes 0
+    --lr 2e-4 --warmup-steps 100 --val-every 500 --snapshot-minutes 0
 cp /tmp/gpu_run/log.txt "$out/gpu_log.txt"
 python - "$out/gpu_weights.pt" <<'PY'
 import sys, torch

@@ -1,6 +1,7 @@
 """The bundled default model on every real pair at hand, against OpenCV SGBM.
 
     python -m training.showcase                 # the README's table and docs/default_model_pairs.png
+    python -m training.showcase --model candidate.onnx   # the same table for another export (no picture)
     python -m training.showcase --detail ../shared/data/middlebury2014_motorcycle_q data/middlebury2006_aloe_third
 
 Pairs: every ``folder``-layout pair in ``../shared/data`` and ``data/`` (held out from training:
@@ -126,24 +127,29 @@ def detail(root: Path, fp32: StereoMatcher, default: StereoMatcher, authors: Ste
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--picture", type=Path, default=REPO / "docs" / "default_model_pairs.png")
+    p.add_argument("--model", type=Path, help="an exported ONNX file instead of the bundled model")
+    p.add_argument("--picture", type=Path, help="where to draw the picture (default: the README's, for the "
+                                                "bundled model only)")
     p.add_argument("--detail", type=Path, nargs="+", metavar="ROOT", help="every variant on these pairs")
     args = p.parse_args()
-    default = StereoMatcher(bundled_model())  # what icvp-infer runs with no provider named
-    print(f"default path: {default.describe()}\n")
+    model_path = args.model or bundled_model()
+    picture = args.picture or (None if args.model else REPO / "docs" / "default_model_pairs.png")
+    default = StereoMatcher(model_path)  # what icvp-infer runs with no provider named
+    print(f"{model_path.name}, default path: {default.describe()}\n")
     if not args.detail:
         samples = real_pairs()
         print(pairs_table(default, samples))
-        pairs_picture(default, samples, args.picture)
-        print(f"\nwrote {args.picture}: left image | default model | ground truth, one row per pair")
+        if picture:
+            pairs_picture(default, samples, picture)
+            print(f"\nwrote {picture}: left image | default model | ground truth, one row per pair")
         return
-    fp32 = StereoMatcher(bundled_model(), providers=["cpu"])
+    fp32 = StereoMatcher(model_path, providers=["cpu"])
     with tempfile.TemporaryDirectory() as tmp:
         authors = None
         if fp32.info.regression != meta.SOFT_ARGMAX:
             from icvp_infer.export import export_onnx, load_checkpoint
 
-            model = load_checkpoint(bundled_model().with_suffix(".pt"), max_disp=fp32.max_disp)
+            model = load_checkpoint(model_path.with_suffix(".pt"), max_disp=fp32.max_disp)
             export_onnx(model, Path(tmp) / "soft_argmax.onnx", verify=False)
             authors = StereoMatcher(Path(tmp) / "soft_argmax.onnx", providers=["cpu"])
         for root in args.detail:

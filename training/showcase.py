@@ -146,10 +146,11 @@ def main() -> None:
     fp32 = StereoMatcher(model_path, providers=["cpu"])
     with tempfile.TemporaryDirectory() as tmp:
         authors = None
-        if fp32.info.regression != meta.SOFT_ARGMAX:
+        checkpoint = model_path.with_suffix(".pt")  # the authors' variant needs the weights beside the export
+        if fp32.info.regression != meta.SOFT_ARGMAX and checkpoint.is_file():
             from icvp_infer.export import export_onnx, load_checkpoint
 
-            model = load_checkpoint(model_path.with_suffix(".pt"), max_disp=fp32.max_disp)
+            model = load_checkpoint(checkpoint, max_disp=fp32.max_disp)
             export_onnx(model, Path(tmp) / "soft_argmax.onnx", verify=False)
             authors = StereoMatcher(Path(tmp) / "soft_argmax.onnx", providers=["cpu"])
         for root in args.detail:

@@ -7,8 +7,8 @@ bundled model is exported with, on ``VALIDATION``: scenes of the current generat
 max disparity 192, drawn from seeds no training run uses, in three fixed subsets (layered
 scenes, large untextured objects, driving scenes). Prints EPE (px) and bad-3 (%) per subset and
 over all scenes, and the checkpoint that ``SELECTION_RULE`` picks (the first checkpoint is the
-baseline). ``--cache``
-keeps the scores by file (path, size, modification time), so a checkpoint is scored once.
+baseline). ``--cache`` keeps the scores by file (path, size, modification time), so a checkpoint
+is scored once.
 """
 
 from __future__ import annotations
@@ -27,11 +27,11 @@ from icvp_infer.export import GraphOptions, load_checkpoint
 from .scenes import SceneConfig, SceneGenerator, load_photographs
 from .train import to_batch
 
-SELECTION_RULE = ("lowest EPE over all validation scenes; it ships only if both its EPE and its bad-3 over all "
-                  "scenes are below those of the model shipped before, and its EPE on no subset is more than "
-                  "5 % above that model's")
 #: How much worse than the baseline a candidate may be on one subset (EPE ratio).
 SUBSET_TOLERANCE = 1.05
+SELECTION_RULE = ("lowest EPE over all validation scenes; it ships only if both its EPE and its bad-3 over all "
+                  "scenes are below those of the model shipped before, and its EPE on no subset is more than "
+                  f"{(SUBSET_TOLERANCE - 1) * 100:.0f} % above that model's")
 
 
 @dataclass(frozen=True)

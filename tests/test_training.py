@@ -255,3 +255,25 @@ def test_selection_rule_guards_every_subset():
     assert select({**base, "lopsided": scores(10.6, 8.0)}, "v1") == "v1"  # layered 6 % worse
     assert select({**base, "worse": scores(10.2, 10.4)}, "v1") == "v1"
     assert select(base, "v1") == "v1"
+
+
+def test_frozen_batchnorm_and_weight_average(monkeypatch, tmp_path):
+    """``--freeze-bn`` keeps the start weights' BatchNorm statistics while the weights train;
+    ``--ema`` writes the averaged weights beside the run, near the start for a slow average."""
+    torch = pytest.importorskip("torch")
+    start = _train(monkeypatch, "--out", str(tmp_path / "a"))
+    tuned = _train(monkeypatch, "--out", str(tmp_path / "b"), "--init", str(tmp_path / "a" / "last.pt"),
+                   "--freeze-bn", "--ema", "0.999", "--lr", "1e-2")
+    before, after = start["model_state_dict"], tuned["model_state_dict"]
+    stats = [k for k in before if k.endswith(("running_mean", "running_var"))]
+    weights = [k for k in before if k.endswith("weight")]
+    assert stats and all(torch.equal(before[k], after[k]) for k in stats)
+    assert any(not torch.equal(before[k], after[k]) for k in weights)
+    averaged = torch.load(tmp_path / "b" / "ema_last.pt", weights_only=True)
+    assert averaged["ema"] == 0.999 and "optimizer" not in averaged
+    ema = averaged["model_state_dict"]
+
+    def distance(a: dict, b: dict) -> float:
+        return sum(float((a[k] - b[k]).norm()) for k in weights)
+
+    assert 0 < distance(ema, before) < 0.1 * distance(after, before)

@@ -13,6 +13,12 @@ Checkpoints are written in the authors' format (``model_state_dict``, ``epoch``,
 and on SIGTERM/Ctrl-C; the log with validation EPE on held-out generated scenes goes to
 ``OUT/log.txt``. ``--workers N`` generates scenes in N processes (each with its own seed), for a
 GPU that would otherwise wait for them.
+
+``--freeze-bn`` keeps every BatchNorm layer in eval mode (normalised by the running statistics
+of the weights it starts from, which stay fixed): at batch 2 the per-batch statistics are noisy
+and differ from those the exported model uses. ``--ema DECAY`` keeps an exponential moving average
+of the weights as well (``ema_state_dict`` in ``last.pt``); each snapshot ``step_N.pt`` then has an
+``ema_N.pt`` beside it with the averaged weights as its ``model_state_dict``.
 """
 
 from __future__ import annotations
@@ -68,13 +74,22 @@ def training_so_far(ck: dict) -> dict[str, float]:
     return {"steps": prior["steps"] + ck.get("step", 0), "elapsed_s": prior["elapsed_s"] + ck.get("elapsed_s", 0.0)}
 
 
+def set_training(model: torch.nn.Module, freeze_bn: bool) -> None:
+    """Train mode, with BatchNorm layers left in eval mode (fixed statistics) if ``freeze_bn``."""
+    model.train()
+    if freeze_bn:
+        for m in model.modules():
+            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+                m.eval()
+
+
 def validation_epe(model: torch.nn.Module, batches: list[tuple[torch.Tensor, ...]]) -> float:
+    """Mean EPE (px) over ``batches`` in eval mode; leaves the model in eval mode."""
     model.eval()
     errors = []
     with torch.no_grad():
         for left, right, gt in batches:
             errors.append((model(left, right) - gt).abs().mean().item())
-    model.train()
     return float(np.mean(errors))
 
 
@@ -100,6 +115,8 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=0, help="scene-generating processes (0: in the training process)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--val-every", type=int, default=200)
+    p.add_argument("--freeze-bn", action="store_true", help="BatchNorm statistics fixed at the initial weights'")
+    p.add_argument("--ema", type=float, default=0.0, help="decay of a moving average of the weights (0: off)")
     p.add_argument("--snapshot-minutes", type=float, default=0.0,
                    help="also keep OUT/step_N.pt every this many minutes (candidates for selection; 0: off)")
     args = p.parse_args()
@@ -110,20 +127,25 @@ def main() -> None:
     ckpt_path, log_path = args.out / "last.pt", args.out / "log.txt"
 
     device = torch.device(args.device)
-    model = build_model("tiny", max_disp=args.max_disp).train().to(device)
+    model = build_model("tiny", max_disp=args.max_disp).to(device)
     optim = torch.optim.Adam(model.parameters(), lr=args.lr)
     step, elapsed_before = 0, 0.0
     prior = {"steps": 0, "elapsed_s": 0.0}  # training of the weights an --init fine-tune started from
+    ema = None
     if args.resume and ckpt_path.exists():
         ck = torch.load(ckpt_path, map_location=device, weights_only=True)
         load_state_dict(model, ck["model_state_dict"])
         optim.load_state_dict(ck["optimizer"])
         step, elapsed_before = ck["step"], ck["elapsed_s"]
         prior = ck.get("prior", prior)
+        ema = ck.get("ema_state_dict") if args.ema else None
     elif args.init:
         ck = torch.load(args.init, map_location=device, weights_only=True)
         load_state_dict(model, ck["model_state_dict"])
         prior = training_so_far(ck)
+    if args.ema and ema is None:
+        ema = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    set_training(model, args.freeze_bn)
 
     photos = load_photographs()
     cfg = SceneConfig(height=args.height, width=args.width, max_disp=args.max_disp,
@@ -139,13 +161,21 @@ def main() -> None:
     start, first_step = time.time(), step
     last_save = last_snapshot = start
 
-    def save(path: Path = ckpt_path) -> None:
-        tmp = path.with_suffix(".tmp")
+    def save(path: Path = ckpt_path, ema_path: Path | None = None) -> None:
         weights = {k: v.detach().cpu() for k, v in model.state_dict().items()}
-        torch.save({"model_state_dict": weights, "epoch": step, "optimizer": optim.state_dict(),
-                    "step": step, "elapsed_s": elapsed_before + time.time() - start, "prior": prior,
-                    "train_args": {k: str(v) for k, v in vars(args).items()}}, tmp)
-        tmp.replace(path)
+        ck = {"model_state_dict": weights, "epoch": step, "optimizer": optim.state_dict(),
+              "step": step, "elapsed_s": elapsed_before + time.time() - start, "prior": prior,
+              "train_args": {k: str(v) for k, v in vars(args).items()}}
+        if ema is not None:
+            ck["ema_state_dict"] = {k: v.cpu() for k, v in ema.items()}
+        outputs = [(path, ck)]
+        if ema_path is not None and ema is not None:
+            averaged = {k: v for k, v in ck.items() if k not in ("optimizer", "ema_state_dict")}
+            outputs.append((ema_path, averaged | {"model_state_dict": ck["ema_state_dict"], "ema": args.ema}))
+        for out_path, content in outputs:
+            tmp = out_path.with_suffix(".tmp")
+            torch.save(content, tmp)
+            tmp.replace(out_path)
 
     stop_requested = []
 
@@ -172,23 +202,31 @@ def main() -> None:
             torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)
             optim.step()
             step += 1
+            if ema is not None:
+                with torch.no_grad():
+                    for k, v in model.state_dict().items():
+                        if v.is_floating_point():
+                            ema[k].lerp_(v, 1.0 - args.ema)
+                        else:
+                            ema[k].copy_(v)
             if step % 20 == 0:
                 log.write(json.dumps({"step": step, "loss": round(loss.item(), 4), "lr": lr,
                                       "elapsed_s": round(elapsed)}) + "\n")
                 log.flush()
             if step % args.val_every == 0:
                 val = round(validation_epe(model, val_batches), 4)
+                set_training(model, args.freeze_bn)
                 log.write(json.dumps({"step": step, "val_epe": val}) + "\n")
                 log.flush()
             if time.time() - last_save > 300:
                 save()
                 last_save = time.time()
             if args.snapshot_minutes and time.time() - last_snapshot > args.snapshot_minutes * 60:
-                save(args.out / f"step_{step}.pt")
+                save(args.out / f"step_{step}.pt", args.out / f"ema_{step}.pt")
                 last_snapshot = time.time()
         if stop_requested:
             log.write(json.dumps({"step": step, "interrupted": True}) + "\n")
-        save()
+        save(ema_path=args.out / "ema_last.pt")
         log.write(json.dumps({"step": step, "val_epe": round(validation_epe(model, val_batches), 4),
                               "done": True}) + "\n")
 

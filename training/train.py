@@ -79,7 +79,7 @@ def set_training(model: torch.nn.Module, freeze_bn: bool) -> None:
     model.train()
     if freeze_bn:
         for m in model.modules():
-            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            if isinstance(m, (torch.nn.BatchNorm2d, torch.nn.BatchNorm3d)):
                 m.eval()
 
 
@@ -145,6 +145,9 @@ def main() -> None:
         prior = training_so_far(ck)
     if args.ema and ema is None:
         ema = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    # (average, live) tensor pairs, made once: state_dict() maps keys through hooks on every call
+    live = model.state_dict()
+    ema_pairs = [(ema[k], v) for k, v in live.items()] if ema is not None else []
     set_training(model, args.freeze_bn)
 
     photos = load_photographs()
@@ -202,13 +205,12 @@ def main() -> None:
             torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)
             optim.step()
             step += 1
-            if ema is not None:
-                with torch.no_grad():
-                    for k, v in model.state_dict().items():
-                        if v.is_floating_point():
-                            ema[k].lerp_(v, 1.0 - args.ema)
-                        else:
-                            ema[k].copy_(v)
+            with torch.no_grad():
+                for average, current in ema_pairs:
+                    if current.is_floating_point():
+                        average.lerp_(current, 1.0 - args.ema)
+                    else:
+                        average.copy_(current)
             if step % 20 == 0:
                 log.write(json.dumps({"step": step, "loss": round(loss.item(), 4), "lr": lr,
                                       "elapsed_s": round(elapsed)}) + "\n")

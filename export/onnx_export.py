@@ -56,18 +56,31 @@ class ExportShapeError(ExportError):
 class ExportValidationError(ExportError):
     """An engine's output differs from PyTorch's beyond the tolerance."""
 
-    def __init__(self, engine: str, size: tuple[int, int], diff: float, tolerance: float, kind: str = "max") -> None:
+    def __init__(self, engine: str, size: tuple[int, int], diff: float, tolerance: float, kind: str = "max",
+                 share: float | None = None) -> None:
         self.engine, self.size, self.diff, self.tolerance, self.kind = engine, size, diff, tolerance, kind
+        self.share = share
+        where = "" if share is None else (f" at {share:.2%} of the pixels (near ties may exceed it at "
+                                          f"{NEAR_TIE_FRACTION:.1%})")
         super().__init__(f"{engine} differs from PyTorch at {size[0]}x{size[1]}: "
-                         f"{kind} |diff| {diff:.3g} px > tolerance {tolerance:.3g} px")
+                         f"{kind} |diff| {diff:.3g} px > tolerance {tolerance:.3g} px{where}")
+
+
+#: Share of the pixels at which an fp32 engine may exceed the max bound, its mean staying within
+#: it: where the two best cost peaks nearly tie, the windowed soft-argmax follows the argmax to
+#: the other peak under any float32 rounding change and moves by pixels (model v4 under OpenVINO
+#: f32: 1.39 px at 1 pixel of 13,824, all others within 5e-3 px). A wrong graph moves most pixels.
+NEAR_TIE_FRACTION = 1e-3
 
 
 @dataclass(frozen=True)
 class ExportCheck:
     """One engine against PyTorch fp32 at one size (px of the input resolution). ``kind``:
-    which statistic is held to ``bound`` (``max`` for fp32 engines, ``mean`` for half-width
-    ones, where rounding moves isolated near-tie pixels of an untrained network by pixels).
-    ``fp32_noise``: max |torch fp32 - torch fp64| at this size."""
+    which statistic is held to ``bound`` (``max`` for fp32 engines, at all but
+    ``NEAR_TIE_FRACTION`` of the pixels; ``mean`` for half-width ones, where rounding moves
+    isolated near-tie pixels of an untrained network by pixels). The mean is always held to it.
+    ``beyond``: share of the pixels with |diff| > ``bound``. ``fp32_noise``: max |torch fp32 -
+    torch fp64| at this size."""
 
     engine: str
     size: tuple[int, int]
@@ -76,9 +89,26 @@ class ExportCheck:
     bound: float
     kind: str
     fp32_noise: float
+    beyond: float = 0.0
+
+    @classmethod
+    def measure(cls, engine: str, size: tuple[int, int], diff: np.ndarray, bound: float, kind: str,
+                fp32_noise: float) -> ExportCheck:
+        """The check of ``diff`` = |engine - torch| (px, any layout)."""
+        return cls(engine, size, float(diff.max()), float(diff.mean()), bound, kind, fp32_noise,
+                   float((diff > bound).mean()))
+
+    def failure(self) -> ExportValidationError | None:
+        """Why this check fails, or None where it passes."""
+        if self.mean_diff > self.bound:
+            return ExportValidationError(self.engine, self.size, self.mean_diff, self.bound, "mean")
+        if self.kind == "max" and self.beyond > NEAR_TIE_FRACTION:
+            return ExportValidationError(self.engine, self.size, self.max_diff, self.bound, "max", self.beyond)
+        return None
 
     def line(self) -> str:
-        return (f"  check {self.engine} {self.size[0]}x{self.size[1]}: |diff| max {self.max_diff:.2e} px, "
+        beyond = f" at {self.beyond:.3%} of pixels" if self.beyond else ""
+        return (f"  check {self.engine} {self.size[0]}x{self.size[1]}: |diff| max {self.max_diff:.2e} px{beyond}, "
                 f"mean {self.mean_diff:.2e} px ({self.kind} bound {self.bound:.1e}; "
                 f"torch fp32 vs fp64 {self.fp32_noise:.1e})")
 
@@ -246,11 +276,13 @@ def verify_onnx(path: Path, model: ICVP, tolerance: float, sizes: list[tuple[int
     """onnx.checker, then every engine of ``validation_engines`` against PyTorch fp32 on
     image-like pairs at each size.
 
-    fp32 engines: max |diff| within ``tolerance`` or twice the float32 noise floor of the
+    fp32 engines: |diff| within ``tolerance`` or twice the float32 noise floor of the
     network itself (torch float32 vs float64 on the same input), whichever is larger: with
     random or perturbed weights a few near-tie pixels move by ~1e-3 px under any float32
-    rounding. Half-width runs (an fp16 graph, OpenVINO bf16): mean |diff| within ``tolerance``
-    (fp16) or ``BF16_MEAN_FRACTION`` of the max disparity.
+    rounding. Trained with the windowed regression, a near tie can move a pixel by pixels, so
+    ``NEAR_TIE_FRACTION`` of the pixels may exceed the bound, the mean staying within it.
+    Half-width runs (an fp16 graph, OpenVINO bf16): mean |diff| within ``tolerance`` (fp16) or
+    ``BF16_MEAN_FRACTION`` of the max disparity.
     """
     import onnx
 
@@ -283,10 +315,9 @@ def verify_onnx(path: Path, model: ICVP, tolerance: float, sizes: list[tuple[int
                 kind, bound = "mean", BF16_MEAN_FRACTION * model.max_disp if label.endswith("bf16") else tolerance
             else:
                 kind, bound = "max", max(tolerance, 2 * noise)
-            check = ExportCheck(label, (h, w), float(diff.max()), float(diff.mean()), bound, kind, noise)
-            measured = check.max_diff if kind == "max" else check.mean_diff
-            if measured > bound:
-                raise ExportValidationError(label, (h, w), measured, bound, kind)
+            check = ExportCheck.measure(label, (h, w), diff, bound, kind, noise)
+            if (failure := check.failure()) is not None:
+                raise failure
             checks.append(check)
     return checks
 

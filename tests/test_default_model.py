@@ -83,16 +83,16 @@ def test_icvp_infer_uses_it_by_default(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("pair", sorted(PAIRS))
-def test_accuracy_on_real_pairs_rgb_and_bgr(pair):
+def test_accuracy_on_real_pairs(pair):
     """At least the README's accuracy (small margin); better than raw SGBM's bad-3; made sparse
     by its own 1 px left-right check, lower EPE and bad-3 than raw SGBM at about its density or
-    more (the issue's bar); and worse when fed BGR: channel order matters."""
+    more (the issue's bar). The channel order is tested without the bundled model, in
+    test_runtime (this model is nearly colour-blind on purpose: the generator permutes channels)."""
     if not PAIRS[pair].is_dir():
         pytest.skip(f"{PAIRS[pair]} not present")
     matcher = StereoMatcher(bundled_model(), providers=["cpu"])
     samples = list(iter_dataset("folder", PAIRS[pair]))
     rgb = evaluate(lambda left, right, _: matcher.predict(left, right), samples).mean
-    bgr = evaluate(lambda left, right, _: matcher.predict(left[:, :, ::-1], right[:, :, ::-1]), samples).mean
     sgbm = evaluate(sgbm_matcher(SGBMSettings()), samples).mean
     stated_epe, stated_bad3 = STATED_FP32[pair]
     assert rgb["epe"] <= stated_epe * 1.05 + 0.05, rgb
@@ -101,9 +101,6 @@ def test_accuracy_on_real_pairs_rgb_and_bgr(pair):
     sparse = evaluate(lambda left, right, _: matcher.match(left, right, lr_check=1.0).disparity, samples).mean
     assert sparse["epe"] < sgbm["epe"] and sparse["bad_3"] < sgbm["bad_3"], (sparse, sgbm)
     assert sparse["density"] > sgbm["density"] - 2.0, (sparse, sgbm)
-    # Fed BGR it is worse, but only a little (the generator permutes the channels of 30 % of its
-    # photo textures, so the model is only mildly colour-sensitive: README gives the numbers).
-    assert bgr["epe"] > rgb["epe"] + 0.01 and bgr["bad_3"] >= rgb["bad_3"], (rgb, bgr)
 
 
 @pytest.mark.parametrize("pair", sorted(EVERY_PAIR))

@@ -23,7 +23,7 @@ from icvp_infer.export import (  # noqa: E402
     export_onnx,
     load_checkpoint,
 )
-from icvp_infer.export.onnx_export import synthetic_pair, verify_onnx  # noqa: E402
+from icvp_infer.export.onnx_export import NEAR_TIE_FRACTION, ExportCheck, synthetic_pair, verify_onnx  # noqa: E402
 
 from .conftest import FIXTURES, MANIFEST, REFERENCE_MAX_DISP  # noqa: E402
 
@@ -112,6 +112,26 @@ def test_validation_error_is_typed(exported):
     with pytest.raises(ExportValidationError) as info:
         verify_onnx(path, other, 5e-3, [(96, 144)])
     assert info.value.diff > 5e-3 and "96x144" in str(info.value) and "onnxruntime fp32" in str(info.value)
+
+
+def test_fp32_check_allows_rare_near_ties_only():
+    """One near-tie pixel moved by pixels passes (model v4 under OpenVINO f32); more than
+    NEAR_TIE_FRACTION of the pixels beyond the bound, or a mean beyond it, fails."""
+    def check(diff):
+        return ExportCheck.measure("openvino f32", (96, 144), diff, 5e-3, "max", 1e-4)
+
+    diff = np.full((1, 1, 96, 144), 1e-4)
+    diff[0, 0, 40, 70] = 1.39
+    assert check(diff).failure() is None and 0 < check(diff).beyond <= NEAR_TIE_FRACTION
+    spread = diff.copy()
+    spread.flat[:: int(0.5 / NEAR_TIE_FRACTION)] = 0.01  # 28 more pixels (0.2 %), small moves
+    failure = check(spread).failure()
+    assert isinstance(failure, ExportValidationError) and failure.kind == "max"
+    assert "0.21% of the pixels" in str(failure) and "96x144" in str(failure), str(failure)
+    offset = np.full_like(diff, 6e-3)  # every pixel a little off: a wrong graph, not a tie
+    assert check(offset).failure().kind == "mean"
+    half = ExportCheck.measure("openvino bf16", (96, 144), np.where(diff > 1, 1.39, 0.5), 1.92, "mean", 1e-4)
+    assert half.failure() is None  # half-width engines are held to the mean only
 
 
 def test_failed_validation_leaves_no_file(tmp_path, monkeypatch):

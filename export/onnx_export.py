@@ -107,9 +107,9 @@ class ExportCheck:
         return None
 
     def line(self) -> str:
-        beyond = f" at {self.beyond:.3%} of pixels" if self.beyond else ""
-        return (f"  check {self.engine} {self.size[0]}x{self.size[1]}: |diff| max {self.max_diff:.2e} px{beyond}, "
-                f"mean {self.mean_diff:.2e} px ({self.kind} bound {self.bound:.1e}; "
+        beyond = f", beyond the bound at {self.beyond:.3%} of pixels" if self.beyond else ""
+        return (f"  check {self.engine} {self.size[0]}x{self.size[1]}: |diff| max {self.max_diff:.2e} px, "
+                f"mean {self.mean_diff:.2e} px{beyond} ({self.kind} bound {self.bound:.1e}; "
                 f"torch fp32 vs fp64 {self.fp32_noise:.1e})")
 
 

@@ -41,6 +41,14 @@ DEFAULT_OPSET = 17
 FP32_OPS = ["Resize", "ReduceSum", "Mul", "Div", "Add", "Sub", "Gather"]
 
 
+#: Share of the pixels at which an fp32 engine may exceed the max bound, its mean staying within
+#: it: where the two best cost peaks nearly tie, the windowed soft-argmax follows the argmax to
+#: the other peak under any float32 rounding change and moves by pixels (model v4: 1.4 px under
+#: OpenVINO f32 at 96x144, 1.9 px under ONNX Runtime at 144x96, each at 1 pixel of 13,824).
+#: A wrong graph moves most pixels.
+NEAR_TIE_FRACTION = 1e-3
+
+
 class ExportError(RuntimeError):
     """Export failed; the message is one line."""
 
@@ -64,13 +72,6 @@ class ExportValidationError(ExportError):
                                           f"{NEAR_TIE_FRACTION:.1%})")
         super().__init__(f"{engine} differs from PyTorch at {size[0]}x{size[1]}: "
                          f"{kind} |diff| {diff:.3g} px > tolerance {tolerance:.3g} px{where}")
-
-
-#: Share of the pixels at which an fp32 engine may exceed the max bound, its mean staying within
-#: it: where the two best cost peaks nearly tie, the windowed soft-argmax follows the argmax to
-#: the other peak under any float32 rounding change and moves by pixels (model v4 under OpenVINO
-#: f32: 1.39 px at 1 pixel of 13,824, all others within 5e-3 px). A wrong graph moves most pixels.
-NEAR_TIE_FRACTION = 1e-3
 
 
 @dataclass(frozen=True)

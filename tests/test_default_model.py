@@ -25,17 +25,17 @@ def pair_root(folder: str) -> Path:
 
 PAIRS = {"motorcycle": pair_root("middlebury2014_motorcycle_q"), "aloe": pair_root("middlebury2006_aloe_third")}
 #: The README's per-pair tables, ONNX Runtime fp32 row (EPE px, bad-3 %), fed RGB.
-STATED_FP32 = {"motorcycle": (1.39, 7.12), "aloe": (1.42, 8.13)}
+STATED_FP32 = {"motorcycle": (1.40, 7.72), "aloe": (1.42, 7.16)}
 #: The README's table of every real pair (``python -m training.showcase``), default path:
 #: {folder: (EPE px, bad-3 %, bad-3 below hole-filled SGBM's)}.
 EVERY_PAIR = {
-    "flyingthings3d_test_A_0000_0006": (1.95, 6.72, True),
-    "kitti2015_000000": (1.55, 9.69, False),
-    "middlebury2003_cones": (1.01, 6.62, True),
-    "middlebury2005_laundry": (1.78, 16.05, True),
-    "middlebury2006_aloe_third": (1.42, 8.15, True),
-    "middlebury2006_plastic": (11.03, 37.36, False),
-    "middlebury2014_motorcycle_q": (1.39, 7.14, True),
+    "flyingthings3d_test_A_0000_0006": (1.82, 7.25, True),
+    "kitti2015_000000": (1.36, 8.57, True),
+    "middlebury2003_cones": (0.98, 6.94, True),
+    "middlebury2005_laundry": (1.66, 13.67, True),
+    "middlebury2006_aloe_third": (1.42, 7.17, True),
+    "middlebury2006_plastic": (6.16, 36.68, False),
+    "middlebury2014_motorcycle_q": (1.40, 7.73, True),
 }
 
 

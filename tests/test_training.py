@@ -257,6 +257,24 @@ def test_selection_rule_guards_every_subset():
     assert select(base, "v1") == "v1"
 
 
+def test_validation_score_does_not_depend_on_the_batch():
+    """Scenes scored two at a time (the fast path) score as one at a time, per subset and overall
+    (the bundled weights, so that each prediction depends on its scene)."""
+    pytest.importorskip("torch")
+    from icvp_infer.models import BUNDLED_DIR, DEFAULT_MODEL_NAME
+    from training.validate import Subset, ValidationSet, scenes, score
+
+    vset = ValidationSet(height=96, width=144, max_disp=48, subsets=(Subset("layered", 3, 7), Subset("driving", 2, 8,
+                                                                                                   driving=1.0)))
+    data = scenes(vset)
+    checkpoint = str(BUNDLED_DIR / (Path(DEFAULT_MODEL_NAME).stem + ".pt"))
+    one, two = score(checkpoint, data, vset, batch=1), score(checkpoint, data, vset, batch=2)
+    assert set(one) == {"layered", "driving", "all"} and one["all"]["epe"] > 0
+    for name in one:
+        assert one[name]["epe"] == pytest.approx(two[name]["epe"], abs=1e-3), name
+        assert one[name]["bad_3"] == pytest.approx(two[name]["bad_3"], abs=0.05), name
+
+
 def test_frozen_batchnorm_and_weight_average(monkeypatch, tmp_path):
     """``--freeze-bn`` keeps the start weights' BatchNorm statistics while the weights train;
     ``--ema`` writes the averaged weights beside the run, near the start for a slow average."""

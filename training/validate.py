@@ -75,20 +75,24 @@ def scenes(vset: ValidationSet = VALIDATION,
     return out
 
 
-def score(checkpoint: str, data: dict[str, list], vset: ValidationSet = VALIDATION) -> dict[str, dict[str, float]]:
-    """{subset or "all": {"epe": px, "bad_3": %}} of one checkpoint, means over scenes."""
+def score(checkpoint: str, data: dict[str, list], vset: ValidationSet = VALIDATION,
+          batch: int = 2) -> dict[str, dict[str, float]]:
+    """{subset or "all": {"epe": px, "bad_3": %}} of one checkpoint, means over scenes.
+    ``batch`` scenes per forward pass (eval mode, so the scores do not depend on it): at batch 1
+    PyTorch's CPU convolution heuristic runs the top-level 3D convolutions on its slow native
+    kernels (training/README.md, Model v5)."""
     model = load_checkpoint(checkpoint, variant="tiny", max_disp=vset.max_disp,
                             options=GraphOptions(regression_window=vset.regression_window))
     rows: dict[str, list[tuple[float, float]]] = {}
     with torch.no_grad():
         for name, samples in data.items():
-            for sample in samples:
-                left, right, _ = to_batch([sample])
-                gt = sample[2]
-                pred = model(left, right)[0, 0].numpy()
-                valid = metrics.valid_gt(gt, max_disp=vset.max_disp - 1)
-                rows.setdefault(name, []).append((metrics.epe(pred, gt, valid),
-                                                  metrics.bad_pixel_rate(pred, gt, 3.0, valid)))
+            for start in range(0, len(samples), batch):
+                group = samples[start:start + batch]
+                left, right, _ = to_batch(group)
+                for pred, (_, _, gt) in zip(model(left, right)[:, 0].numpy(), group):
+                    valid = metrics.valid_gt(gt, max_disp=vset.max_disp - 1)
+                    rows.setdefault(name, []).append((metrics.epe(pred, gt, valid),
+                                                      metrics.bad_pixel_rate(pred, gt, 3.0, valid)))
     out = {name: {"epe": float(np.mean([r[0] for r in v])), "bad_3": float(np.mean([r[1] for r in v]))}
            for name, v in rows.items()}
     every = [r for v in rows.values() for r in v]

@@ -218,8 +218,9 @@ def _train(monkeypatch: pytest.MonkeyPatch, *args: str) -> dict:
     return torch.load(out / "last.pt", weights_only=True)
 
 
-def test_fine_tune_records_the_training_it_started_from(monkeypatch, tmp_path):
+def test_fine_tune_records_the_training_it_started_from(monkeypatch, tmp_path, capsys):
     first = _train(monkeypatch, "--out", str(tmp_path / "a"))
+    assert "--batch 2 trains about twice" in capsys.readouterr().err  # the tests train at batch 1
     assert first["step"] >= 1 and first["prior"] == {"steps": 0, "elapsed_s": 0.0}
     assert set(first) >= {"model_state_dict", "epoch", "optimizer"}  # the authors' format
 

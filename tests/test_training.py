@@ -267,7 +267,7 @@ def test_validation_score_does_not_depend_on_the_batch():
 
     vset = ValidationSet(height=96, width=144, max_disp=48, subsets=(Subset("layered", 3, 7), Subset("driving", 2, 8,
                                                                                                    driving=1.0)))
-    data = scenes(vset)
+    data = scenes(vset, photos=_photo())
     checkpoint = str(BUNDLED_DIR / (Path(DEFAULT_MODEL_NAME).stem + ".pt"))
     one, two = score(checkpoint, data, vset, batch=1), score(checkpoint, data, vset, batch=2)
     assert set(one) == {"layered", "driving", "all"} and one["all"]["epe"] > 0

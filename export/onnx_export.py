@@ -108,7 +108,7 @@ class ExportCheck:
         return None
 
     def line(self) -> str:
-        beyond = f", beyond the bound at {self.beyond:.3%} of pixels" if self.beyond else ""
+        beyond = f", beyond the bound at {self.beyond:.3%} of pixels" if self.kind == "max" and self.beyond else ""
         return (f"  check {self.engine} {self.size[0]}x{self.size[1]}: |diff| max {self.max_diff:.2e} px, "
                 f"mean {self.mean_diff:.2e} px{beyond} ({self.kind} bound {self.bound:.1e}; "
                 f"torch fp32 vs fp64 {self.fp32_noise:.1e})")

@@ -14,7 +14,7 @@ from icvp_infer import io as sio
 from icvp_infer.cli.infer import app
 from icvp_infer.datasets import iter_dataset
 from icvp_infer.evaluation import SGBMSettings, evaluate, sgbm_matcher
-from icvp_infer.models import BUNDLED_DIR, DEFAULT_MODEL_NAME, bundled_model
+from icvp_infer.models import BUNDLED_DIR, DEFAULT_CHECKPOINT_NAME, DEFAULT_MODEL_NAME, bundled_model
 from training.showcase import PAIR_ROOTS
 
 
@@ -43,7 +43,7 @@ def test_bundled_files_and_metadata():
     path = bundled_model()
     assert path is not None and path.name == DEFAULT_MODEL_NAME
     assert path.stat().st_size < 10 * 2**20
-    pt = BUNDLED_DIR / (Path(DEFAULT_MODEL_NAME).stem + ".pt")
+    pt = BUNDLED_DIR / DEFAULT_CHECKPOINT_NAME
     assert pt.stat().st_size < 10 * 2**20
     m = StereoMatcher(path, providers=["cpu"])
     assert m.info.variant == "tiny" and m.info.trained
@@ -56,7 +56,7 @@ def test_checkpoint_loads_and_matches_onnx():
     torch = pytest.importorskip("torch")
     from icvp_infer.export import GraphOptions, load_checkpoint
 
-    pt = BUNDLED_DIR / (Path(DEFAULT_MODEL_NAME).stem + ".pt")
+    pt = BUNDLED_DIR / DEFAULT_CHECKPOINT_NAME
     m = StereoMatcher(bundled_model(), providers=["cpu"])
     # As exported (the metadata test checks icvp.regression).
     model = load_checkpoint(pt, max_disp=m.max_disp, options=GraphOptions(regression_window=4))

@@ -262,13 +262,13 @@ def test_validation_score_does_not_depend_on_the_batch():
     """Scenes scored two at a time (the fast path) score as one at a time, per subset and overall
     (the bundled weights, so that each prediction depends on its scene)."""
     pytest.importorskip("torch")
-    from icvp_infer.models import BUNDLED_DIR, DEFAULT_MODEL_NAME
+    from icvp_infer.models import BUNDLED_DIR, DEFAULT_CHECKPOINT_NAME
     from training.validate import Subset, ValidationSet, scenes, score
 
     vset = ValidationSet(height=96, width=144, max_disp=48, subsets=(Subset("layered", 3, 7), Subset("driving", 2, 8,
                                                                                                    driving=1.0)))
     data = scenes(vset, photos=_photo())
-    checkpoint = str(BUNDLED_DIR / (Path(DEFAULT_MODEL_NAME).stem + ".pt"))
+    checkpoint = str(BUNDLED_DIR / DEFAULT_CHECKPOINT_NAME)
     one, two = score(checkpoint, data, vset, batch=1), score(checkpoint, data, vset, batch=2)
     assert set(one) == {"layered", "driving", "all"} and one["all"]["epe"] > 0
     for name in one:

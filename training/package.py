@@ -19,7 +19,7 @@ import torch
 
 from icvp_infer import metadata as meta
 from icvp_infer.export import GraphOptions, export_onnx, load_checkpoint, sha256_file
-from icvp_infer.models import DEFAULT_MODEL_NAME
+from icvp_infer.models import DEFAULT_CHECKPOINT_NAME, DEFAULT_MODEL_NAME
 
 from .train import training_so_far
 
@@ -38,7 +38,7 @@ def main() -> None:
     args = p.parse_args()
     if args.reexport == (args.checkpoint is not None):
         p.error("give a CHECKPOINT or --reexport")
-    pt_path = MODELS_DIR / f"{STEM}.pt"
+    pt_path = MODELS_DIR / DEFAULT_CHECKPOINT_NAME
     if args.reexport:
         training = json.loads((MODELS_DIR / f"{STEM}.json").read_text())["training"]
     else:

@@ -7,6 +7,8 @@ from pathlib import Path
 
 BUNDLED_DIR = Path(__file__).parent
 DEFAULT_MODEL_NAME = "icvp_tiny_synthetic.onnx"
+#: Its weights in the authors' checkpoint format, beside it (what training/package.py exported).
+DEFAULT_CHECKPOINT_NAME = Path(DEFAULT_MODEL_NAME).stem + ".pt"
 ENV_VAR = "ICVP_MODEL"
 
 

@@ -15,15 +15,9 @@ from icvp_infer.cli.infer import app
 from icvp_infer.datasets import iter_dataset
 from icvp_infer.evaluation import SGBMSettings, evaluate, sgbm_matcher
 from icvp_infer.models import BUNDLED_DIR, DEFAULT_CHECKPOINT_NAME, DEFAULT_MODEL_NAME, bundled_model
-from training.showcase import PAIR_ROOTS
+from training.showcase import pair_folder
 
-
-def pair_root(folder: str) -> Path:
-    """Where a real pair's folder is (``training.showcase.PAIR_ROOTS``: ../shared/data, data/)."""
-    return next((root / folder for root in PAIR_ROOTS if (root / folder).is_dir()), PAIR_ROOTS[0] / folder)
-
-
-PAIRS = {"motorcycle": pair_root("middlebury2014_motorcycle_q"), "aloe": pair_root("middlebury2006_aloe_third")}
+PAIRS = {"motorcycle": pair_folder("middlebury2014_motorcycle_q"), "aloe": pair_folder("middlebury2006_aloe_third")}
 #: The README's per-pair tables, ONNX Runtime fp32 row (EPE px, bad-3 %), fed RGB.
 STATED_FP32 = {"motorcycle": (1.40, 7.72), "aloe": (1.42, 7.16)}
 #: The README's table of every real pair (``python -m training.showcase``), default path:
@@ -107,7 +101,7 @@ def test_accuracy_on_real_pairs(pair):
 def test_every_real_pair_as_stated(pair):
     """The README's table: on the default path at least the stated accuracy (small margin), and
     bad-3 below hole-filled SGBM's wherever the table says so."""
-    root = pair_root(pair)
+    root = pair_folder(pair)
     if not root.is_dir():
         pytest.skip(f"{root} not present")
     samples = list(iter_dataset("folder", root))

@@ -75,6 +75,8 @@ class SceneConfig:
     #: untextured background (only their outlines and highlights can be matched). At 0 no
     #: random number is drawn for it, so seeds give the scenes they gave before it existed.
     large_plain: float = 0.2
+    #: Share of those large objects with a specular highlight.
+    large_plain_glossy: float = 0.6
 
 
 @dataclass
@@ -302,7 +304,7 @@ class SceneGenerator:
             mask = np.ones((h, lw), np.float32) if i == 0 else self._mask(h, lw, large=objects)
             plane = self._in_range(self._plane(near, mask[:, :w]), mask[:, :w], near)
             if objects:
-                texture, gloss = self._untextured(h, lw), self._gloss(share=0.6)
+                texture, gloss = self._untextured(h, lw), self._gloss(share=cfg.large_plain_glossy)
             else:
                 texture, gloss = self._texture(h, lw), self._gloss()
             layers.append(Layer(texture, mask, plane, gloss))

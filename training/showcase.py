@@ -46,6 +46,12 @@ PAIR_NAMES = {
 }
 
 
+def pair_folder(name: str, roots: tuple[Path, ...] = PAIR_ROOTS) -> Path:
+    """The folder of the real pair ``name`` (e.g. ``middlebury2006_plastic``): under the first
+    of ``roots`` that has it, else where the first root would hold it (so callers can skip)."""
+    return next((root / name for root in roots if (root / name).is_dir()), roots[0] / name)
+
+
 def real_pairs(roots: tuple[Path, ...] = PAIR_ROOTS) -> list[Sample]:
     """Every folder-layout pair with ground truth under ``roots`` (missing roots are skipped),
     sorted by display name."""

@@ -19,17 +19,17 @@ from training.showcase import pair_folder
 
 PAIRS = {"motorcycle": pair_folder("middlebury2014_motorcycle_q"), "aloe": pair_folder("middlebury2006_aloe_third")}
 #: The README's per-pair tables, ONNX Runtime fp32 row (EPE px, bad-3 %), fed RGB.
-STATED_FP32 = {"motorcycle": (1.40, 7.72), "aloe": (1.42, 7.16)}
+STATED_FP32 = {"motorcycle": (1.38, 7.67), "aloe": (1.39, 7.08)}
 #: The README's table of every real pair (``python -m training.showcase``), default path:
 #: {folder: (EPE px, bad-3 %, bad-3 below hole-filled SGBM's)}.
 EVERY_PAIR = {
-    "flyingthings3d_test_A_0000_0006": (1.82, 7.25, True),
-    "kitti2015_000000": (1.36, 8.57, True),
-    "middlebury2003_cones": (0.98, 6.94, True),
-    "middlebury2005_laundry": (1.66, 13.67, True),
-    "middlebury2006_aloe_third": (1.42, 7.17, True),
-    "middlebury2006_plastic": (6.16, 36.68, False),
-    "middlebury2014_motorcycle_q": (1.40, 7.73, True),
+    "flyingthings3d_test_A_0000_0006": (1.73, 6.81, True),
+    "kitti2015_000000": (1.34, 8.44, True),
+    "middlebury2003_cones": (0.99, 6.94, True),
+    "middlebury2005_laundry": (1.69, 13.44, True),
+    "middlebury2006_aloe_third": (1.39, 7.08, True),
+    "middlebury2006_plastic": (5.18, 37.38, False),
+    "middlebury2014_motorcycle_q": (1.39, 7.66, True),
 }
 
 

@@ -105,6 +105,8 @@ def main() -> None:
     p.add_argument("--max-disp", type=int, default=96)
     p.add_argument("--near-min", type=float, default=0.3,
                    help="smallest nearest-layer disparity, as a fraction of --max-disp")
+    p.add_argument("--large-plain", type=float, default=SceneConfig.large_plain,
+                   help="share of layered scenes made of large untextured objects (SceneConfig.large_plain)")
     p.add_argument("--init", type=Path, help="start from these weights (a fine-tune; ignored with --resume "
                                               "when OUT/last.pt exists)")
     p.add_argument("--lr", type=float, default=1e-3)
@@ -156,7 +158,7 @@ def main() -> None:
 
     photos = load_photographs()
     cfg = SceneConfig(height=args.height, width=args.width, max_disp=args.max_disp,
-                      near_range=(args.near_min, 0.95))
+                      near_range=(args.near_min, 0.95), large_plain=args.large_plain)
     stream = SceneStream(cfg, seed=args.seed * 1_000_003 + step, batch=args.batch, photos=photos)
     # spawn, not fork: a forked child of a process whose OpenCV / OpenMP thread pools ran can deadlock
     batches = iter(torch.utils.data.DataLoader(stream, batch_size=None, num_workers=args.workers,

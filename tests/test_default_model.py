@@ -14,7 +14,7 @@ from icvp_infer import io as sio
 from icvp_infer.cli.infer import app
 from icvp_infer.datasets import iter_dataset
 from icvp_infer.evaluation import SGBMSettings, evaluate, sgbm_matcher
-from icvp_infer.models import BUNDLED_DIR, DEFAULT_CHECKPOINT_NAME, DEFAULT_MODEL_NAME, bundled_model
+from icvp_infer.models import BUNDLED_DIR, DEFAULT_CARD_NAME, DEFAULT_CHECKPOINT_NAME, DEFAULT_MODEL_NAME, bundled_model
 from training.showcase import pair_folder
 
 PAIRS = {"motorcycle": pair_folder("middlebury2014_motorcycle_q"), "aloe": pair_folder("middlebury2006_aloe_third")}
@@ -44,6 +44,10 @@ def test_bundled_files_and_metadata():
     assert m.info.regression == "soft-argmax within 4 px of the argmax"
     training = json.loads(m.info.props["icvp.training"])
     assert training["steps"] > 0 and "procedural" in training["data"]
+    # The card beside it describes these files and this training (training/package.py writes all three).
+    card = json.loads((BUNDLED_DIR / DEFAULT_CARD_NAME).read_text())
+    assert (card["model"], card["checkpoint"]) == (DEFAULT_MODEL_NAME, DEFAULT_CHECKPOINT_NAME)
+    assert card["training"] == training and card["max_disp"] == m.max_disp
 
 
 def test_checkpoint_loads_and_matches_onnx():

@@ -19,13 +19,13 @@ import torch
 
 from icvp_infer import metadata as meta
 from icvp_infer.export import GraphOptions, export_onnx, load_checkpoint, sha256_file
-from icvp_infer.models import DEFAULT_CHECKPOINT_NAME, DEFAULT_MODEL_NAME
+from icvp_infer.models import DEFAULT_CARD_NAME, DEFAULT_CHECKPOINT_NAME, DEFAULT_MODEL_NAME
 
 from .train import training_so_far
 
 #: The checkout's model folder, whatever copy of icvp_infer is installed.
 MODELS_DIR = Path(__file__).resolve().parents[1] / "icvp_infer" / "models"
-STEM = Path(DEFAULT_MODEL_NAME).stem
+CARD_PATH = MODELS_DIR / DEFAULT_CARD_NAME
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -40,7 +40,7 @@ def main() -> None:
         p.error("give a CHECKPOINT or --reexport")
     pt_path = MODELS_DIR / DEFAULT_CHECKPOINT_NAME
     if args.reexport:
-        training = json.loads((MODELS_DIR / f"{STEM}.json").read_text())["training"]
+        training = json.loads(CARD_PATH.read_text())["training"]
     else:
         training = package_checkpoint(args.checkpoint, args.note, pt_path)
     export_bundled(pt_path, training, args.max_disp, args.regression_window)
@@ -80,7 +80,7 @@ def export_bundled(pt_path: Path, training: dict, max_disp: int, regression_wind
             "max_disp": max_disp, "regression": report.regression, "training": training,
             "statement": "demonstration-grade model trained on synthetic scenes; for benchmark accuracy "
                          "bring ICVP weights trained on real data"}
-    (MODELS_DIR / f"{STEM}.json").write_text(json.dumps(card, indent=2) + "\n")
+    CARD_PATH.write_text(json.dumps(card, indent=2) + "\n")
 
 
 if __name__ == "__main__":

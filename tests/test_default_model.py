@@ -19,17 +19,17 @@ from training.showcase import pair_folder
 
 PAIRS = {"motorcycle": pair_folder("middlebury2014_motorcycle_q"), "aloe": pair_folder("middlebury2006_aloe_third")}
 #: The README's per-pair tables, ONNX Runtime fp32 row (EPE px, bad-3 %), fed RGB.
-STATED_FP32 = {"motorcycle": (1.38, 7.67), "aloe": (1.39, 7.08)}
+STATED_FP32 = {"motorcycle": (1.42, 7.87), "aloe": (1.45, 7.50)}
 #: The README's table of every real pair (``python -m training.showcase``), default path:
 #: {folder: (EPE px, bad-3 %, bad-3 below hole-filled SGBM's)}.
 EVERY_PAIR = {
-    "flyingthings3d_test_A_0000_0006": (1.73, 6.81, True),
-    "kitti2015_000000": (1.34, 8.44, True),
-    "middlebury2003_cones": (0.99, 6.94, True),
-    "middlebury2005_laundry": (1.69, 13.44, True),
-    "middlebury2006_aloe_third": (1.39, 7.08, True),
-    "middlebury2006_plastic": (5.18, 37.38, False),
-    "middlebury2014_motorcycle_q": (1.39, 7.66, True),
+    "flyingthings3d_test_A_0000_0006": (1.75, 6.86, True),
+    "kitti2015_000000": (1.37, 8.46, True),
+    "middlebury2003_cones": (1.00, 6.75, True),
+    "middlebury2005_laundry": (1.77, 13.95, True),
+    "middlebury2006_aloe_third": (1.45, 7.53, True),
+    "middlebury2006_plastic": (4.29, 32.23, True),
+    "middlebury2014_motorcycle_q": (1.42, 7.87, True),
 }
 
 

@@ -130,9 +130,10 @@ def main() -> None:
     ckpt_path, log_path = args.out / "last.pt", args.out / "log.txt"
 
     device = torch.device(args.device)
-    if args.batch == 1 and device.type == "cpu":
-        print("note: at --batch 1 PyTorch runs the top-level 3D convolutions on its slow native CPU kernels; "
-              "--batch 2 trains about twice the scenes per second (training/README.md, Model v5)", file=sys.stderr)
+    if args.batch == 1 and device.type == "cpu" and args.height < 224:
+        print("note: at --batch 1 below 224 px high PyTorch runs the top-level 3D convolutions on its slow native "
+              "CPU kernels; --batch 2 trains about twice the scenes per second (training/README.md, Model v5)",
+              file=sys.stderr)
     model = build_model("tiny", max_disp=args.max_disp).to(device)
     optim = torch.optim.Adam(model.parameters(), lr=args.lr)
     step, elapsed_before = 0, 0.0

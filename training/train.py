@@ -39,6 +39,9 @@ from icvp_infer.export import build_model, load_state_dict
 
 from .scenes import SceneConfig, SceneGenerator, load_photographs
 
+#: Crops lower than this train slowly at batch 1 on CPU (slow native 3D convolutions): measured
+#: at 192 px high (Model v5), not at 320 (Model v9); the boundary between is not measured.
+SLOW_BATCH1_BELOW_HEIGHT = 224
 VAL_SEED = 10_000_019  # held-out scenes: a seed range training never uses
 
 
@@ -130,10 +133,10 @@ def main() -> None:
     ckpt_path, log_path = args.out / "last.pt", args.out / "log.txt"
 
     device = torch.device(args.device)
-    if args.batch == 1 and device.type == "cpu" and args.height < 224:
-        print("note: at --batch 1 below 224 px high PyTorch runs the top-level 3D convolutions on its slow native "
-              "CPU kernels; --batch 2 trains about twice the scenes per second (training/README.md, Model v5)",
-              file=sys.stderr)
+    if args.batch == 1 and device.type == "cpu" and args.height < SLOW_BATCH1_BELOW_HEIGHT:
+        print(f"note: at --batch 1 below {SLOW_BATCH1_BELOW_HEIGHT} px high PyTorch runs the top-level 3D "
+              "convolutions on its slow native CPU kernels; --batch 2 trains about twice the scenes per second "
+              "(training/README.md, Model v5)", file=sys.stderr)
     model = build_model("tiny", max_disp=args.max_disp).to(device)
     optim = torch.optim.Adam(model.parameters(), lr=args.lr)
     step, elapsed_before = 0, 0.0

@@ -258,6 +258,20 @@ def test_selection_rule_guards_every_subset():
     assert select(base, "v1") == "v1"
 
 
+def test_selection_rule_guards_the_small_validation_set():
+    """The 384x768 scores pick; the pick ships only if its EPE over all 192x384 scenes is at most
+    5 % above the baseline's there."""
+    from training.validate import select
+
+    def scores(epe: float, bad_3: float) -> dict[str, dict[str, float]]:
+        return {"layered": {"epe": epe, "bad_3": bad_3}, "all": {"epe": epe, "bad_3": bad_3}}
+
+    large = {"v8": scores(11.0, 41.0), "a": scores(10.5, 40.0), "b": scores(10.8, 40.5)}
+    assert select(large, "v8", guard={"v8": scores(8.8, 39.0), "a": scores(9.2, 40.0), "b": scores(8.0, 38.0)}) == "a"
+    # "a" picks (lowest 384x768 EPE) but is 6 % worse at 192x384: nothing ships, not the runner-up
+    assert select(large, "v8", guard={"v8": scores(8.8, 39.0), "a": scores(9.33, 40.0), "b": scores(8.0, 38.0)}) == "v8"
+
+
 def test_validation_score_does_not_depend_on_the_batch():
     """Scenes scored two at a time (the fast path) score as one at a time, per subset and overall
     (the bundled weights, so that each prediction depends on its scene)."""

@@ -1,21 +1,22 @@
-"""The fixed generated validation set that chooses which checkpoint ships (never the real pairs).
+"""The fixed generated validation sets that choose which checkpoint ships (never the real pairs).
 
-    python -m training.validate runs/shipped_v1.pt runs/v2/step_*.pt runs/v2/last.pt [--cache runs/validation.json]
+    python -m training.validate runs/v8_bundled.pt runs/v10/ema_*.pt runs/v10/last.pt [--cache runs/validation.json]
 
 Scores each checkpoint (trainer checkpoints or packaged ``.pt`` files) with the regression the
-bundled model is exported with, on ``VALIDATION``: scenes of the current generator at 192x384,
-max disparity 192, drawn from seeds no training run uses, in three fixed subsets (layered
-scenes, large untextured objects, driving scenes). Prints EPE (px) and bad-3 (%) per subset and
-over all scenes, and the checkpoint that ``SELECTION_RULE`` picks (the first checkpoint is the
-baseline). ``--cache`` keeps the scores by file (path, size, modification time), so a checkpoint
-is scored once.
+bundled model is exported with, on scenes of the current generator drawn from seeds no training
+run uses, max disparity 192, in three fixed subsets (layered scenes, large untextured objects,
+driving scenes), at two sizes: ``VALIDATION_LARGE`` (384x768, nearer the real pairs' 370-1242 px
+width) decides, ``VALIDATION`` (192x384, the set v2-v9 were chosen on) guards small images.
+Prints EPE (px) and bad-3 (%) per subset and over all scenes for each size, and the checkpoint
+that ``SELECTION_RULE`` picks (the first checkpoint is the baseline). ``--cache`` keeps the scores
+by size and file (path, size, modification time), so a checkpoint is scored once per size.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -27,11 +28,13 @@ from icvp_infer.export import GraphOptions, load_checkpoint
 from .scenes import SceneConfig, SceneGenerator, load_photographs
 from .train import to_batch
 
-#: How much worse than the baseline a candidate may be on one subset (EPE ratio).
+#: How much worse than the baseline a candidate may be on one subset, or over all scenes of the
+#: guard set (EPE ratio).
 SUBSET_TOLERANCE = 1.05
-SELECTION_RULE = ("lowest EPE over all validation scenes; it ships only if both its EPE and its bad-3 over all "
-                  "scenes are below those of the model shipped before, and its EPE on no subset is more than "
-                  f"{(SUBSET_TOLERANCE - 1) * 100:.0f} % above that model's")
+SELECTION_RULE = ("lowest EPE over all 384x768 validation scenes; it ships only if both its EPE and its bad-3 over "
+                  "all of them are below those of the model shipped before, its EPE on no 384x768 subset is more "
+                  f"than {(SUBSET_TOLERANCE - 1) * 100:.0f} % above that model's, and neither is its EPE over all "
+                  "192x384 scenes")
 
 
 @dataclass(frozen=True)
@@ -58,8 +61,15 @@ class ValidationSet:
                                    Subset("driving", 32, 40_000_009, driving=1.0))
     regression_window: int = 4  # as the bundled model is exported (training/package.py)
 
+    @property
+    def size(self) -> str:
+        return f"{self.height}x{self.width}"
 
+
+#: The guard set (v2-v9 were chosen on it alone).
 VALIDATION = ValidationSet()
+#: The same scenes (seeds, subsets) at 384x768: decides from v10 on (training/README.md, Model v10).
+VALIDATION_LARGE = replace(VALIDATION, height=384, width=768)
 
 
 def scenes(vset: ValidationSet = VALIDATION,
@@ -100,8 +110,10 @@ def score(checkpoint: str, data: dict[str, list], vset: ValidationSet = VALIDATI
     return out
 
 
-def select(results: dict[str, dict[str, dict[str, float]]], baseline: str) -> str:
-    """``SELECTION_RULE``: the candidate to ship, or ``baseline`` when none beats it."""
+def select(results: dict[str, dict[str, dict[str, float]]], baseline: str,
+           guard: dict[str, dict[str, dict[str, float]]] | None = None) -> str:
+    """``SELECTION_RULE``: the candidate to ship, or ``baseline`` when none beats it. ``results``
+    are ``score``s on ``VALIDATION_LARGE`` by checkpoint, ``guard`` on ``VALIDATION`` (None: no guard)."""
     candidates = [k for k in results if k != baseline]
     if not candidates:
         return baseline
@@ -109,7 +121,9 @@ def select(results: dict[str, dict[str, dict[str, float]]], baseline: str) -> st
     b, base = results[best]["all"], results[baseline]["all"]
     no_subset_worse = all(results[best][n]["epe"] <= SUBSET_TOLERANCE * results[baseline][n]["epe"]
                           for n in results[baseline] if n != "all")
-    return best if b["epe"] < base["epe"] and b["bad_3"] < base["bad_3"] and no_subset_worse else baseline
+    guard_holds = guard is None or guard[best]["all"]["epe"] <= SUBSET_TOLERANCE * guard[baseline]["all"]["epe"]
+    better = b["epe"] < base["epe"] and b["bad_3"] < base["bad_3"]
+    return best if better and no_subset_worse and guard_holds else baseline
 
 
 def main() -> None:
@@ -119,23 +133,26 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(2)
     cache = json.loads(args.cache.read_text()) if args.cache and args.cache.is_file() else {}
-    data = None
-    results = {}
-    for path in args.checkpoints:
-        stat = path.stat()
-        key = f"{path.resolve()}:{stat.st_size}:{stat.st_mtime_ns}"
-        if key not in cache:
-            data = data if data is not None else scenes()
-            cache[key] = score(str(path), data)
-            if args.cache:
-                args.cache.write_text(json.dumps(cache, indent=1))
-        results[str(path)] = cache[key]
-    subsets = [*next(iter(results.values()))]
-    print("| checkpoint | " + " | ".join(f"{n} EPE | {n} bad-3" for n in subsets) + " |")
-    print("|---|" + "---|---|" * len(subsets))
-    for path, r in results.items():
-        print(f"| {path} | " + " | ".join(f"{r[n]['epe']:.3f} | {r[n]['bad_3']:.2f}" for n in subsets) + " |")
-    print(f"\nselected ({SELECTION_RULE}): {select(results, str(args.checkpoints[0]))}")
+    results: dict[str, dict[str, dict]] = {}  # {size: {checkpoint: score}}
+    for vset in (VALIDATION_LARGE, VALIDATION):
+        data = None
+        for path in args.checkpoints:
+            stat = path.stat()
+            key = f"{vset.size}:{path.resolve()}:{stat.st_size}:{stat.st_mtime_ns}"
+            if key not in cache:
+                data = data if data is not None else scenes(vset)
+                cache[key] = score(str(path), data, vset)
+                if args.cache:
+                    args.cache.write_text(json.dumps(cache, indent=1))
+            results.setdefault(vset.size, {})[str(path)] = cache[key]
+    for size, by_checkpoint in results.items():
+        subsets = [*next(iter(by_checkpoint.values()))]
+        print(f"\n{size}\n| checkpoint | " + " | ".join(f"{n} EPE | {n} bad-3" for n in subsets) + " |")
+        print("|---|" + "---|---|" * len(subsets))
+        for path, r in by_checkpoint.items():
+            print(f"| {path} | " + " | ".join(f"{r[n]['epe']:.3f} | {r[n]['bad_3']:.2f}" for n in subsets) + " |")
+    pick = select(results[VALIDATION_LARGE.size], str(args.checkpoints[0]), guard=results[VALIDATION.size])
+    print(f"\nselected ({SELECTION_RULE}): {pick}")
 
 
 if __name__ == "__main__":

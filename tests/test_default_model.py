@@ -19,17 +19,17 @@ from training.showcase import pair_folder
 
 PAIRS = {"motorcycle": pair_folder("middlebury2014_motorcycle_q"), "aloe": pair_folder("middlebury2006_aloe_third")}
 #: The README's per-pair tables, ONNX Runtime fp32 row (EPE px, bad-3 %), fed RGB.
-STATED_FP32 = {"motorcycle": (1.42, 7.87), "aloe": (1.45, 7.50)}
+STATED_FP32 = {"motorcycle": (1.45, 7.91), "aloe": (1.48, 7.77)}
 #: The README's table of every real pair (``python -m training.showcase``), default path:
 #: {folder: (EPE px, bad-3 %, bad-3 below hole-filled SGBM's)}.
 EVERY_PAIR = {
-    "flyingthings3d_test_A_0000_0006": (1.75, 6.86, True),
-    "kitti2015_000000": (1.37, 8.46, True),
-    "middlebury2003_cones": (1.00, 6.75, True),
-    "middlebury2005_laundry": (1.77, 13.95, True),
-    "middlebury2006_aloe_third": (1.45, 7.53, True),
-    "middlebury2006_plastic": (4.29, 32.23, True),
-    "middlebury2014_motorcycle_q": (1.42, 7.87, True),
+    "flyingthings3d_test_A_0000_0006": (1.84, 7.23, True),
+    "kitti2015_000000": (1.38, 8.36, True),
+    "middlebury2003_cones": (1.02, 6.81, True),
+    "middlebury2005_laundry": (1.75, 14.47, True),
+    "middlebury2006_aloe_third": (1.48, 7.78, True),
+    "middlebury2006_plastic": (3.92, 29.34, True),
+    "middlebury2014_motorcycle_q": (1.46, 7.92, True),
 }
 
 

@@ -251,11 +251,14 @@ def test_selection_rule_guards_every_subset():
         return {"layered": {"epe": layered, "bad_3": 30.0}, "driving": {"epe": driving, "bad_3": 30.0},
                 "all": {"epe": (layered + driving) / 2, "bad_3": 29.0 if layered + driving < 20 else 31.0}}
 
+    def pick(results: dict) -> str:
+        return select(results, "v1", guard=results)  # the guard set as the deciding one: it holds
+
     base = {"v1": scores(10.0, 10.0)}
-    assert select({**base, "good": scores(9.5, 9.0), "better": scores(9.0, 8.0)}, "v1") == "better"
-    assert select({**base, "lopsided": scores(10.6, 8.0)}, "v1") == "v1"  # layered 6 % worse
-    assert select({**base, "worse": scores(10.2, 10.4)}, "v1") == "v1"
-    assert select(base, "v1") == "v1"
+    assert pick({**base, "good": scores(9.5, 9.0), "better": scores(9.0, 8.0)}) == "better"
+    assert pick({**base, "lopsided": scores(10.6, 8.0)}) == "v1"  # layered 6 % worse
+    assert pick({**base, "worse": scores(10.2, 10.4)}) == "v1"
+    assert pick(base) == "v1"
 
 
 def test_selection_rule_guards_the_small_validation_set():

@@ -31,10 +31,6 @@ from .train import to_batch
 #: How much worse than the baseline a candidate may be on one subset, or over all scenes of the
 #: guard set (EPE ratio).
 SUBSET_TOLERANCE = 1.05
-SELECTION_RULE = ("lowest EPE over all 384x768 validation scenes; it ships only if both its EPE and its bad-3 over "
-                  "all of them are below those of the model shipped before, its EPE on no 384x768 subset is more "
-                  f"than {(SUBSET_TOLERANCE - 1) * 100:.0f} % above that model's, and neither is its EPE over all "
-                  "192x384 scenes")
 
 
 @dataclass(frozen=True)
@@ -70,6 +66,10 @@ class ValidationSet:
 VALIDATION = ValidationSet()
 #: The same scenes (seeds, subsets) at 384x768: decides from v10 on (training/README.md, Model v10).
 VALIDATION_LARGE = replace(VALIDATION, height=384, width=768)
+SELECTION_RULE = (f"lowest EPE over all {VALIDATION_LARGE.size} validation scenes; it ships only if both its EPE and "
+                  "its bad-3 over all of them are below those of the model shipped before, its EPE on no "
+                  f"{VALIDATION_LARGE.size} subset is more than {(SUBSET_TOLERANCE - 1) * 100:.0f} % above that "
+                  f"model's, and neither is its EPE over all {VALIDATION.size} scenes")
 
 
 def scenes(vset: ValidationSet = VALIDATION,
@@ -111,9 +111,9 @@ def score(checkpoint: str, data: dict[str, list], vset: ValidationSet = VALIDATI
 
 
 def select(results: dict[str, dict[str, dict[str, float]]], baseline: str,
-           guard: dict[str, dict[str, dict[str, float]]] | None = None) -> str:
+           guard: dict[str, dict[str, dict[str, float]]]) -> str:
     """``SELECTION_RULE``: the candidate to ship, or ``baseline`` when none beats it. ``results``
-    are ``score``s on ``VALIDATION_LARGE`` by checkpoint, ``guard`` on ``VALIDATION`` (None: no guard)."""
+    are ``score``s on ``VALIDATION_LARGE`` by checkpoint, ``guard`` those on ``VALIDATION``."""
     candidates = [k for k in results if k != baseline]
     if not candidates:
         return baseline
@@ -121,7 +121,7 @@ def select(results: dict[str, dict[str, dict[str, float]]], baseline: str,
     b, base = results[best]["all"], results[baseline]["all"]
     no_subset_worse = all(results[best][n]["epe"] <= SUBSET_TOLERANCE * results[baseline][n]["epe"]
                           for n in results[baseline] if n != "all")
-    guard_holds = guard is None or guard[best]["all"]["epe"] <= SUBSET_TOLERANCE * guard[baseline]["all"]["epe"]
+    guard_holds = guard[best]["all"]["epe"] <= SUBSET_TOLERANCE * guard[baseline]["all"]["epe"]
     better = b["epe"] < base["epe"] and b["bad_3"] < base["bad_3"]
     return best if better and no_subset_worse and guard_holds else baseline
 
@@ -134,13 +134,15 @@ def main() -> None:
     torch.set_num_threads(2)
     cache = json.loads(args.cache.read_text()) if args.cache and args.cache.is_file() else {}
     results: dict[str, dict[str, dict]] = {}  # {size: {checkpoint: score}}
+    photos = None  # read once, only if some checkpoint is not cached
     for vset in (VALIDATION_LARGE, VALIDATION):
         data = None
         for path in args.checkpoints:
             stat = path.stat()
             key = f"{vset.size}:{path.resolve()}:{stat.st_size}:{stat.st_mtime_ns}"
             if key not in cache:
-                data = data if data is not None else scenes(vset)
+                photos = photos if photos is not None else load_photographs()
+                data = data if data is not None else scenes(vset, photos)
                 cache[key] = score(str(path), data, vset)
                 if args.cache:
                     args.cache.write_text(json.dumps(cache, indent=1))

@@ -313,3 +313,34 @@ def test_frozen_batchnorm_and_weight_average(monkeypatch, tmp_path):
         return sum(float((a[k] - b[k]).norm()) for k in weights)
 
     assert 0 < distance(ema, before) < 0.1 * distance(after, before)
+
+
+def test_bf16_training_keeps_the_regression_in_float32(monkeypatch, tmp_path):
+    """Under bfloat16 autocast the cost volume is bfloat16 but the disparity comes out of a float32
+    regression, within a fraction of a pixel of the float32 pass (bundled weights, a generated
+    scene); without ``regression_in_float32`` it would be bfloat16. ``--bf16`` trains."""
+    torch = pytest.importorskip("torch")
+    from icvp_infer.export import build_model, load_state_dict
+    from icvp_infer.models import BUNDLED_DIR, DEFAULT_CHECKPOINT_NAME
+    from training.train import regression_in_float32, to_batch
+
+    weights = torch.load(BUNDLED_DIR / DEFAULT_CHECKPOINT_NAME, weights_only=True)["model_state_dict"]
+    left, right, gt = to_batch([SceneGenerator(SceneConfig(height=96, width=192, max_disp=96), seed=5,
+                                               photos=_photo()).sample()])
+    predictions = {}
+    for wrapped in (False, True):
+        model = build_model("tiny", max_disp=96)
+        load_state_dict(model, weights)
+        if wrapped:
+            regression_in_float32(model)
+        with torch.no_grad():
+            reference = model(left, right)
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                predictions[wrapped] = model(left, right)
+    assert predictions[False].dtype == torch.bfloat16 and predictions[True].dtype == torch.float32
+    assert float((reference - gt).abs().mean()) < 10  # the weights see the scene
+    assert float((predictions[True] - reference).abs().mean()) < 0.25
+
+    ck = _train(monkeypatch, "--out", str(tmp_path / "bf16"), "--bf16")
+    assert ck["step"] >= 1 and ck["train_args"]["bf16"] == "True"
+    assert all(v.dtype != torch.bfloat16 for v in ck["model_state_dict"].values())

@@ -19,6 +19,12 @@ of the weights it starts from, which stay fixed): at batch 2 the per-batch stati
 and differ from those the exported model uses. ``--ema DECAY`` keeps an exponential moving average
 of the weights as well (``ema_state_dict`` in ``last.pt``); each snapshot ``step_N.pt`` then has an
 ``ema_N.pt`` beside it with the averaged weights as its ``model_state_dict``.
+
+``--bf16`` runs the forward pass under bfloat16 autocast (mixed precision: the weights, the
+optimizer, the loss and the disparity regression stay float32; validation runs in float32). On a
+CPU with AMX (``amx_bf16``) a 320x640 training pass takes about a third of the float32 time
+(training/README.md, Model v12); a CPU without native bfloat16 emulates it, which is slower than
+float32, so the trainer says so and refuses nothing.
 """
 
 from __future__ import annotations
@@ -78,6 +84,26 @@ def training_so_far(ck: dict) -> dict[str, float]:
     return {"steps": prior["steps"] + ck.get("step", 0), "elapsed_s": prior["elapsed_s"] + ck.get("elapsed_s", 0.0)}
 
 
+def regression_in_float32(model: torch.nn.Module) -> None:
+    """Make ``model.regression`` (softmax over up to 192 planes and its expectation) run in
+    float32 even under autocast: in bfloat16 (8 significant bits) a disparity near 150 px would be
+    rounded to whole pixels. Changes this model object only, not its weights or its export."""
+    bare_forward = model.regression.forward
+
+    def float32_forward(cost: torch.Tensor, height: int, width: int) -> torch.Tensor:
+        with torch.autocast(cost.device.type, enabled=False):
+            return bare_forward(cost.float(), height, width)
+
+    model.regression.forward = float32_forward
+
+
+def native_bf16(device: torch.device) -> bool:
+    """Whether ``device`` computes bfloat16 natively (CUDA, or a CPU with avx512_bf16 or AMX)."""
+    if device.type != "cpu":
+        return True
+    return torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+
+
 def set_training(model: torch.nn.Module, freeze_bn: bool) -> None:
     """Train mode, with BatchNorm layers left in eval mode (fixed statistics) if ``freeze_bn``."""
     model.train()
@@ -125,6 +151,8 @@ def main() -> None:
     p.add_argument("--ema", type=float, default=0.0, help="decay of a moving average of the weights (0: off)")
     p.add_argument("--snapshot-minutes", type=float, default=0.0,
                    help="also keep OUT/step_N.pt every this many minutes (candidates for selection; 0: off)")
+    p.add_argument("--bf16", action="store_true",
+                   help="bfloat16 autocast for the forward pass (mixed precision; fast with AMX or on CUDA)")
     args = p.parse_args()
 
     torch.set_num_threads(args.threads)
@@ -137,7 +165,11 @@ def main() -> None:
         print(f"note: at --batch 1 below {SLOW_BATCH1_BELOW_HEIGHT} px high PyTorch runs the top-level 3D "
               "convolutions on its slow native CPU kernels; --batch 2 trains about twice the scenes per second "
               "(training/README.md, Model v5)", file=sys.stderr)
+    if args.bf16 and not native_bf16(device):
+        print("note: this CPU has no native bfloat16 (avx512_bf16 or AMX): --bf16 is emulated and likely "
+              "slower than float32", file=sys.stderr)
     model = build_model("tiny", max_disp=args.max_disp).to(device)
+    regression_in_float32(model)
     optim = torch.optim.Adam(model.parameters(), lr=args.lr)
     step, elapsed_before = 0, 0.0
     prior = {"steps": 0, "elapsed_s": 0.0}  # training of the weights an --init fine-tune started from
@@ -207,7 +239,8 @@ def main() -> None:
             for group in optim.param_groups:
                 group["lr"] = lr
             left, right, gt = (t.to(device, non_blocking=True) for t in next(batches))
-            pred = model(left, right)
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16):
+                pred = model(left, right)
             valid = gt < args.max_disp - 1
             loss = F.smooth_l1_loss(pred[valid], gt[valid])
             optim.zero_grad(set_to_none=True)

@@ -19,17 +19,17 @@ from training.showcase import pair_folder
 
 PAIRS = {"motorcycle": pair_folder("middlebury2014_motorcycle_q"), "aloe": pair_folder("middlebury2006_aloe_third")}
 #: The README's per-pair tables, ONNX Runtime fp32 row (EPE px, bad-3 %), fed RGB.
-STATED_FP32 = {"motorcycle": (1.45, 7.91), "aloe": (1.48, 7.77)}
+STATED_FP32 = {"motorcycle": (1.41, 7.80), "aloe": (1.38, 7.30)}
 #: The README's table of every real pair (``python -m training.showcase``), default path:
 #: {folder: (EPE px, bad-3 %, bad-3 below hole-filled SGBM's)}.
 EVERY_PAIR = {
-    "flyingthings3d_test_A_0000_0006": (1.84, 7.23, True),
-    "kitti2015_000000": (1.38, 8.36, True),
-    "middlebury2003_cones": (1.02, 6.81, True),
-    "middlebury2005_laundry": (1.75, 14.47, True),
-    "middlebury2006_aloe_third": (1.48, 7.78, True),
-    "middlebury2006_plastic": (3.92, 29.34, True),
-    "middlebury2014_motorcycle_q": (1.46, 7.92, True),
+    "flyingthings3d_test_A_0000_0006": (1.81, 7.39, True),
+    "kitti2015_000000": (1.35, 8.54, True),
+    "middlebury2003_cones": (1.01, 6.87, True),
+    "middlebury2005_laundry": (1.70, 14.08, True),
+    "middlebury2006_aloe_third": (1.38, 7.31, True),
+    "middlebury2006_plastic": (3.76, 26.73, True),
+    "middlebury2014_motorcycle_q": (1.42, 7.80, True),
 }
 
 

@@ -315,7 +315,7 @@ def test_frozen_batchnorm_and_weight_average(monkeypatch, tmp_path):
     assert 0 < distance(ema, before) < 0.1 * distance(after, before)
 
 
-def test_bf16_training_keeps_the_regression_in_float32(monkeypatch, tmp_path):
+def test_bf16_training_keeps_the_regression_in_float32(monkeypatch, tmp_path, capsys):
     """Under bfloat16 autocast the cost volume is bfloat16 but the disparity comes out of a float32
     regression, within a fraction of a pixel of the float32 pass (bundled weights, a generated
     scene); without ``regression_in_float32`` it would be bfloat16. ``--bf16`` trains."""
@@ -341,6 +341,10 @@ def test_bf16_training_keeps_the_regression_in_float32(monkeypatch, tmp_path):
     assert float((reference - gt).abs().mean()) < 10  # the weights see the scene
     assert float((predictions[True] - reference).abs().mean()) < 0.25
 
+    from training import train
+
+    monkeypatch.setattr(train, "native_bf16", lambda device: False)  # as on a CPU without avx512_bf16 / AMX
     ck = _train(monkeypatch, "--out", str(tmp_path / "bf16"), "--bf16")
     assert ck["step"] >= 1 and ck["train_args"]["bf16"] == "True"
+    assert "--bf16 is emulated" in capsys.readouterr().err
     assert all(v.dtype != torch.bfloat16 for v in ck["model_state_dict"].values())

@@ -101,7 +101,8 @@ def native_bf16(device: torch.device) -> bool:
     """Whether ``device`` computes bfloat16 natively (CUDA, or a CPU with avx512_bf16 or AMX)."""
     if device.type != "cpu":
         return True
-    return torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+    probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")  # private torch API: may be absent
+    return any(getattr(torch.cpu, probe, lambda: False)() for probe in probes)
 
 
 def set_training(model: torch.nn.Module, freeze_bn: bool) -> None:

@@ -267,6 +267,13 @@ def test_graphs_breaking_the_contract_are_refused(tmp_path, kwargs, message, pro
 
 # --- Messages ---
 
+def _sigint_as_in_a_terminal() -> None:
+    """In the child before exec: SIGINT at its default, as in a shell with job control. A suite
+    started in the background of a non-interactive shell inherits SIGINT ignored, and CPython keeps
+    an ignored SIGINT ignored, so the child would never see the Ctrl-C this test sends."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_ctrl_c_says_interrupted_and_leaves_no_temp_file(tmp_path, model):
     img = np.random.default_rng(0).integers(0, 255, (240, 480, 3), np.uint8)
     for side in ("L", "R"):
@@ -276,7 +283,7 @@ def test_ctrl_c_says_interrupted_and_leaves_no_temp_file(tmp_path, model):
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "icvp_infer.cli.infer", str(tmp_path / "L"), str(tmp_path / "R"),
                              "-o", str(out), "--model", model, "--provider", "cpu", "--color", str(out)],
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_sigint_as_in_a_terminal)
     while not out.is_dir() or len(list(out.iterdir())) < 4:  # a few pairs written, the batch under way
         assert proc.poll() is None
         time.sleep(0.05)

@@ -322,26 +322,25 @@ def test_bf16_training_keeps_the_regression_in_float32(monkeypatch, tmp_path, ca
     torch = pytest.importorskip("torch")
     from icvp_infer.export import build_model, load_state_dict
     from icvp_infer.models import BUNDLED_DIR, DEFAULT_CHECKPOINT_NAME
-    from training.train import regression_in_float32, to_batch
+    from training import train
 
     weights = torch.load(BUNDLED_DIR / DEFAULT_CHECKPOINT_NAME, weights_only=True)["model_state_dict"]
-    left, right, gt = to_batch([SceneGenerator(SceneConfig(height=96, width=192, max_disp=96), seed=5,
-                                               photos=_photo()).sample()])
+    left, right, gt = train.to_batch([SceneGenerator(SceneConfig(height=96, width=192, max_disp=96), seed=5,
+                                                     photos=_photo()).sample()])
     predictions = {}
     for wrapped in (False, True):
         model = build_model("tiny", max_disp=96)
         load_state_dict(model, weights)
-        if wrapped:
-            regression_in_float32(model)
         with torch.no_grad():
-            reference = model(left, right)
+            if wrapped:
+                train.regression_in_float32(model)
+            else:
+                reference = model(left, right)  # float32, once
             with torch.autocast("cpu", dtype=torch.bfloat16):
                 predictions[wrapped] = model(left, right)
     assert predictions[False].dtype == torch.bfloat16 and predictions[True].dtype == torch.float32
     assert float((reference - gt).abs().mean()) < 10  # the weights see the scene
     assert float((predictions[True] - reference).abs().mean()) < 0.25
-
-    from training import train
 
     monkeypatch.setattr(train, "native_bf16", lambda device: False)  # as on a CPU without avx512_bf16 / AMX
     ck = _train(monkeypatch, "--out", str(tmp_path / "bf16"), "--bf16")

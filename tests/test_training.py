@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -347,3 +350,35 @@ def test_bf16_training_keeps_the_regression_in_float32(monkeypatch, tmp_path, ca
     assert ck["step"] >= 1 and ck["train_args"]["bf16"] == "True"
     assert "--bf16 is emulated" in capsys.readouterr().err
     assert all(v.dtype != torch.bfloat16 for v in ck["model_state_dict"].values())
+
+
+#: In a fresh interpreter: allocate, touch and free a 256 MB tensor four times and count the page
+#: faults of the last time (the first ones may grow the heap: each aligned allocation asks glibc
+#: for a few bytes more than the block last freed). Prints "<keep_freed_memory's result> <faults>".
+_REFAULT_PROBE = """
+import resource, sys, torch
+from training.train import keep_freed_memory
+kept = keep_freed_memory() if sys.argv[1] == "keep" else None
+def touch():
+    torch.ones(64 * 2**20).sum()
+for _ in range(3):
+    touch()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+touch()
+print(kept, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc only")
+def test_keep_freed_memory_stops_large_tensors_being_faulted_in_again():
+    """After ``keep_freed_memory`` a freed 256 MB tensor's memory serves the next ones: their 65536
+    pages are not faulted in (and zeroed by the kernel) every time. Without it, they all are."""
+    pytest.importorskip("torch")
+    root = Path(__file__).resolve().parents[1]
+    run = subprocess.run([sys.executable, "-c", _REFAULT_PROBE, "keep"], capture_output=True, text=True,
+                         cwd=root, env={**os.environ, "PYTHONPATH": str(root)}, timeout=120)
+    assert run.returncode == 0, run.stderr
+    kept, faults = run.stdout.split()
+    if kept != "True":
+        pytest.skip("the C library is not glibc")
+    assert int(faults) < 655, f"{faults} page faults for a tensor whose memory should have been reused"

@@ -30,6 +30,7 @@ float32, so the trainer says so and refuses nothing.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import signal
 import sys
@@ -105,6 +106,28 @@ def native_bf16(device: torch.device) -> bool:
     return any(getattr(torch.cpu, probe, lambda: False)() for probe in probes)
 
 
+def keep_freed_memory() -> bool:
+    """Have glibc's malloc keep freed memory for reuse instead of handing it back to the kernel.
+
+    A training pass allocates and frees tensors of hundreds of MB (the full-resolution disparity
+    planes of the regression and their gradients). glibc serves blocks over 32 MB with a fresh
+    ``mmap`` each time and unmaps them on free, so every pass page-faults them in again and the
+    kernel zeroes them: on the 2-core Xeon VM of training/README.md (Model v13) that was 1.1-1.7
+    million page faults and 4-10 s of system time per 384x768 pass. Turning off ``mmap`` for
+    allocations (``M_MMAP_MAX`` 0) and never trimming the heap (``M_TRIM_THRESHOLD`` -1) lets
+    freed blocks be reused, and the resident memory stays at its peak (about 6 GB at 448x896).
+    Returns False (and changes nothing) where the C library is not glibc.
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):  # not glibc (musl has no mallopt)
+        return False
+    m_trim_threshold, m_mmap_max = -1, -4  # <malloc.h>
+    return bool(mallopt(m_mmap_max, 0)) and bool(mallopt(m_trim_threshold, -1))  # -1: never trim
+
+
 def set_training(model: torch.nn.Module, freeze_bn: bool) -> None:
     """Train mode, with BatchNorm layers left in eval mode (fixed statistics) if ``freeze_bn``."""
     model.train()
@@ -158,6 +181,8 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
+    if args.device == "cpu":
+        keep_freed_memory()
     args.out.mkdir(parents=True, exist_ok=True)
     ckpt_path, log_path = args.out / "last.pt", args.out / "log.txt"
 

@@ -26,7 +26,7 @@ from icvp_infer import metrics
 from icvp_infer.export import GraphOptions, load_checkpoint
 
 from .scenes import SceneConfig, SceneGenerator, load_photographs
-from .train import to_batch
+from .train import keep_freed_memory, to_batch
 
 #: How much worse than the baseline a candidate may be on one subset, or over all scenes of the
 #: guard set (EPE ratio).
@@ -132,6 +132,7 @@ def main() -> None:
     p.add_argument("--cache", type=Path, help="JSON file of scores already computed")
     args = p.parse_args()
     torch.set_num_threads(2)
+    keep_freed_memory()  # large tensors reused, not page-faulted in again per scene
     cache = json.loads(args.cache.read_text()) if args.cache and args.cache.is_file() else {}
     results: dict[str, dict[str, dict]] = {}  # {size: {checkpoint: score}}
     photos = None  # read once, only if some checkpoint is not cached

@@ -372,7 +372,9 @@ print(kept, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's malloc only")
 def test_keep_freed_memory_stops_large_tensors_being_faulted_in_again():
     """After ``keep_freed_memory`` a freed 256 MB tensor's memory serves the next ones: their 65536
-    pages are not faulted in (and zeroed by the kernel) every time. Without it, they all are."""
+    pages are not faulted in (and zeroed by the kernel) every time; 1 % of them is the bar. (Without
+    it, all 65536 are, on the Xeon VM of training/README.md's Model v13; not asserted, since a
+    kernel with transparent huge pages always on would fault far fewer.)"""
     pytest.importorskip("torch")
     root = Path(__file__).resolve().parents[1]
     run = subprocess.run([sys.executable, "-c", _REFAULT_PROBE, "keep"], capture_output=True, text=True,

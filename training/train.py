@@ -181,12 +181,12 @@ def main() -> None:
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
-    if args.device == "cpu":
-        keep_freed_memory()
     args.out.mkdir(parents=True, exist_ok=True)
     ckpt_path, log_path = args.out / "last.pt", args.out / "log.txt"
 
     device = torch.device(args.device)
+    if device.type == "cpu":
+        keep_freed_memory()
     if args.batch == 1 and device.type == "cpu" and args.height < SLOW_BATCH1_BELOW_HEIGHT:
         print(f"note: at --batch 1 below {SLOW_BATCH1_BELOW_HEIGHT} px high PyTorch runs the top-level 3D "
               "convolutions on its slow native CPU kernels; --batch 2 trains about twice the scenes per second "

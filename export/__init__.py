@@ -8,13 +8,13 @@ if __name__ != "icvp_infer.export":  # installed under icvp_infer; not a top-lev
                       "import icvp_infer.export")
 
 
-from icvp_infer.config import GENERAL, PAPER, PRESETS, TINY, GraphOptions, ICVPConfig, get_preset
+from icvp_infer.config import GENERAL, PAPER, PRESETS, SMALL, TINY, GraphOptions, ICVPConfig, get_preset
 
 from .checkpoint import CheckpointError, infer_config, load_checkpoint, load_state_dict
 from .model import ICVP, build_model, count_parameters
 
 __all__ = [
-    "CheckpointError", "GENERAL", "GraphOptions", "ICVP", "ICVPConfig", "PAPER", "PRESETS", "TINY",
+    "CheckpointError", "GENERAL", "GraphOptions", "ICVP", "ICVPConfig", "PAPER", "PRESETS", "SMALL", "TINY",
     "build_model", "count_parameters", "get_preset", "infer_config", "load_checkpoint",
     "load_state_dict",
 ]

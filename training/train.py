@@ -1,6 +1,7 @@
-"""Train the ``tiny`` ICVP preset on procedural scenes (CPU friendly, resumable, time-boxed).
+"""Train an ICVP preset (``tiny`` by default) on procedural scenes (CPU friendly, resumable, time-boxed).
 
     python -m training.train --out runs/tiny --minutes 90 [--resume]
+    python -m training.train --out runs/small --preset small --init runs/tiny/last.pt ...
     python -m training.train --out runs/tiny192 --init runs/tiny/last.pt --max-disp 192 \
         --width 288 --near-min 0.15 --lr 2.5e-4     # fine-tune at the shipped max disparity
     python -m training.train ... --device cuda --workers 12 --batch 8   # on a GPU (training/gpu_train.sh)
@@ -13,6 +14,10 @@ Checkpoints are written in the authors' format (``model_state_dict``, ``epoch``,
 and on SIGTERM/Ctrl-C; the log with validation EPE on held-out generated scenes goes to
 ``OUT/log.txt``. ``--workers N`` generates scenes in N processes (each with its own seed), for a
 GPU that would otherwise wait for them.
+
+``--init`` weights of a narrower network than ``--preset`` (``tiny`` weights for ``small``) are
+widened first (``training/widen.py``): the wider network starts out computing exactly what the
+narrow one does.
 
 ``--freeze-bn`` keeps every BatchNorm layer in eval mode (normalised by the running statistics
 of the weights it starts from, which stay fixed): at batch 2 the per-batch statistics are noisy
@@ -42,9 +47,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from icvp_infer.export import build_model, load_state_dict
+from icvp_infer.export import ICVP, PRESETS, build_model, infer_config, load_state_dict
 
 from .scenes import SceneConfig, SceneGenerator, load_photographs
+from .widen import widen
 
 #: Crops lower than this train slowly at batch 1 on CPU (slow native 3D convolutions): measured
 #: at 192 px high (Model v5), not at 320 (Model v9); the boundary between is not measured.
@@ -128,6 +134,20 @@ def keep_freed_memory() -> bool:
     return bool(mallopt(m_mmap_max, 0)) and bool(mallopt(m_trim_threshold, -1))  # -1: never trim
 
 
+def load_initial_weights(model: ICVP, state_dict: dict[str, torch.Tensor], seed: int) -> str:
+    """Load ``state_dict`` (the authors' keys) into ``model``, widening it first (``widen``, with
+    ``seed``) when it is a narrower network of the same family. Returns a note for the log
+    ("" when nothing was widened)."""
+    narrow_cfg = infer_config(state_dict)
+    if narrow_cfg.replace(name=model.cfg.name) == model.cfg:
+        load_state_dict(model, state_dict)
+        return ""
+    narrow = ICVP(narrow_cfg, model.max_disp, model.options)
+    load_state_dict(narrow, state_dict)
+    model.load_state_dict(widen(narrow, model.cfg, seed=seed).state_dict())
+    return f"widened {narrow_cfg.name} ({narrow_cfg.channels_3d}, {narrow_cfg.channel_3d_last}) to {model.cfg.name}"
+
+
 def set_training(model: torch.nn.Module, freeze_bn: bool) -> None:
     """Train mode, with BatchNorm layers left in eval mode (fixed statistics) if ``freeze_bn``."""
     model.train()
@@ -150,6 +170,7 @@ def validation_epe(model: torch.nn.Module, batches: list[tuple[torch.Tensor, ...
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--preset", default="tiny", choices=sorted(PRESETS), help="network configuration")
     p.add_argument("--minutes", type=float, default=60.0)
     p.add_argument("--resume", action="store_true")
     p.add_argument("--batch", type=int, default=2)
@@ -194,7 +215,7 @@ def main() -> None:
     if args.bf16 and not native_bf16(device):
         print("note: this CPU has no native bfloat16 (avx512_bf16 or AMX): --bf16 is emulated and likely "
               "slower than float32", file=sys.stderr)
-    model = build_model("tiny", max_disp=args.max_disp).to(device)
+    model = build_model(args.preset, max_disp=args.max_disp).to(device)
     regression_in_float32(model)
     optim = torch.optim.Adam(model.parameters(), lr=args.lr)
     step, elapsed_before = 0, 0.0
@@ -209,7 +230,9 @@ def main() -> None:
         ema = ck.get("ema_state_dict") if args.ema else None
     elif args.init:
         ck = torch.load(args.init, map_location=device, weights_only=True)
-        load_state_dict(model, ck["model_state_dict"])
+        widened = load_initial_weights(model, ck["model_state_dict"], seed=args.seed)
+        if widened:
+            print(f"note: {widened}", file=sys.stderr)
         prior = training_so_far(ck)
     if args.ema and ema is None:
         ema = {k: v.detach().clone() for k, v in model.state_dict().items()}

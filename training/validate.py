@@ -91,7 +91,7 @@ def score(checkpoint: str, data: dict[str, list], vset: ValidationSet = VALIDATI
     ``batch`` scenes per forward pass (eval mode, so the scores do not depend on it): at batch 1
     PyTorch's CPU convolution heuristic runs the top-level 3D convolutions on its slow native
     kernels (training/README.md, Model v5)."""
-    model = load_checkpoint(checkpoint, variant="tiny", max_disp=vset.max_disp,
+    model = load_checkpoint(checkpoint, max_disp=vset.max_disp,
                             options=GraphOptions(regression_window=vset.regression_window))
     rows: dict[str, list[tuple[float, float]]] = {}
     with torch.no_grad():

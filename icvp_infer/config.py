@@ -84,8 +84,8 @@ TINY = ICVPConfig(
 )
 
 #: ``tiny`` with wider propagation levels at the fine end (1.5x at 1/3 and 1/6, down to 1x at
-#: 1/48): 2.35 M parameters, the most that keeps a float32 model file under 10 MB with room to
-#: spare. Trained by widening a trained ``tiny`` (training/widen.py).
+#: 1/48): 2.35 M parameters, a 9.8 MB float32 ONNX file (the bundled model's bar is 10 MB).
+#: Trained by widening a trained ``tiny`` (training/widen.py).
 SMALL = TINY.replace(name="small", channels_3d=(24, 32, 40, 48), channel_3d_last=24)
 
 PRESETS: dict[str, ICVPConfig] = {c.name: c for c in (PAPER, GENERAL, SMALL, TINY)}

@@ -85,3 +85,6 @@ def test_trainer_widens_narrower_initial_weights(monkeypatch, tmp_path, capsys):
                 "--init", str(tmp_path / "tiny" / "last.pt"))
     assert "widened tiny" in capsys.readouterr().err
     assert infer_config(ck["model_state_dict"]) == SMALL and ck["step"] >= 1
+    with pytest.raises(SystemExit) as exit_info:  # small weights cannot be narrowed to tiny
+        _train(monkeypatch, "--out", str(tmp_path / "back"), "--init", str(tmp_path / "small" / "last.pt"))
+    assert exit_info.value.code == 2 and "narrower" in capsys.readouterr().err

@@ -47,7 +47,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from icvp_infer.export import ICVP, PRESETS, build_model, infer_config, load_state_dict
+from icvp_infer.export import ICVP, PRESETS, CheckpointError, build_model, infer_config, load_state_dict
 
 from .scenes import SceneConfig, SceneGenerator, load_photographs
 from .widen import widen
@@ -230,7 +230,10 @@ def main() -> None:
         ema = ck.get("ema_state_dict") if args.ema else None
     elif args.init:
         ck = torch.load(args.init, map_location=device, weights_only=True)
-        widened = load_initial_weights(model, ck["model_state_dict"], seed=args.seed)
+        try:
+            widened = load_initial_weights(model, ck["model_state_dict"], seed=args.seed)
+        except (ValueError, CheckpointError) as e:  # another family, or a wider network than --preset
+            p.error(f"--init {args.init}: {e}")
         if widened:
             print(f"note: {widened}", file=sys.stderr)
         prior = training_so_far(ck)

@@ -44,14 +44,19 @@ def check_widenable(narrow: ICVPConfig, wide: ICVPConfig) -> None:
         raise ValueError(f"{wide.name!r} is narrower than {narrow.name!r} somewhere")
 
 
+def _widths(cfg: ICVPConfig) -> dict[str, int]:
+    """{space: width} of the widenable spaces: the levels "L0".."L3", then "last"."""
+    return {**{f"L{i}": c for i, c in enumerate(cfg.channels_3d)}, "last": cfg.channel_3d_last}
+
+
 def layer_spaces(cfg: ICVPConfig) -> dict[str, tuple[list[Space], list[Space]]]:
     """{module path: (output spaces, input spaces)} for every conv, transposed conv and
     BatchNorm of the 2D and 3D propagation parts (a BatchNorm's input is its output). A list
     of several spaces is their concatenation along the channel axis."""
     branches = cfg.atrous_branches
-    levels = [f"L{i}" for i in range(len(cfg.channels_3d))]
+    *levels, last = _widths(cfg)  # the level names, then "last"
     top = len(levels) - 1
-    ups_out = [*levels[-2::-1], "last"]  # decoder level k: from level 3-k up to 2-k (top: "last")
+    ups_out = [*levels[-2::-1], last]  # decoder level k: from level 3-k up to 2-k (top: last)
     ups_in = levels[::-1]
     stem2d, correlation = STEM2D_CHANNELS[-1], cfg.correlation_channels
     out: dict[str, tuple[list[Space], list[Space]]] = {}
@@ -92,15 +97,11 @@ def layer_spaces(cfg: ICVPConfig) -> dict[str, tuple[list[Space], list[Space]]]:
             atrous(f"{p3}.decoder3d_fusions.{k}", up_out, 1)
             out[f"{p3}.decoder3d_completes.{k}.0.norm"] = ([up_out], [up_out])
             cna(f"{p3}.decoder3d_completes.{k}.1", up_out, [up_out])
-    out[f"{p2}.decoder2d_gates.{top}"] = (["last"], ["last"])
-    out[f"{p3}.decoder3d_fusions.{top}"] = (["last"], ["last", correlation])
-    out[f"{p3}.decoder3d_completes.{top}.0.norm"] = (["last"], ["last"])
-    out[f"{p3}.decoder3d_completes.{top}.1"] = ([1], ["last"])
+    out[f"{p2}.decoder2d_gates.{top}"] = ([last], [last])
+    out[f"{p3}.decoder3d_fusions.{top}"] = ([last], [last, correlation])
+    out[f"{p3}.decoder3d_completes.{top}.0.norm"] = ([last], [last])
+    out[f"{p3}.decoder3d_completes.{top}.1"] = ([1], [last])
     return out
-
-
-def _widths(cfg: ICVPConfig) -> dict[str, int]:
-    return {**{f"L{i}": c for i, c in enumerate(cfg.channels_3d)}, "last": cfg.channel_3d_last}
 
 
 def channel_maps(narrow: ICVPConfig, wide: ICVPConfig, generator: torch.Generator) -> dict[str, torch.Tensor]:

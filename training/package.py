@@ -1,4 +1,4 @@
-"""Package a trained tiny checkpoint as the bundled default model.
+"""Package a trained checkpoint (any preset) as the bundled default model.
 
     python -m training.package runs/tiny/last.pt [--max-disp 192] [--regression-window 4]
     python -m training.package --reexport [--regression-window 4]   # same weights, current graph

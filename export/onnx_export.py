@@ -79,9 +79,12 @@ class ExportCheck:
     """One engine against PyTorch fp32 at one size (px of the input resolution). ``kind``:
     which statistic is held to ``bound`` (``max`` for fp32 engines, at all but
     ``NEAR_TIE_FRACTION`` of the pixels; ``mean`` for half-width ones, where rounding moves
-    isolated near-tie pixels of an untrained network by pixels). The mean is always held to it.
-    ``beyond``: share of the pixels with |diff| > ``bound``. ``fp32_noise``: max |torch fp32 -
-    torch fp64| at this size."""
+    isolated near-tie pixels of an untrained network by pixels). The mean is always held to it:
+    for ``max`` the mean of all but the ``NEAR_TIE_FRACTION`` largest differences
+    (``held_mean``), since one near tie between distant peaks moves a pixel by up to the max
+    disparity (model v16: 69.6 px at 1 pixel of 13,824 under OpenVINO f32, the rest within 1e-5
+    px). ``beyond``: share of the pixels with |diff| > ``bound``. ``fp32_noise``: max |torch
+    fp32 - torch fp64| at this size."""
 
     engine: str
     size: tuple[int, int]
@@ -91,26 +94,31 @@ class ExportCheck:
     kind: str
     fp32_noise: float
     beyond: float = 0.0
+    held_mean: float = 0.0
 
     @classmethod
     def measure(cls, engine: str, size: tuple[int, int], diff: np.ndarray, bound: float, kind: str,
                 fp32_noise: float) -> ExportCheck:
         """The check of ``diff`` = |engine - torch| (px, any layout)."""
-        return cls(engine, size, float(diff.max()), float(diff.mean()), bound, kind, fp32_noise,
-                   float((diff > bound).mean()))
+        flat = np.sort(diff, axis=None)
+        ties = int(NEAR_TIE_FRACTION * flat.size) if kind == "max" else 0
+        held = flat[: flat.size - ties] if ties else flat
+        return cls(engine, size, float(flat[-1]), float(flat.mean()), bound, kind, fp32_noise,
+                   float((flat > bound).mean()), float(held.mean()))
 
     def failure(self) -> ExportValidationError | None:
         """Why this check fails, or None where it passes."""
-        if self.mean_diff > self.bound:
-            return ExportValidationError(self.engine, self.size, self.mean_diff, self.bound, "mean")
+        if self.held_mean > self.bound:
+            return ExportValidationError(self.engine, self.size, self.held_mean, self.bound, "mean")
         if self.kind == "max" and self.beyond > NEAR_TIE_FRACTION:
             return ExportValidationError(self.engine, self.size, self.max_diff, self.bound, "max", self.beyond)
         return None
 
     def line(self) -> str:
         beyond = f", beyond the bound at {self.beyond:.3%} of pixels" if self.kind == "max" and self.beyond else ""
+        held = f" ({self.held_mean:.2e} without near ties)" if self.held_mean != self.mean_diff else ""
         return (f"  check {self.engine} {self.size[0]}x{self.size[1]}: |diff| max {self.max_diff:.2e} px, "
-                f"mean {self.mean_diff:.2e} px{beyond} ({self.kind} bound {self.bound:.1e}; "
+                f"mean {self.mean_diff:.2e} px{held}{beyond} ({self.kind} bound {self.bound:.1e}; "
                 f"torch fp32 vs fp64 {self.fp32_noise:.1e})")
 
 
@@ -281,7 +289,8 @@ def verify_onnx(path: Path, model: ICVP, tolerance: float, sizes: list[tuple[int
     network itself (torch float32 vs float64 on the same input), whichever is larger: with
     random or perturbed weights a few near-tie pixels move by ~1e-3 px under any float32
     rounding. Trained with the windowed regression, a near tie can move a pixel by pixels, so
-    ``NEAR_TIE_FRACTION`` of the pixels may exceed the bound, the mean staying within it.
+    ``NEAR_TIE_FRACTION`` of the pixels may exceed the bound, the mean of the others staying
+    within it.
     Half-width runs (an fp16 graph, OpenVINO bf16): mean |diff| within ``tolerance`` (fp16) or
     ``BF16_MEAN_FRACTION`` of the max disparity.
     """

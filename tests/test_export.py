@@ -115,8 +115,9 @@ def test_validation_error_is_typed(exported):
 
 
 def test_fp32_check_allows_rare_near_ties_only():
-    """One near-tie pixel moved by pixels passes (model v4 under OpenVINO f32); more than
-    NEAR_TIE_FRACTION of the pixels beyond the bound, or a mean beyond it, fails."""
+    """One near-tie pixel moved by pixels passes (model v4 under OpenVINO f32), even by 70 px
+    (model v16); more than NEAR_TIE_FRACTION of the pixels beyond the bound, or a mean of the
+    other pixels beyond it, fails."""
     def check(diff):
         return ExportCheck.measure("openvino f32", (96, 144), diff, 5e-3, "max", 1e-4)
 
@@ -130,6 +131,11 @@ def test_fp32_check_allows_rare_near_ties_only():
     assert "0.21% of the pixels" in str(failure) and "96x144" in str(failure), str(failure)
     offset = np.full_like(diff, 6e-3)  # every pixel a little off: a wrong graph, not a tie
     assert check(offset).failure().kind == "mean"
+    far_tie = np.full_like(diff, 1e-5)  # model v16: one tie between peaks 70 px apart
+    far_tie[0, 0, 40, 70] = 69.6
+    assert check(far_tie).mean_diff > 5e-3 and check(far_tie).failure() is None
+    far_tie_and_offset = np.where(far_tie > 1, 69.6, 6e-3)  # the tie excused, not the offset
+    assert check(far_tie_and_offset).failure().kind == "mean"
     half = ExportCheck.measure("openvino bf16", (96, 144), np.where(diff > 1, 1.39, 0.5), 1.92, "mean", 1e-4)
     assert half.failure() is None  # half-width engines are held to the mean only
 

@@ -93,8 +93,8 @@ class ExportCheck:
     bound: float
     kind: str
     fp32_noise: float
-    beyond: float = 0.0
-    held_mean: float = 0.0
+    beyond: float
+    held_mean: float
 
     @classmethod
     def measure(cls, engine: str, size: tuple[int, int], diff: np.ndarray, bound: float, kind: str,

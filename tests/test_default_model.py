@@ -17,6 +17,8 @@ from icvp_infer.evaluation import SGBMSettings, evaluate, sgbm_matcher
 from icvp_infer.models import BUNDLED_DIR, DEFAULT_CARD_NAME, DEFAULT_CHECKPOINT_NAME, DEFAULT_MODEL_NAME, bundled_model
 from training.showcase import pair_folder
 
+#: The bundled model's preset (the README's model paragraph).
+BUNDLED_PRESET = "tiny"
 PAIRS = {"motorcycle": pair_folder("middlebury2014_motorcycle_q"), "aloe": pair_folder("middlebury2006_aloe_third")}
 #: The README's per-pair tables, ONNX Runtime fp32 row (EPE px, bad-3 %), fed RGB.
 STATED_FP32 = {"motorcycle": (1.41, 7.80), "aloe": (1.38, 7.30)}
@@ -40,7 +42,7 @@ def test_bundled_files_and_metadata():
     pt = BUNDLED_DIR / DEFAULT_CHECKPOINT_NAME
     assert pt.stat().st_size < 10 * 2**20
     m = StereoMatcher(path, providers=["cpu"])
-    assert m.info.variant == "tiny" and m.info.trained
+    assert m.info.variant == BUNDLED_PRESET and m.info.trained
     assert m.info.regression == "soft-argmax within 4 px of the argmax"
     training = json.loads(m.info.props["icvp.training"])
     assert training["steps"] > 0 and "procedural" in training["data"]
@@ -58,7 +60,7 @@ def test_checkpoint_loads_and_matches_onnx():
     m = StereoMatcher(bundled_model(), providers=["cpu"])
     # As exported (the metadata test checks icvp.regression).
     model = load_checkpoint(pt, max_disp=m.max_disp, options=GraphOptions(regression_window=4))
-    assert model.cfg.name == "tiny"
+    assert model.cfg.name == BUNDLED_PRESET
     rng = np.random.default_rng(0)
     from icvp_infer.export.onnx_export import synthetic_pair
 
@@ -75,7 +77,7 @@ def test_icvp_infer_uses_it_by_default(tmp_path, monkeypatch):
     r = CliRunner().invoke(app, [str(fixtures / "left.png"), str(fixtures / "right.png"), "-o", str(tmp_path / "d.pfm"),
                                  "-v"])
     assert r.exit_code == 0, r.output
-    assert "bundled default" in r.output and "variant tiny" in r.output and "within 4 px of the argmax" in r.output
+    assert "bundled default" in r.output and f"variant {BUNDLED_PRESET}" in r.output and "within 4 px of the argmax" in r.output
     assert sio.read_pfm(tmp_path / "d.pfm").shape == (96, 144)
     assert "bundled" in CliRunner().invoke(app, ["--help"]).output
 

@@ -77,7 +77,8 @@ def test_icvp_infer_uses_it_by_default(tmp_path, monkeypatch):
     r = CliRunner().invoke(app, [str(fixtures / "left.png"), str(fixtures / "right.png"), "-o", str(tmp_path / "d.pfm"),
                                  "-v"])
     assert r.exit_code == 0, r.output
-    assert "bundled default" in r.output and f"variant {BUNDLED_PRESET}" in r.output and "within 4 px of the argmax" in r.output
+    assert "bundled default" in r.output and f"variant {BUNDLED_PRESET}" in r.output
+    assert "within 4 px of the argmax" in r.output
     assert sio.read_pfm(tmp_path / "d.pfm").shape == (96, 144)
     assert "bundled" in CliRunner().invoke(app, ["--help"]).output
 

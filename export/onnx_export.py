@@ -102,9 +102,8 @@ class ExportCheck:
         """The check of ``diff`` = |engine - torch| (px, any layout)."""
         flat = np.sort(diff, axis=None)
         ties = int(NEAR_TIE_FRACTION * flat.size) if kind == "max" else 0
-        held = flat[: flat.size - ties] if ties else flat
         return cls(engine, size, float(flat[-1]), float(flat.mean()), bound, kind, fp32_noise,
-                   float((flat > bound).mean()), float(held.mean()))
+                   float((flat > bound).mean()), float(flat[: flat.size - ties].mean()))
 
     def failure(self) -> ExportValidationError | None:
         """Why this check fails, or None where it passes."""

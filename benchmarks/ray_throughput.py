@@ -50,7 +50,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--pairs", type=int, default=12)
     p.add_argument("--size", default="540x960")
-    p.add_argument("--model", default=None, help="default: the bundled tiny model")
+    p.add_argument("--model", default=None, help="default: the bundled default model")
     p.add_argument("--json", type=Path)
     args = p.parse_args()
     h, w = (int(x) for x in args.size.split("x"))

@@ -36,7 +36,7 @@ def main(
                                          help="Disparity file (.pfm, .png 16-bit KITTI, .npy), or a folder "
                                               "for a batch.")],
     model: Annotated[Path | None, typer.Option(
-        help="ICVP .onnx graph. Default: $ICVP_MODEL, else the bundled tiny model (trained on synthetic "
+        help="ICVP .onnx graph. Default: $ICVP_MODEL, else the bundled default model (trained on synthetic "
              "scenes; demonstration grade).")] = None,
     provider: Annotated[list[str] | None, typer.Option(
         help="Provider in order of preference: openvino, cuda, tensorrt, cpu (ONNX Runtime CPU); repeatable. "

@@ -100,7 +100,7 @@ def test_huge_size_option_fails_before_resizing(tmp_path, model):
 
 @pytest.mark.parametrize("size", [(144, 240), (240, 384)])
 def test_memory_rule_holds_at_small_sizes(size):
-    """The peak the runtime estimates is what a fresh process measures (bundled tiny model,
+    """The peak the runtime estimates is what a fresh process measures (bundled default model,
     default path), within 25 % + 60 MB: the rule was fitted on one CPU (an Intel Xeon with AMX),
     and other CPUs' kernels lay out memory somewhat differently. Here the gap is under 10 %."""
     from icvp_infer.benchmarks.bench import Model, Settings, measure

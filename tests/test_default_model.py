@@ -18,20 +18,20 @@ from icvp_infer.models import BUNDLED_DIR, DEFAULT_CARD_NAME, DEFAULT_CHECKPOINT
 from training.showcase import pair_folder
 
 #: The bundled model's preset (the README's model paragraph).
-BUNDLED_PRESET = "tiny"
+BUNDLED_PRESET = "small"
 PAIRS = {"motorcycle": pair_folder("middlebury2014_motorcycle_q"), "aloe": pair_folder("middlebury2006_aloe_third")}
 #: The README's per-pair tables, ONNX Runtime fp32 row (EPE px, bad-3 %), fed RGB.
-STATED_FP32 = {"motorcycle": (1.41, 7.80), "aloe": (1.38, 7.30)}
+STATED_FP32 = {"motorcycle": (1.39, 7.63), "aloe": (1.34, 7.08)}
 #: The README's table of every real pair (``python -m training.showcase``), default path:
 #: {folder: (EPE px, bad-3 %, bad-3 below hole-filled SGBM's)}.
 EVERY_PAIR = {
-    "flyingthings3d_test_A_0000_0006": (1.81, 7.39, True),
-    "kitti2015_000000": (1.35, 8.54, True),
-    "middlebury2003_cones": (1.01, 6.87, True),
-    "middlebury2005_laundry": (1.70, 14.08, True),
-    "middlebury2006_aloe_third": (1.38, 7.31, True),
-    "middlebury2006_plastic": (3.76, 26.73, True),
-    "middlebury2014_motorcycle_q": (1.42, 7.80, True),
+    "flyingthings3d_test_A_0000_0006": (1.76, 6.97, True),
+    "kitti2015_000000": (1.37, 8.80, True),
+    "middlebury2003_cones": (1.05, 6.72, True),
+    "middlebury2005_laundry": (1.68, 14.10, True),
+    "middlebury2006_aloe_third": (1.35, 7.11, True),
+    "middlebury2006_plastic": (3.60, 27.33, True),
+    "middlebury2014_motorcycle_q": (1.39, 7.62, True),
 }
 
 

@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
 # One prepared GPU visit for the default model (issue 18): fine-tune a checkpoint on the device
 # for MINUTES (default 8, so the visit fits its 10-minute command limit with start-up), then put
-# the weights (authors' format, no optimizer, ~7 MB), their moving average and the log under
+# the weights (authors' format, no optimizer, ~10 MB), their moving average and the log under
 # OUT_DIR to bring back.
 #
 #   device run (the bundled checkpoint is tracked, so nothing needs carrying):
-#     bash training/gpu_train.sh icvp_infer/models/icvp_tiny_synthetic.pt 8 "$OUT"
-#   back here:  python -m training.validate runs/shipped_v1.pt <files_at>/gpu_weights{,_ema}.pt
+#     bash training/gpu_train.sh icvp_infer/models/icvp_small_synthetic.pt 8 "$OUT"
+#   back here:  python -m training.validate icvp_infer/models/icvp_small_synthetic.pt <files_at>/gpu_weights{,_ema}.pt
 #
 # Needs only what the device image has (torch with CUDA, opencv, scikit-image, numpy): the
 # repository is put on PYTHONPATH, nothing is installed. Scenes come from 12 worker processes.
@@ -15,7 +15,7 @@ init="$1"; minutes="${2:-8}"; out="${3:-${OUT:-runs/gpu}}"
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
 mkdir -p "$out"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/gpu_device.txt"
-python -m training.train --out /tmp/gpu_run --init "$init" --minutes "$minutes" --device cuda \
+python -m training.train --out /tmp/gpu_run --preset small --init "$init" --minutes "$minutes" --device cuda \
     --workers 12 --threads 4 --batch 8 --height 192 --width 384 --max-disp 192 --near-min 0.15 \
     --lr 2e-4 --warmup-steps 100 --val-every 500 --snapshot-minutes 0 --ema 0.999
 cp /tmp/gpu_run/log.txt "$out/gpu_log.txt"

@@ -6,7 +6,7 @@ import os
 from pathlib import Path
 
 BUNDLED_DIR = Path(__file__).parent
-DEFAULT_MODEL_NAME = "icvp_tiny_synthetic.onnx"
+DEFAULT_MODEL_NAME = "icvp_small_synthetic.onnx"
 #: Its weights in the authors' checkpoint format, beside it (what training/package.py exported).
 DEFAULT_CHECKPOINT_NAME = Path(DEFAULT_MODEL_NAME).stem + ".pt"
 #: Its card (how it was trained, its regression, its statement), beside it.

@@ -323,17 +323,15 @@ def test_bf16_training_keeps_the_regression_in_float32(monkeypatch, tmp_path, ca
     regression, within a fraction of a pixel of the float32 pass (bundled weights, a generated
     scene); without ``regression_in_float32`` it would be bfloat16. ``--bf16`` trains."""
     torch = pytest.importorskip("torch")
-    from icvp_infer.export import build_model, load_state_dict
+    from icvp_infer.export import load_checkpoint
     from icvp_infer.models import BUNDLED_DIR, DEFAULT_CHECKPOINT_NAME
     from training import train
 
-    weights = torch.load(BUNDLED_DIR / DEFAULT_CHECKPOINT_NAME, weights_only=True)["model_state_dict"]
     left, right, gt = train.to_batch([SceneGenerator(SceneConfig(height=96, width=192, max_disp=96), seed=5,
                                                      photos=_photo()).sample()])
     predictions = {}
     for wrapped in (False, True):
-        model = build_model("tiny", max_disp=96)
-        load_state_dict(model, weights)
+        model = load_checkpoint(BUNDLED_DIR / DEFAULT_CHECKPOINT_NAME, max_disp=96)  # whichever preset it is
         with torch.no_grad():
             if wrapped:
                 train.regression_in_float32(model)

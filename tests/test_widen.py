@@ -86,5 +86,9 @@ def test_trainer_widens_narrower_initial_weights(monkeypatch, tmp_path, capsys):
     assert "widened tiny" in capsys.readouterr().err
     assert infer_config(ck["model_state_dict"]) == SMALL and ck["step"] >= 1
     with pytest.raises(SystemExit) as exit_info:  # small weights cannot be narrowed to tiny
-        _train(monkeypatch, "--out", str(tmp_path / "back"), "--init", str(tmp_path / "small" / "last.pt"))
+        _train(monkeypatch, "--out", str(tmp_path / "back"), "--preset", "tiny",
+               "--init", str(tmp_path / "small" / "last.pt"))
     assert exit_info.value.code == 2 and "narrower" in capsys.readouterr().err
+    # Without --preset a run takes its initial weights' preset.
+    ck = _train(monkeypatch, "--out", str(tmp_path / "again"), "--init", str(tmp_path / "small" / "last.pt"))
+    assert infer_config(ck["model_state_dict"]) == SMALL and ck["train_args"]["preset"] == "small"

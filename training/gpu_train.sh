@@ -15,7 +15,7 @@ init="$1"; minutes="${2:-8}"; out="${3:-${OUT:-runs/gpu}}"
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
 mkdir -p "$out"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/gpu_device.txt"
-python -m training.train --out /tmp/gpu_run --preset small --init "$init" --minutes "$minutes" --device cuda \
+python -m training.train --out /tmp/gpu_run --init "$init" --minutes "$minutes" --device cuda \
     --workers 12 --threads 4 --batch 8 --height 192 --width 384 --max-disp 192 --near-min 0.15 \
     --lr 2e-4 --warmup-steps 100 --val-every 500 --snapshot-minutes 0 --ema 0.999
 cp /tmp/gpu_run/log.txt "$out/gpu_log.txt"

@@ -1,4 +1,4 @@
-"""Train an ICVP preset (``tiny`` by default) on procedural scenes (CPU friendly, resumable, time-boxed).
+"""Train an ICVP preset on procedural scenes (CPU friendly, resumable, time-boxed).
 
     python -m training.train --out runs/tiny --minutes 90 [--resume]
     python -m training.train --out runs/small --preset small --init runs/tiny/last.pt ...
@@ -170,7 +170,9 @@ def validation_epe(model: torch.nn.Module, batches: list[tuple[torch.Tensor, ...
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--preset", default="tiny", choices=sorted(PRESETS), help="network configuration")
+    p.add_argument("--preset", default=None, choices=sorted(PRESETS),
+                   help="network configuration (default: that of the checkpoint the run starts from, "
+                        "OUT/last.pt with --resume or --init, else tiny)")
     p.add_argument("--minutes", type=float, default=60.0)
     p.add_argument("--resume", action="store_true")
     p.add_argument("--batch", type=int, default=2)
@@ -215,21 +217,26 @@ def main() -> None:
     if args.bf16 and not native_bf16(device):
         print("note: this CPU has no native bfloat16 (avx512_bf16 or AMX): --bf16 is emulated and likely "
               "slower than float32", file=sys.stderr)
+    resuming = args.resume and ckpt_path.exists()
+    start = ckpt_path if resuming else args.init
+    ck = torch.load(start, map_location=device, weights_only=True) if start else None
+    if args.preset is None:
+        args.preset = infer_config(ck["model_state_dict"]).name if ck else "tiny"
+        if args.preset not in PRESETS:
+            p.error(f"{start} is no preset's network: give --preset")
     model = build_model(args.preset, max_disp=args.max_disp).to(device)
     regression_in_float32(model)
     optim = torch.optim.Adam(model.parameters(), lr=args.lr)
     step, elapsed_before = 0, 0.0
     prior = {"steps": 0, "elapsed_s": 0.0}  # training of the weights an --init fine-tune started from
     ema = None
-    if args.resume and ckpt_path.exists():
-        ck = torch.load(ckpt_path, map_location=device, weights_only=True)
+    if resuming:
         load_state_dict(model, ck["model_state_dict"])
         optim.load_state_dict(ck["optimizer"])
         step, elapsed_before = ck["step"], ck["elapsed_s"]
         prior = ck.get("prior", prior)
         ema = ck.get("ema_state_dict") if args.ema else None
-    elif args.init:
-        ck = torch.load(args.init, map_location=device, weights_only=True)
+    elif ck is not None:
         try:
             widened = load_initial_weights(model, ck["model_state_dict"], seed=args.seed)
         except (ValueError, CheckpointError) as e:  # another family, or a wider network than --preset

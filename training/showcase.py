@@ -82,7 +82,8 @@ def pairs_table(model: StereoMatcher, samples: list[Sample]) -> str:
     wins = sum(p.metrics["bad_3"] < q.metrics["bad_3"] for p, q in zip(results["model"].pairs, results["filled"].pairs))
     lines.append(f"\nbad-3 below hole-filled SGBM on {wins} of {len(samples)}; "
                  f"mean bad-3 {m['bad_3'] / filled['bad_3']:.2f}x hole-filled SGBM's, "
-                 f"mean EPE {m['epe']:.2f} against {filled['epe']:.2f} px")
+                 f"mean EPE {m['epe']:.2f} against {filled['epe']:.2f} px; "
+                 f"unrounded means (to compare two models): EPE {m['epe']:.4f} px, bad-3 {m['bad_3']:.4f} %")
     return "\n".join(lines)
 
 

@@ -21,29 +21,36 @@ from icvp_infer.export import build_model
 CONV_TYPES = (torch.nn.Conv2d, torch.nn.Conv3d, torch.nn.ConvTranspose2d, torch.nn.ConvTranspose3d)
 
 
-def conv_macs(variant: str, height: int, width: int, max_disp: int) -> dict[str, float]:
-    """Giga-MACs per convolution type (class name) and under ``"all"`` for one ``1 x 3 x height
-    x width`` pair (a size the network accepts, i.e. padded)."""
-    model = build_model(variant, max_disp=max_disp).eval().to("meta")
+def count_conv_macs(model: torch.nn.Module, *inputs: torch.Tensor) -> dict[str, float]:
+    """Giga-MACs of ``model(*inputs)`` per convolution type (class name) and under ``"all"``.
+    Runs the model once as it is (on ``meta`` tensors it computes nothing)."""
     totals = {cls.__name__: 0.0 for cls in CONV_TYPES}
 
-    def count(module: torch.nn.Module, inputs: tuple[torch.Tensor, ...], output: torch.Tensor) -> None:
-        kernel_volume = module.weight[0, 0].numel()  # kernel taps per (input, output) channel pair
+    def count(module: torch.nn.Module, args: tuple[torch.Tensor, ...], output: torch.Tensor) -> None:
+        kernel_taps = module.weight[0, 0].numel()  # per (input, output) channel pair
         if isinstance(module, (torch.nn.ConvTranspose2d, torch.nn.ConvTranspose3d)):
-            # every input position is scattered into out_channels x kernel taps
-            per_input = module.out_channels // module.groups * kernel_volume
-            macs = inputs[0].numel() * per_input
+            # every input element is scattered into out_channels / groups x kernel taps outputs
+            macs = args[0].numel() * module.out_channels // module.groups * kernel_taps
         else:
-            macs = output.numel() * module.in_channels // module.groups * kernel_volume
+            macs = output.numel() * module.in_channels // module.groups * kernel_taps
         totals[type(module).__name__] += macs / 1e9
 
     hooks = [m.register_forward_hook(count) for m in model.modules() if isinstance(m, CONV_TYPES)]
-    with torch.no_grad():
-        pair = torch.empty(1, 3, height, width, device="meta")
-        model(pair, pair)
-    for hook in hooks:
-        hook.remove()
+    try:
+        with torch.no_grad():
+            model(*inputs)
+    finally:
+        for hook in hooks:
+            hook.remove()
     return totals | {"all": sum(totals.values())}
+
+
+def conv_macs(variant: str, height: int, width: int, max_disp: int) -> dict[str, float]:
+    """``count_conv_macs`` of preset ``variant`` for one ``1 x 3 x height x width`` pair (a
+    padded size: multiples of 48), on the ``meta`` device."""
+    model = build_model(variant, max_disp=max_disp).eval().to("meta")
+    pair = torch.empty(1, 3, height, width, device="meta")
+    return count_conv_macs(model, pair, pair)
 
 
 def main() -> None:

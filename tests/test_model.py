@@ -190,11 +190,13 @@ def authors_correlation(fl, fr, planes, groups):
 
 
 @pytest.mark.parametrize("w", [7, 20, 33])
-def test_correlation_matches_inplace_formulation(w):
+@pytest.mark.parametrize("groups", [1, 4, 32])  # plain correlation, group-wise, one channel per group
+def test_correlation_matches_inplace_formulation(w, groups):
     torch.manual_seed(0)
     fl, fr = torch.randn(2, 2, 32, 5, w)
-    ours = groupwise_correlation(fl, fr, 12, 4)
-    assert (ours - authors_correlation(fl, fr, 12, 4)).abs().max() < 1e-5
+    ours = groupwise_correlation(fl, fr, 12, groups)
+    assert ours.shape == (2, groups, 12, 5, w)
+    assert (ours - authors_correlation(fl, fr, 12, groups)).abs().max() < 1e-5
 
 
 @pytest.mark.parametrize("skip_size", [(11, 17), (12, 18), (5, 9)])

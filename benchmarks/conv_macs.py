@@ -15,7 +15,9 @@ import argparse
 
 import torch
 
+from icvp_infer.batch import parse_size
 from icvp_infer.config import PRESETS
+from icvp_infer.errors import UsageError
 from icvp_infer.export import build_model
 
 CONV_TYPES = (torch.nn.Conv2d, torch.nn.Conv3d, torch.nn.ConvTranspose2d, torch.nn.ConvTranspose3d)
@@ -59,7 +61,10 @@ def main() -> None:
     p.add_argument("--max-disp", type=int, default=192)
     p.add_argument("--variant", action="append", choices=sorted(PRESETS), help="repeatable (default: all presets)")
     args = p.parse_args()
-    height, width = (int(v) for v in args.size.lower().split("x"))
+    try:
+        height, width = parse_size(args.size)
+    except UsageError as e:
+        p.error(str(e))
     variants = args.variant or sorted(PRESETS)
     rows = {v: conv_macs(v, height, width, args.max_disp) for v in variants}
     columns = ["Conv3d", "ConvTranspose3d", "Conv2d", "ConvTranspose2d", "all"]

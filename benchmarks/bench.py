@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from icvp_infer.batch import parse_size
 from icvp_infer.config import PAD_MULTIPLE, PRESETS, get_preset
 from icvp_infer.errors import one_line
 from icvp_infer.io import sha256_file
@@ -185,7 +186,7 @@ def measure(model: Model, backend: str, resolution: str, settings: Settings, cac
     if reason:
         row.status, row.reason = "skipped", reason
         return row
-    h, w = (int(x) for x in resolution.lower().split("x"))
+    h, w = parse_size(resolution, "--resolution")
     cmd = [sys.executable, "-m", "icvp_infer.benchmarks.worker", "--backend", backend, "--height", str(h),
            "--width", str(w), "--pad-multiple", str(PAD_MULTIPLE), "--runs", str(settings.runs),
            "--warmup", str(settings.warmup), "--max-disp", str(settings.max_disp),

@@ -22,6 +22,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from icvp_infer.batch import parse_size
+from icvp_infer.errors import UsageError
+
 
 def make_pairs(folder: Path, count: int, h: int, w: int, shift: int = 12) -> None:
     rng = np.random.default_rng(0)
@@ -53,7 +56,10 @@ def main() -> None:
     p.add_argument("--model", default=None, help="default: the bundled default model")
     p.add_argument("--json", type=Path)
     args = p.parse_args()
-    h, w = (int(x) for x in args.size.split("x"))
+    try:
+        h, w = parse_size(args.size)
+    except UsageError as exc:
+        p.error(str(exc))
     cores = os.cpu_count() or 1
     settings = [[], ["--engine", "ray", "--workers", "1", "--threads", str(cores)]]
     if cores >= 2:

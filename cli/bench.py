@@ -4,13 +4,13 @@ Just over 100 lines for its 14 option declarations with help text."""
 
 from __future__ import annotations
 
-import re
 import tempfile
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
+from icvp_infer.batch import parse_size
 from icvp_infer.benchmarks.bench import (
     PAPER_SIZES,
     Settings,
@@ -57,10 +57,9 @@ def main(
         if b not in BACKENDS:
             fail(PROG, f"unknown backend {b!r}; choose from {', '.join(BACKENDS)}", 2)
     sizes = resolution or list(PAPER_SIZES)
-    for s in sizes:
-        if not re.fullmatch(r"\d+[xX]\d+", s):
-            fail(PROG, f"--resolution must be HxW, got {s!r}", 2)
     try:
+        for s in sizes:
+            parse_size(s, "--resolution")
         check_max_disp(max_disp)
         models = parse_models(variant or ["tiny"], ablation)
     except ValueError as exc:

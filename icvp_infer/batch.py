@@ -223,11 +223,11 @@ def check_folder(path: Path, create: bool) -> None:
         raise InputError(f"cannot write into {path}: folder is not writable")
 
 
-def parse_size(text: str) -> tuple[int, int]:
-    """``HxW`` -> (H, W)."""
+def parse_size(text: str, option: str = "--size") -> tuple[int, int]:
+    """``HxW`` -> (H, W), both positive; a bad value names ``option`` in its one-line error."""
     m = re.fullmatch(r"\s*(\d+)[xX](\d+)\s*", text)
     if not m or int(m.group(1)) <= 0 or int(m.group(2)) <= 0:
-        raise UsageError(f"--size must be HxW (e.g. 540x960), got {text!r}")
+        raise UsageError(f"{option} must be HxW (e.g. 540x960), got {text!r}")
     return int(m.group(1)), int(m.group(2))
 
 

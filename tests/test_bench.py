@@ -43,7 +43,9 @@ def test_bad_arguments():
     r = runner.invoke(app, ["--backend", "tpu"])
     assert r.exit_code == 2 and "unknown backend" in r.output
     r = runner.invoke(app, ["--resolution", "big"])
-    assert r.exit_code == 2 and "HxW" in r.output
+    assert r.exit_code == 2 and "--resolution must be HxW" in r.output
+    r = runner.invoke(app, ["--resolution", "0x960"])
+    assert r.exit_code == 2 and "--resolution must be HxW" in r.output and "Traceback" not in r.output
     r = runner.invoke(app, ["--variant", "missing.onnx"])
     assert r.exit_code == 1 and "not found" in r.output
 

@@ -141,6 +141,9 @@ class OpenVinoEngine:
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
         self.core = ov.Core()
+        # Asked first, so that OpenVINO's other frontends never try (and log over stderr) a non-ONNX file.
+        if not ov.frontend.FrontEndManager().load_by_framework("onnx").supported(str(path)):
+            raise ModelError(f"not a loadable ONNX model: {path} (OpenVINO's ONNX reader does not accept it)")
         try:
             self.model = self.core.read_model(str(path))
         except Exception as exc:

@@ -124,6 +124,8 @@ def find_pairs(left: str, right: str) -> tuple[list[Pair], list[str]]:
     if Path(left).is_dir() != Path(right).is_dir():
         folder, other = (left, right) if Path(left).is_dir() else (right, left)
         raise UsageError(f"{folder} is a folder but {other} is not: give two folders, two globs or two images")
+    if Path(left).is_dir() and Path(left).resolve() == Path(right).resolve():
+        raise UsageError(f"{left} and {right} are the same folder: each image would be matched with itself")
     if Path(left).is_dir():
         lefts = {p.name: p for p in sorted(Path(left).iterdir()) if p.suffix.lower() in IMAGE_EXTENSIONS}
         rights = {p.name: p for p in sorted(Path(right).iterdir()) if p.suffix.lower() in IMAGE_EXTENSIONS}
@@ -158,7 +160,8 @@ def plan_batch(pairs: Iterable[Pair], folders: Outputs, fmt: str) -> list[Job]:
     """One job per pair: ``folders.disparity/NAME.fmt``, and for each other kind of output
     given a folder, ``NAME.png`` (mask, colour), ``NAME.pfm`` (depth) or ``NAME.ply``.
     Refused before any inference: two pairs that map to one output (``a.png`` and ``a.jpg``),
-    an output that is an input or another output of the run (``--color`` folder = ``-o`` folder)."""
+    an output that is an input or another output of the run (``--color`` folder = ``-o`` folder),
+    a pair whose left and right are one file."""
     if f".{fmt}" not in DISPARITY_FORMATS:
         raise UsageError(f"--format must be one of {', '.join(f[1:] for f in DISPARITY_FORMATS)}, got {fmt!r}")
     jobs = []
@@ -174,6 +177,8 @@ def _check_plan(jobs: list[Job]) -> None:
     inputs = {p.resolve(): p for job in jobs for p in (job.pair.left, job.pair.right)}
     owner: dict[Path, Path] = {}
     for job in jobs:
+        if job.pair.left.resolve() == job.pair.right.resolve():
+            raise UsageError(f"{job.pair.left} is given as both the left and the right image")
         for kind, (what, suffixes) in OUTPUT_KINDS.items():
             if getattr(job.outputs, kind) is not None:
                 check_output_suffix(getattr(job.outputs, kind), suffixes, what)

@@ -22,6 +22,7 @@ from .errors import InputError, MemoryLimitError, ModelError, ProviderUnavailabl
 from .io import read_image, to_rgb_float
 from .memory import available_mb, rule_for
 from .metadata import ModelInfo
+from .models import check_model_file
 
 __all__ = ["InputError", "ModelError", "Padding", "Prediction", "ProviderUnavailableError", "StereoMatcher",
            "left_right_consistent"]
@@ -85,8 +86,7 @@ class StereoMatcher:
                                                                  and max_memory > 0)):
             raise ValueError(f"max_memory must be None, 'auto' or a positive number of MB, got {max_memory!r}")
         self.model_path = Path(model_path)
-        if not self.model_path.is_file():
-            raise ModelError(f"model not found: {self.model_path}")
+        check_model_file(self.model_path)
         choice = resolve_backend(providers, strict_providers)
         self._engine = open_engine(self.model_path, choice, precision, threads)
         try:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import re
 import shutil
 import subprocess
@@ -113,6 +114,9 @@ def test_batch_reports_unmatched_left(tmp_path, model, reference_pair):
         ("corrupt", "cannot decode image", 1),
         ("size", "differ in size", 1),
         ("not_onnx", "not a loadable ONNX model", 1),
+        ("checkpoint", "is a PyTorch checkpoint, not an ONNX graph: export it first with `icvp-export", 1),
+        ("model_folder", "model is not a file", 1),
+        ("same_image", "is given as both the left and the right image", 2),
         ("no_dir", "does not exist", 1),
         ("extension", "unknown output format", 2),
         ("size_flag", "--size must be HxW", 2),
@@ -133,6 +137,12 @@ def test_errors(tmp_path, model, reference_pair, case, message, code):
         fake = tmp_path / "fake.onnx"
         fake.write_text("hello")
         extra = ["--model", fake]
+    elif case == "checkpoint":
+        extra = ["--model", FIXTURES / "paper_small.pt"]
+    elif case == "model_folder":
+        extra = ["--model", tmp_path]
+    elif case == "same_image":
+        right = LEFT
     elif case == "no_dir":
         out = tmp_path / "missing" / "d.pfm"
     elif case == "extension":
@@ -160,6 +170,27 @@ def test_console_script_help_and_error(tmp_path):
                                  "--model", str(tmp_path / "m.onnx")], capture_output=True, text=True)
     assert proc.returncode == 1
     assert proc.stderr.strip() == f"icvp-infer: error: model not found: {tmp_path / 'm.onnx'}"
+
+
+@pytest.mark.skipif(importlib.util.find_spec("openvino") is None, reason="openvino not installed")
+def test_non_onnx_model_is_one_line_on_stderr(tmp_path):
+    """OpenVINO is asked only for ONNX: its other readers would log parse errors to stderr."""
+    exe = shutil.which("icvp-infer")
+    cmd = [exe] if exe else [sys.executable, "-m", "icvp_infer.cli.infer"]
+    fake = tmp_path / "m.json"
+    fake.write_text('{"not": "a graph"}')
+    proc = subprocess.run(cmd + [str(LEFT), str(RIGHT), "-o", str(tmp_path / "d.pfm"), "--model", str(fake),
+                                 "--provider", "openvino"], capture_output=True, text=True)
+    assert proc.returncode == 1
+    assert proc.stderr.strip() == (f"icvp-infer: error: not a loadable ONNX model: {fake} "
+                                   "(OpenVINO's ONNX reader does not accept it)")
+
+
+def test_same_folder_for_left_and_right_is_refused(tmp_path, model):
+    r = invoke(FIXTURES, str(FIXTURES) + "/", "-o", tmp_path / "out", "--model", model)
+    assert r.exit_code == 2, r.output
+    assert "are the same folder: each image would be matched with itself" in r.output
+    assert not (tmp_path / "out").exists()
 
 
 MIDDLEBURY = FIXTURES.parents[2] / "shared" / "data" / "middlebury2014_motorcycle_q"

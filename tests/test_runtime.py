@@ -144,6 +144,10 @@ def test_model_errors(tmp_path):
 
     with pytest.raises(ModelError, match="not found"):
         StereoMatcher(tmp_path / "none.onnx")
+    with pytest.raises(ModelError, match="model is not a file"):
+        StereoMatcher(tmp_path)
+    with pytest.raises(ModelError, match="is a PyTorch checkpoint, not an ONNX graph"):
+        StereoMatcher(FIXTURES / "paper_small.pt")
     junk = tmp_path / "junk.onnx"
     junk.write_bytes(b"not onnx at all")
     with pytest.raises(ModelError, match="not a loadable ONNX model"):

@@ -29,6 +29,29 @@ def default_model() -> tuple[Path | None, str]:
     return (path, "bundled default") if path else (None, "none")
 
 
+#: First bytes of what ``torch.save`` writes: a zip archive (since torch 1.6) or a bare pickle.
+TORCH_CHECKPOINT_MAGIC = (b"PK\x03\x04", b"\x80\x02", b"\x80\x03", b"\x80\x04", b"\x80\x05")
+
+
+def check_model_file(path: Path) -> None:
+    """ModelError unless ``path`` is a readable file that may be an ONNX graph: one line for a
+    missing path, a folder, an unreadable file, or a PyTorch checkpoint (with how to export it)."""
+    from ..errors import ModelError
+
+    if not path.exists():
+        raise ModelError(f"model not found: {path}")
+    if not path.is_file():
+        raise ModelError(f"model is not a file: {path}")
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except OSError as exc:
+        raise ModelError(f"cannot read model {path}: {exc.strerror}") from None
+    if head.startswith(TORCH_CHECKPOINT_MAGIC):
+        raise ModelError(f"{path} is a PyTorch checkpoint, not an ONNX graph: export it first with "
+                         f"`icvp-export {path} -o MODEL.onnx`")
+
+
 def resolve_model(path: str | os.PathLike[str] | None) -> tuple[Path, str]:
     """``path`` if given, else ``default_model()``; (path, where it came from). ModelError when
     there is none."""

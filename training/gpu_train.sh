@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# One prepared GPU visit for the default model (issue 18): fine-tune a checkpoint on the device
+# One prepared GPU visit for the default model (issue 18, model v20): fine-tune a checkpoint on the device
 # for MINUTES (default 8, so the visit fits its 10-minute command limit with start-up), then put
 # the weights (authors' format, no optimizer, ~10 MB), their moving average and the log under
 # OUT_DIR to bring back.
@@ -15,9 +15,14 @@ init="$1"; minutes="${2:-8}"; out="${3:-${OUT:-runs/gpu}}"
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
 mkdir -p "$out"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/gpu_device.txt"
+# The recipe of v12-v18 (training/README.md, "Model v20"): crops of the deciding validation size,
+# frozen BatchNorm, a weight average, bf16 autocast; batch 4 (about 4 x 5 GB of float32
+# activations at 384x768, half that in bf16, measured on a CPU) with the learning rate scaled by
+# sqrt(4) from v18's 3e-5 at batch 1.
 python -m training.train --out /tmp/gpu_run --init "$init" --minutes "$minutes" --device cuda \
-    --workers 12 --threads 4 --batch 8 --height 192 --width 384 --max-disp 192 --near-min 0.15 \
-    --lr 2e-4 --warmup-steps 100 --val-every 500 --snapshot-minutes 0 --ema 0.999
+    --workers 12 --threads 4 --batch 4 --height 384 --width 768 --max-disp 192 --near-min 0.15 \
+    --lr 6e-5 --warmup-steps 50 --freeze-bn --ema 0.999 --bf16 --val-every 500 --snapshot-minutes 0 \
+    --seed 20
 cp /tmp/gpu_run/log.txt "$out/gpu_log.txt"
 cp /tmp/gpu_run/ema_last.pt "$out/gpu_weights_ema.pt"
 python - "$out/gpu_weights.pt" <<'PY'

@@ -92,3 +92,26 @@ def test_accuracy_column_with_gt(tmp_path, reference_onnx):
     assert rows["ort-cpu"]["accuracy"]["epe"] >= 0 and 0 <= rows["ort-cpu"]["accuracy"]["bad_2"] <= 100
     assert rows["torch-cpu"]["status"] == "skipped" and "preset or a .pt" in rows["torch-cpu"]["reason"]
     assert "| - | - |" in r.output  # torch row has no accuracy
+
+
+def test_memory_rule_merge_keeps_the_larger_peak_of_each_point():
+    from icvp_infer.benchmarks.memory_rule import merge
+
+    stored = [(192, 384, 96, 400.0), (288, 576, 96, 500.0)]
+    measured = [(192, 384, 96, 420.0), (288, 576, 96, 480.0), (384, 768, 96, 650.0)]
+    assert merge(stored, measured) == [(192, 384, 96, 420.0), (288, 576, 96, 500.0), (384, 768, 96, 650.0)]
+
+
+def test_stored_memory_rules_are_the_fits_of_their_points():
+    """Each rule in icvp_infer/memory_rules.json is the least-squares fit of the points stored
+    beside it, and names the CPUs they were measured on."""
+    from icvp_infer.benchmarks.memory_rule import fit
+    from icvp_infer.memory import RULES_PATH
+
+    rules = json.loads(RULES_PATH.read_text())
+    assert rules
+    for key, rule in rules.items():
+        a, b, c = fit([tuple(p) for p in rule["points"]])
+        assert rule["cpus"], key
+        assert (round(a, 1), round(b, 2), round(c, 4)) == (rule["base_mb"], rule["mb_per_mpx"],
+                                                           rule["mb_per_mpx_disp"]), key

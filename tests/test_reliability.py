@@ -101,8 +101,8 @@ def test_huge_size_option_fails_before_resizing(tmp_path, model):
 @pytest.mark.parametrize("size", [(144, 240), (240, 384)])
 def test_memory_rule_holds_at_small_sizes(size):
     """The peak the runtime estimates is what a fresh process measures (bundled default model,
-    default path), within 25 % + 60 MB: the rule was fitted on one CPU (an Intel Xeon with AMX),
-    and other CPUs' kernels lay out memory somewhat differently. Here the gap is under 10 %."""
+    default path), within 25 % + 60 MB: the rule is the upper envelope of two CPUs (an Intel Xeon
+    with AMX, an AMD EPYC), and another CPU's kernels may lay out memory somewhat differently."""
     from icvp_infer.benchmarks.bench import Model, Settings, measure
     from icvp_infer.models import bundled_model
 

@@ -210,9 +210,25 @@ def plan(left: str, right: str, outputs: Outputs, fmt: str = "pfm") -> tuple[lis
     if not pairs:
         raise InputError(f"no image pairs found for {left} and {right}" + (f" ({problems[0]})" if problems else ""))
     jobs = plan_batch(pairs, outputs, fmt)
+    for folder in outputs.paths():  # all checked before any is made: a refused run leaves no folder behind
+        check_creatable(folder)
     for folder in outputs.paths():
         check_folder(folder, create=True)
     return jobs, problems
+
+
+def check_creatable(path: Path) -> None:
+    """InputError unless ``path`` is a folder or can be made one: no file in its place or above
+    it, and its nearest existing parent writable."""
+    if path.exists():
+        if not path.is_dir():
+            raise InputError(f"{path} is a file, not a folder")
+        return
+    existing = next(p for p in path.absolute().parents if p.exists())
+    if not existing.is_dir():
+        raise InputError(f"cannot create folder {path}: {existing} is a file")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise InputError(f"cannot create folder {path}: {existing} is not writable")
 
 
 def check_folder(path: Path, create: bool) -> None:

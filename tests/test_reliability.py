@@ -122,6 +122,20 @@ def test_max_memory_values():
 
 # --- Pairing ---
 
+def test_batch_output_that_is_a_file_is_refused_before_any_folder_is_made(tmp_path, model, reference_pair):
+    for side, image in (("L", reference_pair[0]), ("R", reference_pair[1])):
+        (tmp_path / side).mkdir()
+        write_rgb(tmp_path / side / "a.png", image)
+    (tmp_path / "taken").write_text("")
+    line = one_line_error(invoke(tmp_path / "L", tmp_path / "R", "-o", tmp_path / "out", "--color",
+                                 tmp_path / "taken", "--model", model))
+    assert line.endswith(f"{tmp_path / 'taken'} is a file, not a folder"), line
+    line = one_line_error(invoke(tmp_path / "L", tmp_path / "R", "-o", tmp_path / "out", "--color",
+                                 tmp_path / "taken" / "sub", "--model", model))
+    assert line.endswith(f"cannot create folder {tmp_path / 'taken' / 'sub'}: {tmp_path / 'taken'} is a file"), line
+    assert not (tmp_path / "out").exists()
+
+
 def test_question_mark_and_bracket_globs_pair_everything(tmp_path, model, reference_pair):
     for i in range(3):
         write_rgb(tmp_path / f"f{i}_left.png", reference_pair[0])

@@ -4,13 +4,14 @@ Just over 100 lines for its 14 option declarations with help text."""
 
 from __future__ import annotations
 
+import importlib.util
 import tempfile
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from icvp_infer.batch import parse_size
+from icvp_infer.batch import check_folder, parse_size
 from icvp_infer.benchmarks.bench import (
     PAPER_SIZES,
     Settings,
@@ -25,8 +26,10 @@ from icvp_infer.benchmarks.bench import (
 )
 from icvp_infer.benchmarks.worker import BACKENDS
 from icvp_infer.config import PRESETS, check_max_disp
+from icvp_infer.datasets import iter_dataset
+from icvp_infer.errors import InputError
 
-from .common import fail, make_app, run_app
+from .common import fail, make_app, one_line, run_app
 
 PROG = "icvp-bench"
 app = make_app(__doc__)
@@ -68,6 +71,18 @@ def main(
         for p in (m.checkpoint, m.onnx):
             if p is not None and not p.is_file():
                 fail(PROG, f"model file not found: {p}")
+    if plot_path and importlib.util.find_spec("matplotlib") is None:
+        fail(PROG, "--plot needs matplotlib (pip install 'icvp-infer[plot]')")
+    try:  # outputs and ground truth first: a failure must not come after the whole benchmark
+        for out in (json_path, csv_path, plot_path):
+            if out is not None:
+                check_folder(out.parent if str(out.parent) else Path("."), create=False)
+        if gt is not None and gt.exists() and not gt.is_dir():
+            fail(PROG, f"--gt must be a dataset folder, got the file {gt}")
+        if gt is not None and next(iter_dataset("folder", gt), None) is None:
+            fail(PROG, f"no pairs with ground truth found in {gt} (folder layout)")
+    except (InputError, OSError) as exc:
+        fail(PROG, one_line(exc))
     settings = Settings(runs=runs, warmup=warmup, max_disp=max_disp, threads=threads, fp16=fp16)
     rows = []
     with tempfile.TemporaryDirectory(prefix="icvp-bench-") as tmp:
@@ -81,16 +96,14 @@ def main(
                                + (f"first {row.first_s:.2f} s, {row.median_s:.3f} s, {row.memory_mb:.0f} MB"
                                   if row.status == "ok" else f"{row.status} ({row.reason})"), err=True)
                     rows.append(row)
-    typer.echo(markdown(rows))
-    if json_path:
-        write_json(json_path, rows, settings)
-    if csv_path:
-        write_csv(csv_path, rows)
-    if plot_path:
-        try:
-            plot(rows, plot_path)
-        except ImportError:
-            fail(PROG, "--plot needs matplotlib (pip install 'icvp-infer[plot]')")
+    typer.echo(markdown(rows))  # printed before anything is written
+    for path, write in ((json_path, lambda p: write_json(p, rows, settings)), (csv_path, lambda p: write_csv(p, rows)),
+                        (plot_path, lambda p: plot(rows, p))):
+        if path is not None:
+            try:
+                write(path)
+            except OSError as exc:
+                fail(PROG, f"cannot write {path}: {exc.strerror} (the table is printed above)")
 
 
 def entry() -> None:

@@ -239,7 +239,8 @@ def check_folder(path: Path, create: bool) -> None:
         except OSError as exc:
             raise InputError(f"cannot create folder {path}: {exc.strerror}") from None
     elif not path.is_dir():
-        raise InputError(f"cannot write into {path}: folder does not exist")
+        raise InputError(f"cannot write into {path}: " + ("a file, not a folder" if path.exists() else
+                                                          "folder does not exist"))
     if not os.access(path, os.W_OK):
         raise InputError(f"cannot write into {path}: folder is not writable")
 

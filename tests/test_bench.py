@@ -50,6 +50,23 @@ def test_bad_arguments():
     assert r.exit_code == 1 and "not found" in r.output
 
 
+def test_outputs_and_ground_truth_are_checked_before_measuring(tmp_path):
+    """Each refusal comes before any row is measured (no row's progress line on stderr)."""
+    runner = CliRunner()
+    (tmp_path / "file").write_text("")
+    (tmp_path / "empty").mkdir()
+    base = ["--variant", "tiny", "--backend", "default", "--resolution", "48x96", "--runs", "1"]
+    cases = [(["--json", str(tmp_path / "nodir" / "r.json")], "folder does not exist"),
+             (["--csv", str(tmp_path / "file" / "r.csv")], "a file, not a folder"),
+             (["--gt", str(tmp_path / "missing")], "dataset root not found"),
+             (["--gt", str(tmp_path / "file")], "--gt must be a dataset folder"),
+             (["--gt", str(tmp_path / "empty")], "no left.png")]
+    for extra, message in cases:
+        r = runner.invoke(app, base + extra)
+        assert r.exit_code == 1 and message in r.output, (extra, r.output)
+        assert "tiny | default" not in r.output and "Traceback" not in r.output
+
+
 def test_markdown_shows_missing_accuracy_as_dash():
     from icvp_infer.benchmarks.bench import Row
 

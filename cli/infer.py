@@ -94,6 +94,7 @@ def main(
 ) -> None:
     """Compute disparity for LEFT/RIGHT, e.g. `icvp-infer left.png right.png -o disp.pfm`."""
     from icvp_infer import ModelError, ProviderUnavailableError, StereoMatcher
+    from icvp_infer.backends import provider_names
     from icvp_infer.batch import Outputs, PairOptions, is_batch, parse_range, parse_size, plan, process_pair, run_batch
     from icvp_infer.errors import ImageError, InputError, UsageError
     from icvp_infer.geometry import calibration_from_options
@@ -104,6 +105,8 @@ def main(
     try:  # every input and output is checked before the model is loaded
         model_path, source = resolve_model(model)
         check_model_file(model_path)
+        if provider:
+            provider_names(provider)
         if scale is not None and size is not None:
             raise UsageError("give --scale or --size, not both")
         try:

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ModelError, ProviderUnavailableError, one_line
+from .errors import ModelError, ProviderUnavailableError, UsageError, one_line
 
 #: Short provider names -> ONNX Runtime execution providers. ``openvino`` is not among them:
 #: it names the OpenVINO runtime itself (``OPENVINO``), which reads the same ONNX file.
@@ -60,6 +60,21 @@ class BackendChoice:
     ort_providers: tuple[str, ...] = ()
 
 
+def provider_names(requested: str | Sequence[str]) -> list[str]:
+    """``OPENVINO`` or the ONNX Runtime provider name of each requested name, in order.
+    UsageError for an empty list or a name that is neither a short name nor an ONNX Runtime
+    provider name (``...ExecutionProvider``): a typo must not quietly run another engine."""
+    names = [requested] if isinstance(requested, str) else list(requested)
+    if not names:
+        raise UsageError("providers is empty; give at least one name or None")
+    unknown = [n for n in names if n.lower() != OPENVINO and n.lower() not in ORT_PROVIDERS
+               and not n.endswith("ExecutionProvider")]
+    if unknown:
+        raise UsageError(f"unknown provider {unknown[0]!r}: use {OPENVINO}, {', '.join(ORT_PROVIDERS)} or an ONNX "
+                         "Runtime provider name (...ExecutionProvider)")
+    return [OPENVINO if n.lower() == OPENVINO else ORT_PROVIDERS.get(n.lower(), n) for n in names]
+
+
 def resolve_backend(requested: str | Sequence[str] | None, strict: bool = False) -> BackendChoice:
     """Choose the engine from a preference list of short names ('openvino', 'cuda', 'cpu', ...)
     or ONNX Runtime provider names.
@@ -76,10 +91,7 @@ def resolve_backend(requested: str | Sequence[str] | None, strict: bool = False)
         if openvino_installed():
             return BackendChoice(OPENVINO)
         return BackendChoice("onnxruntime", ("CPUExecutionProvider",))
-    names = [requested] if isinstance(requested, str) else list(requested)
-    if not names:
-        raise ValueError("providers is empty; give at least one name or None")
-    wanted = [OPENVINO if n.lower() == OPENVINO else ORT_PROVIDERS.get(n.lower(), n) for n in names]
+    wanted = provider_names(requested)
     usable = {n for n in wanted if (n == OPENVINO and openvino_installed()) or n in available}
     missing = [n for n in wanted if n not in usable]
     if missing:

@@ -10,6 +10,7 @@ import pytest
 
 from icvp_infer import StereoMatcher, backends
 from icvp_infer.backends import BackendChoice, ProviderUnavailableError, resolve_backend
+from icvp_infer.errors import UsageError
 
 pytest.importorskip("openvino")
 
@@ -40,6 +41,17 @@ def test_named_providers(no_cuda):
     assert resolve_backend("cpu") == BackendChoice("onnxruntime", ("CPUExecutionProvider",))  # not c, p, u
     assert resolve_backend(["openvino", "cpu"]) == BackendChoice("openvino")
     assert resolve_backend(["cpu", "openvino"]) == BackendChoice("onnxruntime", ("CPUExecutionProvider",))
+
+
+def test_unknown_provider_name_is_refused_not_replaced(no_cuda):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # refused outright: no "not available; running on ..." warning
+        with pytest.raises(UsageError, match="unknown provider 'openvno': use openvino, cpu, cuda"):
+            resolve_backend(["openvno", "cpu"])
+        with pytest.raises(UsageError, match="providers is empty"):
+            resolve_backend([])
+    assert resolve_backend(["CPUExecutionProvider", "OpenVINO"]) == BackendChoice("onnxruntime",
+                                                                                  ("CPUExecutionProvider",))
 
 
 def test_missing_provider_warns_or_raises(no_cuda):

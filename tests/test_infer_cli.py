@@ -122,6 +122,7 @@ def test_batch_reports_unmatched_left(tmp_path, model, reference_pair):
         ("size_flag", "--size must be HxW", 2),
         ("scale_and_size", "not both", 2),
         ("strict_provider", "not available", 1),
+        ("unknown_provider", "unknown provider 'openvno'", 2),
     ],
 )
 def test_errors(tmp_path, model, reference_pair, case, message, code):
@@ -151,6 +152,8 @@ def test_errors(tmp_path, model, reference_pair, case, message, code):
         extra = ["--size", "big"]
     elif case == "scale_and_size":
         extra = ["--size", "48x48", "--scale", "0.5"]
+    elif case == "unknown_provider":
+        extra = ["--provider", "openvno"]
     elif case == "strict_provider":
         extra = ["--provider", "tensorrt", "--strict-providers"]
     if "--model" not in extra:

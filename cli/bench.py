@@ -1,6 +1,6 @@
 """icvp-bench: seconds per pair and peak memory per (model, backend, input size), each row in a
 fresh process (icvp_infer.benchmarks.bench); prints a Markdown table like the paper's Tables 1-2.
-Just over 100 lines for its 14 option declarations with help text."""
+About 120 lines for its 14 option declarations with help text and its checks before measuring."""
 
 from __future__ import annotations
 
@@ -27,7 +27,8 @@ from icvp_infer.benchmarks.bench import (
 from icvp_infer.benchmarks.worker import BACKENDS
 from icvp_infer.config import PRESETS, check_max_disp
 from icvp_infer.datasets import iter_dataset
-from icvp_infer.errors import InputError
+from icvp_infer.errors import ImageError, InputError
+from icvp_infer.io import atomic_write
 
 from .common import fail, make_app, one_line, run_app
 
@@ -101,9 +102,9 @@ def main(
                         (plot_path, lambda p: plot(rows, p))):
         if path is not None:
             try:
-                write(path)
-            except OSError as exc:
-                fail(PROG, f"cannot write {path}: {exc.strerror} (the table is printed above)")
+                atomic_write(path, write)
+            except (OSError, ImageError) as exc:
+                fail(PROG, f"{one_line(exc)} (the table is printed above)")
 
 
 def entry() -> None:

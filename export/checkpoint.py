@@ -41,10 +41,16 @@ def read_checkpoint(path: str | os.PathLike[str], *, trusted: bool = False) -> o
                 f"{path} holds objects that safe loading refuses ({refused[0][:120]}); loading them can run "
                 "code: only if you trust the file, load it with trusted=True (CLI: --trust-checkpoint)"
             ) from exc
-        raise CheckpointError(f"cannot read checkpoint {path}: not a valid PyTorch file") from exc
+        raise _unreadable(path, "") from exc
     except Exception as exc:  # zip/pickle/EOF errors of a corrupt file
-        reason = type(exc).__name__
-        raise CheckpointError(f"cannot read checkpoint {path}: not a valid PyTorch file ({reason})") from exc
+        raise _unreadable(path, f" ({type(exc).__name__})") from exc
+
+
+def _unreadable(path: Path, reason: str) -> CheckpointError:
+    if path.suffix.lower() == ".onnx":
+        return CheckpointError(f"{path} is an ONNX graph, not a PyTorch checkpoint: icvp-export reads the authors' "
+                               "checkpoints (ft.pt, general.pt); run the .onnx with icvp-infer")
+    return CheckpointError(f"cannot read checkpoint {path}: not a valid PyTorch file{reason}")
 
 
 def extract_state_dict(obj: object) -> dict[str, torch.Tensor]:

@@ -181,6 +181,8 @@ def test_cli_random_init(tmp_path):
     [
         (["{tmp}/missing.pt"], "checkpoint not found"),
         (["{tmp}/corrupt.pt"], "not a valid PyTorch file"),
+        ([str(FIXTURES.parents[1] / "icvp_infer" / "models" / "icvp_small_synthetic.onnx")],
+         "is an ONNX graph, not a PyTorch checkpoint"),
         ([str(FIXTURES / "paper_small.pt"), "--variant", "general"], "does not fit ICVP 'general'"),
         ([str(FIXTURES / "paper_small.pt"), "--max-disp", "100"], "multiple of 48"),
         ([str(FIXTURES / "paper_small.pt"), "--max-disp", "48", "--regression-window", "48"],

@@ -174,10 +174,11 @@ def plan_batch(pairs: Iterable[Pair], folders: Outputs, fmt: str) -> list[Job]:
 
 
 def _check_plan(jobs: list[Job]) -> None:
-    inputs = {p.resolve(): p for job in jobs for p in (job.pair.left, job.pair.right)}
+    resolved = {p: p.resolve() for job in jobs for p in (job.pair.left, job.pair.right)}  # one lookup per file
+    inputs = set(resolved.values())
     owner: dict[Path, Path] = {}
     for job in jobs:
-        if job.pair.left.resolve() == job.pair.right.resolve():
+        if resolved[job.pair.left] == resolved[job.pair.right]:
             raise UsageError(f"{job.pair.left} is given as both the left and the right image")
         for kind, (what, suffixes) in OUTPUT_KINDS.items():
             if getattr(job.outputs, kind) is not None:

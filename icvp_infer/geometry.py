@@ -159,7 +159,8 @@ def calibration_from_options(path: str | os.PathLike[str] | None = None, *, foca
                              baseline: float | None = None, doffs: float | None = None, cx: float | None = None,
                              cy: float | None = None) -> Calibration | None:
     """A calibration file, or plain values (focal px, baseline m, optional doffs, cx, cy px);
-    None when neither is given. CalibrationError for a bad file, UsageError for a bad mix."""
+    None when neither is given. CalibrationError for a bad file, UsageError for a bad mix or a
+    bad plain value."""
     plain = {"--focal": focal, "--baseline": baseline, "--doffs": doffs, "--cx": cx, "--cy": cy}
     given = [k for k, v in plain.items() if v is not None]
     if path is not None:
@@ -170,7 +171,10 @@ def calibration_from_options(path: str | os.PathLike[str] | None = None, *, foca
         return None
     if focal is None or baseline is None:
         raise UsageError("plain calibration values need --focal and --baseline")
-    return Calibration(focal, cx, cy, baseline, doffs or 0.0)
+    try:
+        return Calibration(focal, cx, cy, baseline, doffs or 0.0)
+    except CalibrationError as exc:  # the values came from options: a bad option, not a bad file
+        raise UsageError(str(exc)) from None
 
 
 def _numbers(text: str, count: int, key: str) -> np.ndarray:

@@ -177,6 +177,17 @@ def test_depth_without_calibration_is_a_usage_error(tmp_path, model):
     assert r.exit_code == 2 and "need a calibration" in r.output and not list(tmp_path.iterdir())
 
 
+@pytest.mark.parametrize("values,message", [
+    (["--focal", "100", "--baseline", "0"], "baseline must be positive"),
+    (["--focal", "-100", "--baseline", "0.1"], "focal length must be positive"),
+    (["--focal", "nan", "--baseline", "0.1"], "focal is not a finite number"),
+])
+def test_bad_plain_calibration_value_is_a_usage_error(tmp_path, model, values, message):
+    r = runner.invoke(app, [LEFT, RIGHT, "-o", str(tmp_path / "d.pfm"), "--model", model, *values, "--depth",
+                            str(tmp_path / "z.npy")])
+    assert r.exit_code == 2 and message in r.output and not list(tmp_path.iterdir())
+
+
 @pytest.mark.skipif(not MOTORCYCLE.is_dir(), reason="shared Middlebury pair not present")
 def test_motorcycle_depth_from_its_calibration():
     """The pair's own calibration (meta.json, quarter size): ground-truth disparity gives depths

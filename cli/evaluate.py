@@ -51,29 +51,35 @@ def main(
 ) -> None:
     """Print per-pair and mean EPE / bad-n / D1 with runtime per pair."""
     from icvp_infer import ModelError
+    from icvp_infer.backends import provider_names
     from icvp_infer.batch import check_folder
     from icvp_infer.datasets import iter_dataset
-    from icvp_infer.errors import InputError
+    from icvp_infer.errors import InputError, UsageError
     from icvp_infer.evaluation import SGBMSettings, evaluate, markdown_table, onnx_matcher, sgbm_matcher
-    from icvp_infer.models import resolve_model
+    from icvp_infer.io import atomic_write
+    from icvp_infer.models import check_model_file, resolve_model
 
-    try:  # outputs first: a failure to write must not come after the whole evaluation
+    if only_baseline and baseline is None:
+        fail(PROG, "nothing to evaluate: --only-baseline needs --baseline sgbm", 2)
+    try:  # options and outputs first: a bad option or a failure to write must not come after the work
+        if provider:
+            provider_names(provider)
+        if not only_baseline:
+            model_path, _ = resolve_model(model)
+            check_model_file(model_path)
         if json_path is not None:
             check_folder(json_path.parent if str(json_path.parent) else Path("."), create=False)
         if submission is not None:
             check_folder(submission_dir, create=True)
         samples = list(iter_dataset(dataset.value, root))
-    except (InputError, FileNotFoundError, ValueError, OSError) as exc:
-        fail(PROG, one_line(exc))
+    except (InputError, ModelError, FileNotFoundError, ValueError, OSError) as exc:
+        fail(PROG, one_line(exc), 2 if isinstance(exc, UsageError) else 1)
     if not samples:
         fail(PROG, f"no pairs with ground truth found in {root} ({dataset.value} layout)")
-    if only_baseline and baseline is None:
-        fail(PROG, "nothing to evaluate: --only-baseline needs --baseline sgbm", 2)
 
     methods = {}
     if not only_baseline:
         try:
-            model_path, _ = resolve_model(model)
             matcher, sm = onnx_matcher(model_path, provider, scale=scale)
         except (ModelError, ValueError) as exc:
             fail(PROG, one_line(exc))
@@ -102,9 +108,10 @@ def main(
     typer.echo("\n" + markdown_table(results))  # printed before anything is written
     if json_path:
         try:
-            json_path.write_text(json.dumps({n: r.to_dict() for n, r in results.items()}, indent=2))
-        except OSError as exc:
-            fail(PROG, f"cannot write {json_path}: {exc.strerror} (the results are printed above)")
+            text = json.dumps({n: r.to_dict() for n, r in results.items()}, indent=2)
+            atomic_write(json_path, lambda tmp: tmp.write_text(text))
+        except (OSError, ValueError) as exc:
+            fail(PROG, f"{one_line(exc)} (the results are printed above)")
     if any(r.failed for r in results.values()):
         raise typer.Exit(1)
 

@@ -156,8 +156,22 @@ def test_eval_with_model_and_submission(tmp_path, reference_onnx):
     assert pfm.with_suffix(".txt").read_text().startswith("runtime ")
 
 
+def test_eval_refuses_bad_options_before_listing_the_dataset(tmp_path):
+    """A dataset root that does not exist would be the next error: these come first, exit 2."""
+    missing = str(tmp_path / "none")
+    r = runner.invoke(app, ["--dataset", "folder", "--root", missing, "--provider", "openvno"])
+    assert r.exit_code == 2 and "unknown provider 'openvno'" in r.output and "not found" not in r.output
+    r = runner.invoke(app, ["--dataset", "folder", "--root", missing, "--only-baseline"])
+    assert r.exit_code == 2 and "--only-baseline needs --baseline sgbm" in r.output
+    checkpoint = tmp_path / "ft.pt"
+    checkpoint.write_bytes(b"PK\x03\x04" + bytes(60))  # a torch.save zip file
+    r = runner.invoke(app, ["--dataset", "folder", "--root", missing, "--model", str(checkpoint)])
+    assert r.exit_code == 1 and "icvp-export" in r.output and "not found" not in r.output
+
+
 def test_eval_errors(tmp_path):
-    r = runner.invoke(app, ["--dataset", "folder", "--root", str(tmp_path / "none"), "--only-baseline"])
+    sgbm = ["--baseline", "sgbm", "--only-baseline"]
+    r = runner.invoke(app, ["--dataset", "folder", "--root", str(tmp_path / "none"), *sgbm])
     assert r.exit_code == 1 and "not found" in r.output
-    r = runner.invoke(app, ["--dataset", "folder", "--root", str(tmp_path), "--only-baseline"])
+    r = runner.invoke(app, ["--dataset", "folder", "--root", str(tmp_path), *sgbm])
     assert r.exit_code == 1 and "no left.png" in r.output

@@ -146,6 +146,8 @@ def find_pairs(left: str, right: str) -> tuple[list[Pair], list[str]]:
 
 
 def check_output_suffix(path: Path, kinds: tuple[str, ...], what: str) -> None:
+    if path.is_dir():
+        raise UsageError(f"{path} is a folder; the {what} of one pair is a file, e.g. {path / ('out' + kinds[0])}")
     if path.suffix.lower() not in kinds:
         raise UsageError(f"unknown {what} format {path.suffix or '(none)'!r} for {path}; use {', '.join(kinds)}")
 
@@ -200,6 +202,8 @@ def plan(left: str, right: str, outputs: Outputs, fmt: str = "pfm") -> tuple[lis
     and checked writable first. InputError (or ImageError for a missing image) when the run
     cannot start."""
     if not is_batch(left):
+        if Path(right).is_dir():
+            raise UsageError(f"{right} is a folder but {left} is not: give two folders, two globs or two images")
         for image in (left, right):
             if not Path(image).is_file():
                 raise ImageError(f"image not found: {image}")

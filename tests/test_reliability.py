@@ -181,10 +181,19 @@ def test_outputs_never_clobber_each_other_or_inputs(tmp_path, model, reference_p
     assert not list((tmp_path / "o").glob("*")) if (tmp_path / "o").exists() else True
 
 
-def test_folder_with_a_file_is_explained(tmp_path, model):
+@pytest.mark.parametrize("folder_side", ["left", "right"])
+def test_folder_with_a_file_is_explained(tmp_path, model, folder_side):
     (tmp_path / "L").mkdir()
-    line = one_line_error(invoke(tmp_path / "L", RIGHT, "-o", tmp_path / "o", "--model", model), 2)
-    assert "is a folder but" in line
+    args = (tmp_path / "L", RIGHT) if folder_side == "left" else (RIGHT, tmp_path / "L")
+    line = one_line_error(invoke(*args, "-o", tmp_path / "o", "--model", model), 2)
+    assert f"{tmp_path / 'L'} is a folder but {RIGHT} is not" in line
+
+
+def test_folder_as_a_single_pairs_output_is_explained(tmp_path, model):
+    (tmp_path / "o").mkdir()
+    line = one_line_error(invoke(LEFT, RIGHT, "-o", tmp_path / "o", "--model", model), 2)
+    assert f"{tmp_path / 'o'} is a folder; the output of one pair is a file, e.g. {tmp_path / 'o' / 'out.pfm'}" in line
+    assert not list((tmp_path / "o").iterdir())
 
 
 # --- Formats ---

@@ -20,6 +20,7 @@ for precision in fp32 fp16; do
   icvp-bench --variant paper --variant general --variant tiny \
     --backend torch-authors-cuda --backend torch-cuda --backend ort-cuda --backend ort-tensorrt \
     --resolution 512x960 --resolution 540x960 --runs 10 --warmup 3 $flag \
-    --json "$out/gpu_$precision.json" > "$out/gpu_$precision.md"
+    --json "$out/gpu_$precision.json" > "$out/gpu_$precision.md" \
+    || echo "gpu_table: some $precision rows failed (exit 1); their reasons are in the table" >&2
   cat "$out/gpu_$precision.md"
 done

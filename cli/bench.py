@@ -105,6 +105,9 @@ def main(
                 atomic_write(path, write)
             except (OSError, ImageError) as exc:
                 fail(PROG, f"{one_line(exc)} (the table is printed above)")
+    failed = [r for r in rows if r.status == "failed"]
+    if failed:  # skipped rows (a backend this machine lacks) are not failures
+        fail(PROG, f"{len(failed)} of {len(rows)} rows failed (see the table)")
 
 
 def entry() -> None:

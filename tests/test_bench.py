@@ -50,6 +50,18 @@ def test_bad_arguments():
     assert r.exit_code == 1 and "not found" in r.output
 
 
+def test_a_failed_row_is_reported_and_exits_1(tmp_path):
+    """The other rows are still measured and written; skipped rows alone would exit 0 (above)."""
+    broken = tmp_path / "broken.onnx"
+    broken.write_bytes(b"not a graph")
+    out = tmp_path / "r.json"
+    r = CliRunner().invoke(app, ["--variant", str(broken), "--variant", "tiny", "--backend", "ort-cpu",
+                                 "--resolution", "48x96", "--runs", "1", "--warmup", "0", "--json", str(out)])
+    assert r.exit_code == 1 and "1 of 2 rows failed" in r.output, r.output
+    status = {row["model"]: row["status"] for row in json.loads(out.read_text())["rows"]}
+    assert status == {"broken.onnx": "failed", "tiny": "ok"}
+
+
 def test_outputs_and_ground_truth_are_checked_before_measuring(tmp_path):
     """Each refusal comes before any row is measured (no row's progress line on stderr)."""
     runner = CliRunner()

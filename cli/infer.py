@@ -82,7 +82,8 @@ def main(
     = None,
     max_depth: Annotated[float | None, typer.Option(min=0.0, help="Depth and points beyond this (m) are invalid.")]
     = None,
-    skip_existing: Annotated[bool, typer.Option(help="Batch: leave pairs whose outputs all exist.")] = False,
+    skip_existing: Annotated[bool, typer.Option(help="Leave pairs whose outputs all exist (resumes a batch).")]
+    = False,
     engine: Annotated[Engine, typer.Option(help="Batch engine: local (this process) or ray (an actor pool on a "
                                                 "local or existing Ray cluster; pip install \"icvp-infer[ray]\")."
                                            )] = Engine.local,
@@ -95,7 +96,17 @@ def main(
     """Compute disparity for LEFT/RIGHT, e.g. `icvp-infer left.png right.png -o disp.pfm`."""
     from icvp_infer import ModelError, ProviderUnavailableError, StereoMatcher
     from icvp_infer.backends import provider_names
-    from icvp_infer.batch import Outputs, PairOptions, is_batch, parse_range, parse_size, plan, process_pair, run_batch
+    from icvp_infer.batch import (
+        Outputs,
+        PairOptions,
+        done,
+        is_batch,
+        parse_range,
+        parse_size,
+        plan,
+        process_pair,
+        run_batch,
+    )
     from icvp_infer.errors import ImageError, InputError, UsageError
     from icvp_infer.geometry import calibration_from_options
     from icvp_infer.memory import parse_max_memory
@@ -119,7 +130,11 @@ def main(
         options = PairOptions(scale=scale, size=parse_size(size) if size else None, lr_check=lr_check,
                               color_range=parse_range(color_range) if color_range else None,
                               calibration=calibration, max_depth=max_depth)
+        if engine != Engine.ray and (workers is not None or ray_address is not None):
+            raise UsageError("--workers and --ray-address need --engine ray")
         jobs, problems = plan(left, right, Outputs(output, mask, color, depth, ply), fmt)
+        if engine == Engine.ray and not is_batch(left):
+            typer.echo(f"{PROG}: warning: --engine ray runs batches; a single pair runs in this process", err=True)
         if engine == Engine.ray and is_batch(left):
             from icvp_infer.distributed import RayOptions, import_ray, run_batch_ray
 
@@ -138,6 +153,9 @@ def main(
                    f"running on {matcher.describe()}", err=True)
 
     if not is_batch(left):
+        if skip_existing and done(jobs[0]):
+            typer.echo(f"{PROG}: the outputs of {left} exist, left as they are (--skip-existing)", err=True)
+            return
         try:
             seconds = process_pair(matcher, jobs[0], options)
         except (OSError, ValueError, MemoryError, RuntimeError) as exc:

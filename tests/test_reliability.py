@@ -232,12 +232,33 @@ def test_outputs_get_the_umask_mode(tmp_path, model):
     (["--mask", "MASK.jpg"], "unknown mask format '.jpg'"),
     (["--color", "C.tif"], "unknown colour view format '.tif'"),
     (["--max-memory", "lots"], "--max-memory must be"),
+    (["--workers", "3"], "--workers and --ray-address need --engine ray"),
+    (["--ray-address", "auto"], "--workers and --ray-address need --engine ray"),
 ])
 def test_bad_options_fail_before_anything_is_written(tmp_path, model, args, message):
     args = [str(tmp_path / a) if a.isupper() else a for a in args]
     line = one_line_error(invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, *args), 2)
     assert message in line
     assert list(tmp_path.iterdir()) == []
+
+
+def test_skip_existing_leaves_a_single_pairs_outputs_alone(tmp_path, model):
+    disp, color = tmp_path / "d.pfm", tmp_path / "c.png"
+    disp.write_bytes(b"earlier result")
+    r = invoke(LEFT, RIGHT, "-o", disp, "--color", color, "--model", model, "--skip-existing")
+    assert r.exit_code == 0, r.output
+    assert disp.read_bytes() != b"earlier result" and color.is_file()  # one output missing: the pair runs
+    disp.write_bytes(b"earlier result")
+    r = invoke(LEFT, RIGHT, "-o", disp, "--color", color, "--model", model, "--skip-existing")
+    assert r.exit_code == 0 and "left as they are (--skip-existing)" in r.output
+    assert disp.read_bytes() == b"earlier result"
+
+
+def test_ray_engine_on_a_single_pair_says_it_runs_here(tmp_path, model):
+    r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, "--engine", "ray")
+    assert r.exit_code == 0, r.output
+    assert "warning: --engine ray runs batches; a single pair runs in this process" in r.output
+    assert sio.read_pfm(tmp_path / "d.pfm").ndim == 2
 
 
 def test_unwritable_output_folder_is_found_first(tmp_path, model, monkeypatch):

@@ -18,6 +18,9 @@ from .errors import ImageError
 
 DISPARITY_FORMATS = (".pfm", ".png", ".npy")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
+#: How far outside 0..255 a float image may reach (the overshoot of a bicubic or Lanczos resize)
+#: before it is taken for another value range; scaled by 1/255 for images in 0..1.
+FLOAT_RANGE_SLACK = 32.0
 
 
 def read_image(path: str | os.PathLike[str]) -> np.ndarray:
@@ -43,19 +46,27 @@ def read_image(path: str | os.PathLike[str]) -> np.ndarray:
 
 
 def to_rgb_float(img: np.ndarray) -> np.ndarray:
-    """An in-memory image (H, W), (H, W, 1), (H, W, 3) RGB or (H, W, 4) RGBA, uint8, uint16 or
-    float -> (H, W, 3) float32 RGB in 0..255.
+    """An in-memory image (H, W), (H, W, 1), (H, W, 3) RGB or (H, W, 4) RGBA, uint8, uint16,
+    another integer type with values in 0..255, or float -> (H, W, 3) float32 RGB in 0..255.
 
     Float images are taken as 0..255, except that a float image whose values all lie in
-    [0, 1] (a float TIFF, an image from a 0..1 pipeline) is scaled by 255, with a warning.
+    [0, 1] (a float TIFF, an image from a 0..1 pipeline; give or take a resize's overshoot) is
+    scaled by 255, with a warning. ImageError for an empty image, a channels-first array, NaN
+    or infinite values, and values far outside 0..255 (a normalised image, 16-bit values in a
+    wider integer type).
     """
     img = np.asarray(img)
     if img.ndim == 3 and img.shape[2] == 1:
         img = img[:, :, 0]
     if img.ndim == 2:
         img = np.repeat(img[:, :, None], 3, axis=2)
+    if img.ndim == 3 and img.shape[0] in (1, 3, 4) and img.shape[2] > 4:
+        raise ImageError(f"expected an (H, W, 3) image, got shape {img.shape}: channels first? "
+                         "use img.transpose(1, 2, 0)")
     if img.ndim != 3 or img.shape[2] not in (3, 4):
         raise ImageError(f"expected an (H, W), (H, W, 3) or (H, W, 4) image, got shape {img.shape}")
+    if img.shape[0] == 0 or img.shape[1] == 0:
+        raise ImageError(f"empty image ({img.shape[1]}x{img.shape[0]})")
     img = img[:, :, :3]
     if img.dtype == np.uint16:
         return img.astype(np.float32) / 257.0
@@ -63,13 +74,23 @@ def to_rgb_float(img: np.ndarray) -> np.ndarray:
         return img.astype(np.float32)
     if np.issubdtype(img.dtype, np.floating):
         img = img.astype(np.float32)
-        finite = img[np.isfinite(img)]
-        if finite.size and finite.min() >= 0.0 and 0.0 < finite.max() <= 1.0:
+        if not np.isfinite(img).all():
+            raise ImageError(f"image has {int((~np.isfinite(img)).sum())} NaN or infinite values")
+        lo, hi = float(img.min()), float(img.max())
+        if lo >= -FLOAT_RANGE_SLACK / 255 and 0.0 < hi <= 1.0 + FLOAT_RANGE_SLACK / 255:
             warnings.warn("float image with values in [0, 1]: scaled by 255 (the model expects 0..255)",
                           RuntimeWarning, stacklevel=2)
             return img * 255.0
+        normalised = lo < -FLOAT_RANGE_SLACK / 255 and hi < 16.0  # e.g. (x - mean) / std
+        if normalised or lo < -FLOAT_RANGE_SLACK or hi > 255.0 + FLOAT_RANGE_SLACK:
+            raise ImageError(f"float image with values in [{lo:.4g}, {hi:.4g}]: expected RGB in 0..255 (or 0..1)"
+                             + (", not a normalised image" if normalised else ""))
         return img
     if np.issubdtype(img.dtype, np.integer):
+        lo, hi = int(img.min()), int(img.max())
+        if lo < 0 or hi > 255:
+            raise ImageError(f"{img.dtype} image with values in [{lo}, {hi}]: expected 0..255, or uint16 for "
+                             "16-bit images")
         return img.astype(np.float32)
     raise ImageError(f"unsupported image dtype {img.dtype}")
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import stat
 import subprocess
@@ -22,7 +23,7 @@ from typer.testing import CliRunner
 import icvp_infer.runtime as runtime
 from icvp_infer import StereoMatcher
 from icvp_infer import io as sio
-from icvp_infer.errors import MemoryLimitError, ModelError
+from icvp_infer.errors import ImageError, MemoryLimitError, ModelError
 from icvp_infer.memory import parse_max_memory
 
 from .conftest import LEFT, RIGHT, write_rgb
@@ -212,6 +213,27 @@ def test_float_image_in_unit_range_is_scaled(tmp_path):
         out = sio.to_rgb_float(rgb)
     assert np.allclose(out, rgb * 255)
     assert np.array_equal(sio.to_rgb_float(rgb * 200), rgb * 200)  # 0..255 floats stay
+
+
+@pytest.mark.parametrize("image,message", [
+    (np.zeros((3, 40, 60), np.uint8), "channels first? use img.transpose(1, 2, 0)"),
+    (np.zeros((0, 60, 3), np.uint8), "empty image (60x0)"),
+    (np.full((4, 5, 3), np.nan, np.float32), "image has 60 NaN or infinite values"),
+    (np.linspace(-2, 2, 60, dtype=np.float32).reshape(4, 5, 3), "not a normalised image"),
+    (np.full((4, 5, 3), 4000.0, np.float32), "float image with values in [4000, 4000]"),
+    (np.full((4, 5, 3), 4000, np.int32), "int32 image with values in [4000, 4000]: expected 0..255, or uint16"),
+])
+def test_images_of_another_layout_or_range_are_refused(image, message):
+    with pytest.raises(ImageError, match=re.escape(message)):
+        sio.to_rgb_float(image)
+
+
+def test_float_and_integer_images_near_their_range_are_taken():
+    rgb = np.random.default_rng(1).random((6, 7, 3)).astype(np.float32)
+    with pytest.warns(RuntimeWarning, match=r"\[0, 1\]: scaled by 255"):  # a 0..1 image after a bicubic resize
+        assert np.allclose(sio.to_rgb_float(rgb * 1.04 - 0.02), (rgb * 1.04 - 0.02) * 255)
+    assert np.array_equal(sio.to_rgb_float(rgb * 270 - 8), rgb * 270 - 8)  # 0..255 with an overshoot
+    assert np.array_equal(sio.to_rgb_float((rgb * 255).astype(np.int64)), (rgb * 255).astype(np.int64))
 
 
 def test_outputs_get_the_umask_mode(tmp_path, model):

@@ -85,6 +85,8 @@ class StereoMatcher:
         if not (max_memory is None or max_memory == "auto" or (isinstance(max_memory, (int, float))
                                                                  and max_memory > 0)):
             raise ValueError(f"max_memory must be None, 'auto' or a positive number of MB, got {max_memory!r}")
+        if threads is not None and not (isinstance(threads, (int, np.integer)) and threads >= 1):
+            raise ValueError(f"threads must be None (one per core) or at least 1, got {threads!r}")
         self.model_path = Path(model_path)
         check_model_file(self.model_path)
         choice = resolve_backend(providers, strict_providers)
@@ -183,6 +185,8 @@ class StereoMatcher:
         disparities beyond ``max_disp``); the result comes back at the input resolution with
         values multiplied by the width ratio. ``lr_check``: max left-right disagreement in
         px; pixels beyond it (or matched outside the right image) become invalid."""
+        if lr_check is not None and not (np.isfinite(lr_check) and lr_check >= 0):
+            raise InputError(f"lr_check must be a threshold of at least 0 px, got {lr_check}")
         left, right = to_rgb_float(left), to_rgb_float(right)
         if left.shape != right.shape:
             raise InputError(f"left and right differ in size: {left.shape[1]}x{left.shape[0]} "

@@ -99,6 +99,15 @@ def test_input_errors(matcher, reference_pair):
         matcher.predict(left, right[:, :-1])
     with pytest.raises(InputError, match="either scale or size"):
         matcher.match(left, right, scale=0.5, size=(48, 48))
+    for threshold in (-1.0, float("nan")):
+        with pytest.raises(InputError, match="lr_check must be a threshold of at least 0 px"):
+            matcher.match(left, right, lr_check=threshold)
+
+
+@pytest.mark.parametrize("threads", [0, -1, 1.5])
+def test_thread_count_below_one_is_refused(reference_onnx, threads):
+    with pytest.raises(ValueError, match="threads must be None"):
+        StereoMatcher(reference_onnx["general"], threads=threads)
 
 
 def layered_disparity(h=40, w=120, bg=10.0, fg=30.0, x0=60, x1=90):

@@ -1,4 +1,5 @@
-"""Readers for stereo datasets: each yields ``Sample`` records with ground truth loaded.
+"""Readers for stereo datasets: each yields ``Sample`` records, whose ground truth is read when
+the pair is evaluated (listing a dataset reads no disparity file, and a bad one fails its pair).
 
 Layouts (``root`` is the folder given to ``icvp-eval --root``):
 - ``sceneflow``: ``frames_{finalpass,cleanpass}/**/left/*.png`` (+ ``right/``) and
@@ -24,20 +25,35 @@ from pathlib import Path
 import numpy as np
 
 from .geometry import Calibration, CalibrationError, calibration_entries
-from .io import ImageError, read_disparity, read_pfm, read_png16
+from .io import ImageError, read_disparity
 
 DATASETS = ("sceneflow", "kitti2015", "kitti2012", "middlebury", "eth3d", "folder")
 
 
 @dataclass
 class Sample:
+    """One pair of a dataset. ``gt_path``: disparity (PFM, NPY or 16-bit KITTI PNG); ``noc_path``:
+    the non-occluded region, a mask PNG (255 = non-occluded) or, with ``noc_is_disparity``, a
+    KITTI ``disp_noc`` PNG (valid = non-occluded)."""
+
     name: str
     left: Path
     right: Path
-    gt: np.ndarray  # (H, W) float32 px; inf where invalid
-    noc_mask: np.ndarray | None = None  # (H, W) bool, True = non-occluded
+    gt_path: Path
+    noc_path: Path | None = None
+    noc_is_disparity: bool = False
     info: dict[str, str] = field(default_factory=dict)
     calibration: Calibration | None = None  # for depth errors, where the dataset has one
+
+    def read_gt(self) -> np.ndarray:
+        """(H, W) float32 disparity px, inf where invalid; ImageError for an unreadable file."""
+        return read_disparity(self.gt_path)
+
+    def read_noc_mask(self) -> np.ndarray | None:
+        """(H, W) bool, True = non-occluded; None where the dataset has no such region."""
+        if self.noc_path is None or not self.noc_path.is_file():
+            return None
+        return np.isfinite(read_disparity(self.noc_path)) if self.noc_is_disparity else _mask_png(self.noc_path)
 
 
 def _calibration(scene: Path, entries: dict[str, str] | None = None) -> Calibration | None:
@@ -52,17 +68,18 @@ def _calibration(scene: Path, entries: dict[str, str] | None = None) -> Calibrat
         except CalibrationError:
             return None
     if (scene / "meta.json").is_file():
-        c = json.loads((scene / "meta.json").read_text()).get("calib")
-        if c:
-            return Calibration(c["f"], c["cx"], c["cy"], c["baseline_mm"] / 1000.0, c.get("doffs", 0.0))
+        try:
+            c = json.loads((scene / "meta.json").read_text()).get("calib")
+            if c:
+                return Calibration(c["f"], c["cx"], c["cy"], c["baseline_mm"] / 1000.0, c.get("doffs", 0.0))
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            return None
     return None
 
 
-def _mask_png(path: Path) -> np.ndarray | None:
+def _mask_png(path: Path) -> np.ndarray:
     import cv2
 
-    if not path.is_file():
-        return None
     m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
     if m is None:
         raise ImageError(f"cannot read mask {path}")
@@ -77,9 +94,7 @@ def _kitti(root: Path, left: str, right: str, occ: str, noc: str) -> Iterator[Sa
         gt_path = base / occ / lp.name
         if not gt_path.is_file():
             continue
-        noc_path = base / noc / lp.name
-        noc_mask = np.isfinite(read_png16(noc_path)) if noc_path.is_file() else None
-        yield Sample(lp.stem, lp, base / right / lp.name, read_png16(gt_path), noc_mask)
+        yield Sample(lp.stem, lp, base / right / lp.name, gt_path, base / noc / lp.name, noc_is_disparity=True)
 
 
 def _scene_folders(root: Path, left: str, right: str, gt: str, mask: str | None) -> Iterator[Sample]:
@@ -93,8 +108,8 @@ def _scene_folders(root: Path, left: str, right: str, gt: str, mask: str | None)
         if not gt_path.is_file():
             continue
         info = calibration_entries((scene / "calib.txt").read_text()) if (scene / "calib.txt").is_file() else {}
-        noc = _mask_png(scene / mask) if mask else None
-        yield Sample(scene.name, scene / left, scene / right, read_pfm(gt_path), noc, info, _calibration(scene, info))
+        yield Sample(scene.name, scene / left, scene / right, gt_path, scene / mask if mask else None, info=info,
+                     calibration=_calibration(scene, info))
 
 
 def _sceneflow(root: Path) -> Iterator[Sample]:
@@ -107,7 +122,7 @@ def _sceneflow(root: Path) -> Iterator[Sample]:
         gt_path = root / "disparity" / Path(*rel.parts[1:]).with_suffix(".pfm")
         if gt_path.is_file():
             name = "_".join(p for p in rel.parts[1:-1] if p != "left") + "_" + lp.stem
-            yield Sample(name, lp, lp.parent.parent / "right" / lp.name, read_pfm(gt_path))
+            yield Sample(name, lp, lp.parent.parent / "right" / lp.name, gt_path)
 
 
 def _folder(root: Path) -> Iterator[Sample]:
@@ -122,8 +137,7 @@ def _folder(root: Path) -> Iterator[Sample]:
                        None)
         if gt_path is None:
             continue
-        noc = _mask_png(scene / "mask_noc.png")
-        yield Sample(scene.name, scene / "left.png", scene / "right.png", read_disparity(gt_path), noc,
+        yield Sample(scene.name, scene / "left.png", scene / "right.png", gt_path, scene / "mask_noc.png",
                      calibration=_calibration(scene))
 
 

@@ -16,13 +16,13 @@ import numpy as np
 
 from . import metrics
 from .datasets import Sample, iter_dataset
-from .errors import one_line
+from .errors import InputError, one_line
 from .io import read_image, write_disparity
 
-#: Matcher: (left, right, sample) -> (H, W) disparity px, inf = hole; left, right are
-#: (H, W, 3) RGB float32 0..255. The sample is there for methods that need per-pair settings
-#: (SGBM's disparity range); networks ignore it.
-Matcher = Callable[[np.ndarray, np.ndarray, Sample], np.ndarray]
+#: Matcher: (left, right, gt) -> (H, W) disparity px, inf = hole; left, right are (H, W, 3)
+#: RGB float32 0..255, gt the pair's (H, W) ground truth px, there for methods that need a
+#: per-pair setting (SGBM's disparity range); networks ignore it.
+Matcher = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -143,15 +143,19 @@ def evaluate(matcher: Matcher, samples: Iterable[Sample], *, max_disp: float | N
     for sample in progress(samples) if progress else samples:
         try:
             left, right = read_image(sample.left), read_image(sample.right)
+            gt, noc_mask = sample.read_gt(), sample.read_noc_mask()
+            for what, array in (("ground truth", gt), ("non-occluded mask", noc_mask)):
+                if array is not None and array.shape != left.shape[:2]:
+                    raise InputError(f"{what} is {array.shape[1]}x{array.shape[0]}, the images "
+                                     f"{left.shape[1]}x{left.shape[0]}")
             start = time.perf_counter()
-            pred = matcher(left, right, sample)
+            pred = matcher(left, right, gt)
             seconds = time.perf_counter() - start
         except (ValueError, OSError, MemoryError, RuntimeError) as exc:
             result.failed.append(Failure(sample.name, one_line(exc)))
             continue
         calibration = sample.calibration.for_image(left.shape[1], left.shape[0]) if sample.calibration else None
-        scores = metrics.pair_metrics(pred, sample.gt, max_disp=max_disp, noc_mask=sample.noc_mask,
-                                      calibration=calibration)
+        scores = metrics.pair_metrics(pred, gt, max_disp=max_disp, noc_mask=noc_mask, calibration=calibration)
         result.pairs.append(PairResult(sample.name, seconds, scores))
         if submission is not None:
             _write_submission(submission, sample.name, pred, seconds)
@@ -178,7 +182,7 @@ def onnx_matcher(model_path: str | Path, providers: Sequence[str] | None = None,
     from .runtime import StereoMatcher
 
     sm = StereoMatcher(model_path, providers=providers, precision=precision)
-    return (lambda left, right, sample: sm.match(left, right, **match_kwargs).disparity), sm
+    return (lambda left, right, _gt: sm.match(left, right, **match_kwargs).disparity), sm
 
 
 def tightest_range(gt: np.ndarray) -> int:
@@ -188,8 +192,8 @@ def tightest_range(gt: np.ndarray) -> int:
 
 
 def sgbm_matcher(settings: SGBMSettings) -> Matcher:
-    def run(left: np.ndarray, right: np.ndarray, sample: Sample) -> np.ndarray:
-        nd = settings.num_disparities or tightest_range(sample.gt)
+    def run(left: np.ndarray, right: np.ndarray, gt: np.ndarray) -> np.ndarray:
+        nd = settings.num_disparities or tightest_range(gt)
         disp = sgbm_disparity(left, right, nd, settings.block_size)
         return fill_holes(disp) if settings.fill_holes else disp
 

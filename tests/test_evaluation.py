@@ -74,8 +74,9 @@ def test_reader_kitti2015(tmp_path):
     sio.write_png16(base / "disp_noc_0/000001_10.png", noc)
     (s,) = iter_dataset("kitti2015", tmp_path)
     assert s.name == "000001_10" and s.right.name == "000001_10.png" and s.right.parent.name == "image_3"
-    assert np.isinf(s.gt[0, 0]) and s.gt[1, 1] == 12.5
-    assert not s.noc_mask[5, 5] and s.noc_mask[1, 1]
+    gt, noc_mask = s.read_gt(), s.read_noc_mask()
+    assert np.isinf(gt[0, 0]) and gt[1, 1] == 12.5
+    assert not noc_mask[5, 5] and noc_mask[1, 1]
 
 
 def test_reader_kitti2012(tmp_path):
@@ -83,7 +84,7 @@ def test_reader_kitti2012(tmp_path):
     (tmp_path / "disp_occ").mkdir()
     sio.write_png16(tmp_path / "disp_occ/000002_10.png", _gt())
     (s,) = iter_dataset("kitti2012", tmp_path)
-    assert s.gt.shape == (20, 30) and s.noc_mask is None
+    assert s.read_gt().shape == (20, 30) and s.read_noc_mask() is None
 
 
 @pytest.mark.parametrize("layout", ["middlebury", "eth3d"])
@@ -97,7 +98,8 @@ def test_reader_middlebury_eth3d(tmp_path, layout):
     (scene / "calib.txt").write_text("cam0=[1 0 0; 0 1 0; 0 0 1]\nndisp=64\nbaseline=100\n")
     (s,) = iter_dataset(layout, tmp_path)
     assert s.name == "Scene" and s.info["ndisp"] == "64"
-    assert np.isinf(s.gt[0, 0]) and not s.noc_mask[3, 3] and s.noc_mask[0, 1]
+    gt, noc_mask = s.read_gt(), s.read_noc_mask()
+    assert np.isinf(gt[0, 0]) and not noc_mask[3, 3] and noc_mask[0, 1]
 
 
 def test_reader_sceneflow(tmp_path):
@@ -106,6 +108,7 @@ def test_reader_sceneflow(tmp_path):
     sio.write_pfm(tmp_path / "disparity/TEST/A/0000/left/0006.pfm", _gt())
     (s,) = iter_dataset("sceneflow", tmp_path)
     assert s.name == "TEST_A_0000_0006" and s.right.parent.name == "right" and s.right.is_file()
+    assert s.read_gt().shape == (20, 30)
 
 
 @pytest.mark.parametrize("ext", [".pfm", ".npy", ".png"])
@@ -115,7 +118,27 @@ def test_reader_folder(tmp_path, ext):
         sio.write_disparity(tmp_path / scene / f"disp{ext}", _gt())
     samples = list(iter_dataset("folder", tmp_path))
     assert [s.name for s in samples] == ["a", "b"]
-    assert np.isinf(samples[0].gt[0, 0]) and abs(samples[0].gt[1, 1] - 12.5) < 1 / 256
+    gt = samples[0].read_gt()
+    assert np.isinf(gt[0, 0]) and abs(gt[1, 1] - 12.5) < 1 / 256
+
+
+def test_a_bad_ground_truth_fails_its_pair_and_the_others_go_on(tmp_path):
+    """Listing reads no disparity file; a truncated, a wrong-size and an 8-bit ground truth each
+    fail their own pair, by name, and the good pair is scored (exit 1)."""
+    for scene in ("good", "truncated", "small", "eightbit"):
+        _pair(tmp_path / scene, ("left.png", "right.png"))
+    sio.write_pfm(tmp_path / "good/disp.pfm", _gt())
+    (tmp_path / "truncated/disp.pfm").write_bytes(b"Pf\n30 20\n-1\n")
+    sio.write_pfm(tmp_path / "small/disp.pfm", _gt()[:10])
+    cv2.imwrite(str(tmp_path / "eightbit/disp.png"), np.full((20, 30), 5, np.uint8))
+    r = runner.invoke(app, ["--dataset", "folder", "--root", str(tmp_path), "--baseline", "sgbm", "--only-baseline",
+                            "--json", str(tmp_path / "r.json")])
+    assert r.exit_code == 1 and "Traceback" not in r.output
+    failed = sorted(line.split(": ")[2] for line in r.output.splitlines() if "failed:" in line)
+    assert failed == ["eightbit", "eightbit", "small", "small", "truncated", "truncated"]  # raw and hole-filled
+    assert "ground truth is 30x10, the images 30x20" in r.output
+    scored = json.loads((tmp_path / "r.json").read_text())["SGBM raw"]["pairs"]
+    assert [p["name"] for p in scored] == ["good"]
 
 
 def test_reader_errors(tmp_path):

@@ -91,11 +91,10 @@ def pairs_picture(model: StereoMatcher, samples: list[Sample], path: Path, row_h
     """One row per pair: left image | model | ground truth, each ``row_height`` px high (PNG)."""
     rows = []
     for sample in samples:
-        left, right = read_image(sample.left), read_image(sample.right)
-        finite = np.isfinite(sample.gt)
-        vmax = float(np.max(sample.gt[finite]))
+        left, right, gt = read_image(sample.left), read_image(sample.right), sample.read_gt()
+        vmax = float(np.max(gt[np.isfinite(gt)]))
         panels = [cv2.cvtColor(left.astype(np.uint8), cv2.COLOR_RGB2BGR), colorize(model.predict(left, right), 0, vmax),
-                  colorize(sample.gt, 0, vmax)]
+                  colorize(gt, 0, vmax)]
         row = np.concatenate(panels, axis=1)
         rows.append(cv2.resize(row, (round(row.shape[1] * row_height / row.shape[0]), row_height),
                                interpolation=cv2.INTER_AREA))

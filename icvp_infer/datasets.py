@@ -56,12 +56,20 @@ class Sample:
         return np.isfinite(read_disparity(self.noc_path)) if self.noc_is_disparity else _mask_png(self.noc_path)
 
 
+def _calib_entries(scene: Path) -> dict[str, str]:
+    """The entries of the scene's ``calib.txt``; {} where there is none or it is not text."""
+    try:
+        return calibration_entries((scene / "calib.txt").read_text()) if (scene / "calib.txt").is_file() else {}
+    except (OSError, UnicodeDecodeError):
+        return {}
+
+
 def _calibration(scene: Path, entries: dict[str, str] | None = None) -> Calibration | None:
     """The scene's calibration: from its ``calib.txt`` (``entries``, when already read), else from
     ``meta.json``'s ``calib`` entry; None where there is none or it is unusable (the scene is
     then evaluated without depth errors)."""
-    if entries is None and (scene / "calib.txt").is_file():
-        entries = calibration_entries((scene / "calib.txt").read_text())
+    if entries is None:
+        entries = _calib_entries(scene)
     if entries:
         try:
             return Calibration.from_entries(entries, scene / "calib.txt")
@@ -107,7 +115,7 @@ def _scene_folders(root: Path, left: str, right: str, gt: str, mask: str | None)
         gt_path = scene / gt
         if not gt_path.is_file():
             continue
-        info = calibration_entries((scene / "calib.txt").read_text()) if (scene / "calib.txt").is_file() else {}
+        info = _calib_entries(scene)
         yield Sample(scene.name, scene / left, scene / right, gt_path, scene / mask if mask else None, info=info,
                      calibration=_calibration(scene, info))
 

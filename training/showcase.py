@@ -70,8 +70,11 @@ def pairs_table(model: StereoMatcher, samples: list[Sample]) -> str:
     lines = ["| pair | default model: EPE / bad-2 / bad-3 | SGBM raw: EPE * / bad-2 / bad-3 (density) | "
              "SGBM hole-filled: EPE / bad-2 / bad-3 | bad-3 below SGBM hole-filled |",
              "|---|---|---|---|---|"]
+    failed = [f"{f.name} ({f.error})" for r in results.values() for f in r.failed]
+    if failed:
+        raise SystemExit(f"showcase: pairs failed: {'; '.join(failed)}")
     rows = [(PAIR_NAMES.get(s.name, s.name), [r.pairs[i].metrics for r in results.values()])
-            for i, s in enumerate(samples)]
+            for i, s in enumerate(samples)]  # no pair failed, so every result lists them in order
     rows.append((f"mean of {len(samples)}", [r.mean for r in results.values()]))
     for name, (m, raw, filled) in rows:
         wins = "yes" if m["bad_3"] < filled["bad_3"] else "no"

@@ -117,13 +117,18 @@ def glob_regex(pattern: str) -> re.Pattern[str]:
     return re.compile("^" + "".join(out) + "$")
 
 
+def _check_same_kind(left: str, right: str) -> None:
+    """UsageError when one side is a folder and the other is not."""
+    if Path(left).is_dir() != Path(right).is_dir():
+        folder, other = (left, right) if Path(left).is_dir() else (right, left)
+        raise UsageError(f"{folder} is a folder but {other} is not: give two folders, two globs or two images")
+
+
 def find_pairs(left: str, right: str) -> tuple[list[Pair], list[str]]:
     """Pairs from two folders (matched by file name) or two globs (matched by what the
     wildcards stand for). Returns (pairs, problems), problems naming left-only and right-only
     files."""
-    if Path(left).is_dir() != Path(right).is_dir():
-        folder, other = (left, right) if Path(left).is_dir() else (right, left)
-        raise UsageError(f"{folder} is a folder but {other} is not: give two folders, two globs or two images")
+    _check_same_kind(left, right)
     if Path(left).is_dir() and Path(left).resolve() == Path(right).resolve():
         raise UsageError(f"{left} and {right} are the same folder: each image would be matched with itself")
     if Path(left).is_dir():
@@ -146,8 +151,6 @@ def find_pairs(left: str, right: str) -> tuple[list[Pair], list[str]]:
 
 
 def check_output_suffix(path: Path, kinds: tuple[str, ...], what: str) -> None:
-    if path.is_dir():
-        raise UsageError(f"{path} is a folder; the {what} of one pair is a file, e.g. {path / ('out' + kinds[0])}")
     if path.suffix.lower() not in kinds:
         raise UsageError(f"unknown {what} format {path.suffix or '(none)'!r} for {path}; use {', '.join(kinds)}")
 
@@ -202,8 +205,12 @@ def plan(left: str, right: str, outputs: Outputs, fmt: str = "pfm") -> tuple[lis
     and checked writable first. InputError (or ImageError for a missing image) when the run
     cannot start."""
     if not is_batch(left):
-        if Path(right).is_dir():
-            raise UsageError(f"{right} is a folder but {left} is not: give two folders, two globs or two images")
+        _check_same_kind(left, right)
+        for kind, (what, suffixes) in OUTPUT_KINDS.items():  # before the suffix check, which would say '(none)'
+            path = getattr(outputs, kind)
+            if path is not None and path.is_dir():
+                example = path / f"out{suffixes[0]}"
+                raise UsageError(f"{path} is a folder; the {what} of one pair is a file, e.g. {example}")
         for image in (left, right):
             if not Path(image).is_file():
                 raise ImageError(f"image not found: {image}")

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import math
 import sys
+from collections.abc import Callable
 from typing import NoReturn
 
 import typer
@@ -13,6 +15,31 @@ from icvp_infer.errors import one_line  # noqa: F401  (re-exported for the CLIs)
 def fail(program: str, message: str, code: int = 1) -> NoReturn:
     typer.echo(f"{program}: error: {message}", err=True)
     raise typer.Exit(code)
+
+
+def number(minimum: float | None = None, maximum: float | None = None, *,
+           above: bool = False) -> Callable[[str], float]:
+    """A typer ``parser`` for a finite float option within [minimum, maximum] (``above``: the
+    minimum itself excluded). Unlike typer's ``min``/``max`` it names ``nan`` and ``inf`` as
+    what they are instead of as out of range."""
+    if minimum is not None and maximum is not None:
+        wanted = f"a number from {minimum:g} to {maximum:g}"
+    elif minimum is not None:
+        wanted = f"a number {'above' if above else 'of at least'} {minimum:g}"
+    else:
+        wanted = "a finite number"
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        low = minimum is not None and (value <= minimum if above else value < minimum)
+        if not math.isfinite(value) or low or (maximum is not None and value > maximum):
+            raise typer.BadParameter(f"expected {wanted}, got {text!r}")
+        return value
+
+    return parse
 
 
 def make_app(help_text: str) -> typer.Typer:

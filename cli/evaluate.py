@@ -16,8 +16,9 @@ import typer
 
 from icvp_infer.datasets import DATASETS
 from icvp_infer.evaluation import SUBMISSION_LAYOUTS
+from icvp_infer.runtime import SCALE_RANGE
 
-from .common import fail, make_app, one_line, run_app
+from .common import fail, make_app, number, one_line, run_app
 
 PROG = "icvp-eval"
 app = make_app(__doc__)
@@ -42,9 +43,13 @@ def main(
     = None,
     only_baseline: Annotated[bool, typer.Option("--only-baseline", help="Skip the network.")] = False,
     limit: Annotated[int | None, typer.Option(min=1, help="Evaluate the first N pairs.")] = None,
-    max_disp: Annotated[float | None, typer.Option(help="Ignore ground truth >= this (the authors' cut).")] = None,
+    max_disp: Annotated[float | None, typer.Option(
+        parser=number(0.0, above=True), metavar="PX", help="Ignore ground truth >= this (the authors' cut).")]
+    = None,
     provider: Annotated[list[str] | None, typer.Option(help="Provider(s): openvino, cuda, cpu, ...")] = None,
-    scale: Annotated[float | None, typer.Option(min=0.05, max=8.0, help="Resize pairs before matching.")] = None,
+    scale: Annotated[float | None, typer.Option(
+        parser=number(*SCALE_RANGE), metavar="FLOAT",
+        help=f"Resize pairs by this factor ({SCALE_RANGE[0]:g} to {SCALE_RANGE[1]:g}) before matching.")] = None,
     json_path: Annotated[Path | None, typer.Option("--json", help="Write per-pair and mean metrics.")] = None,
     submission: Annotated[Submission | None, typer.Option(help="Also write predictions in this layout.")] = None,
     submission_dir: Annotated[Path, typer.Option(help="Folder for --submission.")] = Path("submission"),

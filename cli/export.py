@@ -10,7 +10,7 @@ import typer
 
 from icvp_infer.config import MAX_DISP_MULTIPLE, PRESETS, check_max_disp
 
-from .common import fail, make_app, one_line, run_app
+from .common import fail, make_app, number, one_line, run_app
 
 PROG = "icvp-export"
 app = make_app(__doc__)
@@ -35,7 +35,8 @@ def main(
         help="Export an untrained preset (runtime/memory benchmarks) instead of a checkpoint.")] = None,
     trust_checkpoint: Annotated[bool, typer.Option(
         help="Allow full unpickling (can run code) for trusted checkpoints with non-tensor entries.")] = False,
-    tolerance: Annotated[float | None, typer.Option(help="Validation tolerance in px.")] = None,
+    tolerance: Annotated[float | None, typer.Option(
+        parser=number(0.0, above=True), metavar="PX", help="Validation tolerance in px.")] = None,
     regression_window: Annotated[int, typer.Option(
         help="0: the authors' soft-argmax over all disparities. R > 0: soft-argmax within R px of the "
              "argmax (sharper depth edges, fewer flying pixels; not the authors' output).")] = 0,

@@ -15,8 +15,9 @@ from typing import Annotated
 import typer
 
 from icvp_infer.backends import PRECISIONS
+from icvp_infer.runtime import SCALE_RANGE
 
-from .common import fail, make_app, one_line, run_app
+from .common import fail, make_app, number, one_line, run_app
 
 PROG = "icvp-infer"
 app = make_app(__doc__)
@@ -48,12 +49,14 @@ def main(
     = False,
     threads: Annotated[int | None, typer.Option(min=1, help="CPU threads (default: one per core).")] = None,
     scale: Annotated[float | None, typer.Option(
-        min=0.05, max=8.0, help="Resize the pair by this factor before matching (for disparities beyond "
-                                "the model's max); output comes back at input size, values rescaled.")] = None,
+        parser=number(*SCALE_RANGE), metavar="FLOAT",
+        help=f"Resize the pair by this factor ({SCALE_RANGE[0]:g} to {SCALE_RANGE[1]:g}) before matching (for "
+             "disparities beyond the model's max); output comes back at input size, values rescaled.")] = None,
     size: Annotated[str | None, typer.Option(help="Resize the pair to HxW before matching.")] = None,
     lr_check: Annotated[float | None, typer.Option(
-        min=0.0, help="Left-right consistency threshold in px; inconsistent pixels become invalid "
-                      "(inf in PFM/NPY, 0 in PNG).")] = None,
+        parser=number(0.0), metavar="PX",
+        help="Left-right consistency threshold in px; inconsistent pixels become invalid (inf in PFM/NPY, 0 in PNG).")]
+    = None,
     mask: Annotated[Path | None, typer.Option(help="Write the validity mask (.png; a folder for a batch).")]
     = None,
     color: Annotated[Path | None, typer.Option(
@@ -80,8 +83,8 @@ def main(
     ply: Annotated[Path | None, typer.Option(
         help="Write a coloured point cloud (.ply, binary, metres, left camera frame); a folder for a batch.")]
     = None,
-    max_depth: Annotated[float | None, typer.Option(min=0.0, help="Depth and points beyond this (m) are invalid.")]
-    = None,
+    max_depth: Annotated[float | None, typer.Option(
+        parser=number(0.0, above=True), metavar="M", help="Depth and points beyond this (m) are invalid.")] = None,
     skip_existing: Annotated[bool, typer.Option(help="Leave pairs whose outputs all exist (resumes a batch).")]
     = False,
     engine: Annotated[Engine, typer.Option(help="Batch engine: local (this process) or ray (an actor pool on a "
@@ -146,6 +149,9 @@ def main(
                                 threads=threads, precision=precision.value, max_memory=budget)
     except (ModelError, ProviderUnavailableError, ValueError) as exc:
         fail(PROG, one_line(exc))
+    if options.size and min(options.size) < matcher.min_size:
+        fail(PROG, f"--size {size.strip()} is smaller than {matcher.min_size}x{matcher.min_size} px, the smallest "
+                   "size the model matches", 2)
     if verbose:
         info = matcher.info
         typer.echo(f"model {model_path} ({source}): variant {info.variant}, max disparity {info.max_disp}, "

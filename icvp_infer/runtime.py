@@ -24,8 +24,11 @@ from .memory import available_mb, rule_for
 from .metadata import ModelInfo
 from .models import check_model_file
 
-__all__ = ["InputError", "ModelError", "Padding", "Prediction", "ProviderUnavailableError", "StereoMatcher",
-           "left_right_consistent"]
+__all__ = ["SCALE_RANGE", "InputError", "ModelError", "Padding", "Prediction", "ProviderUnavailableError",
+           "StereoMatcher", "left_right_consistent"]
+
+#: Resize factors ``match`` accepts (and so the CLIs' ``--scale``).
+SCALE_RANGE = (0.05, 8.0)
 
 
 @dataclass(frozen=True)
@@ -113,6 +116,12 @@ class StereoMatcher:
     def max_disp(self) -> int:
         return self.info.max_disp
 
+    @property
+    def min_size(self) -> int:
+        """Smallest H and W (px) matched: one cell of the coarsest level. Smaller pairs would be
+        mostly padding, so ``match`` refuses them."""
+        return self.info.pad_multiple
+
     def _run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """(B, H', W', 3) padded float32 RGB -> (B, H', W') disparity."""
         try:
@@ -144,11 +153,12 @@ class StereoMatcher:
         fixed = self.memory_rule.base_mb
         ratio = math.sqrt(max(budget - fixed, 0.0) / max(need - fixed, 1e-9))
         fitted = None
-        while ratio > 0.02:
-            candidate = max(1, int(target[0] * ratio)), max(1, int(target[1] * ratio))
+        while fitted is None:
+            candidate = int(target[0] * ratio), int(target[1] * ratio)
+            if min(candidate) < self.min_size:
+                break
             if self.estimate_memory_mb(*candidate, batch) <= budget:
                 fitted = candidate
-                break
             ratio *= 0.95
         where = f"{budget:.0f} MB " + ("allowed" if isinstance(self.max_memory, (int, float)) else "available")
         resized = f" resized to {target[1]}x{target[0]}" if target != (h, w) else ""
@@ -156,11 +166,14 @@ class StereoMatcher:
         message = (f"a {w}x{h} pair{resized} needs about {need:.0f} MB (max disparity {self.max_disp}{check}); "
                    f"{where}")
         if fitted is None:
-            raise MemoryLimitError(message + ": too little even for a small image")
+            raise MemoryLimitError(message + f": too little even at {self.min_size}x{self.min_size}, the smallest "
+                                   "size the model matches")
         scale = fitted[1] / w
         if not auto:
-            raise MemoryLimitError(message + f"; use --scale {math.floor(scale * 100) / 100:.2f} or less, or "
-                                   "--max-memory auto")
+            suggested = math.floor(scale * 100) / 100
+            use = (f"--scale {suggested:.2f}" if suggested >= SCALE_RANGE[0]
+                   else f"--size {fitted[0]}x{fitted[1]}")
+            raise MemoryLimitError(message + f"; use {use} or less, or --max-memory auto")
         warnings.warn(message + f": matching at {fitted[1]}x{fitted[0]} (scale {scale:.2f})", RuntimeWarning,
                       stacklevel=3)
         return fitted
@@ -192,7 +205,12 @@ class StereoMatcher:
             raise InputError(f"left and right differ in size: {left.shape[1]}x{left.shape[0]} "
                              f"vs {right.shape[1]}x{right.shape[0]}")
         h, w = left.shape[:2]
-        target = self._fit_memory(h, w, self._target_size(h, w, scale, size), 2 if lr_check is not None else 1)
+        target = self._target_size(h, w, scale, size)
+        if min(target) < self.min_size:
+            resized = f" resized to {target[1]}x{target[0]}" if target != (h, w) else ""
+            raise InputError(f"a {w}x{h} pair{resized} is smaller than {self.min_size}x{self.min_size} px, the "
+                             "smallest size the model matches")
+        target = self._fit_memory(h, w, target, 2 if lr_check is not None else 1)
         if target != (h, w):
             left, right = _resize(left, target), _resize(right, target)
         pad = Padding(*target, self.info.pad_multiple)
@@ -223,8 +241,8 @@ class StereoMatcher:
                 raise InputError(f"size must be positive, got {size}")
             return int(size[0]), int(size[1])
         if scale is not None:
-            if not 0 < scale <= 8:
-                raise InputError(f"scale must be in (0, 8], got {scale}")
+            if not SCALE_RANGE[0] <= scale <= SCALE_RANGE[1]:
+                raise InputError(f"scale must be from {SCALE_RANGE[0]:g} to {SCALE_RANGE[1]:g}, got {scale}")
             return max(1, round(h * scale)), max(1, round(w * scale))
         return h, w
 

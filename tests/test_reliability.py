@@ -23,7 +23,7 @@ from typer.testing import CliRunner
 import icvp_infer.runtime as runtime
 from icvp_infer import StereoMatcher
 from icvp_infer import io as sio
-from icvp_infer.errors import ImageError, MemoryLimitError, ModelError
+from icvp_infer.errors import ImageError, InputError, MemoryLimitError, ModelError
 from icvp_infer.memory import parse_max_memory
 
 from .conftest import LEFT, RIGHT, write_rgb
@@ -113,6 +113,25 @@ def test_memory_rule_holds_at_small_sizes(size):
     assert row.status == "ok", row.reason
     estimate = matcher.estimate_memory_mb(*size)
     assert abs(row.memory_mb - estimate) <= 0.25 * estimate + 60, (row.memory_mb, estimate)
+
+
+def test_memory_too_small_for_the_smallest_pair_says_so(reference_onnx, monkeypatch):
+    m = StereoMatcher(reference_onnx["general"], providers=["cpu"], max_memory="auto")
+    monkeypatch.setattr(runtime, "available_mb", lambda: m.memory_rule.base_mb * 0.5)
+    with pytest.raises(MemoryLimitError, match="too little even at 48x48, the smallest size the model matches"):
+        m.match(np.zeros((480, 640, 3), np.uint8), np.zeros((480, 640, 3), np.uint8))
+
+
+def test_a_fit_below_the_smallest_scale_suggests_a_size(reference_onnx, monkeypatch):
+    """A 20000x20000 pair that fits only below --scale 0.05 gets a --size it can use instead."""
+    m = StereoMatcher(reference_onnx["general"], providers=["cpu"])
+    budget = m.estimate_memory_mb(600, 600)
+    monkeypatch.setattr(runtime, "available_mb", lambda: budget)
+    with pytest.raises(MemoryLimitError) as info:
+        m._fit_memory(20000, 20000, (20000, 20000), 1)
+    size = re.search(r"use --size (\d+)x(\d+) or less", str(info.value))
+    assert size, info.value
+    assert 48 <= int(size[1]) < 0.05 * 20000 and m.estimate_memory_mb(int(size[1]), int(size[2])) <= budget
 
 
 def test_max_memory_values():
@@ -262,6 +281,35 @@ def test_bad_options_fail_before_anything_is_written(tmp_path, model, args, mess
     line = one_line_error(invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, *args), 2)
     assert message in line
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--scale", "nan"], "Invalid value for '--scale': expected a number from 0.05 to 8, got 'nan'"),
+    (["--scale", "0.01"], "Invalid value for '--scale': expected a number from 0.05 to 8, got '0.01'"),
+    (["--lr-check", "inf"], "Invalid value for '--lr-check': expected a number of at least 0, got 'inf'"),
+    (["--max-depth", "0"], "Invalid value for '--max-depth': expected a number above 0, got '0'"),
+])
+def test_non_finite_or_out_of_range_numbers_are_named(tmp_path, args, message):
+    """Through the console entry point, as a user sees it: one line, exit 2 (typer's own range
+    check called ``nan`` "greater than 8")."""
+    proc = subprocess.run([sys.executable, "-m", "icvp_infer.cli.infer", LEFT, RIGHT, "-o", tmp_path / "d.pfm", *args],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.splitlines() == [f"icvp-infer: error: {message} (see icvp-infer --help)"]
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_pairs_smaller_than_the_model_are_refused(tmp_path, model, reference_onnx):
+    line = one_line_error(invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, "--size", "40x400"), 2)
+    assert "--size 40x400 is smaller than 48x48 px, the smallest size the model matches" in line
+    assert list(tmp_path.iterdir()) == []
+    m = StereoMatcher(reference_onnx["general"], providers=["cpu"])
+    tiny = np.zeros((5, 7, 3), np.uint8)
+    with pytest.raises(InputError, match="a 7x5 pair is smaller than 48x48 px"):
+        m.match(tiny, tiny)
+    pair = np.zeros((96, 480, 3), np.uint8)
+    with pytest.raises(InputError, match="a 480x96 pair resized to 96x19 is smaller"):
+        m.match(pair, pair, scale=0.2)
 
 
 def test_skip_existing_leaves_a_single_pairs_outputs_alone(tmp_path, model):

@@ -110,15 +110,16 @@ def _format_mismatch(missing: list[str], unexpected: list[str], mis_shaped: list
     return "; ".join(parts)
 
 
-def load_state_dict(model: ICVP, sd: Mapping[str, torch.Tensor]) -> None:
-    """Strict load with one readable error listing missing, unexpected and mis-shaped keys."""
+def load_state_dict(model: ICVP, sd: Mapping[str, torch.Tensor], note: str = "") -> None:
+    """Strict load with one readable error listing missing, unexpected and mis-shaped keys
+    (after ``note``, e.g. which preset the file is)."""
     own = model.state_dict()
     missing = [k for k in own if k not in sd]
     unexpected = [k for k in sd if k not in own]
     mis_shaped = [f"{k} {tuple(sd[k].shape)} vs {tuple(own[k].shape)}"
                   for k in own if k in sd and sd[k].shape != own[k].shape]
     if missing or unexpected or mis_shaped:
-        raise CheckpointError(f"checkpoint does not fit ICVP '{model.cfg.name}': "
+        raise CheckpointError(f"checkpoint does not fit ICVP '{model.cfg.name}'{note}: "
                               + _format_mismatch(missing, unexpected, mis_shaped))
     model.load_state_dict(sd, strict=True)
 
@@ -128,7 +129,8 @@ def load_checkpoint(path: str | os.PathLike[str], *, variant: str = "auto", max_
     """Load an ICVP checkpoint into a model in eval mode.
 
     ``variant``: ``"auto"`` (recognised from the key shapes; non-preset configurations are
-    inferred) or a preset name (``paper``, ``general``, ``tiny``) that the file must match.
+    inferred) or a preset name (see ``PRESETS``) that the file must match; a mismatch names the
+    preset the file is, when it is one.
     ``trusted=True`` allows full unpickling for files whose extra entries need it.
     ``options``: how the network computes (see ``GraphOptions``), e.g. the regression window.
     """
@@ -148,5 +150,16 @@ def load_checkpoint(path: str | os.PathLike[str], *, variant: str = "auto", max_
         model = ICVP(cfg, max_disp, options)
     except ValueError as exc:
         raise CheckpointError(str(exc)) from None
-    load_state_dict(model, sd)
+    load_state_dict(model, sd, "" if variant == "auto" else _what_it_is(sd))
     return model.eval()
+
+
+def _what_it_is(sd: Mapping[str, torch.Tensor]) -> str:
+    """For a mismatch with a named preset: which preset the file is, or that it is none
+    (shape lookups only)."""
+    try:
+        name = infer_config(sd).name
+    except CheckpointError:
+        return ""
+    return " (the file is no preset; variant auto infers its configuration)" if name == "custom" else \
+        f" (the file is the '{name}' preset)"

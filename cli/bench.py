@@ -1,6 +1,6 @@
 """icvp-bench: seconds per pair and peak memory per (model, backend, input size), each row in a
 fresh process (icvp_infer.benchmarks.bench); prints a Markdown table like the paper's Tables 1-2.
-About 120 lines for its 14 option declarations with help text and its checks before measuring."""
+About 125 lines for its 14 option declarations with help text and its checks before measuring."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from typing import Annotated
 
 import typer
 
-from icvp_infer.batch import check_folder, parse_size
+from icvp_infer.batch import check_output_file, parse_size
 from icvp_infer.benchmarks.bench import (
     PAPER_SIZES,
     Settings,
@@ -68,16 +68,23 @@ def main(
         models = parse_models(variant or ["tiny"], ablation)
     except ValueError as exc:
         fail(PROG, str(exc), 2)
+    outputs = {name: path for name, path in (("--json", json_path), ("--csv", csv_path), ("--plot", plot_path))
+               if path is not None}
+    for path in outputs.values():
+        same = [other for other, p in outputs.items() if p.resolve() == path.resolve()]
+        if len(same) > 1:
+            fail(PROG, f"{' and '.join(same)} name the same file {path}; give each its own", 2)
     for m in models:
         for p in (m.checkpoint, m.onnx):
             if p is not None and not p.is_file():
                 fail(PROG, f"model file not found: {p}")
+            if p is not None and any(p.resolve() == out.resolve() for out in outputs.values()):
+                fail(PROG, f"output {p} is a model being measured: refusing to overwrite it", 2)
     if plot_path and importlib.util.find_spec("matplotlib") is None:
         fail(PROG, "--plot needs matplotlib (pip install 'icvp-infer[plot]')")
     try:  # outputs and ground truth first: a failure must not come after the whole benchmark
-        for out in (json_path, csv_path, plot_path):
-            if out is not None:
-                check_folder(out.parent if str(out.parent) else Path("."), create=False)
+        for path in outputs.values():
+            check_output_file(path)
         if gt is not None and gt.exists() and not gt.is_dir():
             fail(PROG, f"--gt must be a dataset folder, got the file {gt}")
         if gt is not None and next(iter_dataset("folder", gt), None) is None:

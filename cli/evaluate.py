@@ -57,7 +57,7 @@ def main(
     """Print per-pair and mean EPE / bad-n / D1 with runtime per pair."""
     from icvp_infer import ModelError
     from icvp_infer.backends import provider_names
-    from icvp_infer.batch import check_folder
+    from icvp_infer.batch import check_folder, check_output_file
     from icvp_infer.datasets import iter_dataset
     from icvp_infer.errors import InputError, UsageError
     from icvp_infer.evaluation import SGBMSettings, evaluate, markdown_table, onnx_matcher, sgbm_matcher
@@ -73,7 +73,9 @@ def main(
             model_path, _ = resolve_model(model)
             check_model_file(model_path)
         if json_path is not None:
-            check_folder(json_path.parent if str(json_path.parent) else Path("."), create=False)
+            check_output_file(json_path)
+            if not only_baseline and json_path.resolve() == model_path.resolve():
+                raise UsageError(f"--json {json_path} is the model: refusing to overwrite it")
         if submission is not None:
             check_folder(submission_dir, create=True)
         samples = list(iter_dataset(dataset.value, root))

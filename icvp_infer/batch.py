@@ -257,6 +257,13 @@ def check_folder(path: Path, create: bool) -> None:
         raise InputError(f"cannot write into {path}: folder is not writable")
 
 
+def check_output_file(path: Path) -> None:
+    """InputError unless ``path`` can be written as a file: not a folder, in a writable folder."""
+    if path.is_dir():
+        raise InputError(f"cannot write {path}: it is a folder")
+    check_folder(path.parent, create=False)
+
+
 def parse_size(text: str, option: str = "--size") -> tuple[int, int]:
     """``HxW`` -> (H, W), both positive; a bad value names ``option`` in its one-line error."""
     m = re.fullmatch(r"\s*(\d+)[xX](\d+)\s*", text)

@@ -66,16 +66,23 @@ def test_outputs_and_ground_truth_are_checked_before_measuring(tmp_path):
     """Each refusal comes before any row is measured (no row's progress line on stderr)."""
     runner = CliRunner()
     (tmp_path / "file").write_text("")
+    (tmp_path / "m.onnx").write_text("a model")
     (tmp_path / "empty").mkdir()
     base = ["--variant", "tiny", "--backend", "default", "--resolution", "48x96", "--runs", "1"]
     cases = [(["--json", str(tmp_path / "nodir" / "r.json")], "folder does not exist"),
              (["--csv", str(tmp_path / "file" / "r.csv")], "a file, not a folder"),
              (["--gt", str(tmp_path / "missing")], "dataset root not found"),
              (["--gt", str(tmp_path / "file")], "--gt must be a dataset folder"),
-             (["--gt", str(tmp_path / "empty")], "no left.png")]
+             (["--gt", str(tmp_path / "empty")], "no left.png"),
+             (["--json", str(tmp_path / "empty")], f"cannot write {tmp_path / 'empty'}: it is a folder"),
+             (["--json", str(tmp_path / "r.json"), "--plot", "p.png", "--csv", str(tmp_path / "." / "r.json")],
+              f"--json and --csv name the same file {tmp_path / 'r.json'}; give each its own"),
+             (["--variant", str(tmp_path / "m.onnx"), "--csv", str(tmp_path / "m.onnx")],
+              f"output {tmp_path / 'm.onnx'} is a model being measured: refusing to overwrite it")]
     for extra, message in cases:
         r = runner.invoke(app, base + extra)
-        assert r.exit_code == 1 and message in r.output, (extra, r.output)
+        usage = "same file" in message or "refusing" in message
+        assert r.exit_code == (2 if usage else 1) and message in r.output, (extra, r.output)
         assert "tiny | default" not in r.output and "Traceback" not in r.output
 
 

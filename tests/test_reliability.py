@@ -415,6 +415,7 @@ def test_ctrl_c_says_interrupted_and_leaves_no_temp_file(tmp_path, model):
 
 def test_eval_checks_its_outputs_before_evaluating(tmp_path):
     from icvp_infer.cli.evaluate import app as eval_app
+    from icvp_infer.models import bundled_model
 
     scene = tmp_path / "scene"
     scene.mkdir()
@@ -425,6 +426,15 @@ def test_eval_checks_its_outputs_before_evaluating(tmp_path):
     r = runner.invoke(eval_app, ["--dataset", "folder", "--root", str(scene), "--baseline", "sgbm",
                                  "--only-baseline", "--json", str(tmp_path / "nodir" / "x.json")])
     assert r.exit_code == 1 and "nodir" in r.output and "does not exist" in r.output and "SGBM" not in r.output
+    r = runner.invoke(eval_app, ["--dataset", "folder", "--root", str(scene), "--baseline", "sgbm",
+                                 "--only-baseline", "--json", str(scene)])
+    assert r.exit_code == 1 and f"cannot write {scene}: it is a folder" in r.output and "SGBM" not in r.output
+    model = tmp_path / "m.onnx"
+    model.write_bytes(Path(bundled_model()).read_bytes())
+    r = runner.invoke(eval_app, ["--dataset", "folder", "--root", str(scene), "--model", str(model),
+                                 "--json", str(model)])
+    assert r.exit_code == 2 and f"--json {model} is the model: refusing to overwrite it" in r.output
+    assert model.read_bytes() == Path(bundled_model()).read_bytes()
     (tmp_path / "file").write_text("")
     r = runner.invoke(eval_app, ["--dataset", "folder", "--root", str(scene), "--submission", "eth3d",
                                  "--submission-dir", str(tmp_path / "file")])

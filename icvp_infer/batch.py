@@ -216,7 +216,7 @@ def plan(left: str, right: str, outputs: Outputs, fmt: str = "pfm") -> tuple[lis
                 raise ImageError(f"image not found: {image}")
         jobs = [plan_single(Pair(Path(left), Path(right), Path(left).stem), outputs)]
         for path in outputs.paths():
-            check_folder(path.parent if str(path.parent) else Path("."), create=False)
+            check_output_file(path)
         return jobs, []
     pairs, problems = find_pairs(left, right)
     if not pairs:

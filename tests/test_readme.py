@@ -1,0 +1,48 @@
+"""The README's Python API example runs as written (on the bundled model, the test pair and a
+small authors'-format checkpoint standing in for ``ft.pt``), so the user's document cannot rot."""
+
+from __future__ import annotations
+
+import re
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from icvp_infer import io as sio
+from icvp_infer.models import bundled_model
+
+from .conftest import FIXTURES, LEFT, RIGHT
+
+README = Path(__file__).parents[1] / "README.md"
+
+
+def python_api_example() -> str:
+    section = README.read_text().split("## Python API", 1)[1]
+    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+
+
+def test_python_api_example_runs(tmp_path, monkeypatch):
+    torch = pytest.importorskip("torch")
+    shutil.copy(bundled_model(), tmp_path / "icvp.onnx")
+    shutil.copy(FIXTURES / "paper_small.pt", tmp_path / "ft.pt")
+    for side, image in (("left", LEFT), ("right", RIGHT)):
+        shutil.copy(image, tmp_path / f"{side}.png")
+        (tmp_path / f"{side}_dir").mkdir()
+        for name in ("a", "b"):
+            shutil.copy(image, tmp_path / f"{side}_dir" / f"{name}.png")
+    left_rgb, right_rgb = sio.read_image(LEFT), sio.read_image(RIGHT)
+    tensors = [torch.from_numpy(img).permute(2, 0, 1)[None].float() for img in (left_rgb, right_rgb)]
+    monkeypatch.chdir(tmp_path)
+    names = {"left_rgb": left_rgb, "right_rgb": right_rgb, "left": tensors[0], "right": tensors[1]}
+    exec(compile(python_api_example(), "README.md (Python API)", "exec"), names)
+
+    assert names["disp"].shape == (1, 1, *left_rgb.shape[:2])  # the last `disp` is the torch model's
+    assert names["pred"].disparity.shape == left_rgb.shape[:2] and names["pred"].valid.any()
+    report = names["report"]
+    assert names["problems"] == [] and [Path(p).name for p in names["batch"].written] == ["a.png", "b.png"]
+    assert sio.read_pfm(tmp_path / "out" / "a.pfm").shape == left_rgb.shape[:2]
+    assert (tmp_path / "out_color" / "b.png").is_file()
+    assert report.summary() and (tmp_path / "icvp.onnx").stat().st_size > 0
+    assert np.isfinite(names["disp"].detach().numpy()).all()

@@ -46,3 +46,31 @@ def test_python_api_example_runs(tmp_path, monkeypatch):
     assert (tmp_path / "out_color" / "b.png").is_file()
     assert report.summary() and (tmp_path / "icvp.onnx").stat().st_size > 0
     assert np.isfinite(names["disp"].detach().numpy()).all()
+
+
+CLIS = {"icvp-infer": "infer", "icvp-export": "export", "icvp-bench": "bench", "icvp-eval": "evaluate"}
+
+
+def documented_commands() -> list[tuple[str, list[str]]]:
+    """(program, options) of every icvp-* line in the READMEs' shell blocks, continuations joined."""
+    commands = []
+    for readme in (README, README.parent / "benchmarks" / "README.md"):
+        for block in re.findall(r"```bash\n(.*?)```", readme.read_text(), re.S):
+            for line in block.replace("\\\n", " ").splitlines():
+                words = line.split("#", 1)[0].split()
+                if words and words[0] in CLIS:
+                    commands.append((words[0], [w.split("=", 1)[0] for w in words if w.startswith("-")]))
+    return commands
+
+
+def test_every_documented_option_exists():
+    import importlib
+
+    import typer
+
+    commands = documented_commands()
+    assert {program for program, _ in commands} == set(CLIS)
+    for program, options in commands:
+        app = importlib.import_module(f"icvp_infer.cli.{CLIS[program]}").app
+        known = {o for p in typer.main.get_command(app).params for o in (*p.opts, *p.secondary_opts)}
+        assert not set(options) - known, (program, sorted(set(options) - known))

@@ -9,6 +9,7 @@ runs the left-right check.
 from __future__ import annotations
 
 import math
+import numbers
 import os
 import warnings
 from collections.abc import Sequence
@@ -198,6 +199,8 @@ class StereoMatcher:
         disparities beyond ``max_disp``); the result comes back at the input resolution with
         values multiplied by the width ratio. ``lr_check``: max left-right disagreement in
         px; pixels beyond it (or matched outside the right image) become invalid."""
+        if lr_check is not None and not isinstance(lr_check, numbers.Real):
+            raise TypeError(f"lr_check must be a number of px, got {lr_check!r}")
         if lr_check is not None and not (np.isfinite(lr_check) and lr_check >= 0):
             raise InputError(f"lr_check must be a threshold of at least 0 px, got {lr_check}")
         left, right = to_rgb_float(left), to_rgb_float(right)
@@ -237,10 +240,15 @@ class StereoMatcher:
         if scale is not None and size is not None:
             raise InputError("give either scale or size, not both")
         if size is not None:
+            pair = not isinstance(size, str) and hasattr(size, "__len__") and len(size) == 2
+            if not (pair and all(isinstance(v, numbers.Integral) for v in size)):
+                raise TypeError(f"size must be (height, width) in whole px, got {size!r}")
             if size[0] <= 0 or size[1] <= 0:
                 raise InputError(f"size must be positive, got {size}")
             return int(size[0]), int(size[1])
         if scale is not None:
+            if not isinstance(scale, numbers.Real):
+                raise TypeError(f"scale must be a number, got {scale!r}")
             if not SCALE_RANGE[0] <= scale <= SCALE_RANGE[1]:
                 raise InputError(f"scale must be from {SCALE_RANGE[0]:g} to {SCALE_RANGE[1]:g}, got {scale}")
             return max(1, round(h * scale)), max(1, round(w * scale))

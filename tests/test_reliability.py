@@ -312,6 +312,21 @@ def test_pairs_smaller_than_the_model_are_refused(tmp_path, model, reference_onn
         m.match(pair, pair, scale=0.2)
 
 
+@pytest.mark.parametrize("kwargs,message", [
+    ({"size": "96x144"}, "size must be (height, width) in whole px, got '96x144'"),
+    ({"size": 96}, "size must be (height, width) in whole px, got 96"),
+    ({"size": (96.0, 144)}, "size must be (height, width) in whole px"),
+    ({"scale": "0.5"}, "scale must be a number, got '0.5'"),
+    ({"lr_check": "1"}, "lr_check must be a number of px, got '1'"),
+])
+def test_match_options_of_the_wrong_type_are_named(reference_onnx, kwargs, message):
+    m = StereoMatcher(reference_onnx["general"], providers=["cpu"])
+    img = np.zeros((96, 144, 3), np.uint8)
+    with pytest.raises(TypeError, match=re.escape(message)):
+        m.match(img, img, **kwargs)
+    assert m.match(img, img, size=np.array([48, 96])).disparity.shape == (96, 144)
+
+
 def test_skip_existing_leaves_a_single_pairs_outputs_alone(tmp_path, model):
     disp, color = tmp_path / "d.pfm", tmp_path / "c.png"
     disp.write_bytes(b"earlier result")

@@ -192,7 +192,7 @@ def regression_name(window: int) -> str:
 
 
 def _check_writable(path: Path) -> None:
-    parent = path.parent if str(path.parent) else Path(".")
+    parent = path.parent  # Path("m.onnx").parent is Path(".")
     if not parent.is_dir():
         raise ExportError(f"cannot write {path}: folder {parent} does not exist")
     if not os.access(parent, os.W_OK):

@@ -110,7 +110,7 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], None]) ->
     """Call ``write(tmp)`` on a temporary file next to ``path``, then rename it into place:
     a failure never leaves a half-written file."""
     path = Path(path)
-    folder = path.parent if str(path.parent) else Path(".")
+    folder = path.parent  # Path("d.pfm").parent is Path(".")
     if not folder.is_dir():
         raise ImageError(f"cannot write {path}: folder {folder} does not exist")
     try:
@@ -155,11 +155,17 @@ def read_pfm(path: str | os.PathLike[str]) -> np.ndarray:
         header = f.readline().strip()
         if header not in (b"Pf", b"PF"):
             raise ImageError(f"not a PFM file: {path}")
-        dims = f.readline().split()
-        while not dims:
-            dims = f.readline().split()
-        w, h = int(dims[0]), int(dims[1])
-        scale = float(f.readline().strip())
+        line = f.readline()
+        while line and not line.split():  # blank lines before the size (EOF ends the loop)
+            line = f.readline()
+        dims = line.split()
+        try:
+            w, h = int(dims[0]), int(dims[1])
+            scale = float(f.readline().strip())
+        except (IndexError, ValueError):
+            raise ImageError(f"malformed PFM header: {path}") from None
+        if w <= 0 or h <= 0 or scale == 0 or not np.isfinite(scale):
+            raise ImageError(f"malformed PFM header: {path}")
         channels = 3 if header == b"PF" else 1
         data = np.frombuffer(f.read(w * h * channels * 4), dtype="<f4" if scale < 0 else ">f4")
     if data.size != w * h * channels:

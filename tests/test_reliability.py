@@ -473,3 +473,21 @@ def test_malicious_pickle_names_trust_checkpoint(tmp_path):
     line = one_line_error(r)
     assert "safe loading refuses" in line and "posix.system" in line and "--trust-checkpoint" in line
     assert not (tmp_path / "m.onnx").exists()
+
+
+@pytest.mark.parametrize("content,message", [
+    (b"Pf\n", "malformed PFM header"),  # header only: this read looped forever
+    (b"Pf\n\n\n", "malformed PFM header"),
+    (b"Pf\nab cd\n-1\n", "malformed PFM header"),
+    (b"Pf\n3 2\nscale\n", "malformed PFM header"),
+    (b"Pf\n0 2\n-1\n", "malformed PFM header"),
+    (b"Pf\n3 2\n-1\n", "truncated PFM file"),
+    (b"P6\n3 2\n255\n", "not a PFM file"),
+])
+def test_broken_pfm_files_are_one_image_error(tmp_path, content, message):
+    path = tmp_path / "gt.pfm"
+    path.write_bytes(content)
+    with pytest.raises(ImageError, match=message):
+        sio.read_pfm(path)
+    path.write_bytes(b"Pf\n\n3 2\n-1\n" + np.arange(6, dtype="<f4").tobytes())
+    assert sio.read_pfm(path).tolist() == [[3, 4, 5], [0, 1, 2]]  # blank lines allowed, rows bottom to top

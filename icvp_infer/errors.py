@@ -28,6 +28,10 @@ class ImageError(ValueError):
 
 
 def one_line(exc: BaseException) -> str:
-    """The first line of an exception's message, or its type name when it has none."""
-    text = str(exc).strip().splitlines()
-    return text[0] if text else type(exc).__name__
+    """The first line of an exception's message, or its type name when it has none. OpenVINO's
+    messages start with the C++ source line ("Exception from src/...") and end with what went
+    wrong; their last line is taken."""
+    text = [line for line in str(exc).strip().splitlines() if line.strip()]
+    if not text:
+        return type(exc).__name__
+    return text[-1].strip() if text[0].startswith("Exception from src/") else text[0]

@@ -491,3 +491,19 @@ def test_broken_pfm_files_are_one_image_error(tmp_path, content, message):
         sio.read_pfm(path)
     path.write_bytes(b"Pf\n\n3 2\n-1\n" + np.arange(6, dtype="<f4").tobytes())
     assert sio.read_pfm(path).tolist() == [[3, 4, 5], [0, 1, 2]]  # blank lines allowed, rows bottom to top
+
+
+def test_openvino_messages_give_what_went_wrong(tmp_path, model):
+    from icvp_infer.errors import one_line
+
+    message = ("Exception from src/inference/src/cpp/core.cpp:84:\nCheck 'x' failed at src/a.cpp:561:\n"
+               "Model can't be parsed\n\n")
+    assert one_line(RuntimeError(message)) == "Model can't be parsed"
+    assert one_line(RuntimeError("first\nsecond")) == "first" and one_line(RuntimeError("")) == "RuntimeError"
+    truncated = tmp_path / "truncated.onnx"
+    data = Path(model).read_bytes()
+    truncated.write_bytes(data[: len(data) // 2])
+    for provider in ("openvino", "cpu"):
+        r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", truncated, "--provider", provider)
+        line = one_line_error(r)
+        assert f"not a loadable ONNX model: {truncated} (" in line and "Exception from src/" not in line, line

@@ -147,7 +147,25 @@ def find_pairs(left: str, right: str) -> tuple[list[Pair], list[str]]:
                 if key not in rights]
     problems += [f"{path}: no left image " + where[1].format(name=path.name) for key, path in rights.items()
                  if key not in lefts]
+    if Path(left).is_dir() and not pairs and lefts and rights:
+        problems[0] += _near_miss(left, right, list(lefts.values()), list(rights.values()))
     return pairs, problems
+
+
+def _near_miss(left: str, right: str, lefts: list[Path], rights: list[Path]) -> str:
+    """For two folders with no name in common: a hint when names differ only in extension
+    (``a.png`` / ``a.jpg``) or in case (``a.png`` / ``A.png``), else nothing."""
+    by_stem = {p.stem: p for p in rights}
+    by_lower = {p.name.lower(): p for p in rights}
+    for path in lefts:
+        if path.stem in by_stem:
+            other = by_stem[path.stem]
+            globs = f"'{Path(left) / ('*' + path.suffix)}' '{Path(right) / ('*' + other.suffix)}'"
+            return (f"; {right} has {other.name}: folders pair by exact file name, globs such as {globs} by what * "
+                    "stands for")
+        if path.name.lower() in by_lower:
+            return f"; {right} has {by_lower[path.name.lower()].name}: file names pair exactly, case included"
+    return ""
 
 
 def check_output_suffix(path: Path, kinds: tuple[str, ...], what: str) -> None:

@@ -107,6 +107,21 @@ def test_batch_reports_unmatched_left(tmp_path, model, reference_pair):
     assert r.exit_code == 1 and "no right image named c.png" in r.output
 
 
+@pytest.mark.parametrize("right_name", ["a.jpg", "A.png"])
+def test_folders_with_names_differing_in_extension_or_case_say_so(tmp_path, model, reference_pair, right_name):
+    for side, img, name in (("L", reference_pair[0], "a.png"), ("R", reference_pair[1], right_name)):
+        (tmp_path / side).mkdir()
+        write_rgb(tmp_path / side / name, img)
+    r = invoke(tmp_path / "L", tmp_path / "R", "-o", tmp_path / "out", "--model", model)
+    assert r.exit_code == 1 and "Traceback" not in r.output
+    if right_name == "a.jpg":
+        globs = f"'{tmp_path / 'L' / '*.png'}' '{tmp_path / 'R' / '*.jpg'}'"
+        assert f"{tmp_path / 'R'} has a.jpg: folders pair by exact file name, globs such as {globs} by what" in r.output
+        assert invoke(*globs.replace("'", "").split(), "-o", tmp_path / "out", "--model", model).exit_code == 0
+    else:
+        assert f"{tmp_path / 'R'} has A.png: file names pair exactly, case included" in r.output
+
+
 @pytest.mark.parametrize(
     "case, message, code",
     [

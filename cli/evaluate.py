@@ -62,7 +62,7 @@ def main(
     from icvp_infer.errors import InputError, UsageError
     from icvp_infer.evaluation import SGBMSettings, evaluate, markdown_table, onnx_matcher, sgbm_matcher
     from icvp_infer.io import atomic_write
-    from icvp_infer.models import check_model_file, resolve_model
+    from icvp_infer.models import resolve_model
 
     if only_baseline and baseline is None:
         fail(PROG, "nothing to evaluate: --only-baseline needs --baseline sgbm", 2)
@@ -71,7 +71,6 @@ def main(
             provider_names(provider)
         if not only_baseline:
             model_path, _ = resolve_model(model)
-            check_model_file(model_path)
         if json_path is not None:
             check_output_file(json_path)
             if not only_baseline and json_path.resolve() == model_path.resolve():

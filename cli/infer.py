@@ -113,12 +113,11 @@ def main(
     from icvp_infer.errors import ImageError, InputError, UsageError
     from icvp_infer.geometry import calibration_from_options
     from icvp_infer.memory import parse_max_memory
-    from icvp_infer.models import check_model_file, resolve_model
+    from icvp_infer.models import resolve_model
 
     warnings.showwarning = lambda message, *_, **__: typer.echo(f"{PROG}: warning: {message}", err=True)
     try:  # every input and output is checked before the model is loaded
         model_path, source = resolve_model(model)
-        check_model_file(model_path)
         if provider:
             provider_names(provider)
         if scale is not None and size is not None:

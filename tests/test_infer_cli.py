@@ -55,6 +55,14 @@ def test_env_model_is_used(tmp_path, model, monkeypatch):
     assert "$ICVP_MODEL" in r.output
 
 
+def test_env_model_that_is_no_model_names_the_variable(tmp_path, monkeypatch):
+    monkeypatch.setenv("ICVP_MODEL", str(tmp_path / "gone.onnx"))
+    r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.npy")
+    assert r.exit_code == 1 and f"model not found: {tmp_path / 'gone.onnx'} (from $ICVP_MODEL)" in r.output
+    r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.npy", "--model", tmp_path / "gone.onnx")  # --model wins
+    assert r.exit_code == 1 and "from $ICVP_MODEL" not in r.output
+
+
 def test_no_model_says_how_to_get_one(tmp_path, monkeypatch):
     import icvp_infer.models as models
 

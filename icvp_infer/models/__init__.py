@@ -53,14 +53,17 @@ def check_model_file(path: Path) -> None:
 
 
 def resolve_model(path: str | os.PathLike[str] | None) -> tuple[Path, str]:
-    """``path`` if given, else ``default_model()``; (path, where it came from). ModelError when
-    there is none."""
+    """``path`` if given, else ``default_model()``; (path, where it came from), checked by
+    ``check_model_file``. ModelError when there is none, or naming ``$ICVP_MODEL`` when the
+    file it names is no model."""
     from ..errors import ModelError
 
-    if path is not None:
-        return Path(path), "--model"
-    found, source = default_model()
+    found, source = (Path(path), "--model") if path is not None else default_model()
     if found is None:
         raise ModelError(f"no model: pass --model M.onnx, set ${ENV_VAR}, or export one with "
                          "`icvp-export CHECKPOINT -o M.onnx`")
+    try:
+        check_model_file(found)
+    except ModelError as exc:
+        raise ModelError(f"{exc} (from ${ENV_VAR})" if source == f"${ENV_VAR}" else str(exc)) from None
     return found, source

@@ -125,22 +125,22 @@ def _check_same_kind(left: str, right: str) -> None:
 
 
 def find_pairs(left: str, right: str) -> tuple[list[Pair], list[str]]:
-    """Pairs from two folders (matched by file name) or two globs (matched by what the
-    wildcards stand for). Returns (pairs, problems), problems naming left-only and right-only
-    files."""
+    """Pairs of image files from two folders (matched by file name) or two globs (matched by
+    what the wildcards stand for). Returns (pairs, problems), problems naming left-only and
+    right-only images."""
     _check_same_kind(left, right)
     if Path(left).is_dir() and Path(left).resolve() == Path(right).resolve():
         raise UsageError(f"{left} and {right} are the same folder: each image would be matched with itself")
     if Path(left).is_dir():
-        lefts = {p.name: p for p in sorted(Path(left).iterdir()) if p.suffix.lower() in IMAGE_EXTENSIONS}
-        rights = {p.name: p for p in sorted(Path(right).iterdir()) if p.suffix.lower() in IMAGE_EXTENSIONS}
+        lefts = {p.name: p for p in sorted(Path(left).iterdir()) if _is_image_file(p)}
+        rights = {p.name: p for p in sorted(Path(right).iterdir()) if _is_image_file(p)}
         where = (f"named {{name}} in {right}", f"named {{name}} in {left}")
     else:
         lre, rre = glob_regex(left), glob_regex(right)
         if lre.groups != rre.groups:
             raise UsageError(f"{left} and {right} have different wildcards: pairs match by what they stand for")
-        lefts = {m.groups(): Path(p) for p in sorted(glob(left)) if (m := lre.match(p))}
-        rights = {m.groups(): Path(p) for p in sorted(glob(right)) if (m := rre.match(p))}
+        lefts = {m.groups(): Path(p) for p in sorted(glob(left)) if (m := lre.match(p)) and _is_image_file(Path(p))}
+        rights = {m.groups(): Path(p) for p in sorted(glob(right)) if (m := rre.match(p)) and _is_image_file(Path(p))}
         where = (f"for {right}", f"for {left}")  # no {name}: the patterns say which
     pairs = [Pair(path, rights[key], path.stem) for key, path in lefts.items() if key in rights]
     problems = [f"{path}: no right image " + where[0].format(name=path.name) for key, path in lefts.items()
@@ -149,7 +149,19 @@ def find_pairs(left: str, right: str) -> tuple[list[Pair], list[str]]:
                  if key not in lefts]
     if Path(left).is_dir() and not pairs and lefts and rights:
         problems[0] += _near_miss(left, right, list(lefts.values()), list(rights.values()))
+    for pattern, images in ((right, rights), (left, lefts)):  # the left one's note, if any, comes first
+        entries = [] if images else list(Path(pattern).iterdir()) if Path(pattern).is_dir() else glob(pattern)
+        if entries:
+            problems.insert(0, f"{pattern} {'holds' if Path(pattern).is_dir() else 'matches'} {len(entries)} "
+                               f"entr{'y' if len(entries) == 1 else 'ies'}, none an image file: "
+                               + ", ".join(IMAGE_EXTENSIONS))
     return pairs, problems
+
+
+def _is_image_file(path: Path) -> bool:
+    """What a folder or a glob contributes to a batch: files with an image extension (a
+    ``*`` also matches notes, earlier outputs and subfolders)."""
+    return path.suffix.lower() in IMAGE_EXTENSIONS and path.is_file()
 
 
 def _near_miss(left: str, right: str, lefts: list[Path], rights: list[Path]) -> str:

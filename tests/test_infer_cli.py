@@ -115,6 +115,20 @@ def test_batch_reports_unmatched_left(tmp_path, model, reference_pair):
     assert r.exit_code == 1 and "no right image named c.png" in r.output
 
 
+def test_globs_and_folders_take_only_image_files(tmp_path, model, reference_pair):
+    for side, img in (("L", reference_pair[0]), ("R", reference_pair[1])):
+        (tmp_path / side).mkdir()
+        write_rgb(tmp_path / side / "a.png", img)
+        (tmp_path / side / "notes.txt").write_text("not an image")
+        (tmp_path / side / "sub.png").mkdir()  # a folder with an image's name
+        (tmp_path / side / "only.exr").write_text("")
+    for args in ((tmp_path / "L", tmp_path / "R"), (tmp_path / "L" / "*", tmp_path / "R" / "*")):
+        r = invoke(*args, "-o", tmp_path / "out", "--model", model)
+        assert r.exit_code == 0 and "1 of 1 pairs written" in r.output, r.output
+    r = invoke(tmp_path / "L" / "*.exr", tmp_path / "R" / "*.exr", "-o", tmp_path / "out", "--model", model)
+    assert r.exit_code == 1 and f"{tmp_path / 'L' / '*.exr'} matches 1 entry, none an image file: .png" in r.output
+
+
 @pytest.mark.parametrize("right_name", ["a.jpg", "A.png"])
 def test_folders_with_names_differing_in_extension_or_case_say_so(tmp_path, model, reference_pair, right_name):
     for side, img, name in (("L", reference_pair[0], "a.png"), ("R", reference_pair[1], right_name)):

@@ -134,13 +134,14 @@ def main(
                               calibration=calibration, max_depth=max_depth)
         if engine != Engine.ray and (workers is not None or ray_address is not None):
             raise UsageError("--workers and --ray-address need --engine ray")
+        if engine == Engine.ray and is_batch(left):  # before plan, which makes the output folders
+            from icvp_infer.distributed import RayOptions, check_address, import_ray, run_batch_ray
+
+            import_ray()
+            check_address(ray_address)
         jobs, problems = plan(left, right, Outputs(output, mask, color, depth, ply), fmt)
         if engine == Engine.ray and not is_batch(left):
             typer.echo(f"{PROG}: warning: --engine ray runs batches; a single pair runs in this process", err=True)
-        if engine == Engine.ray and is_batch(left):
-            from icvp_infer.distributed import RayOptions, import_ray, run_batch_ray
-
-            import_ray()
     except (InputError, ImageError, ModelError) as exc:
         fail(PROG, one_line(exc), 2 if isinstance(exc, UsageError) else 1)
     try:
@@ -177,8 +178,11 @@ def main(
         kwargs = dict(providers=provider or None, strict_providers=strict_providers, precision=precision.value,
                       max_memory=budget)
         del matcher  # checked here; each worker loads its own
-        report = run_batch_ray(str(model_path), jobs, options, RayOptions(ray_address, workers, threads, kwargs),
-                               skip_existing=skip_existing, problems=problems, progress=progress)
+        try:
+            report = run_batch_ray(str(model_path), jobs, options, RayOptions(ray_address, workers, threads, kwargs),
+                                   skip_existing=skip_existing, problems=problems, progress=progress)
+        except (InputError, RuntimeError) as exc:
+            fail(PROG, one_line(exc), 2 if isinstance(exc, UsageError) else 1)
     else:
         report = run_batch(matcher, jobs, options, skip_existing=skip_existing, problems=problems, progress=progress)
     for f in report.failures:

@@ -10,11 +10,13 @@ caller's) is used as it is and left running.
 from __future__ import annotations
 
 import os
+import socket
+import warnings
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 
 from .batch import BatchReport, Job, PairOptions, done, process_pair
-from .errors import UsageError, one_line
+from .errors import InputError, UsageError, one_line
 
 #: Intra-op threads per CPU worker by default: conv networks scale sub-linearly with threads, so
 #: several 4-thread workers outrun one worker with all cores.
@@ -40,12 +42,54 @@ def import_ray():
     return ray
 
 
-def plan_workers(cpus: int, gpus: int, cuda: bool, workers: int | None, threads: int | None) -> tuple[int, int]:
-    """(workers, intra-op threads per worker) for a cluster of ``cpus`` cores and ``gpus`` GPUs."""
+def check_address(address: str | None) -> None:
+    """Before any work: UsageError for a Ray address (``address`` or ``$RAY_ADDRESS``) that is
+    not ``auto``, ``HOST:PORT`` or ``ray://HOST:PORT``; InputError when nothing answers there
+    within 5 s (Ray itself would retry for minutes)."""
+    source = "--ray-address" if address else "$RAY_ADDRESS"
+    address = address or os.environ.get("RAY_ADDRESS")
+    if not address or address in ("auto", "local"):
+        return
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not (sep and host and port.isdigit() and 0 < int(port) < 65536):
+        raise UsageError(f"{source} must be auto, HOST:PORT or ray://HOST:PORT, got {address!r}")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=5).close()
+    except OSError as exc:
+        raise InputError(f"cannot reach the Ray cluster at {address} ({source}): "
+                         f"{exc.strerror or type(exc).__name__}") from None
+
+
+def plan_workers(node_cpus: list[int], gpus: int, cuda: bool, workers: int | None,
+                 threads: int | None) -> tuple[int, int]:
+    """(workers, intra-op threads per worker) for a cluster whose nodes have ``node_cpus`` cores
+    and ``gpus`` GPUs in all. A worker's threads are its CPUs, so they never exceed one node's;
+    CPU workers by default are as many as fit on the nodes at ``THREADS_PER_CPU_WORKER`` each
+    (fewer threads on smaller nodes)."""
+    total, largest = sum(node_cpus), max(node_cpus, default=1)
     if cuda and gpus:
-        return workers or gpus, threads or max(1, cpus // (workers or gpus))
-    workers = workers or max(1, cpus // (threads or THREADS_PER_CPU_WORKER))
-    return workers, threads or max(1, cpus // workers)
+        workers = workers or gpus
+        return workers, threads or max(1, min(largest, total // workers))
+    if workers is None:
+        threads = threads or min(THREADS_PER_CPU_WORKER, largest)
+        return max(1, sum(n // threads for n in node_cpus)), threads
+    return workers, threads or max(1, min(largest, total // workers))
+
+
+def check_fits(node_cpus: list[int], cuda: bool, workers: int, threads: int) -> str | None:
+    """UsageError when no node can hold one worker (Ray would wait for it forever); a warning
+    text when not all workers fit the cluster as it is now (the rest wait for it to grow)."""
+    if cuda:
+        return None
+    largest = max(node_cpus, default=0)
+    if threads > largest:
+        raise UsageError(f"a worker with {threads} threads needs a Ray node with {threads} CPUs; the largest has "
+                         f"{largest}: use --threads {largest} or fewer")
+    fit = sum(n // threads for n in node_cpus)
+    if workers > fit:
+        return (f"{workers} workers of {threads} threads need {workers * threads} CPUs, the Ray cluster has "
+                f"{sum(node_cpus)}: {fit} start now, the others only if the cluster grows")
+    return None
 
 
 class _PairWorker:
@@ -73,14 +117,19 @@ class _PairWorker:
 
 def run_batch_ray(model_path: str, jobs: list[Job], options: PairOptions, ray_options: RayOptions, *,
                   skip_existing: bool = False, problems: Iterable[str] = (),
-                  progress: Callable[[Iterable[Job]], Iterator[Job]] = iter) -> BatchReport:
+                  progress: Callable[[Iterable], Iterator] = iter) -> BatchReport:
     """``batch.run_batch`` on a Ray actor pool; ``report.nodes`` counts the pairs each node ran.
-    A pair that fails, or whose worker dies, is reported by name and the others go on."""
+    A pair that fails, or whose worker dies, is reported by name and the others go on.
+    UsageError when no node can hold one worker; RuntimeError when Ray cannot start or join."""
     ray = import_ray()
     started = not ray.is_initialized()
     if started:
         address = ray_options.address or os.environ.get("RAY_ADDRESS")
-        ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        try:
+            ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        except (ConnectionError, ValueError, RuntimeError) as exc:
+            raise RuntimeError(f"cannot {'join Ray at ' + address if address else 'start Ray'}: "
+                               f"{one_line(exc)[:200]}") from None
     try:
         return _run(ray, model_path, jobs, options, ray_options, skip_existing, problems, progress)
     finally:
@@ -99,47 +148,67 @@ def _run(ray, model_path, jobs, options, ray_options, skip_existing, problems, p
     if not todo:
         return report
     resources = ray.cluster_resources()
+    node_cpus = [int(n["Resources"].get("CPU", 0)) for n in ray.nodes() if n.get("Alive")]
     providers = ray_options.matcher_kwargs.get("providers") or ()
     cuda = bool(resources.get("GPU")) and (not providers or any(p in ("cuda", "tensorrt") for p in providers))
-    workers, threads = plan_workers(int(resources.get("CPU", 1)), int(resources.get("GPU", 0)), cuda,
-                                    ray_options.workers, ray_options.threads)
+    workers, threads = plan_workers(node_cpus, int(resources.get("GPU", 0)), cuda, ray_options.workers,
+                                    ray_options.threads)
     workers = min(workers, len(todo))
+    note = check_fits(node_cpus, cuda, workers, threads)
+    if note:
+        warnings.warn(note, RuntimeWarning, stacklevel=3)
     actor = ray.remote(_PairWorker).options(num_cpus=0 if cuda else threads, num_gpus=1 if cuda else 0,
                                             max_restarts=1, max_task_retries=0)
     kwargs = {**ray_options.matcher_kwargs, "threads": threads}
     pool = [actor.remote(model_path, kwargs, options) for _ in range(workers)]
-    pending: dict = {}
-    queue = iter(todo)
-
-    def submit(worker) -> None:
-        job = next(queue, None)
-        if job is not None:
-            pending[worker.process.remote(job)] = (worker, job)
-
-    for worker in pool:
-        submit(worker)
-    finished = iter(lambda: _next_done(ray, pending), None)
-    for ref in progress(_counted(finished, len(todo))):
-        worker, job = pending.pop(ref)
-        try:
-            node, seconds, error = ray.get(ref)
-        except ray.exceptions.RayError as exc:  # the worker died (killed, out of memory)
-            node, seconds, error = "", None, f"worker failed: {one_line(exc)[:200]}"
-        if seconds is None:
-            report.failures.append(f"{job.pair.left}: {error}")
-        else:
-            report.seconds.append(seconds)
-            report.written.append(str(job.pair.left))
-            report.nodes[node] = report.nodes.get(node, 0) + 1
-        submit(worker)
+    try:
+        for job, node, seconds, error in progress(_counted(_pairs_done(ray, pool, todo), len(todo))):
+            if seconds is None:
+                report.failures.append(f"{job.pair.left}: {error}")
+            else:
+                report.seconds.append(seconds)
+                report.written.append(str(job.pair.left))
+                report.nodes[node] = report.nodes.get(node, 0) + 1
+    finally:
+        for worker in pool:  # those still waiting for resources, too
+            ray.kill(worker)
     return report
 
 
-def _next_done(ray, pending: dict):
-    if not pending:
-        return None
-    ready, _ = ray.wait(list(pending), num_returns=1)
-    return ready[0]
+def _pairs_done(ray, pool: list, todo: list[Job]) -> Iterator[tuple[Job, str, float | None, str]]:
+    """(job, node id, seconds or None, error) as pairs finish. A worker takes pairs only once it
+    has started (loaded the model), one at a time: a worker that waits for resources holds no
+    pair, and one that fails to start takes none. If no worker can start, the remaining pairs
+    fail with the reason."""
+    queue = list(reversed(todo))
+    starting = {worker.describe.remote(): worker for worker in pool}
+    running: dict = {}  # pair ref -> (worker, job)
+    last_error = ""
+    while queue or running:
+        if not running and not starting:  # every worker failed to start or died
+            while queue:
+                yield queue.pop(), "", None, f"no Ray worker could run it: {last_error}"
+            return
+        ready, _ = ray.wait([*starting, *running], num_returns=1)
+        ref = ready[0]
+        if ref in starting:
+            worker = starting.pop(ref)
+            try:
+                ray.get(ref)
+            except ray.exceptions.RayError as exc:
+                last_error = f"worker failed to start: {one_line(exc)[:200]}"
+                continue
+        else:
+            worker, job = running.pop(ref)
+            try:
+                node, seconds, error = ray.get(ref)
+            except ray.exceptions.RayError as exc:  # the worker died (killed, out of memory)
+                node, seconds, error = "", None, f"worker failed: {one_line(exc)[:200]}"
+                last_error = error
+            yield job, node, seconds, error
+        if queue:
+            job = queue.pop()
+            running[worker.process.remote(job)] = (worker, job)
 
 
 def _counted(items, total: int):

@@ -198,7 +198,8 @@ class StereoMatcher:
         """Full pipeline. ``scale`` or ``size=(H, W)`` resize the pair before matching (for
         disparities beyond ``max_disp``); the result comes back at the input resolution with
         values multiplied by the width ratio. ``lr_check``: max left-right disagreement in
-        px; pixels beyond it (or matched outside the right image) become invalid."""
+        px; pixels beyond it (or matched outside the right image) become invalid. A pair
+        smaller than ``min_size`` on a side, as matched, raises InputError."""
         if lr_check is not None and not isinstance(lr_check, numbers.Real):
             raise TypeError(f"lr_check must be a number of px, got {lr_check!r}")
         if lr_check is not None and not (np.isfinite(lr_check) and lr_check >= 0):

@@ -67,10 +67,59 @@ def test_ray_writes_what_local_writes(tmp_path, model, reference_pair, local_ray
 def test_ray_plan_fills_the_cores_without_oversubscribing():
     from icvp_infer.distributed import plan_workers
 
-    assert plan_workers(2, 0, False, None, None) == (1, 2)
-    assert plan_workers(64, 0, False, None, None) == (16, 4)
-    assert plan_workers(16, 0, False, 2, None) == (2, 8)
-    assert plan_workers(32, 4, True, None, None) == (4, 8)
+    assert plan_workers([2], 0, False, None, None) == (1, 2)
+    assert plan_workers([64], 0, False, None, None) == (16, 4)
+    assert plan_workers([16], 0, False, 2, None) == (2, 8)
+    assert plan_workers([32], 4, True, None, None) == (4, 8)
+    assert plan_workers([2, 2], 0, False, None, None) == (2, 2)  # not one 4-thread worker no node can hold
+    assert plan_workers([2, 2], 0, False, 1, None) == (1, 2)
+
+
+def test_workers_that_cannot_all_start_are_named():
+    from icvp_infer.distributed import check_fits
+    from icvp_infer.errors import UsageError
+
+    with pytest.raises(UsageError, match="needs a Ray node with 4 CPUs; the largest has 2: use --threads 2"):
+        check_fits([2, 2], False, 1, 4)
+    assert check_fits([2], False, 3, 1) == ("3 workers of 1 threads need 3 CPUs, the Ray cluster has 2: 2 start now, "
+                                            "the others only if the cluster grows")
+    assert check_fits([2, 2], False, 2, 2) is None
+
+
+def test_more_workers_than_cores_finish_instead_of_waiting_forever(tmp_path, model, reference_pair, local_ray):
+    """On 2 CPUs, 3 one-thread workers: the third cannot start. It used to be handed a pair all
+    the same, and the batch waited for it forever."""
+    left_dir, right_dir = pair_folders(tmp_path, reference_pair)
+    r = runner.invoke(app, [str(left_dir), str(right_dir), "-o", str(tmp_path / "out"), "--model", model,
+                            "--provider", "cpu", "--engine", "ray", "--workers", "3"])
+    assert r.exit_code == 1 and "4 of 6 pairs written" in r.output, r.output
+    assert "3 workers of 1 threads need 3 CPUs, the Ray cluster has 2: 2 start now" in r.output
+    r = runner.invoke(app, [str(left_dir), str(right_dir), "-o", str(tmp_path / "out2"), "--model", model,
+                            "--engine", "ray", "--threads", "4"])
+    assert r.exit_code == 2 and "needs a Ray node with 4 CPUs; the largest has 2" in r.output
+
+
+def test_ray_addresses_are_checked_before_any_work(tmp_path, monkeypatch):
+    import socket
+
+    from icvp_infer.distributed import check_address
+    from icvp_infer.errors import InputError, UsageError
+
+    for bad in ("nonsense", "host:99999", "ray://:10001"):
+        with pytest.raises(UsageError, match="--ray-address must be auto, HOST:PORT or ray://HOST:PORT"):
+            check_address(bad)
+    monkeypatch.setenv("RAY_ADDRESS", "foo")
+    with pytest.raises(UsageError, match=r"\$RAY_ADDRESS must be"):
+        check_address(None)
+    with socket.socket() as listening:
+        listening.bind(("127.0.0.1", 0))
+        listening.listen()
+        port = listening.getsockname()[1]
+        check_address(f"127.0.0.1:{port}")  # something answers
+        check_address(f"ray://127.0.0.1:{port}")
+    with pytest.raises(InputError, match=f"cannot reach the Ray cluster at 127.0.0.1:{port} \\(--ray-address\\)"):
+        check_address(f"127.0.0.1:{port}")  # closed now
+    check_address("auto")
 
 
 def test_missing_ray_names_the_extra(tmp_path, model, reference_pair, monkeypatch):
@@ -81,4 +130,4 @@ def test_missing_ray_names_the_extra(tmp_path, model, reference_pair, monkeypatc
     r = runner.invoke(app, [str(left_dir), str(right_dir), "-o", str(tmp_path / "o"), "--model", model,
                             "--engine", "ray"])
     assert r.exit_code == 2 and 'pip install "icvp-infer[ray]"' in r.output and "Traceback" not in r.output
-    assert not any((tmp_path / "o").iterdir())
+    assert not (tmp_path / "o").exists()  # checked before plan makes the output folders

@@ -64,15 +64,19 @@ def plan_workers(node_cpus: list[int], gpus: int, cuda: bool, workers: int | Non
                  threads: int | None) -> tuple[int, int]:
     """(workers, intra-op threads per worker) for a cluster whose nodes have ``node_cpus`` cores
     and ``gpus`` GPUs in all. A worker's threads are its CPUs, so they never exceed one node's;
-    CPU workers by default are as many as fit on the nodes at ``THREADS_PER_CPU_WORKER`` each
-    (fewer threads on smaller nodes)."""
+    CPU workers by default are as many as fit on the nodes at ``THREADS_PER_CPU_WORKER`` threads
+    each (fewer on smaller nodes), then given the most threads that still seat them all."""
     total, largest = sum(node_cpus), max(node_cpus, default=1)
     if cuda and gpus:
         workers = workers or gpus
         return workers, threads or max(1, min(largest, total // workers))
     if workers is None:
-        threads = threads or min(THREADS_PER_CPU_WORKER, largest)
-        return max(1, sum(n // threads for n in node_cpus)), threads
+        base = threads or min(THREADS_PER_CPU_WORKER, largest)
+        workers = max(1, sum(n // base for n in node_cpus))
+        if threads is None:  # the most threads that still seat every worker (6 cores: one 6-thread worker)
+            threads = max((t for t in range(base, largest + 1) if sum(n // t for n in node_cpus) >= workers),
+                          default=base)
+        return workers, threads
     return workers, threads or max(1, min(largest, total // workers))
 
 

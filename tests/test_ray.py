@@ -73,6 +73,8 @@ def test_ray_plan_fills_the_cores_without_oversubscribing():
     assert plan_workers([32], 4, True, None, None) == (4, 8)
     assert plan_workers([2, 2], 0, False, None, None) == (2, 2)  # not one 4-thread worker no node can hold
     assert plan_workers([2, 2], 0, False, 1, None) == (1, 2)
+    assert plan_workers([6], 0, False, None, None) == (1, 6)  # all six cores, as before nodes were counted
+    assert plan_workers([8, 6], 0, False, None, None) == (3, 4)
 
 
 def test_workers_that_cannot_all_start_are_named():

@@ -182,11 +182,12 @@ def _run(ray, model_path, jobs, options, ray_options, skip_existing, problems, p
 def _pairs_done(ray, pool: list, todo: list[Job]) -> Iterator[tuple[Job, str, float | None, str]]:
     """(job, node id, seconds or None, error) as pairs finish. A worker takes pairs only once it
     has started (loaded the model), one at a time: a worker that waits for resources holds no
-    pair, and one that fails to start takes none. If no worker can start, the remaining pairs
-    fail with the reason."""
+    pair, and one that fails to start takes none; one that dies is asked again and takes pairs
+    only if Ray restarted it. If no worker is left, the remaining pairs fail with the reason."""
     queue = list(reversed(todo))
     starting = {worker.describe.remote(): worker for worker in pool}
     running: dict = {}  # pair ref -> (worker, job)
+    ran: set = set()  # workers that have started
     last_error = ""
     while queue or running:
         if not running and not starting:  # every worker failed to start or died
@@ -200,15 +201,19 @@ def _pairs_done(ray, pool: list, todo: list[Job]) -> Iterator[tuple[Job, str, fl
             try:
                 ray.get(ref)
             except ray.exceptions.RayError as exc:
-                last_error = f"worker failed to start: {one_line(exc)[:200]}"
+                if worker not in ran:  # a worker asked again after dying keeps its death as the reason
+                    last_error = f"worker failed to start: {one_line(exc)[:200]}"
                 continue
+            ran.add(worker)
         else:
             worker, job = running.pop(ref)
             try:
                 node, seconds, error = ray.get(ref)
             except ray.exceptions.RayError as exc:  # the worker died (killed, out of memory)
-                node, seconds, error = "", None, f"worker failed: {one_line(exc)[:200]}"
-                last_error = error
+                last_error = f"worker failed: {one_line(exc)[:200]}"
+                yield job, "", None, last_error
+                starting[worker.describe.remote()] = worker  # takes pairs again only if Ray restarted it
+                continue
             yield job, node, seconds, error
         if queue:
             job = queue.pop()

@@ -133,3 +133,73 @@ def test_missing_ray_names_the_extra(tmp_path, model, reference_pair, monkeypatc
                             "--engine", "ray"])
     assert r.exit_code == 2 and 'pip install "icvp-infer[ray]"' in r.output and "Traceback" not in r.output
     assert not (tmp_path / "o").exists()  # checked before plan makes the output folders
+
+
+class _FakeRay:
+    """Just enough of Ray for ``_pairs_done``: refs that are ready or never are, and errors."""
+
+    class exceptions:  # noqa: N801 (Ray's own spelling)
+        class RayError(Exception):
+            pass
+
+    @staticmethod
+    def wait(refs, num_returns):
+        ready = [r for r in refs if r.ready]
+        assert ready, "every ref waits: the batch would hang here"
+        return ready[:num_returns], [r for r in refs if r not in ready[:num_returns]]
+
+    @staticmethod
+    def get(ref):
+        if isinstance(ref.value, Exception):
+            raise ref.value
+        return ref.value
+
+
+class _Ref:
+    def __init__(self, value=None, ready=True):
+        self.value, self.ready = value, ready
+
+
+class _FakeWorker:
+    """'healthy'; 'pending' (never gets resources); 'broken' (fails to start); 'dies' (its
+    first pair kills it, and Ray does not restart it)."""
+
+    def __init__(self, kind: str):
+        self.kind, self.alive = kind, True
+        worker = self
+
+        class Method:
+            def __init__(self, call):
+                self.remote = call
+
+        self.describe = Method(lambda: _Ref(ready=kind != "pending", value=(
+            _FakeRay.exceptions.RayError("cannot load the model") if kind == "broken" else
+            _FakeRay.exceptions.RayError("the actor died unexpectedly") if not worker.alive else "ok")))
+        self.process = Method(self._process)
+
+    def _process(self, job):
+        if self.kind == "dies":
+            self.alive = False
+            return _Ref(_FakeRay.exceptions.RayError("the actor died unexpectedly"))
+        return _Ref((self.kind, 0.5, ""))
+
+
+@pytest.mark.parametrize("kinds,expected", [
+    (["healthy", "pending"], {"healthy": 5}),
+    (["dies", "healthy"], {"healthy": 4, "worker failed: the actor died unexpectedly": 1}),
+    (["broken", "healthy"], {"healthy": 5}),
+    (["broken"], {"no Ray worker could run it: worker failed to start: cannot load the model": 5}),
+    (["dies"], {"worker failed: the actor died unexpectedly": 1,
+                "no Ray worker could run it: worker failed: the actor died unexpectedly": 4}),
+])
+def test_pairs_go_only_to_workers_that_run(kinds, expected):
+    """A worker waiting for resources, failing to start or dying takes no further pair; the
+    healthy ones take them all, and with none left the rest fail by name instead of waiting."""
+    from collections import Counter
+
+    from icvp_infer.distributed import _pairs_done
+
+    jobs = [f"job{i}" for i in range(5)]
+    results = list(_pairs_done(_FakeRay, [_FakeWorker(k) for k in kinds], jobs))
+    assert sorted(job for job, *_ in results) == jobs
+    assert Counter(node if seconds is not None else error for _, node, seconds, error in results) == expected

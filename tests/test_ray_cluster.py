@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import pytest
 
 from icvp_infer.batch import Outputs, PairOptions, plan
@@ -11,6 +13,16 @@ from .conftest import write_rgb
 
 ray = pytest.importorskip("ray")
 cluster_utils = pytest.importorskip("ray.cluster_utils")
+
+
+def pause_after_the_first(results):
+    """A pair goes only to a worker that has loaded the model, so on these tiny pairs the first
+    worker up could take them all before the second starts; pausing after the first result
+    (while the first worker waits for its next pair) lets the second start."""
+    for i, result in enumerate(results):
+        yield result
+        if i == 0:
+            time.sleep(8)
 
 
 def test_work_lands_on_both_nodes(tmp_path, reference_onnx, reference_pair):
@@ -25,7 +37,7 @@ def test_work_lands_on_both_nodes(tmp_path, reference_onnx, reference_pair):
         jobs, problems = plan(str(tmp_path / "L"), str(tmp_path / "R"), Outputs(tmp_path / "out"))
         report = run_batch_ray(str(reference_onnx["general"]), jobs, PairOptions(),
                                RayOptions(workers=2, threads=1, matcher_kwargs={"providers": ["cpu"]}),
-                               problems=problems)
+                               problems=problems, progress=pause_after_the_first)
     finally:
         ray.shutdown()
         cluster.shutdown()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import signal
 import sys
 from collections.abc import Callable
 from typing import NoReturn
@@ -47,19 +48,33 @@ def make_app(help_text: str) -> typer.Typer:
                        no_args_is_help=False, context_settings={"help_option_names": ["-h", "--help"]})
 
 
+class Terminated(BaseException):
+    """SIGTERM (a scheduler's preemption, ``kill``), raised in the main thread so that what is
+    being written is cleaned up like on Ctrl-C (a BaseException: no ``except Exception`` eats it)."""
+
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    raise Terminated()
+
+
 def run_app(app: typer.Typer, program: str) -> None:
     """Console-script entry: usage errors (bad option values, missing arguments) become one
-    line on stderr with exit code 2 instead of a framed panel; Ctrl-C exits 130."""
+    line on stderr with exit code 2 instead of a framed panel; Ctrl-C exits 130, SIGTERM 143
+    (both leave no temporary file)."""
     try:  # typer >= 0.20 vendors click; older releases depend on it
         from typer._click import exceptions as click_exceptions
     except ImportError:
         from click import exceptions as click_exceptions
 
+    signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         code = app(standalone_mode=False)
     except click_exceptions.ClickException as exc:
         typer.echo(f"{program}: error: {exc.format_message()} (see {program} --help)", err=True)
         sys.exit(exc.exit_code)
+    except Terminated:
+        typer.echo(f"{program}: terminated", err=True)
+        sys.exit(143)
     except (typer.Abort, KeyboardInterrupt):
         code = 130
     if code == 130:  # typer turns Ctrl-C into exit code 130 without a word

@@ -403,7 +403,10 @@ def _sigint_as_in_a_terminal() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-def test_ctrl_c_says_interrupted_and_leaves_no_temp_file(tmp_path, model):
+@pytest.mark.parametrize("sig,code,word", [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")])
+def test_ctrl_c_or_sigterm_says_so_and_leaves_no_temp_file(tmp_path, model, sig, code, word):
+    """Ctrl-C, or SIGTERM as a scheduler sends on preemption (its default action would end the
+    process at once, leaving a half-written temporary file)."""
     img = np.random.default_rng(0).integers(0, 255, (240, 480, 3), np.uint8)
     for side in ("L", "R"):
         (tmp_path / side).mkdir()
@@ -416,10 +419,10 @@ def test_ctrl_c_says_interrupted_and_leaves_no_temp_file(tmp_path, model):
     while not out.is_dir() or len(list(out.iterdir())) < 4:  # a few pairs written, the batch under way
         assert proc.poll() is None
         time.sleep(0.05)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
-    assert err.strip().splitlines()[-1].endswith("icvp-infer: interrupted")
+    assert proc.returncode == code, err
+    assert err.strip().splitlines()[-1].endswith(f"icvp-infer: {word}")
     assert "Traceback" not in err
     written = sorted(p.name for p in out.iterdir())
     assert written and not any(name.startswith(".") for name in written)  # no temporary file left

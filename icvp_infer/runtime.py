@@ -91,6 +91,10 @@ class StereoMatcher:
             raise ValueError(f"max_memory must be None, 'auto' or a positive number of MB, got {max_memory!r}")
         if threads is not None and not (isinstance(threads, (int, np.integer)) and threads >= 1):
             raise ValueError(f"threads must be None (one per core) or at least 1, got {threads!r}")
+        if threads is not None and threads > usable_cpus():
+            warnings.warn(f"{threads} threads are more than the {usable_cpus()} CPUs this process may use; "
+                          f"using {usable_cpus()}", RuntimeWarning, stacklevel=2)
+            threads = usable_cpus()  # ONNX Runtime would start them all (10000 threads spun for minutes)
         self.model_path = Path(model_path)
         check_model_file(self.model_path)
         choice = resolve_backend(providers, strict_providers)
@@ -254,6 +258,15 @@ class StereoMatcher:
                 raise InputError(f"scale must be from {SCALE_RANGE[0]:g} to {SCALE_RANGE[1]:g}, got {scale}")
             return max(1, round(h * scale)), max(1, round(w * scale))
         return h, w
+
+
+def usable_cpus() -> int:
+    """CPUs this process may run on (its affinity mask, which taskset, Slurm and containers
+    narrow), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # macOS, Windows
+        return os.cpu_count() or 1
 
 
 def _graph_problem(inputs: dict[str, tuple[str, list]], outputs: dict[str, list]) -> str | None:

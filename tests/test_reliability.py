@@ -312,6 +312,15 @@ def test_pairs_smaller_than_the_model_are_refused(tmp_path, model, reference_onn
         m.match(pair, pair, scale=0.2)
 
 
+def test_more_threads_than_cpus_are_capped_with_a_warning(reference_onnx, monkeypatch):
+    """ONNX Runtime starts every thread it is given: 10000 of them spun on two cores for minutes."""
+    assert 1 <= runtime.usable_cpus() <= (os.cpu_count() or 1)
+    monkeypatch.setattr(runtime, "usable_cpus", lambda: 2)
+    with pytest.warns(RuntimeWarning, match="10000 threads are more than the 2 CPUs this process may use; using 2"):
+        m = StereoMatcher(reference_onnx["general"], providers=["cpu"], threads=10000)
+    assert m._engine.session.get_session_options().intra_op_num_threads == 2
+
+
 @pytest.mark.parametrize("kwargs,message", [
     ({"size": "96x144"}, "size must be (height, width) in whole px, got '96x144'"),
     ({"size": 96}, "size must be (height, width) in whole px, got 96"),

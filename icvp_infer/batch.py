@@ -149,13 +149,18 @@ def find_pairs(left: str, right: str) -> tuple[list[Pair], list[str]]:
                  if key not in lefts]
     if Path(left).is_dir() and not pairs and lefts and rights:
         problems[0] += _near_miss(left, right, list(lefts.values()), list(rights.values()))
-    for pattern, images in ((right, rights), (left, lefts)):  # the left one's note, if any, comes first
-        entries = [] if images else list(Path(pattern).iterdir()) if Path(pattern).is_dir() else glob(pattern)
-        if entries:
-            problems.insert(0, f"{pattern} {'holds' if Path(pattern).is_dir() else 'matches'} {len(entries)} "
-                               f"entr{'y' if len(entries) == 1 else 'ies'}, none an image file: "
-                               + ", ".join(IMAGE_EXTENSIONS))
-    return pairs, problems
+    notes = [_no_images(pattern) for pattern, images in ((left, lefts), (right, rights)) if not images]
+    return pairs, [note for note in notes if note] + problems
+
+
+def _no_images(pattern: str) -> str:
+    """For a folder or glob with no image file: how many entries it has instead, or '' if none."""
+    folder = Path(pattern).is_dir()
+    n = len(list(Path(pattern).iterdir())) if folder else len(glob(pattern))
+    if not n:
+        return ""
+    return (f"{pattern} {'holds' if folder else 'matches'} {n} entr{'y' if n == 1 else 'ies'}, none an image "
+            "file: " + ", ".join(IMAGE_EXTENSIONS))
 
 
 def _is_image_file(path: Path) -> bool:

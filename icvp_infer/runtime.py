@@ -260,13 +260,29 @@ class StereoMatcher:
         return h, w
 
 
+#: A container's CPU quota: cgroup v2's "QUOTA PERIOD" file, and v1's quota and period files.
+CGROUP_CPU_MAX = "/sys/fs/cgroup/cpu.max"
+CGROUP_V1_CPU_QUOTA = ("/sys/fs/cgroup/cpu/cpu.cfs_quota_us", "/sys/fs/cgroup/cpu/cpu.cfs_period_us")
+
+
 def usable_cpus() -> int:
-    """CPUs this process may run on (its affinity mask, which taskset, Slurm and containers
-    narrow), at least 1."""
+    """CPUs this process may use, at least 1: its affinity mask (which taskset, Slurm and
+    cpusets narrow), and a container's CPU quota (``docker --cpus``, Kubernetes limits)
+    rounded up."""
     try:
-        return max(1, len(os.sched_getaffinity(0)))
+        cpus = len(os.sched_getaffinity(0))
     except AttributeError:  # macOS, Windows
-        return os.cpu_count() or 1
+        cpus = os.cpu_count() or 1
+    try:
+        quota, period = Path(CGROUP_CPU_MAX).read_text().split()[:2]
+    except (OSError, ValueError):
+        try:
+            quota, period = (Path(f).read_text().strip() for f in CGROUP_V1_CPU_QUOTA)
+        except OSError:
+            quota, period = "max", "1"
+    if quota.isdigit() and period.isdigit() and int(period) > 0:  # "max" or v1's "-1": no quota
+        cpus = min(cpus, math.ceil(int(quota) / int(period)))
+    return max(1, cpus)
 
 
 def _graph_problem(inputs: dict[str, tuple[str, list]], outputs: dict[str, list]) -> str | None:

@@ -321,6 +321,24 @@ def test_more_threads_than_cpus_are_capped_with_a_warning(reference_onnx, monkey
     assert m._engine.session.get_session_options().intra_op_num_threads == 2
 
 
+@pytest.mark.parametrize("cpu_max,v1,expected", [
+    ("150000 100000\n", None, 2), ("max 100000\n", None, None), (None, ("50000", "100000"), 1),
+    (None, ("-1", "100000"), None), (None, None, None),
+])
+def test_usable_cpus_follows_a_containers_quota(tmp_path, monkeypatch, cpu_max, v1, expected):
+    """cgroup v2 ``cpu.max``, else v1's quota/period, rounded up; no quota: the affinity mask."""
+    unlimited = len(os.sched_getaffinity(0))
+    files = {"max": tmp_path / "cpu.max", "quota": tmp_path / "quota", "period": tmp_path / "period"}
+    if cpu_max is not None:
+        files["max"].write_text(cpu_max)
+    if v1 is not None:
+        files["quota"].write_text(v1[0])
+        files["period"].write_text(v1[1])
+    monkeypatch.setattr(runtime, "CGROUP_CPU_MAX", str(files["max"]))
+    monkeypatch.setattr(runtime, "CGROUP_V1_CPU_QUOTA", (str(files["quota"]), str(files["period"])))
+    assert runtime.usable_cpus() == (min(expected, unlimited) if expected else unlimited)
+
+
 @pytest.mark.parametrize("kwargs,message", [
     ({"size": "96x144"}, "size must be (height, width) in whole px, got '96x144'"),
     ({"size": 96}, "size must be (height, width) in whole px, got 96"),

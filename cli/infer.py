@@ -149,9 +149,11 @@ def main(
                                 threads=threads, precision=precision.value, max_memory=budget)
     except (ModelError, ProviderUnavailableError, ValueError) as exc:
         fail(PROG, one_line(exc))
-    if options.size and min(options.size) < matcher.min_size:
-        fail(PROG, f"--size {size.strip()} is smaller than {matcher.min_size}x{matcher.min_size} px, the smallest "
-                   "size the model matches", 2)
+    try:  # --size is known now; a --scale result depends on each pair's size
+        if options.size:
+            matcher.check_size(*options.size, f"--size {size.strip()}")
+    except InputError as exc:
+        fail(PROG, one_line(exc), 2)
     if verbose:
         info = matcher.info
         typer.echo(f"model {model_path} ({source}): variant {info.variant}, max disparity {info.max_disp}, "

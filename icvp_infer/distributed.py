@@ -69,14 +69,12 @@ def plan_workers(node_cpus: list[int], gpus: int, cuda: bool, workers: int | Non
     total, largest = sum(node_cpus), max(node_cpus, default=1)
     if cuda and gpus:
         workers = workers or gpus
-        return workers, threads or max(1, min(largest, total // workers))
-    if workers is None:
+    elif workers is None:
         base = threads or min(THREADS_PER_CPU_WORKER, largest)
         workers = max(1, sum(n // base for n in node_cpus))
         if threads is None:  # the most threads that still seat every worker (6 cores: one 6-thread worker)
             threads = max((t for t in range(base, largest + 1) if sum(n // t for n in node_cpus) >= workers),
                           default=base)
-        return workers, threads
     return workers, threads or max(1, min(largest, total // workers))
 
 

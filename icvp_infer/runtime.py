@@ -127,6 +127,13 @@ class StereoMatcher:
         mostly padding, so ``match`` refuses them."""
         return self.info.pad_multiple
 
+    def check_size(self, height: int, width: int, what: str = "") -> None:
+        """InputError when an (H, W) pair as matched is below ``min_size`` on a side; ``what``
+        names it in the message (default: ``a WxH pair``)."""
+        if min(height, width) < self.min_size:
+            raise InputError(f"{what or f'a {width}x{height} pair'} is smaller than {self.min_size}x{self.min_size} "
+                             "px, the smallest size the model matches")
+
     def _run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """(B, H', W', 3) padded float32 RGB -> (B, H', W') disparity."""
         try:
@@ -214,10 +221,8 @@ class StereoMatcher:
                              f"vs {right.shape[1]}x{right.shape[0]}")
         h, w = left.shape[:2]
         target = self._target_size(h, w, scale, size)
-        if min(target) < self.min_size:
-            resized = f" resized to {target[1]}x{target[0]}" if target != (h, w) else ""
-            raise InputError(f"a {w}x{h} pair{resized} is smaller than {self.min_size}x{self.min_size} px, the "
-                             "smallest size the model matches")
+        resized = f" resized to {target[1]}x{target[0]}" if target != (h, w) else ""
+        self.check_size(*target, f"a {w}x{h} pair{resized}")
         target = self._fit_memory(h, w, target, 2 if lr_check is not None else 1)
         if target != (h, w):
             left, right = _resize(left, target), _resize(right, target)

@@ -16,7 +16,15 @@ from pathlib import Path
 
 from .errors import ImageError, InputError, UsageError, one_line
 from .geometry import DEPTH_FORMATS, Calibration, write_depth, write_ply
-from .io import DISPARITY_FORMATS, IMAGE_EXTENSIONS, read_image, write_color, write_disparity, write_mask
+from .io import (
+    DISPARITY_FORMATS,
+    IMAGE_EXTENSIONS,
+    decode_image,
+    to_rgb_float,
+    write_color,
+    write_disparity,
+    write_mask,
+)
 
 GLOB_CHARS = "*?["
 
@@ -318,7 +326,7 @@ def parse_range(text: str) -> tuple[float, float]:
 
 def process_pair(matcher, job: Job, options: PairOptions) -> float:
     """Read, match and write one pair (each file atomically); returns the matching seconds."""
-    left, right = read_image(job.pair.left), read_image(job.pair.right)
+    left, right = decode_image(job.pair.left), decode_image(job.pair.right)  # match checks sizes, then converts
     calibration = options.calibration.for_image(left.shape[1], left.shape[0]) if options.calibration else None
     start = time.perf_counter()
     pred = matcher.match(left, right, scale=options.scale, size=options.size, lr_check=options.lr_check)
@@ -333,7 +341,7 @@ def process_pair(matcher, job: Job, options: PairOptions) -> float:
     if out.depth is not None:
         write_depth(out.depth, calibration.depth(pred.disparity, options.max_depth))
     if out.ply is not None:
-        write_ply(out.ply, *calibration.points(pred.disparity, left, options.max_depth))
+        write_ply(out.ply, *calibration.points(pred.disparity, to_rgb_float(left), options.max_depth))
     return seconds
 
 

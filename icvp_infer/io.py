@@ -27,6 +27,15 @@ def read_image(path: str | os.PathLike[str]) -> np.ndarray:
     """Read an image file as (H, W, 3) RGB, float32 in 0..255.
 
     Grayscale is repeated to 3 channels, alpha is dropped, 16-bit is scaled to 0..255.
+    """
+    return to_rgb_float(decode_image(path))
+
+
+def decode_image(path: str | os.PathLike[str]) -> np.ndarray:
+    """Decode an image file as stored: (H, W) grey or (H, W, 3) RGB, alpha dropped, in the
+    file's type (uint8, uint16, float32). ``to_rgb_float`` makes it the model's input; until
+    then it takes a quarter of the float32 memory (uint8), so a pair's size can be checked first.
+
     OpenCV decodes to BGR; the channels are reordered here, once.
     """
     import cv2
@@ -39,22 +48,16 @@ def read_image(path: str | os.PathLike[str]) -> np.ndarray:
     if img is None:
         raise ImageError(f"cannot decode image: {path}")
     if img.ndim == 3 and img.shape[2] == 4:
-        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
-    elif img.ndim == 3 and img.shape[2] == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-    return to_rgb_float(img)
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
+    if img.ndim == 3 and img.shape[2] == 3:
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return img
 
 
-def to_rgb_float(img: np.ndarray) -> np.ndarray:
-    """An in-memory image (H, W), (H, W, 1), (H, W, 3) RGB or (H, W, 4) RGBA, uint8, uint16,
-    another integer type with values in 0..255, or float -> (H, W, 3) float32 RGB in 0..255.
-
-    Float images are taken as 0..255, except that a float image whose values all lie in
-    [0, 1] (a float TIFF, an image from a 0..1 pipeline; give or take a resize's overshoot) is
-    scaled by 255, with a warning. ImageError for an empty image, a channels-first array, NaN
-    or infinite values, and values far outside 0..255 (a normalised image, 16-bit values in a
-    wider integer type).
-    """
+def rgb_layout(img: np.ndarray) -> np.ndarray:
+    """An in-memory image (H, W), (H, W, 1), (H, W, 3) RGB or (H, W, 4) RGBA -> (H, W, 3) in
+    its own type (alpha dropped, grey repeated); ImageError for another layout or an empty
+    image. The value checks and the float32 conversion are ``to_rgb_float``'s."""
     img = np.asarray(img)
     if img.ndim == 3 and img.shape[2] == 1:
         img = img[:, :, 0]
@@ -67,7 +70,20 @@ def to_rgb_float(img: np.ndarray) -> np.ndarray:
         raise ImageError(f"expected an (H, W), (H, W, 3) or (H, W, 4) image, got shape {img.shape}")
     if img.shape[0] == 0 or img.shape[1] == 0:
         raise ImageError(f"empty image ({img.shape[1]}x{img.shape[0]})")
-    img = img[:, :, :3]
+    return img[:, :, :3]
+
+
+def to_rgb_float(img: np.ndarray) -> np.ndarray:
+    """An in-memory image (a layout ``rgb_layout`` takes), uint8, uint16, another integer type
+    with values in 0..255, or float -> (H, W, 3) float32 RGB in 0..255.
+
+    Float images are taken as 0..255, except that a float image whose values all lie in
+    [0, 1] (a float TIFF, an image from a 0..1 pipeline; give or take a resize's overshoot) is
+    scaled by 255, with a warning. ImageError for a layout ``rgb_layout`` refuses, NaN or
+    infinite values, and values far outside 0..255 (a normalised image, 16-bit values in a
+    wider integer type).
+    """
+    img = rgb_layout(img)
     if img.dtype == np.uint16:
         return img.astype(np.float32) / 257.0
     if img.dtype == np.uint8:

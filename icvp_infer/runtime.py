@@ -20,7 +20,7 @@ import numpy as np
 
 from .backends import open_engine, resolve_backend
 from .errors import InputError, MemoryLimitError, ModelError, ProviderUnavailableError, one_line
-from .io import read_image, to_rgb_float
+from .io import decode_image, rgb_layout, to_rgb_float
 from .memory import available_mb, rule_for
 from .metadata import ModelInfo
 from .models import check_model_file
@@ -202,7 +202,7 @@ class StereoMatcher:
                     scale: float | None = None, size: tuple[int, int] | None = None,
                     lr_check: float | None = None) -> Prediction:
         """Read two image files (BGR on disk via OpenCV -> RGB) and ``match`` them."""
-        return self.match(read_image(left), read_image(right), scale=scale, size=size, lr_check=lr_check)
+        return self.match(decode_image(left), decode_image(right), scale=scale, size=size, lr_check=lr_check)
 
     def match(self, left: np.ndarray, right: np.ndarray, *, scale: float | None = None,
               size: tuple[int, int] | None = None, lr_check: float | None = None) -> Prediction:
@@ -210,12 +210,13 @@ class StereoMatcher:
         disparities beyond ``max_disp``); the result comes back at the input resolution with
         values multiplied by the width ratio. ``lr_check``: max left-right disagreement in
         px; pixels beyond it (or matched outside the right image) become invalid. A pair
-        smaller than ``min_size`` on a side, as matched, raises InputError."""
+        smaller than ``min_size`` on a side, as matched, raises InputError. Both checks, and
+        the memory check, come before the images are converted to float32."""
         if lr_check is not None and not isinstance(lr_check, numbers.Real):
             raise TypeError(f"lr_check must be a number of px, got {lr_check!r}")
         if lr_check is not None and not (np.isfinite(lr_check) and lr_check >= 0):
             raise InputError(f"lr_check must be a threshold of at least 0 px, got {lr_check}")
-        left, right = to_rgb_float(left), to_rgb_float(right)
+        left, right = rgb_layout(left), rgb_layout(right)  # their own type until the size checks pass
         if left.shape != right.shape:
             raise InputError(f"left and right differ in size: {left.shape[1]}x{left.shape[0]} "
                              f"vs {right.shape[1]}x{right.shape[0]}")
@@ -224,6 +225,7 @@ class StereoMatcher:
         resized = f" resized to {target[1]}x{target[0]}" if target != (h, w) else ""
         self.check_size(*target, f"a {w}x{h} pair{resized}")
         target = self._fit_memory(h, w, target, 2 if lr_check is not None else 1)
+        left, right = to_rgb_float(left), to_rgb_float(right)
         if target != (h, w):
             left, right = _resize(left, target), _resize(right, target)
         pad = Padding(*target, self.info.pad_multiple)

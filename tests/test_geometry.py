@@ -137,6 +137,26 @@ def test_cli_writes_depth_and_ply_matching_the_disparity(tmp_path, model):
     assert len(read_ply(tmp_path / "p.ply")) == int((valid & (disp > 0)).sum())
 
 
+def test_cli_ply_colours_of_a_16_bit_pair_are_8_bit(tmp_path, model):
+    """A 16-bit pair is matched as 0..255; its points carry the same colours an 8-bit copy gives."""
+    import cv2
+
+    colours = {}
+    for bits, scale in ((8, 1), (16, 257)):
+        pair = []
+        for side, path in (("l", LEFT), ("r", RIGHT)):
+            image = cv2.imread(str(path), cv2.IMREAD_COLOR).astype(np.uint16) * scale
+            cv2.imwrite(str(tmp_path / f"{side}{bits}.png"), image.astype(np.uint8 if bits == 8 else np.uint16))
+            pair.append(str(tmp_path / f"{side}{bits}.png"))
+        r = runner.invoke(app, [*pair, "-o", str(tmp_path / f"d{bits}.pfm"), "--model", model, "--focal", "300",
+                                "--baseline", "0.1", "--ply", str(tmp_path / f"p{bits}.ply"), "--provider", "cpu"])
+        assert r.exit_code == 0, r.output
+        points = read_ply(tmp_path / f"p{bits}.ply")
+        colours[bits] = np.stack([points["red"], points["green"], points["blue"]], axis=1)
+    assert len(colours[8]) > 0 and np.array_equal(colours[8], colours[16])
+    assert len(np.unique(colours[16])) > 10  # real colours, not 255 everywhere
+
+
 def test_cli_resized_run_keeps_the_input_calibration(tmp_path, model):
     """--scale changes what the network sees; disparity, and so depth, stay in input pixels."""
     (tmp_path / "calib.txt").write_text("cam0=[300 0 71.5; 0 300 47.5; 0 0 1]\ndoffs=2\nbaseline=100\n"

@@ -52,6 +52,26 @@ def test_pair_beyond_memory_fails_before_inference_with_a_scale(tmp_path, model,
     assert not list(tmp_path.glob("*.pfm"))
 
 
+def test_pair_beyond_memory_is_refused_before_the_float_copy(tmp_path, reference_onnx, monkeypatch):
+    """The memory check comes before the float32 conversion (4x a uint8 image): refusing a pair
+    takes about its decoded uint8 size, not five times it."""
+    import tracemalloc
+
+    monkeypatch.setattr(runtime, "available_mb", lambda: 300.0)
+    m = StereoMatcher(reference_onnx["general"], providers=["cpu"])
+    big = np.zeros((2000, 3000, 3), np.uint8)
+    left, right = write_rgb(tmp_path / "l.png", big), write_rgb(tmp_path / "r.png", big)
+    tracemalloc.start()
+    try:
+        with pytest.raises(MemoryLimitError, match="a 3000x2000 pair needs about"):
+            m.match_files(left, right)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    uint8_pair = 2 * big.nbytes
+    assert uint8_pair <= peak < 2 * uint8_pair, (peak, uint8_pair)  # float32 copies alone would be 4x
+
+
 def test_max_memory_auto_downscales_with_a_warning(tmp_path, model, monkeypatch):
     monkeypatch.setattr(runtime, "available_mb", lambda: 400.0)
     big = np.zeros((960, 1440, 3), np.uint8)

@@ -52,43 +52,6 @@ def rule_for(variant: str, engine: str, precision: str) -> MemoryRule | None:
     return MemoryRule(*(max(r[f] for r in rules.values()) for f in fields))
 
 
-def available_mb() -> float | None:
-    """Memory this process may still take, in MB: the least of the system's available memory,
-    the cgroup's limit less its usage (containers), and the address-space limit (``ulimit -v``)
-    less the address space in use. None where none of them can be read."""
-    import resource
-
-    limits: list[float] = []
-    meminfo = _read_kib("/proc/meminfo", "MemAvailable:")
-    if meminfo is not None:
-        limits.append(meminfo / 1024)
-    for limit_file, usage_file in (("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory.current"),
-                                   ("/sys/fs/cgroup/memory/memory.limit_in_bytes",
-                                    "/sys/fs/cgroup/memory/memory.usage_in_bytes")):
-        try:
-            limit, usage = Path(limit_file).read_text().strip(), Path(usage_file).read_text().strip()
-        except OSError:
-            continue
-        if limit.isdigit() and int(limit) < 2**60:
-            limits.append((int(limit) - int(usage)) / 2**20)
-        break
-    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
-    if soft != resource.RLIM_INFINITY:
-        used = _read_kib("/proc/self/status", "VmSize:") or 0.0
-        limits.append((soft / 1024 - used) / 1024)
-    return min(limits) if limits else None
-
-
-def _read_kib(path: str, field: str) -> float | None:
-    try:
-        for line in open(path):
-            if line.startswith(field):
-                return float(line.split()[1])
-    except (OSError, ValueError, IndexError):
-        pass
-    return None
-
-
 def parse_max_memory(text: str | None) -> float | str | None:
     """``None`` (check only), ``"auto"`` (fit what is available) or a budget in MB (``4000``,
     ``4000MB``, ``4GB``). ValueError otherwise."""

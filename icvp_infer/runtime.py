@@ -21,7 +21,8 @@ import numpy as np
 from .backends import open_engine, resolve_backend
 from .errors import InputError, MemoryLimitError, ModelError, ProviderUnavailableError, one_line
 from .io import decode_image, rgb_layout, to_rgb_float
-from .memory import available_mb, rule_for
+from .limits import available_mb, usable_cpus
+from .memory import rule_for
 from .metadata import ModelInfo
 from .models import check_model_file
 
@@ -265,31 +266,6 @@ class StereoMatcher:
                 raise InputError(f"scale must be from {SCALE_RANGE[0]:g} to {SCALE_RANGE[1]:g}, got {scale}")
             return max(1, round(h * scale)), max(1, round(w * scale))
         return h, w
-
-
-#: A container's CPU quota: cgroup v2's "QUOTA PERIOD" file, and v1's quota and period files.
-CGROUP_CPU_MAX = "/sys/fs/cgroup/cpu.max"
-CGROUP_V1_CPU_QUOTA = ("/sys/fs/cgroup/cpu/cpu.cfs_quota_us", "/sys/fs/cgroup/cpu/cpu.cfs_period_us")
-
-
-def usable_cpus() -> int:
-    """CPUs this process may use, at least 1: its affinity mask (which taskset, Slurm and
-    cpusets narrow), and a container's CPU quota (``docker --cpus``, Kubernetes limits)
-    rounded up."""
-    try:
-        cpus = len(os.sched_getaffinity(0))
-    except AttributeError:  # macOS, Windows
-        cpus = os.cpu_count() or 1
-    try:
-        quota, period = Path(CGROUP_CPU_MAX).read_text().split()[:2]
-    except (OSError, ValueError):
-        try:
-            quota, period = (Path(f).read_text().strip() for f in CGROUP_V1_CPU_QUOTA)
-        except OSError:
-            quota, period = "max", "1"
-    if quota.isdigit() and period.isdigit() and int(period) > 0:  # "max" or v1's "-1": no quota
-        cpus = min(cpus, math.ceil(int(quota) / int(period)))
-    return max(1, cpus)
 
 
 def _graph_problem(inputs: dict[str, tuple[str, list]], outputs: dict[str, list]) -> str | None:

@@ -21,7 +21,7 @@ import pytest
 from typer.testing import CliRunner
 
 import icvp_infer.runtime as runtime
-from icvp_infer import StereoMatcher
+from icvp_infer import StereoMatcher, limits
 from icvp_infer import io as sio
 from icvp_infer.errors import ImageError, InputError, MemoryLimitError, ModelError
 from icvp_infer.memory import parse_max_memory
@@ -334,29 +334,69 @@ def test_pairs_smaller_than_the_model_are_refused(tmp_path, model, reference_onn
 
 def test_more_threads_than_cpus_are_capped_with_a_warning(reference_onnx, monkeypatch):
     """ONNX Runtime starts every thread it is given: 10000 of them spun on two cores for minutes."""
-    assert 1 <= runtime.usable_cpus() <= (os.cpu_count() or 1)
+    assert 1 <= limits.usable_cpus() <= (os.cpu_count() or 1)
     monkeypatch.setattr(runtime, "usable_cpus", lambda: 2)
     with pytest.warns(RuntimeWarning, match="10000 threads are more than the 2 CPUs this process may use; using 2"):
         m = StereoMatcher(reference_onnx["general"], providers=["cpu"], threads=10000)
     assert m._engine.session.get_session_options().intra_op_num_threads == 2
 
 
-@pytest.mark.parametrize("cpu_max,v1,expected", [
-    ("150000 100000\n", None, 2), ("max 100000\n", None, None), (None, ("50000", "100000"), 1),
-    (None, ("-1", "100000"), None), (None, None, None),
+def fake_cgroups(tmp_path: Path, monkeypatch, version: str, own: str, files: dict[str, str]) -> None:
+    """A cgroup tree: the process's group ``own`` (its /proc/self/cgroup path) and ``files``
+    ({path under the cgroup root: content}; v1 paths start with the controller)."""
+    root = tmp_path / "cgroup"
+    root.mkdir()
+    if version == "v2":
+        (root / "cgroup.controllers").write_text("cpu memory\n")
+        (tmp_path / "proc").write_text(f"0::{own}\n")
+    else:
+        (root / "cpu").mkdir()
+        (root / "memory").mkdir()
+        (tmp_path / "proc").write_text(f"5:memory:{own}\n4:cpu,cpuacct:{own}\n1:name=systemd:/\n0::/\n")
+    for name, content in files.items():
+        (root / name).parent.mkdir(parents=True, exist_ok=True)
+        (root / name).write_text(content)
+    monkeypatch.setattr(limits, "CGROUP_ROOT", root)
+    monkeypatch.setattr(limits, "PROC_CGROUP", tmp_path / "proc")
+
+
+@pytest.mark.parametrize("version,own,files,expected", [
+    ("v2", "/", {"cpu.max": "150000 100000\n"}, 2),
+    ("v2", "/", {"cpu.max": "max 100000\n"}, None),
+    ("v2", "/", {}, None),
+    # a Slurm job: the limit is on the job's group, two levels above the step the process runs in
+    ("v2", "/system.slice/job_7/step_0", {"system.slice/job_7/cpu.max": "100000 100000\n",
+                                          "system.slice/job_7/step_0/cpu.max": "max 100000\n"}, 1),
+    ("v1", "/", {"cpu/cpu.cfs_quota_us": "50000", "cpu/cpu.cfs_period_us": "100000"}, 1),
+    ("v1", "/", {"cpu/cpu.cfs_quota_us": "-1", "cpu/cpu.cfs_period_us": "100000"}, None),
+    ("v1", "/docker/abc", {"cpu/docker/cpu.cfs_quota_us": "100000", "cpu/docker/cpu.cfs_period_us": "100000"}, 1),
+    # a container without its own cgroup namespace: its group is the root it sees
+    ("v1", "/docker/abc", {"cpu/cpu.cfs_quota_us": "100000", "cpu/cpu.cfs_period_us": "100000"}, 1),
 ])
-def test_usable_cpus_follows_a_containers_quota(tmp_path, monkeypatch, cpu_max, v1, expected):
-    """cgroup v2 ``cpu.max``, else v1's quota/period, rounded up; no quota: the affinity mask."""
+def test_usable_cpus_follows_the_cgroup_quota(tmp_path, monkeypatch, version, own, files, expected):
+    """The smallest quota on the path from the process's cgroup to the root, rounded up; no
+    quota: the affinity mask."""
     unlimited = len(os.sched_getaffinity(0))
-    files = {"max": tmp_path / "cpu.max", "quota": tmp_path / "quota", "period": tmp_path / "period"}
-    if cpu_max is not None:
-        files["max"].write_text(cpu_max)
-    if v1 is not None:
-        files["quota"].write_text(v1[0])
-        files["period"].write_text(v1[1])
-    monkeypatch.setattr(runtime, "CGROUP_CPU_MAX", str(files["max"]))
-    monkeypatch.setattr(runtime, "CGROUP_V1_CPU_QUOTA", (str(files["quota"]), str(files["period"])))
-    assert runtime.usable_cpus() == (min(expected, unlimited) if expected else unlimited)
+    fake_cgroups(tmp_path, monkeypatch, version, own, files)
+    assert limits.usable_cpus() == (min(expected, unlimited) if expected else unlimited)
+
+
+@pytest.mark.parametrize("version,own,files,expected", [
+    ("v2", "/user.slice/app", {"user.slice/memory.max": str(3 * 2**30), "user.slice/memory.current": str(2**30),
+                               "user.slice/app/memory.max": "max", "user.slice/app/memory.current": "5"}, 2048),
+    ("v2", "/", {"memory.max": "max", "memory.current": "5"}, None),
+    ("v1", "/process_api/x", {"memory/process_api/x/memory.limit_in_bytes": str(2**30),
+                              "memory/process_api/x/memory.usage_in_bytes": str(2**29),
+                              "memory/memory.limit_in_bytes": "9223372036854771712",
+                              "memory/memory.usage_in_bytes": "1"}, 512),
+])
+def test_available_memory_follows_the_cgroup_limit(tmp_path, monkeypatch, version, own, files, expected):
+    """The least memory left under a limit anywhere on the process's cgroup path, and never more
+    than the system has available."""
+    fake_cgroups(tmp_path, monkeypatch, version, own, files)
+    assert limits.cgroup_memory_left_mb() == expected
+    if expected is not None:
+        assert limits.available_mb() <= expected
 
 
 @pytest.mark.parametrize("kwargs,message", [

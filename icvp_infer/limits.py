@@ -1,0 +1,125 @@
+"""What this process may use: CPUs (affinity mask, cgroup CPU quota) and memory (RAM, cgroup
+limit, ``ulimit -v``).
+
+A cgroup limit set on any ancestor of the process's own cgroup applies to it: a Slurm job's or
+a systemd service's group sits several levels below the root, and its limit is often set on a
+parent. Both are read from the process's group up to the root, for cgroup v2 and v1.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+#: Where the cgroup hierarchies are mounted, and the file naming this process's groups.
+CGROUP_ROOT = Path("/sys/fs/cgroup")
+PROC_CGROUP = Path("/proc/self/cgroup")
+
+#: (cgroup v2 file(s), cgroup v1 controller and file(s)) of each limit.
+CPU_QUOTA_FILES = {"v2": ("cpu.max",), "v1": ("cpu", "cpu.cfs_quota_us", "cpu.cfs_period_us")}
+MEMORY_FILES = {"v2": ("memory.max", "memory.current"),
+                "v1": ("memory", "memory.limit_in_bytes", "memory.usage_in_bytes")}
+#: A v1 memory limit at or above this is the kernel's "no limit" (2**63 rounded to pages).
+NO_LIMIT_BYTES = 2**60
+
+
+def cgroup_folders(controller: str) -> tuple[str, list[Path]]:
+    """("v2" or "v1", the folders of this process's cgroup and of its ancestors, deepest
+    first) for a v1 ``controller`` (e.g. "memory"); v2 where the unified hierarchy is mounted
+    at ``CGROUP_ROOT``. Only folders that exist: inside a container without its own cgroup
+    namespace the group's path is the host's, and the container sees its group as the root."""
+    try:
+        lines = PROC_CGROUP.read_text().splitlines()
+    except OSError:
+        lines = []
+    groups = {}
+    for line in lines:  # "hierarchy-id:controller,controller:/path"
+        parts = line.split(":", 2)
+        if len(parts) == 3:
+            for name in parts[1].split(",") if parts[1] else [""]:
+                groups[name] = parts[2]
+    if (CGROUP_ROOT / "cgroup.controllers").is_file():
+        version, root, path = "v2", CGROUP_ROOT, groups.get("", "/")
+    else:
+        version, root, path = "v1", CGROUP_ROOT / controller, groups.get(controller, "/")
+    folder = root / path.lstrip("/")
+    chain = [folder, *folder.parents][:len(folder.relative_to(root).parts) + 1]  # up to the root
+    return version, [f for f in chain if f.is_dir()]
+
+
+def _read_limits(files: dict[str, tuple[str, ...]]) -> list[tuple[str, ...]]:
+    """The whitespace-separated fields of the limit's files, one tuple per cgroup folder that
+    has them all, deepest first."""
+    version, folders = cgroup_folders(files["v1"][0])
+    names = files["v2"] if version == "v2" else files["v1"][1:]
+    found = []
+    for folder in folders:
+        try:
+            found.append(tuple(field for name in names for field in (folder / name).read_text().split()))
+        except OSError:
+            continue
+    return found
+
+
+def cgroup_cpu_quota() -> float | None:
+    """The smallest CPU quota on the process's cgroup path, in CPUs (``docker --cpus``,
+    Kubernetes limits); None without one."""
+    quotas = []
+    for fields in _read_limits(CPU_QUOTA_FILES):
+        if len(fields) >= 2 and fields[0].isdigit() and fields[1].isdigit() and int(fields[1]) > 0:
+            quotas.append(int(fields[0]) / int(fields[1]))  # v2 "max" and v1 "-1": no quota
+    return min(quotas) if quotas else None
+
+
+def cgroup_memory_left_mb() -> float | None:
+    """The least memory left under a limit on the process's cgroup path (limit less usage of
+    that group), in MB; None without one."""
+    left = []
+    for fields in _read_limits(MEMORY_FILES):
+        if len(fields) >= 2 and fields[0].isdigit() and fields[1].isdigit() and int(fields[0]) < NO_LIMIT_BYTES:
+            left.append((int(fields[0]) - int(fields[1])) / 2**20)
+    return min(left) if left else None
+
+
+def usable_cpus() -> int:
+    """CPUs this process may use, at least 1: its affinity mask (which taskset, Slurm and
+    cpusets narrow), and the cgroup CPU quota rounded up."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # macOS, Windows
+        cpus = os.cpu_count() or 1
+    quota = cgroup_cpu_quota()
+    if quota is not None:
+        cpus = min(cpus, math.ceil(quota))
+    return max(1, cpus)
+
+
+def available_mb() -> float | None:
+    """Memory this process may still take, in MB: the least of the system's available memory,
+    the memory left under a cgroup limit, and the address-space limit (``ulimit -v``) less the
+    address space in use. None where none of them can be read."""
+    import resource
+
+    limits: list[float] = []
+    meminfo = _read_kib("/proc/meminfo", "MemAvailable:")
+    if meminfo is not None:
+        limits.append(meminfo / 1024)
+    cgroup = cgroup_memory_left_mb()
+    if cgroup is not None:
+        limits.append(cgroup)
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    if soft != resource.RLIM_INFINITY:
+        used = _read_kib("/proc/self/status", "VmSize:") or 0.0
+        limits.append((soft / 1024 - used) / 1024)
+    return min(limits) if limits else None
+
+
+def _read_kib(path: str, field: str) -> float | None:
+    try:
+        for line in open(path):
+            if line.startswith(field):
+                return float(line.split()[1])
+    except (OSError, ValueError, IndexError):
+        pass
+    return None

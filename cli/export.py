@@ -9,6 +9,7 @@ from typing import Annotated
 import typer
 
 from icvp_infer.config import MAX_DISP_MULTIPLE, PRESETS, check_max_disp
+from icvp_infer.errors import MemoryLimitError
 
 from .common import fail, make_app, number, one_line, run_app
 
@@ -74,7 +75,7 @@ def main(
             trained, digest = True, sha256_file(checkpoint)
         report = export_onnx(model, output, opset=opset, fp16=fp16, verify=verify, tolerance=tolerance,
                              trained=trained, source_sha256=digest)
-    except (CheckpointError, ExportError) as exc:
+    except (CheckpointError, ExportError, MemoryLimitError) as exc:
         fail(PROG, one_line(exc))
     except Exception as exc:  # anything unforeseen still ends as one line
         fail(PROG, f"{type(exc).__name__}: {one_line(exc)}")

@@ -22,9 +22,10 @@ from torch import nn
 
 from icvp_infer import __version__
 from icvp_infer import metadata as meta
-from icvp_infer.config import GraphOptions
-from icvp_infer.errors import one_line
+from icvp_infer.config import MAX_DISP_MULTIPLE, GraphOptions
+from icvp_infer.errors import MemoryLimitError, one_line
 from icvp_infer.io import sha256_file  # noqa: F401  (re-exported by icvp_infer.export)
+from icvp_infer.limits import available_mb
 
 from .model import ICVP
 
@@ -47,6 +48,38 @@ FP32_OPS = ["Resize", "ReduceSum", "Mul", "Div", "Add", "Sub", "Gather"]
 #: OpenVINO f32 at 96x144, 1.9 px under ONNX Runtime at 144x96, each at 1 pixel of 13,824).
 #: A wrong graph moves most pixels.
 NEAR_TIE_FRACTION = 1e-3
+
+
+#: Peak MB of ``export_onnx`` with validation (tracing, then ``verify_onnx``'s float64 reference
+#: and every engine), ``base + per_disp * max_disp``: the cost volumes grow with the max
+#: disparity. Measured per preset with ``icvp-export --random-init P --max-disp D`` at D = 192
+#: and 768 (2-core AMD EPYC, torch 2.13 CPU); another config takes the largest of each.
+EXPORT_MEMORY_MB = {"paper": (994.0, 6.99), "general": (565.0, 7.23), "small": (543.0, 6.02), "tiny": (501.0, 4.91)}
+#: The same without validation (tracing only; paper: 1178 and 2062 MB at D = 192 and 768).
+TRACE_MEMORY_MB = (884.0, 1.54)
+
+
+def export_memory_mb(preset: str, max_disp: int, verify: bool = True) -> float:
+    """Estimated peak MB of exporting a ``preset`` network at ``max_disp`` (see EXPORT_MEMORY_MB)."""
+    if not verify:
+        base, per_disp = TRACE_MEMORY_MB
+    else:
+        base, per_disp = EXPORT_MEMORY_MB.get(preset, tuple(max(r[i] for r in EXPORT_MEMORY_MB.values())
+                                                           for i in range(2)))
+    return base + per_disp * max_disp
+
+
+def check_export_memory(preset: str, max_disp: int, verify: bool = True) -> None:
+    """MemoryLimitError, naming the largest max disparity that fits, when exporting would need
+    more memory than this process may use (a mistyped ``--max-disp 4800`` needs about 35 GB)."""
+    need, budget = export_memory_mb(preset, max_disp, verify), available_mb()
+    if budget is None or need <= budget:
+        return
+    fits = [d for d in range(MAX_DISP_MULTIPLE, max_disp, MAX_DISP_MULTIPLE) if export_memory_mb(preset, d, verify)
+            <= budget]
+    hint = f"; max disparity {fits[-1]} or less fits" if fits else ""
+    raise MemoryLimitError(f"exporting the {preset} network at max disparity {max_disp} needs about {need:.0f} MB; "
+                           f"{budget:.0f} MB available{hint}")
 
 
 class ExportError(RuntimeError):
@@ -336,10 +369,12 @@ def export_onnx(model: ICVP, output: str | os.PathLike[str], *, opset: int = DEF
                 trained: bool = True, source_sha256: str = "none",
                 extra_metadata: dict[str, str] | None = None) -> ExportReport:
     """Export ``model`` to ``output`` atomically: nothing is left there unless the export
-    (and, by default, validation on every engine, see ``verify_onnx``) succeeded.
+    (and, by default, validation on every engine, see ``verify_onnx``) succeeded. A model whose
+    export would not fit the memory this process may use raises MemoryLimitError first.
     ``tolerance`` defaults to a max of 5e-3 px (fp32) or a mean of 0.2 px (fp16)."""
     output = Path(output)
     _check_writable(output)
+    check_export_memory(model.cfg.name, model.max_disp, verify)
     precision = "fp16" if fp16 else "fp32"
     tolerance = tolerance if tolerance is not None else (0.2 if fp16 else 5e-3)
     report = ExportReport(output, model.cfg.name, model.max_disp, opset, precision, trained,

@@ -211,6 +211,38 @@ def test_cli_errors(tmp_path, args, message):
     assert not list(tmp_path.glob(".icvp-export-*"))
 
 
+def test_cli_export_beyond_memory_is_refused_before_tracing(tmp_path, monkeypatch):
+    """A mistyped --max-disp (4800 for 480) would take about 35 GB; it is refused at once, with
+    the largest max disparity that fits, and nothing is written."""
+    from icvp_infer.export import onnx_export
+
+    monkeypatch.setattr(onnx_export, "available_mb", lambda: 4000.0)
+    monkeypatch.setattr(onnx_export, "_trace", lambda *a: pytest.fail("traced"))
+    result = runner.invoke(app, [str(FIXTURES / "paper_small.pt"), "--max-disp", "4800",
+                                 "-o", str(tmp_path / "m.onnx")])
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    fits = int(result.output.split("max disparity ")[-1].split()[0])
+    assert "at max disparity 4800 needs about" in result.output and "4000 MB available" in result.output
+    preset = result.output.split("exporting the ")[1].split()[0]
+    assert onnx_export.export_memory_mb(preset, fits) <= 4000 < onnx_export.export_memory_mb(preset, fits + 48)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_export_memory_rule_covers_a_measured_export(tmp_path):
+    """The rule holds off its measured points: the peak of a real export (the tiny preset, max
+    disparity 96, in a fresh process) is within 15 % above its estimate (983 against 972 MB on
+    the EPYC that measured the rule) and more than half of it."""
+    code = ("import resource, sys; from icvp_infer.export import build_model, export_onnx; "
+            "export_onnx(build_model('tiny', max_disp=96), sys.argv[1], trained=False); "
+            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)")
+    proc = subprocess.run([sys.executable, "-c", code, str(tmp_path / "t.onnx")], capture_output=True, text=True,
+                          check=True)
+    from icvp_infer.export.onnx_export import export_memory_mb
+
+    peak, estimate = float(proc.stdout.split()[-1]), export_memory_mb("tiny", 96)
+    assert 0.5 * estimate < peak <= 1.15 * estimate, (peak, estimate)
+
+
 def test_console_script_usage_error_is_one_line(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "icvp_infer.cli.export", "--variant", "huge", "-o",
                            str(tmp_path / "m.onnx")], capture_output=True, text=True)

@@ -176,6 +176,27 @@ def export_for_engine(model: Model, max_disp: int, fp16: bool, cache: Path) -> P
     return path
 
 
+def memory_floor_problem(backend: str, height: int, width: int, max_disp: int) -> str | None:
+    """Why a CPU row cannot fit the memory this process may use, or None: the smallest preset's
+    measured peak on the row's engine (ONNX Runtime's for the eager torch rows, which peak
+    higher) already exceeds it. A floor, so no row that might fit is skipped; GPU rows: None."""
+    from icvp_infer.backends import openvino_precision, resolve_backend
+    from icvp_infer.limits import available_mb
+    from icvp_infer.memory import rule_for
+    from icvp_infer.runtime import Padding
+
+    spec = BACKENDS[backend]
+    if spec.gpu:
+        return None
+    engine = "onnxruntime" if spec.kind == "torch" else resolve_backend(spec.providers).engine
+    precision = openvino_precision(spec.precision) if engine == "openvino" else "fp32"
+    rule, budget = rule_for(None, engine, precision, bound="lower"), available_mb()
+    if rule is None or budget is None:
+        return None
+    need = rule.estimate_mb(*Padding(height, width, PAD_MULTIPLE).padded, max_disp)
+    return f"needs at least {need:.0f} MB; {budget:.0f} MB available" if need > budget else None
+
+
 def measure(model: Model, backend: str, resolution: str, settings: Settings, cache: Path) -> Row:
     """One row, measured by the worker in a fresh process."""
     row = Row(model.label, backend, resolution, precision="fp16" if settings.fp16 else "fp32")
@@ -187,6 +208,10 @@ def measure(model: Model, backend: str, resolution: str, settings: Settings, cac
         row.status, row.reason = "skipped", reason
         return row
     h, w = parse_size(resolution, "--resolution")
+    reason = memory_floor_problem(backend, h, w, settings.max_disp)
+    if reason:
+        row.status, row.reason = "skipped", reason
+        return row
     cmd = [sys.executable, "-m", "icvp_infer.benchmarks.worker", "--backend", backend, "--height", str(h),
            "--width", str(w), "--pad-multiple", str(PAD_MULTIPLE), "--runs", str(settings.runs),
            "--warmup", str(settings.warmup), "--max-disp", str(settings.max_disp),

@@ -111,6 +111,12 @@ def resolve_backend(requested: str | Sequence[str] | None, strict: bool = False)
     return choice
 
 
+def openvino_precision(precision: str) -> str:
+    """The precision OpenVINO runs for a requested one: ``auto`` is bf16 where the CPU computes
+    it natively, else f32."""
+    return ("bf16" if cpu_has_native_bf16() else "f32") if precision == "auto" else precision
+
+
 @cache
 def cpu_has_native_bf16() -> bool:
     """True where OpenVINO's CPU plugin computes bf16 in hardware (AVX512-BF16 or AMX)."""
@@ -166,7 +172,7 @@ class OpenVinoEngine:
         self.inputs = {p.get_any_name(): (_ov_type(p.get_element_type()), _ov_shape(p.get_partial_shape()))
                        for p in self.model.inputs}
         self.outputs = {p.get_any_name(): _ov_shape(p.get_partial_shape()) for p in self.model.outputs}
-        self.precision = ("bf16" if cpu_has_native_bf16() else "f32") if precision == "auto" else precision
+        self.precision = openvino_precision(precision)
         self.config = {"INFERENCE_PRECISION_HINT": self.precision, "PERFORMANCE_HINT": "LATENCY"}
         if threads:
             self.config["INFERENCE_NUM_THREADS"] = int(threads)

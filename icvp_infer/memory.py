@@ -38,10 +38,11 @@ def _rules() -> dict[str, dict]:
     return json.loads(RULES_PATH.read_text()) if RULES_PATH.is_file() else {}
 
 
-def rule_for(variant: str, engine: str, precision: str) -> MemoryRule | None:
-    """The measured rule of a preset on an engine; for other configurations the largest of the
-    presets' rules on that engine (an upper bound for anything not wider than ``paper`` or
-    ``general``); None where nothing was measured (GPU providers)."""
+def rule_for(variant: str | None, engine: str, precision: str, bound: str = "upper") -> MemoryRule | None:
+    """The measured rule of a preset on an engine; for other configurations (``variant`` None
+    or not a preset) the largest of the presets' rules on that engine (an upper bound for
+    anything not wider than ``paper`` or ``general``), or with ``bound="lower"`` the smallest
+    (a floor: no preset peaks below it). None where nothing was measured (GPU providers)."""
     key = engine_key(engine, precision)
     rules = {k.split("/")[0]: v for k, v in _rules().items() if k.endswith("/" + key)}
     if not rules:
@@ -49,7 +50,8 @@ def rule_for(variant: str, engine: str, precision: str) -> MemoryRule | None:
     fields = ("base_mb", "mb_per_mpx", "mb_per_mpx_disp")
     if variant in rules:
         return MemoryRule(*(rules[variant][f] for f in fields))
-    return MemoryRule(*(max(r[f] for r in rules.values()) for f in fields))
+    pick = max if bound == "upper" else min
+    return MemoryRule(*(pick(r[f] for r in rules.values()) for f in fields))
 
 
 def parse_max_memory(text: str | None) -> float | str | None:

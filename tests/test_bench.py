@@ -62,6 +62,29 @@ def test_a_failed_row_is_reported_and_exits_1(tmp_path):
     assert status == {"broken.onnx": "failed", "tiny": "ok"}
 
 
+def test_a_row_beyond_memory_is_skipped_before_it_runs(tmp_path, monkeypatch):
+    """A 20000x20000 row took 18.8 GB and 44 s to fail; now the engines' smallest measured rule
+    skips it at once, and a row that fits still runs."""
+    import icvp_infer.benchmarks.bench as bench
+    import icvp_infer.limits as limits
+
+    monkeypatch.setattr(limits, "available_mb", lambda: 3000.0)
+    ran = []
+    real_run = bench.subprocess.run
+    monkeypatch.setattr(bench.subprocess, "run", lambda cmd, **kw: ran.append(cmd) or real_run(cmd, **kw))
+    out = tmp_path / "r.json"
+    r = CliRunner().invoke(app, ["--variant", "tiny", "--backend", "ort-cpu", "--backend", "torch-cpu",
+                                 "--resolution", "20000x20000", "--resolution", "48x96", "--runs", "1",
+                                 "--warmup", "0", "--json", str(out)])
+    assert r.exit_code == 0, r.output
+    rows = {(row["backend"], row["resolution"]): row for row in json.loads(out.read_text())["rows"]}
+    for backend in ("ort-cpu", "torch-cpu"):
+        big = rows[(backend, "20000x20000")]
+        assert big["status"] == "skipped" and "needs at least" in big["reason"]
+        assert "3000 MB available" in big["reason"] and rows[(backend, "48x96")]["status"] == "ok"
+    assert [cmd[cmd.index("--height") + 1] for cmd in ran if "--height" in cmd] == ["48", "48"]  # only those
+
+
 def test_outputs_and_ground_truth_are_checked_before_measuring(tmp_path):
     """Each refusal comes before any row is measured (no row's progress line on stderr)."""
     runner = CliRunner()

@@ -39,7 +39,8 @@ def main(
     baseline: Annotated[Baseline | None, typer.Option(
         help="Also run OpenCV StereoSGBM (raw and hole-filled) through the same pipeline.")] = None,
     sgbm_disparities: Annotated[int | None, typer.Option(
-        min=16, help="SGBM disparity range (default: tightest multiple of 16 covering each pair's ground truth).")]
+        min=16, help="SGBM disparity range, rounded up to a multiple of 16 and below the image width "
+                    "(default: the tightest multiple of 16 covering each pair's ground truth).")]
     = None,
     only_baseline: Annotated[bool, typer.Option("--only-baseline", help="Skip the network.")] = False,
     limit: Annotated[int | None, typer.Option(min=1, help="Evaluate the first N pairs.")] = None,

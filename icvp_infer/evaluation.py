@@ -37,16 +37,23 @@ class SGBMSettings:
 
 
 def sgbm_disparity(left: np.ndarray, right: np.ndarray, num_disparities: int, block_size: int = 5) -> np.ndarray:
-    """OpenCV SGBM on an RGB pair; (H, W) float32 px with inf where SGBM gives no value."""
+    """OpenCV SGBM on an RGB pair; (H, W) float32 px with inf where SGBM gives no value.
+    ``num_disparities`` is rounded up to a multiple of 16 and must stay below the width
+    (InputError); OpenCV's own errors become one-line RuntimeErrors."""
     import cv2
 
     nd = int(np.ceil(num_disparities / 16) * 16)
+    if nd >= left.shape[1]:
+        raise InputError(f"SGBM disparity range {nd} is not below the image width {left.shape[1]}")
     sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=nd, blockSize=block_size,
                                  P1=8 * 3 * block_size**2, P2=32 * 3 * block_size**2, disp12MaxDiff=1,
                                  uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
                                  mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
     to_u8 = lambda x: np.clip(x, 0, 255).astype(np.uint8)[:, :, ::-1].copy()  # noqa: E731  (BGR for OpenCV)
-    raw = sgbm.compute(to_u8(left), to_u8(right)).astype(np.float32) / 16.0
+    try:
+        raw = sgbm.compute(to_u8(left), to_u8(right)).astype(np.float32) / 16.0
+    except cv2.error as exc:  # not a Python error type: it would escape the batch as a traceback
+        raise RuntimeError(f"OpenCV SGBM failed: {one_line(exc)}") from None
     raw[raw < 0] = np.inf
     return raw
 

@@ -141,6 +141,28 @@ def test_a_bad_ground_truth_fails_its_pair_and_the_others_go_on(tmp_path):
     assert [p["name"] for p in scored] == ["good"]
 
 
+def test_an_sgbm_range_beyond_the_width_fails_its_pair_in_one_line(tmp_path, monkeypatch):
+    """--sgbm-disparities 100000 made OpenCV raise cv2.error (not a Python error type), which
+    escaped as a traceback; now it is the pair's one-line failure, as is any OpenCV error."""
+    from icvp_infer.evaluation import sgbm_disparity
+
+    _pair(tmp_path / "a", ("left.png", "right.png"))
+    sio.write_pfm(tmp_path / "a/disp.pfm", _gt())
+    r = runner.invoke(app, ["--dataset", "folder", "--root", str(tmp_path), "--baseline", "sgbm", "--only-baseline",
+                            "--sgbm-disparities", "100000"])
+    assert r.exit_code == 1 and "Traceback" not in r.output
+    assert r.output.count("failed: a: SGBM disparity range 100000 is not below the image width 30") == 2
+
+    class Broken:
+        def compute(self, left, right):
+            raise cv2.error("OpenCV(5.1.0) alloc.cpp:73: error: (-4:Insufficient memory) Failed to allocate")
+
+    monkeypatch.setattr(cv2, "StereoSGBM_create", lambda **kw: Broken())
+    image = np.zeros((20, 30, 3), np.float32)
+    with pytest.raises(RuntimeError, match=r"OpenCV SGBM failed: .*Insufficient memory"):
+        sgbm_disparity(image, image, 16)
+
+
 def test_reader_errors(tmp_path):
     with pytest.raises(FileNotFoundError):
         list(iter_dataset("folder", tmp_path / "none"))

@@ -174,6 +174,10 @@ class OpenVinoEngine:
         self.outputs = {p.get_any_name(): _ov_shape(p.get_partial_shape()) for p in self.model.outputs}
         self.precision = openvino_precision(precision)
         self.config = {"INFERENCE_PRECISION_HINT": self.precision, "PERFORMANCE_HINT": "LATENCY"}
+        if self.precision == "bf16" and not cpu_has_native_bf16():
+            warnings.warn("bf16 asked for, but this CPU computes no bf16 natively (no avx512_bf16 or amx_bf16): "
+                          "OpenVINO runs f32 instead", RuntimeWarning, stacklevel=4)
+            self.precision = "f32"  # what OpenVINO's CPU plugin does; read back from each compiled model
         if threads:
             self.config["INFERENCE_NUM_THREADS"] = int(threads)
         self.providers = ["OpenVINO CPU"]
@@ -187,6 +191,7 @@ class OpenVinoEngine:
             self._compiled.pop(next(iter(self._compiled)))
         self.model.reshape({"left": list(shape), "right": list(shape)})
         compiled = self.core.compile_model(self.model, "CPU", self.config)
+        self.precision = compiled.get_property("INFERENCE_PRECISION_HINT").get_type_name()  # what runs
         self._compiled[shape] = compiled.create_infer_request()
         return self._compiled[shape]
 

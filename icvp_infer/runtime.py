@@ -109,10 +109,15 @@ class StereoMatcher:
             raise ModelError(f"{self.model_path}: not an ICVP graph: {problem}")
         self.engine: str = self._engine.engine
         self.providers: list[str] = list(self._engine.providers)
-        self.precision: str = self._engine.precision
         self.max_memory = max_memory
         cpu = self.engine == "openvino" or self.providers[0] == "CPUExecutionProvider"
         self.memory_rule = rule_for(self.info.variant, self.engine, self.precision) if cpu else None
+
+    @property
+    def precision(self) -> str:
+        """What runs: ``fp32``/``fp16`` (ONNX Runtime, the graph's own), ``f32`` or ``bf16``
+        (OpenVINO; read back from the compiled model once a pair has run)."""
+        return self._engine.precision
 
     def describe(self) -> str:
         """One line: engine, providers and precision, e.g. ``openvino (OpenVINO CPU), bf16``."""

@@ -74,6 +74,25 @@ def test_auto_precision_follows_the_cpu(reference_onnx, monkeypatch):
     assert m.describe() == "openvino (OpenVINO CPU), f32"
 
 
+def test_precision_reported_is_what_openvino_runs(reference_onnx, reference_pair):
+    """bf16 on a CPU without native bf16 ran f32 while the matcher said bf16 (OpenVINO ignores the
+    hint there): it now warns and says f32; on a bf16 CPU it says bf16. Either way ``precision``
+    is the compiled model's own after a pair has run."""
+    left, right = reference_pair
+    if backends.cpu_has_native_bf16():
+        m = StereoMatcher(reference_onnx["general"], providers=["openvino"], precision="bf16")
+        expected = "bf16"
+    else:
+        with pytest.warns(RuntimeWarning, match="no bf16 natively .*OpenVINO runs f32 instead"):
+            m = StereoMatcher(reference_onnx["general"], providers=["openvino"], precision="bf16")
+        expected = "f32"
+    assert m.precision == expected
+    m.predict(left, right)
+    compiled = m._engine.core.compile_model(m._engine.model, "CPU", m._engine.config)
+    assert m.precision == expected == compiled.get_property("INFERENCE_PRECISION_HINT").get_type_name()
+    assert m.describe().endswith(f", {expected}")
+
+
 def test_precision_errors(reference_onnx):
     with pytest.raises(ValueError, match="needs the openvino provider"):
         StereoMatcher(reference_onnx["paper"], providers=["cpu"], precision="bf16")

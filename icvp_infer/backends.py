@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import threading
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -182,6 +183,7 @@ class OpenVinoEngine:
             self.config["INFERENCE_NUM_THREADS"] = int(threads)
         self.providers = ["OpenVINO CPU"]
         self._compiled: dict[tuple[int, ...], object] = {}
+        self._lock = threading.Lock()  # an infer request runs one inference at a time
 
     def _request(self, shape: tuple[int, ...]):
         if shape in self._compiled:
@@ -196,9 +198,12 @@ class OpenVinoEngine:
         return self._compiled[shape]
 
     def run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        request = self._request(tuple(left.shape))
-        request.infer({"left": left, "right": right})
-        return np.array(request.get_tensor("disparity").data, copy=True)
+        """Thread-safe: calls from several threads run one after another (two at once had
+        failed with "Infer Request is busy")."""
+        with self._lock:
+            request = self._request(tuple(left.shape))
+            request.infer({"left": left, "right": right})
+            return np.array(request.get_tensor("disparity").data, copy=True)
 
 
 def session_options(threads: int | None = None):

@@ -93,6 +93,33 @@ def test_precision_reported_is_what_openvino_runs(reference_onnx, reference_pair
     assert m.describe().endswith(f", {expected}")
 
 
+@pytest.mark.parametrize("provider", ["openvino", "cpu"])
+def test_one_matcher_shared_by_threads(reference_onnx, reference_pair, provider):
+    """A matcher shared by two threads (two camera callbacks) gives each its own right answer;
+    OpenVINO had failed half the calls with "Infer Request is busy"."""
+    import threading
+
+    left, right = reference_pair
+    m = StereoMatcher(reference_onnx["general"], providers=[provider])
+    pairs = [(left, right), (np.ascontiguousarray(right[:, ::-1]), np.ascontiguousarray(left[:, ::-1]))]
+    expected = [m.predict(*pair) for pair in pairs]
+    outcomes: list[object] = []
+
+    def work(index: int) -> None:
+        for _ in range(4):
+            try:
+                outcomes.append(np.array_equal(m.predict(*pairs[index]), expected[index]))
+            except Exception as exc:  # noqa: BLE001  (the failure is the finding)
+                outcomes.append(repr(exc))
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in (0, 1)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert outcomes == [True] * 8
+
+
 def test_precision_errors(reference_onnx):
     with pytest.raises(ValueError, match="needs the openvino provider"):
         StereoMatcher(reference_onnx["paper"], providers=["cpu"], precision="bf16")

@@ -5,12 +5,22 @@ from __future__ import annotations
 import math
 import signal
 import sys
+import warnings
 from collections.abc import Callable
 from typing import NoReturn
 
 import typer
 
 from icvp_infer.errors import one_line  # noqa: F401  (re-exported for the CLIs)
+
+#: --max-memory of icvp-infer and icvp-eval (parsed by ``icvp_infer.memory.parse_max_memory``).
+MAX_MEMORY_HELP = ("Default: a pair whose estimated peak memory does not fit the available memory fails with the "
+                   "scale to use. auto: downscale such pairs to fit (with a warning); N or NGB: the same within N MB.")
+
+
+def warnings_as_lines(program: str) -> None:
+    """Show Python warnings as ``PROGRAM: warning: MESSAGE`` on stderr, without the source line."""
+    warnings.showwarning = lambda message, *_, **__: typer.echo(f"{program}: warning: {message}", err=True)
 
 
 def fail(program: str, message: str, code: int = 1) -> NoReturn:

@@ -18,7 +18,7 @@ from icvp_infer.datasets import DATASETS
 from icvp_infer.evaluation import SUBMISSION_LAYOUTS
 from icvp_infer.runtime import SCALE_RANGE
 
-from .common import fail, make_app, number, one_line, run_app
+from .common import MAX_MEMORY_HELP, fail, make_app, number, one_line, run_app, warnings_as_lines
 
 PROG = "icvp-eval"
 app = make_app(__doc__)
@@ -51,6 +51,7 @@ def main(
     scale: Annotated[float | None, typer.Option(
         parser=number(*SCALE_RANGE), metavar="FLOAT",
         help=f"Resize pairs by this factor ({SCALE_RANGE[0]:g} to {SCALE_RANGE[1]:g}) before matching.")] = None,
+    max_memory: Annotated[str | None, typer.Option(help=MAX_MEMORY_HELP)] = None,
     json_path: Annotated[Path | None, typer.Option("--json", help="Write per-pair and mean metrics.")] = None,
     submission: Annotated[Submission | None, typer.Option(help="Also write predictions in this layout.")] = None,
     submission_dir: Annotated[Path, typer.Option(help="Folder for --submission.")] = Path("submission"),
@@ -63,13 +64,19 @@ def main(
     from icvp_infer.errors import InputError, UsageError
     from icvp_infer.evaluation import SGBMSettings, evaluate, markdown_table, onnx_matcher, sgbm_matcher
     from icvp_infer.io import atomic_write
+    from icvp_infer.memory import parse_max_memory
     from icvp_infer.models import resolve_model
 
+    warnings_as_lines(PROG)
     if only_baseline and baseline is None:
         fail(PROG, "nothing to evaluate: --only-baseline needs --baseline sgbm", 2)
     try:  # options and outputs first: a bad option or a failure to write must not come after the work
         if provider:
             provider_names(provider)
+        try:
+            budget = parse_max_memory(max_memory)
+        except ValueError as exc:
+            raise UsageError(f"--{exc}") from None
         if not only_baseline:
             model_path, _ = resolve_model(model)
         if json_path is not None:
@@ -87,7 +94,7 @@ def main(
     methods = {}
     if not only_baseline:
         try:
-            matcher, sm = onnx_matcher(model_path, provider, scale=scale)
+            matcher, sm = onnx_matcher(model_path, provider, max_memory=budget, scale=scale)
         except (ModelError, ValueError) as exc:
             fail(PROG, one_line(exc))
         methods[f"ICVP {sm.info.variant} ({Path(model_path).name})"] = (matcher, True)

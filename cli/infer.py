@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import enum
 import sys
-import warnings
 from pathlib import Path
 from typing import Annotated
 
@@ -17,7 +16,7 @@ import typer
 from icvp_infer.backends import PRECISIONS
 from icvp_infer.runtime import SCALE_RANGE
 
-from .common import fail, make_app, number, one_line, run_app
+from .common import MAX_MEMORY_HELP, fail, make_app, number, one_line, run_app, warnings_as_lines
 
 PROG = "icvp-infer"
 app = make_app(__doc__)
@@ -64,10 +63,7 @@ def main(
     color_range: Annotated[str | None, typer.Option(
         help="Colour range MIN:MAX in px (default 0:max disparity of the model).")] = None,
     fmt: Annotated[str, typer.Option("--format", help="Output format in batch mode: pfm, png or npy.")] = "pfm",
-    max_memory: Annotated[str | None, typer.Option(
-        help="Default: a pair whose estimated peak memory does not fit the available memory fails with the "
-             "scale to use. auto: downscale such pairs to fit (with a warning); N or NGB: the same within N MB.")]
-    = None,
+    max_memory: Annotated[str | None, typer.Option(help=MAX_MEMORY_HELP)] = None,
     calib: Annotated[Path | None, typer.Option(
         help="Calibration for --depth / --ply: a Middlebury calib.txt or a KITTI calibration (P2/P3).")] = None,
     focal: Annotated[float | None, typer.Option(help="Plain calibration: focal length (px).")] = None,
@@ -115,7 +111,7 @@ def main(
     from icvp_infer.memory import parse_max_memory
     from icvp_infer.models import resolve_model
 
-    warnings.showwarning = lambda message, *_, **__: typer.echo(f"{PROG}: warning: {message}", err=True)
+    warnings_as_lines(PROG)
     try:  # every input and output is checked before the model is loaded
         model_path, source = resolve_model(model)
         if provider:

@@ -185,10 +185,12 @@ def _write_submission(submission: tuple[str, Path], name: str, pred: np.ndarray,
 
 
 def onnx_matcher(model_path: str | Path, providers: Sequence[str] | None = None, precision: str = "auto",
-                 **match_kwargs) -> tuple[Matcher, object]:
+                 max_memory: float | str | None = None, **match_kwargs) -> tuple[Matcher, object]:
+    """A ``Matcher`` running an ICVP .onnx (``StereoMatcher`` options; ``match_kwargs``: ``scale``,
+    ``size``, ``lr_check``), and the ``StereoMatcher``."""
     from .runtime import StereoMatcher
 
-    sm = StereoMatcher(model_path, providers=providers, precision=precision)
+    sm = StereoMatcher(model_path, providers=providers, precision=precision, max_memory=max_memory)
     return (lambda left, right, _gt: sm.match(left, right, **match_kwargs).disparity), sm
 
 

@@ -163,6 +163,30 @@ def test_an_sgbm_range_beyond_the_width_fails_its_pair_in_one_line(tmp_path, mon
         sgbm_disparity(image, image, 16)
 
 
+def test_eval_max_memory_auto_downscales_a_pair_beyond_memory(tmp_path, monkeypatch):
+    """icvp-eval's refusal suggested --max-memory auto, which it did not have; now it does, and
+    its warnings are one line like icvp-infer's."""
+    import icvp_infer.runtime as runtime
+    from icvp_infer import StereoMatcher
+    from icvp_infer.models import bundled_model
+
+    _pair(tmp_path / "a", ("left.png", "right.png"), size=(192, 288))
+    sio.write_pfm(tmp_path / "a/disp.pfm", _gt((192, 288)))
+    budget = StereoMatcher(bundled_model()).estimate_memory_mb(120, 180)
+    monkeypatch.setattr(runtime, "available_mb", lambda: budget)
+    args = ["--dataset", "folder", "--root", str(tmp_path)]
+    refused = runner.invoke(app, args)
+    assert refused.exit_code == 1 and "a: a 288x192 pair needs about" in refused.output
+    assert "--max-memory auto" in refused.output
+    fitted = runner.invoke(app, [*args, "--max-memory", "auto", "--json", str(tmp_path / "r.json")])
+    assert fitted.exit_code == 0, fitted.output
+    assert "icvp-eval: warning: a 288x192 pair needs about" in fitted.output and "matching at" in fitted.output
+    scored = json.loads((tmp_path / "r.json").read_text())
+    assert [p["name"] for r in scored.values() for p in r["pairs"]] == ["a"]
+    bad = runner.invoke(app, [*args, "--max-memory", "lots"])
+    assert bad.exit_code == 2 and "--max-memory must be auto or a size" in bad.output
+
+
 def test_reader_errors(tmp_path):
     with pytest.raises(FileNotFoundError):
         list(iter_dataset("folder", tmp_path / "none"))

@@ -186,9 +186,10 @@ def memory_floor_problem(backend: str, height: int, width: int, max_disp: int) -
     from icvp_infer.runtime import Padding
 
     spec = BACKENDS[backend]
-    if spec.gpu:
+    choice = None if spec.kind == "torch" else resolve_backend(spec.providers)
+    if spec.gpu or (choice is not None and not choice.on_cpu):  # "default" is CUDA where ONNX Runtime has it
         return None
-    engine = "onnxruntime" if spec.kind == "torch" else resolve_backend(spec.providers).engine
+    engine = "onnxruntime" if choice is None else choice.engine
     precision = openvino_precision(spec.precision) if engine == "openvino" else "fp32"
     rule, budget = rule_for(None, engine, precision, bound="lower"), available_mb()
     if rule is None or budget is None:

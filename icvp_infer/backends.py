@@ -60,6 +60,11 @@ class BackendChoice:
     engine: str
     ort_providers: tuple[str, ...] = ()
 
+    @property
+    def on_cpu(self) -> bool:
+        """OpenVINO (CPU), or ONNX Runtime with its CPU provider first."""
+        return self.engine == OPENVINO or self.ort_providers[:1] == ("CPUExecutionProvider",)
+
 
 def provider_names(requested: str | Sequence[str]) -> list[str]:
     """``OPENVINO`` or the ONNX Runtime provider name of each requested name, in order.

@@ -85,6 +85,21 @@ def test_a_row_beyond_memory_is_skipped_before_it_runs(tmp_path, monkeypatch):
     assert [cmd[cmd.index("--height") + 1] for cmd in ran if "--height" in cmd] == ["48", "48"]  # only those
 
 
+def test_the_memory_floor_leaves_gpu_rows_alone(monkeypatch):
+    """Where ONNX Runtime has CUDA, the default backend runs there: the CPU floor must not skip it."""
+    import icvp_infer.backends as backends
+    import icvp_infer.limits as limits
+    from icvp_infer.benchmarks.bench import memory_floor_problem
+
+    monkeypatch.setattr(limits, "available_mb", lambda: 3000.0)
+    assert "needs at least" in memory_floor_problem("default", 20000, 20000, 192)
+    cuda = backends.BackendChoice("onnxruntime", ("CUDAExecutionProvider", "CPUExecutionProvider"))
+    assert not cuda.on_cpu and backends.BackendChoice("openvino").on_cpu
+    monkeypatch.setattr(backends, "resolve_backend", lambda *a, **k: cuda)
+    assert memory_floor_problem("default", 20000, 20000, 192) is None
+    assert memory_floor_problem("torch-cuda", 20000, 20000, 192) is None
+
+
 def test_outputs_and_ground_truth_are_checked_before_measuring(tmp_path):
     """Each refusal comes before any row is measured (no row's progress line on stderr)."""
     runner = CliRunner()

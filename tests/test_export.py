@@ -230,11 +230,12 @@ def test_cli_export_beyond_memory_is_refused_before_tracing(tmp_path, monkeypatc
 
 def test_export_memory_rule_covers_a_measured_export(tmp_path):
     """The rule holds off its measured points: the peak of a real export (the tiny preset, max
-    disparity 96, in a fresh process) is within 15 % above its estimate (983 against 972 MB on
-    the EPYC that measured the rule) and more than half of it."""
-    code = ("import resource, sys; from icvp_infer.export import build_model, export_onnx; "
+    disparity 96, in a fresh process) is within 15 % above its estimate (956-983 against 972 MB
+    on the EPYC that measured the rule) and more than half of it."""
+    # VmHWM, not ru_maxrss: a forked child's ru_maxrss keeps its parent's (pytest's) peak across exec.
+    code = ("import sys; from icvp_infer.export import build_model, export_onnx; "
             "export_onnx(build_model('tiny', max_disp=96), sys.argv[1], trained=False); "
-            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)")
+            "print(next(int(l.split()[1]) for l in open('/proc/self/status') if l.startswith('VmHWM')) / 1024)")
     proc = subprocess.run([sys.executable, "-c", code, str(tmp_path / "t.onnx")], capture_output=True, text=True,
                           check=True)
     from icvp_infer.export.onnx_export import export_memory_mb

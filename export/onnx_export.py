@@ -53,7 +53,8 @@ NEAR_TIE_FRACTION = 1e-3
 #: Peak MB of ``export_onnx`` with validation (tracing, then ``verify_onnx``'s float64 reference
 #: and every engine), ``base + per_disp * max_disp``: the cost volumes grow with the max
 #: disparity. Measured per preset with ``icvp-export --random-init P --max-disp D`` at D = 192
-#: and 768 (2-core AMD EPYC, torch 2.13 CPU); another config takes the largest of each.
+#: and 768 (2-core AMD EPYC, torch 2.13 CPU), one run each; repeated exports of one model peak
+#: up to 17 % apart (tiny at D = 96: 956-1122 MB). Another config takes the largest of each.
 EXPORT_MEMORY_MB = {"paper": (994.0, 6.99), "general": (565.0, 7.23), "small": (543.0, 6.02), "tiny": (501.0, 4.91)}
 #: The same without validation (tracing only; paper: 1178 and 2062 MB at D = 192 and 768).
 TRACE_MEMORY_MB = (884.0, 1.54)

@@ -60,13 +60,17 @@ EXPORT_MEMORY_MB = {"paper": (994.0, 6.99), "general": (565.0, 7.23), "small": (
 TRACE_MEMORY_MB = (884.0, 1.54)
 
 
+def _export_rule(preset: str, verify: bool) -> tuple[float, float]:
+    """(base MB, MB per disparity) of ``export_onnx`` for ``preset`` (see EXPORT_MEMORY_MB)."""
+    if not verify:
+        return TRACE_MEMORY_MB
+    largest = (max(base for base, _ in EXPORT_MEMORY_MB.values()), max(d for _, d in EXPORT_MEMORY_MB.values()))
+    return EXPORT_MEMORY_MB.get(preset, largest)
+
+
 def export_memory_mb(preset: str, max_disp: int, verify: bool = True) -> float:
     """Estimated peak MB of exporting a ``preset`` network at ``max_disp`` (see EXPORT_MEMORY_MB)."""
-    if not verify:
-        base, per_disp = TRACE_MEMORY_MB
-    else:
-        base, per_disp = EXPORT_MEMORY_MB.get(preset, tuple(max(r[i] for r in EXPORT_MEMORY_MB.values())
-                                                           for i in range(2)))
+    base, per_disp = _export_rule(preset, verify)
     return base + per_disp * max_disp
 
 
@@ -76,9 +80,9 @@ def check_export_memory(preset: str, max_disp: int, verify: bool = True) -> None
     need, budget = export_memory_mb(preset, max_disp, verify), available_mb()
     if budget is None or need <= budget:
         return
-    fits = [d for d in range(MAX_DISP_MULTIPLE, max_disp, MAX_DISP_MULTIPLE) if export_memory_mb(preset, d, verify)
-            <= budget]
-    hint = f"; max disparity {fits[-1]} or less fits" if fits else ""
+    base, per_disp = _export_rule(preset, verify)
+    fits = int(max(budget - base, 0.0) / per_disp) // MAX_DISP_MULTIPLE * MAX_DISP_MULTIPLE
+    hint = f"; max disparity {fits} or less fits" if fits else ""
     raise MemoryLimitError(f"exporting the {preset} network at max disparity {max_disp} needs about {need:.0f} MB; "
                            f"{budget:.0f} MB available{hint}")
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Callable
 from pathlib import Path
 
 #: Where the cgroup hierarchies are mounted, and the file naming this process's groups.
@@ -48,38 +49,36 @@ def cgroup_folders(controller: str) -> tuple[str, list[Path]]:
     return version, [f for f in chain if f.is_dir()]
 
 
-def _read_limits(files: dict[str, tuple[str, ...]]) -> list[tuple[str, ...]]:
-    """The whitespace-separated fields of the limit's files, one tuple per cgroup folder that
-    has them all, deepest first."""
+def _smallest_on_path(files: dict[str, tuple[str, ...]], value: Callable[[int, int], float | None]) -> float | None:
+    """The smallest ``value(first, second)`` over the cgroup folders, deepest first, whose
+    limit files (``files``) hold two whole numbers, e.g. quota and period; None if no folder
+    has a limit (``value`` None: "max", "-1" and v1's huge "no limit" say so)."""
     version, folders = cgroup_folders(files["v1"][0])
     names = files["v2"] if version == "v2" else files["v1"][1:]
     found = []
     for folder in folders:
         try:
-            found.append(tuple(field for name in names for field in (folder / name).read_text().split()))
+            fields = [field for name in names for field in (folder / name).read_text().split()]
         except OSError:
             continue
-    return found
+        if len(fields) >= 2 and fields[0].isdigit() and fields[1].isdigit():
+            v = value(int(fields[0]), int(fields[1]))
+            if v is not None:
+                found.append(v)
+    return min(found) if found else None
 
 
 def cgroup_cpu_quota() -> float | None:
     """The smallest CPU quota on the process's cgroup path, in CPUs (``docker --cpus``,
     Kubernetes limits); None without one."""
-    quotas = []
-    for fields in _read_limits(CPU_QUOTA_FILES):
-        if len(fields) >= 2 and fields[0].isdigit() and fields[1].isdigit() and int(fields[1]) > 0:
-            quotas.append(int(fields[0]) / int(fields[1]))  # v2 "max" and v1 "-1": no quota
-    return min(quotas) if quotas else None
+    return _smallest_on_path(CPU_QUOTA_FILES, lambda quota, period: quota / period if period > 0 else None)
 
 
 def cgroup_memory_left_mb() -> float | None:
     """The least memory left under a limit on the process's cgroup path (limit less usage of
     that group), in MB; None without one."""
-    left = []
-    for fields in _read_limits(MEMORY_FILES):
-        if len(fields) >= 2 and fields[0].isdigit() and fields[1].isdigit() and int(fields[0]) < NO_LIMIT_BYTES:
-            left.append((int(fields[0]) - int(fields[1])) / 2**20)
-    return min(left) if left else None
+    return _smallest_on_path(MEMORY_FILES, lambda limit, usage: (limit - usage) / 2**20
+                             if limit < NO_LIMIT_BYTES else None)
 
 
 def usable_cpus() -> int:

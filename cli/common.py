@@ -18,6 +18,17 @@ MAX_MEMORY_HELP = ("Default: a pair whose estimated peak memory does not fit the
                    "scale to use. auto: downscale such pairs to fit (with a warning); N or NGB: the same within N MB.")
 
 
+def max_memory_option(text: str | None) -> float | str | None:
+    """--max-memory's value (None, "auto" or MB; ``parse_max_memory``), UsageError if malformed."""
+    from icvp_infer.errors import UsageError
+    from icvp_infer.memory import parse_max_memory
+
+    try:
+        return parse_max_memory(text)
+    except ValueError as exc:
+        raise UsageError(f"--{exc}") from None
+
+
 def warnings_as_lines(program: str) -> None:
     """Show Python warnings as ``PROGRAM: warning: MESSAGE`` on stderr, without the source line."""
     warnings.showwarning = lambda message, *_, **__: typer.echo(f"{program}: warning: {message}", err=True)

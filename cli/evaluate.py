@@ -18,7 +18,7 @@ from icvp_infer.datasets import DATASETS
 from icvp_infer.evaluation import SUBMISSION_LAYOUTS
 from icvp_infer.runtime import SCALE_RANGE
 
-from .common import MAX_MEMORY_HELP, fail, make_app, number, one_line, run_app, warnings_as_lines
+from .common import MAX_MEMORY_HELP, fail, make_app, max_memory_option, number, one_line, run_app, warnings_as_lines
 
 PROG = "icvp-eval"
 app = make_app(__doc__)
@@ -64,7 +64,6 @@ def main(
     from icvp_infer.errors import InputError, UsageError
     from icvp_infer.evaluation import SGBMSettings, evaluate, markdown_table, onnx_matcher, sgbm_matcher
     from icvp_infer.io import atomic_write
-    from icvp_infer.memory import parse_max_memory
     from icvp_infer.models import resolve_model
 
     warnings_as_lines(PROG)
@@ -73,10 +72,7 @@ def main(
     try:  # options and outputs first: a bad option or a failure to write must not come after the work
         if provider:
             provider_names(provider)
-        try:
-            budget = parse_max_memory(max_memory)
-        except ValueError as exc:
-            raise UsageError(f"--{exc}") from None
+        budget = max_memory_option(max_memory)
         if not only_baseline:
             model_path, _ = resolve_model(model)
         if json_path is not None:

@@ -16,7 +16,7 @@ import typer
 from icvp_infer.backends import PRECISIONS
 from icvp_infer.runtime import SCALE_RANGE
 
-from .common import MAX_MEMORY_HELP, fail, make_app, number, one_line, run_app, warnings_as_lines
+from .common import MAX_MEMORY_HELP, fail, make_app, max_memory_option, number, one_line, run_app, warnings_as_lines
 
 PROG = "icvp-infer"
 app = make_app(__doc__)
@@ -108,7 +108,6 @@ def main(
     )
     from icvp_infer.errors import ImageError, InputError, UsageError
     from icvp_infer.geometry import calibration_from_options
-    from icvp_infer.memory import parse_max_memory
     from icvp_infer.models import resolve_model
 
     warnings_as_lines(PROG)
@@ -118,10 +117,7 @@ def main(
             provider_names(provider)
         if scale is not None and size is not None:
             raise UsageError("give --scale or --size, not both")
-        try:
-            budget = parse_max_memory(max_memory)
-        except ValueError as exc:
-            raise UsageError(f"--{exc}") from None
+        budget = max_memory_option(max_memory)
         calibration = calibration_from_options(calib, focal=focal, baseline=baseline, doffs=doffs, cx=cx, cy=cy)
         if (depth or ply) and calibration is None:
             raise UsageError("--depth and --ply need a calibration: --calib FILE or --focal F --baseline B")

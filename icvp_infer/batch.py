@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from glob import glob
 from pathlib import Path
 
-from .errors import ImageError, InputError, UsageError, one_line
+from .errors import ImageError, InputError, OutputStorageError, UsageError, one_line
 from .geometry import DEPTH_FORMATS, Calibration, write_depth, write_ply
 from .io import (
     DISPARITY_FORMATS,
@@ -84,24 +84,41 @@ class BatchReport:
     written: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)  # outputs already there (skip_existing)
     failures: list[str] = field(default_factory=list)  # "PATH: reason", pairing problems included
+    not_run: list[str] = field(default_factory=list)  # left images never tried once the batch stopped
+    stopped: str = ""  # why the batch stopped early (a full or read-only output filesystem)
     seconds: list[float] = field(default_factory=list)
     nodes: dict[str, int] = field(default_factory=dict)  # pairs written per Ray node (engine ray)
 
     @property
     def ok(self) -> bool:
-        return not self.failures
+        return not (self.failures or self.not_run)
+
+    def stop(self, reason: str) -> None:
+        """Try no further pair: each later one would fail for the same ``reason``."""
+        self.stopped = self.stopped or reason
 
     def summary(self, output: Path) -> str:
         mean = f", {sum(self.seconds) / len(self.seconds):.3f} s/pair" if self.seconds else ""
         skipped = f", {len(self.skipped)} already there" if self.skipped else ""
-        total = len(self.written) + len(self.skipped) + len(self.failures)
+        total = len(self.written) + len(self.skipped) + len(self.failures) + len(self.not_run)
         nodes = f", on {len(self.nodes)} Ray node{'s' if len(self.nodes) > 1 else ''}" if self.nodes else ""
-        return f"{len(self.written)} of {total} pairs written to {output}{skipped}{mean}{nodes}"
+        stopped = (f"; stopped ({self.stopped}), {len(self.not_run)} pair{'s' if len(self.not_run) != 1 else ''} "
+                   "not run: rerun with --skip-existing to resume") if self.stopped else ""
+        return f"{len(self.written)} of {total} pairs written to {output}{skipped}{mean}{nodes}{stopped}"
 
 
 def is_batch(left: str) -> bool:
-    """A folder or a glob (``*``, ``?``, ``[...]``) rather than one image file."""
-    return Path(left).is_dir() or any(c in left for c in GLOB_CHARS)
+    """A folder or a glob (``*``, ``?``, ``[...]``) rather than one image file. A file that
+    exists is one image even with glob characters in its name (``scene[1]/left.png``)."""
+    return Path(left).is_dir() or (not Path(left).is_file() and any(c in left for c in GLOB_CHARS))
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    """One file (or folder) under two names: the same path, a symlink or a hard link."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:  # one of them does not exist
+        return a.resolve() == b.resolve()
 
 
 def glob_regex(pattern: str) -> re.Pattern[str]:
@@ -137,7 +154,7 @@ def find_pairs(left: str, right: str) -> tuple[list[Pair], list[str]]:
     what the wildcards stand for). Returns (pairs, problems), problems naming left-only and
     right-only images."""
     _check_same_kind(left, right)
-    if Path(left).is_dir() and Path(left).resolve() == Path(right).resolve():
+    if Path(left).is_dir() and _same_file(Path(left), Path(right)):
         raise UsageError(f"{left} and {right} are the same folder: each image would be matched with itself")
     if Path(left).is_dir():
         lefts = {p.name: p for p in sorted(Path(left).iterdir()) if _is_image_file(p)}
@@ -226,7 +243,7 @@ def _check_plan(jobs: list[Job]) -> None:
     inputs = set(resolved.values())
     owner: dict[Path, Path] = {}
     for job in jobs:
-        if resolved[job.pair.left] == resolved[job.pair.right]:
+        if _same_file(job.pair.left, job.pair.right):
             raise UsageError(f"{job.pair.left} is given as both the left and the right image")
         for kind, (what, suffixes) in OUTPUT_KINDS.items():
             if getattr(job.outputs, kind) is not None:
@@ -353,15 +370,22 @@ def done(job: Job) -> bool:
 def run_batch(matcher, jobs: list[Job], options: PairOptions, *, skip_existing: bool = False,
               problems: Iterable[str] = (), progress: Callable[[Iterable[Job]], Iterator[Job]] = iter) -> BatchReport:
     """Every job in turn; a pair that fails (unreadable, wrong size, out of memory) is reported
-    and the batch goes on. ``progress`` wraps the iteration (a progress bar)."""
+    and the batch goes on. An output filesystem that is full, over quota or read-only stops
+    it: the pairs after it are counted as not run. ``progress`` wraps the iteration (a
+    progress bar)."""
     report = BatchReport(failures=list(problems))
     for job in progress(jobs):
         if skip_existing and done(job):
             report.skipped.append(str(job.pair.left))
+            continue
+        if report.stopped:
+            report.not_run.append(str(job.pair.left))
             continue
         try:
             report.seconds.append(process_pair(matcher, job, options))
             report.written.append(str(job.pair.left))
         except (OSError, ValueError, MemoryError, RuntimeError) as exc:
             report.failures.append(f"{job.pair.left}: {one_line(exc)}")
+            if isinstance(exc, OutputStorageError):
+                report.stop(one_line(exc))
     return report

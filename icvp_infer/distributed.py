@@ -16,7 +16,7 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 
 from .batch import BatchReport, Job, PairOptions, done, process_pair
-from .errors import InputError, UsageError, one_line
+from .errors import InputError, OutputStorageError, UsageError, one_line
 
 #: Intra-op threads per CPU worker by default: conv networks scale sub-linearly with threads, so
 #: several 4-thread workers outrun one worker with all cores.
@@ -106,15 +106,16 @@ class _PairWorker:
     def describe(self) -> str:
         return self.matcher.describe()
 
-    def process(self, job: Job) -> tuple[str, float | None, str]:
-        """(node id, seconds or None, error); the worker survives a failing pair."""
+    def process(self, job: Job) -> tuple[str, float | None, str, bool]:
+        """(node id, seconds or None, error, whether the batch should stop); the worker survives
+        a failing pair."""
         import ray
 
         node = ray.get_runtime_context().get_node_id()
         try:
-            return node, process_pair(self.matcher, job, self.options), ""
+            return node, process_pair(self.matcher, job, self.options), "", False
         except (OSError, ValueError, MemoryError, RuntimeError) as exc:
-            return node, None, one_line(exc)
+            return node, None, one_line(exc), isinstance(exc, OutputStorageError)
 
 
 def run_batch_ray(model_path: str, jobs: list[Job], options: PairOptions, ray_options: RayOptions, *,
@@ -164,9 +165,13 @@ def _run(ray, model_path, jobs, options, ray_options, skip_existing, problems, p
     kwargs = {**ray_options.matcher_kwargs, "threads": threads}
     pool = [actor.remote(model_path, kwargs, options) for _ in range(workers)]
     try:
-        for job, node, seconds, error in progress(_counted(_pairs_done(ray, pool, todo), len(todo))):
-            if seconds is None:
+        for job, node, seconds, error, stop in progress(_counted(_pairs_done(ray, pool, todo), len(todo))):
+            if error == NOT_RUN:
+                report.not_run.append(str(job.pair.left))
+            elif seconds is None:
                 report.failures.append(f"{job.pair.left}: {error}")
+                if stop:
+                    report.stop(error)
             else:
                 report.seconds.append(seconds)
                 report.written.append(str(job.pair.left))
@@ -177,20 +182,27 @@ def _run(ray, model_path, jobs, options, ray_options, skip_existing, problems, p
     return report
 
 
-def _pairs_done(ray, pool: list, todo: list[Job]) -> Iterator[tuple[Job, str, float | None, str]]:
-    """(job, node id, seconds or None, error) as pairs finish. A worker takes pairs only once it
-    has started (loaded the model), one at a time: a worker that waits for resources holds no
-    pair, and one that fails to start takes none; one that dies is asked again and takes pairs
-    only if Ray restarted it. If no worker is left, the remaining pairs fail with the reason."""
+#: The error of a pair never handed out because the batch stopped (``BatchReport.stop``).
+NOT_RUN = "not run"
+
+
+def _pairs_done(ray, pool: list, todo: list[Job]) -> Iterator[tuple[Job, str, float | None, str, bool]]:
+    """(job, node id, seconds or None, error, stop) as pairs finish. A worker takes pairs only
+    once it has started (loaded the model), one at a time: a worker that waits for resources
+    holds no pair, and one that fails to start takes none; one that dies is asked again and
+    takes pairs only if Ray restarted it. If no worker is left, the remaining pairs fail with
+    the reason. After a pair that says stop (a full output filesystem), no pair is handed out:
+    those running finish and the rest come back as ``NOT_RUN``."""
     queue = list(reversed(todo))
     starting = {worker.describe.remote(): worker for worker in pool}
     running: dict = {}  # pair ref -> (worker, job)
     ran: set = set()  # workers that have started
     last_error = ""
+    stopped = False
     while queue or running:
         if not running and not starting:  # every worker failed to start or died
             while queue:
-                yield queue.pop(), "", None, f"no Ray worker could run it: {last_error}"
+                yield queue.pop(), "", None, f"no Ray worker could run it: {last_error}", False
             return
         ready, _ = ray.wait([*starting, *running], num_returns=1)
         ref = ready[0]
@@ -206,13 +218,16 @@ def _pairs_done(ray, pool: list, todo: list[Job]) -> Iterator[tuple[Job, str, fl
         else:
             worker, job = running.pop(ref)
             try:
-                node, seconds, error = ray.get(ref)
+                node, seconds, error, stop = ray.get(ref)
             except ray.exceptions.RayError as exc:  # the worker died (killed, out of memory)
                 last_error = f"worker failed: {one_line(exc)[:200]}"
-                yield job, "", None, last_error
+                yield job, "", None, last_error, False
                 starting[worker.describe.remote()] = worker  # takes pairs again only if Ray restarted it
                 continue
-            yield job, node, seconds, error
+            yield job, node, seconds, error, stop
+            stopped = stopped or stop
+        while queue and stopped:
+            yield queue.pop(), "", None, NOT_RUN, False
         if queue:
             job = queue.pop()
             running[worker.process.remote(job)] = (worker, job)

@@ -27,6 +27,11 @@ class ImageError(ValueError):
     """An image or disparity file that cannot be read or written."""
 
 
+class OutputStorageError(ImageError):
+    """An output that cannot be written because its filesystem is full, over quota or
+    read-only: every later output there would fail the same way, so a batch stops."""
+
+
 def one_line(exc: BaseException) -> str:
     """The first line of an exception's message, or its type name when it has none. OpenVINO's
     messages start with the C++ source line ("Exception from src/...") and end with what went

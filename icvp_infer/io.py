@@ -6,6 +6,7 @@ and in NPY, and 0 in KITTI-style PNG.
 
 from __future__ import annotations
 
+import errno
 import os
 import tempfile
 import warnings
@@ -14,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ImageError
+from .errors import ImageError, OutputStorageError, one_line
 
 DISPARITY_FORMATS = (".pfm", ".png", ".npy")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
@@ -58,6 +59,9 @@ def rgb_layout(img: np.ndarray) -> np.ndarray:
     """An in-memory image (H, W), (H, W, 1), (H, W, 3) RGB or (H, W, 4) RGBA -> (H, W, 3) in
     its own type (alpha dropped, grey repeated); ImageError for another layout or an empty
     image. The value checks and the float32 conversion are ``to_rgb_float``'s."""
+    if isinstance(img, (str, bytes, os.PathLike)):
+        raise ImageError(f"expected an image array, got the path {os.fsdecode(img)!r}: use match_files, or read it "
+                         "with icvp_infer.io.read_image")
     img = np.asarray(img)
     if img.ndim == 3 and img.shape[2] == 1:
         img = img[:, :, 0]
@@ -123,8 +127,10 @@ def sha256_file(path: str | os.PathLike[str]) -> str:
 
 
 def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], None]) -> None:
-    """Call ``write(tmp)`` on a temporary file next to ``path``, then rename it into place:
-    a failure never leaves a half-written file."""
+    """Call ``write(tmp)`` on a temporary file next to ``path``, flush it to disk, then rename
+    it into place: a failure (or a crash) never leaves a half-written file. An OS error is an
+    ImageError naming ``path``; OutputStorageError when the filesystem is full, over quota or
+    read-only."""
     path = Path(path)
     folder = path.parent  # Path("d.pfm").parent is Path(".")
     if not folder.is_dir():
@@ -132,16 +138,33 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], None]) ->
     try:
         fd, tmp_name = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=path.suffix)
     except OSError as exc:
-        raise ImageError(f"cannot write {path}: {exc.strerror}") from exc
+        raise _write_error(path, exc) from exc
     os.close(fd)
     tmp = Path(tmp_name)
     try:
         write(tmp)
+        fd = os.open(tmp, os.O_RDWR)
+        try:  # a full disk or an NFS server may report the failure only here
+            os.fsync(fd)
+        finally:
+            os.close(fd)
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; a new file gets the umask's mode
         os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise _write_error(path, exc) from exc
     except BaseException:  # Ctrl-C included: no temporary file is left behind
         tmp.unlink(missing_ok=True)
         raise
+
+
+#: errno values after which every later write to the same filesystem fails too.
+STORAGE_ERRNOS = frozenset({errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC), errno.EROFS})
+
+
+def _write_error(path: Path, exc: OSError) -> ImageError:
+    kind = OutputStorageError if exc.errno in STORAGE_ERRNOS else ImageError
+    return kind(f"cannot write {path}: {exc.strerror or one_line(exc)}")
 
 
 def _umask() -> int:

@@ -24,7 +24,7 @@ from .io import decode_image, rgb_layout, to_rgb_float
 from .limits import available_mb, usable_cpus
 from .memory import rule_for
 from .metadata import ModelInfo
-from .models import check_model_file
+from .models import resolve_model
 
 __all__ = ["SCALE_RANGE", "InputError", "ModelError", "Padding", "Prediction", "ProviderUnavailableError",
            "StereoMatcher", "left_right_consistent"]
@@ -68,6 +68,9 @@ class Prediction:
 class StereoMatcher:
     """Run an exported ICVP graph with OpenVINO or ONNX Runtime.
 
+    ``model_path``: an ICVP ``.onnx`` graph; None: ``$ICVP_MODEL``, else the bundled default
+    model (as ``icvp-infer`` without ``--model``).
+
     ``providers``: preference order of short names ('openvino', 'cuda', 'tensorrt', 'cpu') or
     ONNX Runtime provider names, e.g. ``("cuda", "cpu")``; 'openvino' is the OpenVINO runtime,
     'cpu' ONNX Runtime's CPU provider. A requested one that is missing warns, naming what runs
@@ -84,7 +87,7 @@ class StereoMatcher:
     warning; a number: the same within that many MB.
     """
 
-    def __init__(self, model_path: str | os.PathLike[str], providers: str | Sequence[str] | None = None, *,
+    def __init__(self, model_path: str | os.PathLike[str] | None = None, providers: str | Sequence[str] | None = None, *,
                  strict_providers: bool = False, threads: int | None = None, precision: str = "auto",
                  max_memory: float | str | None = None) -> None:
         if not (max_memory is None or max_memory == "auto" or (isinstance(max_memory, (int, float))
@@ -96,8 +99,7 @@ class StereoMatcher:
             warnings.warn(f"{threads} threads are more than the {usable_cpus()} CPUs this process may use; "
                           f"using {usable_cpus()}", RuntimeWarning, stacklevel=2)
             threads = usable_cpus()  # ONNX Runtime would start them all (10000 threads spun for minutes)
-        self.model_path = Path(model_path)
-        check_model_file(self.model_path)
+        self.model_path = resolve_model(model_path)[0]
         choice = resolve_backend(providers, strict_providers)
         self._engine = open_engine(self.model_path, choice, precision, threads)
         try:

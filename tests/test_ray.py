@@ -162,7 +162,8 @@ class _Ref:
 
 class _FakeWorker:
     """'healthy'; 'pending' (never gets resources); 'broken' (fails to start); 'dies' (its
-    first pair kills it, and Ray does not restart it)."""
+    first pair kills it, and Ray does not restart it); 'full' (its first pair finds the output
+    disk full)."""
 
     def __init__(self, kind: str):
         self.kind, self.alive = kind, True
@@ -181,7 +182,9 @@ class _FakeWorker:
         if self.kind == "dies":
             self.alive = False
             return _Ref(_FakeRay.exceptions.RayError("the actor died unexpectedly"))
-        return _Ref((self.kind, 0.5, ""))
+        if self.kind == "full":
+            return _Ref((self.kind, None, "cannot write o/a.pfm: No space left on device", True))
+        return _Ref((self.kind, 0.5, "", False))
 
 
 @pytest.mark.parametrize("kinds,expected", [
@@ -191,10 +194,12 @@ class _FakeWorker:
     (["broken"], {"no Ray worker could run it: worker failed to start: cannot load the model": 5}),
     (["dies"], {"worker failed: the actor died unexpectedly": 1,
                 "no Ray worker could run it: worker failed: the actor died unexpectedly": 4}),
+    (["full", "healthy"], {"cannot write o/a.pfm: No space left on device": 1, "healthy": 1, "not run": 3}),
 ])
 def test_pairs_go_only_to_workers_that_run(kinds, expected):
     """A worker waiting for resources, failing to start or dying takes no further pair; the
-    healthy ones take them all, and with none left the rest fail by name instead of waiting."""
+    healthy ones take them all, and with none left the rest fail by name instead of waiting. A
+    full disk stops the hand-out: the pair already running finishes, the rest are not run."""
     from collections import Counter
 
     from icvp_infer.distributed import _pairs_done
@@ -202,4 +207,35 @@ def test_pairs_go_only_to_workers_that_run(kinds, expected):
     jobs = [f"job{i}" for i in range(5)]
     results = list(_pairs_done(_FakeRay, [_FakeWorker(k) for k in kinds], jobs))
     assert sorted(job for job, *_ in results) == jobs
-    assert Counter(node if seconds is not None else error for _, node, seconds, error in results) == expected
+    assert Counter(node if seconds is not None else error for _, node, seconds, error, _ in results) == expected
+    assert [stop for *_, stop in results].count(True) == ("full" in kinds)
+
+
+def test_a_full_disk_stops_the_ray_batch(monkeypatch):
+    """The report of a Ray batch whose first pair finds the disk full: that pair failed, the
+    one already running on the other worker written, the rest not run and the batch stopped."""
+    from pathlib import Path
+
+    from icvp_infer import distributed
+    from icvp_infer.batch import Job, Outputs, Pair, PairOptions
+
+    kinds = iter(["full", "healthy"])
+
+    class Cluster(_FakeRay):
+        cluster_resources = staticmethod(lambda: {"CPU": 2.0})
+        nodes = staticmethod(lambda: [{"Alive": True, "Resources": {"CPU": 2.0}}])
+        kill = staticmethod(lambda worker: None)
+
+        @staticmethod
+        def remote(cls):
+            actor = type("Actor", (), {"remote": staticmethod(lambda *args: _FakeWorker(next(kinds)))})
+            return type("Remote", (), {"options": staticmethod(lambda **kw: actor)})
+
+    jobs = [Job(Pair(Path(f"L/{i}.png"), Path(f"R/{i}.png"), str(i)), Outputs(Path(f"o/{i}.pfm"))) for i in range(5)]
+    report = distributed._run(Cluster, "m.onnx", jobs, PairOptions(), distributed.RayOptions(workers=2), False, (),
+                              iter)
+    assert report.failures == ["L/0.png: cannot write o/a.pfm: No space left on device"]
+    assert report.written == ["L/1.png"] and report.not_run == ["L/2.png", "L/3.png", "L/4.png"]
+    assert not report.ok and report.stopped == "cannot write o/a.pfm: No space left on device"
+    assert report.summary(Path("o")).endswith("; stopped (cannot write o/a.pfm: No space left on device), 3 pairs "
+                                              "not run: rerun with --skip-existing to resume")

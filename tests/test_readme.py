@@ -35,10 +35,12 @@ def test_python_api_example_runs(tmp_path, monkeypatch):
     left_rgb, right_rgb = sio.read_image(LEFT), sio.read_image(RIGHT)
     tensors = [torch.from_numpy(img).permute(2, 0, 1)[None].float() for img in (left_rgb, right_rgb)]
     monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("ICVP_MODEL", raising=False)
     names = {"left_rgb": left_rgb, "right_rgb": right_rgb, "left": tensors[0], "right": tensors[1]}
     exec(compile(python_api_example(), "README.md (Python API)", "exec"), names)
 
     assert names["disp"].shape == (1, 1, *left_rgb.shape[:2])  # the last `disp` is the torch model's
+    assert names["default"].model_path == bundled_model()
     assert names["pred"].disparity.shape == left_rgb.shape[:2] and names["pred"].valid.any()
     report = names["report"]
     assert names["problems"] == [] and [Path(p).name for p in names["batch"].written] == ["a.png", "b.png"]

@@ -190,6 +190,35 @@ def test_question_mark_and_bracket_globs_pair_everything(tmp_path, model, refere
     assert sorted(p.name for p in (tmp_path / "b").iterdir()) == ["f0_left.pfm", "f1_left.pfm"]
 
 
+def test_an_existing_file_with_glob_characters_is_one_pair(tmp_path, model, reference_pair):
+    """``scene[1]/left.png`` names a file; as a glob it would match ``scene1/left.png``."""
+    folder = tmp_path / "scene[1]"
+    folder.mkdir()
+    left, right = write_rgb(folder / "left.png", reference_pair[0]), write_rgb(folder / "right.png", reference_pair[1])
+    r = invoke(left, right, "-o", tmp_path / "d.pfm", "--model", model)
+    assert r.exit_code == 0, r.output
+    assert sio.read_pfm(tmp_path / "d.pfm").shape == reference_pair[0].shape[:2]
+
+
+@pytest.mark.parametrize("link", ["symlink", "hardlink"])
+def test_one_file_under_two_names_is_not_a_pair(tmp_path, model, reference_pair, link):
+    left = write_rgb(tmp_path / "left.png", reference_pair[0])
+    other = tmp_path / "right.png"
+    other.symlink_to(left) if link == "symlink" else os.link(left, other)
+    line = one_line_error(invoke(left, other, "-o", tmp_path / "d.pfm", "--model", model), 2)
+    assert line.endswith(f"{left} is given as both the left and the right image"), line
+    assert not (tmp_path / "d.pfm").exists()
+
+
+def test_one_folder_under_two_names_is_refused(tmp_path, model):
+    (tmp_path / "L").mkdir()
+    (tmp_path / "R").symlink_to(tmp_path / "L")
+    line = one_line_error(invoke(tmp_path / "L", tmp_path / "R", "-o", tmp_path / "o", "--model", model), 2)
+    assert line.endswith(f"{tmp_path / 'L'} and {tmp_path / 'R'} are the same folder: each image would be matched "
+                         "with itself"), line
+    assert not (tmp_path / "o").exists()
+
+
 def test_two_inputs_mapping_to_one_output_are_refused(tmp_path, model, reference_pair):
     for side, img in (("L", reference_pair[0]), ("R", reference_pair[1])):
         (tmp_path / side).mkdir()
@@ -273,6 +302,52 @@ def test_float_and_integer_images_near_their_range_are_taken():
         assert np.allclose(sio.to_rgb_float(rgb * 1.04 - 0.02), (rgb * 1.04 - 0.02) * 255)
     assert np.array_equal(sio.to_rgb_float(rgb * 270 - 8), rgb * 270 - 8)  # 0..255 with an overshoot
     assert np.array_equal(sio.to_rgb_float((rgb * 255).astype(np.int64)), (rgb * 255).astype(np.int64))
+
+
+def _disk_fills_after(monkeypatch, files: int) -> None:
+    """os.fsync fails with ENOSPC (as on a full disk) once ``files`` files were flushed."""
+    import errno
+
+    real, flushed = os.fsync, []
+
+    def fsync(fd):
+        if len(flushed) >= files:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        flushed.append(fd)
+        real(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+
+
+def test_write_failure_names_the_file_and_leaves_nothing(tmp_path, model, monkeypatch):
+    _disk_fills_after(monkeypatch, 1)
+    line = one_line_error(invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--color", tmp_path / "c.png",
+                                 "--model", model))
+    assert line.endswith(f"cannot write {tmp_path / 'c.png'}: No space left on device"), line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.pfm"]  # no temporary file, no half-written c.png
+
+
+def test_batch_stops_when_the_disk_is_full(tmp_path, model, reference_pair, monkeypatch):
+    """Every later pair would fail the same way: no more inference, the rest counted as not run,
+    and --skip-existing resumes once there is room."""
+    for side, image in (("L", reference_pair[0]), ("R", reference_pair[1])):
+        (tmp_path / side).mkdir()
+        for name in "abcd":
+            write_rgb(tmp_path / side / f"{name}.png", image)
+    matched = []
+    real_match = StereoMatcher.match
+    monkeypatch.setattr(StereoMatcher, "match", lambda self, *a, **k: matched.append(1) or real_match(self, *a, **k))
+    _disk_fills_after(monkeypatch, 1)
+    args = [tmp_path / "L", tmp_path / "R", "-o", tmp_path / "o", "--model", model]
+    r = invoke(*args)
+    assert r.exit_code == 1 and "Traceback" not in r.output
+    assert f"failed: {tmp_path / 'L' / 'b.png'}: cannot write {tmp_path / 'o' / 'b.pfm'}: No space left" in r.output
+    assert ("1 of 4 pairs written to" in r.output and "; stopped (cannot write" in r.output
+            and "2 pairs not run: rerun with --skip-existing to resume" in r.output), r.output
+    assert len(matched) == 2 and sorted(p.name for p in (tmp_path / "o").iterdir()) == ["a.pfm"]
+    monkeypatch.undo()
+    r = invoke(*args, "--skip-existing")
+    assert r.exit_code == 0 and "3 of 4 pairs written" in r.output and "1 already there" in r.output, r.output
 
 
 def test_outputs_get_the_umask_mode(tmp_path, model):

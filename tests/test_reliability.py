@@ -290,6 +290,8 @@ def test_float_image_in_unit_range_is_scaled(tmp_path):
     (np.linspace(-2, 2, 60, dtype=np.float32).reshape(4, 5, 3), "not a normalised image"),
     (np.full((4, 5, 3), 4000.0, np.float32), "float image with values in [4000, 4000]"),
     (np.full((4, 5, 3), 4000, np.int32), "int32 image with values in [4000, 4000]: expected 0..255, or uint16"),
+    ("left.png", "got the path 'left.png': use match_files"),
+    (Path("left.png"), "got the path 'left.png': use match_files"),
 ])
 def test_images_of_another_layout_or_range_are_refused(image, message):
     with pytest.raises(ImageError, match=re.escape(message)):

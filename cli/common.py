@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import signal
 import sys
 import warnings
@@ -11,7 +12,7 @@ from typing import NoReturn
 
 import typer
 
-from icvp_infer.errors import one_line  # noqa: F401  (re-exported for the CLIs)
+from icvp_infer.errors import one_line
 
 #: --max-memory of icvp-infer and icvp-eval (parsed by ``icvp_infer.memory.parse_max_memory``).
 MAX_MEMORY_HELP = ("Default: a pair whose estimated peak memory does not fit the available memory fails with the "
@@ -64,6 +65,15 @@ def number(minimum: float | None = None, maximum: float | None = None, *,
     return parse
 
 
+#: Set to show the traceback of a failure no tool foresaw instead of its one line.
+TRACEBACK_ENV = "ICVP_TRACEBACK"
+
+
+def unforeseen(exc: BaseException) -> str:
+    """The one line of an exception no handler expected: its type, then its message."""
+    return f"{type(exc).__name__}: {one_line(exc)}"
+
+
 def make_app(help_text: str) -> typer.Typer:
     return typer.Typer(help=help_text, add_completion=False, pretty_exceptions_enable=False,
                        no_args_is_help=False, context_settings={"help_option_names": ["-h", "--help"]})
@@ -81,7 +91,8 @@ def _raise_terminated(signum: int, frame: object) -> None:
 def run_app(app: typer.Typer, program: str) -> None:
     """Console-script entry: usage errors (bad option values, missing arguments) become one
     line on stderr with exit code 2 instead of a framed panel; Ctrl-C exits 130, SIGTERM 143
-    (both leave no temporary file)."""
+    (both leave no temporary file); any other exception is one line with exit code 1
+    (``$ICVP_TRACEBACK`` set: its traceback)."""
     try:  # typer >= 0.20 vendors click; older releases depend on it
         from typer._click import exceptions as click_exceptions
     except ImportError:
@@ -98,6 +109,11 @@ def run_app(app: typer.Typer, program: str) -> None:
         sys.exit(143)
     except (typer.Abort, KeyboardInterrupt):
         code = 130
+    except Exception as exc:  # a failure no tool foresaw (a bug): still one line, the traceback on request
+        if os.environ.get(TRACEBACK_ENV):
+            raise
+        typer.echo(f"{program}: error: {unforeseen(exc)} (set {TRACEBACK_ENV}=1 for the traceback)", err=True)
+        sys.exit(1)
     if code == 130:  # typer turns Ctrl-C into exit code 130 without a word
         typer.echo(f"{program}: interrupted", err=True)
     sys.exit(code if isinstance(code, int) else 0)

@@ -11,7 +11,7 @@ import typer
 from icvp_infer.config import MAX_DISP_MULTIPLE, PRESETS, check_max_disp
 from icvp_infer.errors import MemoryLimitError
 
-from .common import fail, make_app, number, one_line, run_app
+from .common import fail, make_app, number, one_line, run_app, unforeseen
 
 PROG = "icvp-export"
 app = make_app(__doc__)
@@ -77,8 +77,8 @@ def main(
                              trained=trained, source_sha256=digest)
     except (CheckpointError, ExportError, MemoryLimitError) as exc:
         fail(PROG, one_line(exc))
-    except Exception as exc:  # anything unforeseen still ends as one line
-        fail(PROG, f"{type(exc).__name__}: {one_line(exc)}")
+    except Exception as exc:  # a failure of torch's exporter on an unusual checkpoint still ends as one line
+        fail(PROG, unforeseen(exc))
     typer.echo(report.summary())
 
 

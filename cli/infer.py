@@ -134,7 +134,7 @@ def main(
         jobs, problems = plan(left, right, Outputs(output, mask, color, depth, ply), fmt)
         if engine == Engine.ray and not is_batch(left):
             typer.echo(f"{PROG}: warning: --engine ray runs batches; a single pair runs in this process", err=True)
-    except (InputError, ImageError, ModelError) as exc:
+    except (InputError, ImageError, ModelError, OSError) as exc:  # OSError: a name too long, a folder not searchable
         fail(PROG, one_line(exc), 2 if isinstance(exc, UsageError) else 1)
     try:
         matcher = StereoMatcher(model_path, providers=provider or None, strict_providers=strict_providers,

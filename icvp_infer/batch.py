@@ -363,8 +363,9 @@ def process_pair(matcher, job: Job, options: PairOptions) -> float:
 
 
 def done(job: Job) -> bool:
-    """All of the job's outputs exist (``--skip-existing``)."""
-    return all(p.is_file() for p in job.outputs.paths())
+    """All of the job's outputs exist and are not empty (``--skip-existing``; an empty file is
+    what another tool's crash leaves, never an output)."""
+    return all(p.is_file() and p.stat().st_size > 0 for p in job.outputs.paths())
 
 
 def run_batch(matcher, jobs: list[Job], options: PairOptions, *, skip_existing: bool = False,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 
 class ModelError(ValueError):
     """A file that is not an ONNX model, or not an ICVP graph."""
@@ -33,9 +35,14 @@ class OutputStorageError(ImageError):
 
 
 def one_line(exc: BaseException) -> str:
-    """The first line of an exception's message, or its type name when it has none. OpenVINO's
-    messages start with the C++ source line ("Exception from src/...") and end with what went
-    wrong; their last line is taken."""
+    """The first line of an exception's message, or its type name when it has none; an OS
+    error as ``FILE: what went wrong``. OpenVINO's messages start with the C++ source line
+    ("Exception from src/...") and end with what went wrong; their last line is taken."""
+    if isinstance(exc, OSError) and exc.strerror:  # not "[Errno 36] File name too long: '...'"
+        name = exc.filename
+        if name is None:
+            return exc.strerror
+        return f"{os.fsdecode(name) if isinstance(name, (str, bytes, os.PathLike)) else name}: {exc.strerror}"
     text = [line for line in str(exc).strip().splitlines() if line.strip()]
     if not text:
         return type(exc).__name__

@@ -126,6 +126,10 @@ def sha256_file(path: str | os.PathLike[str]) -> str:
     return h.hexdigest()
 
 
+#: Bytes of an output's name kept in its temporary file's name (``.NAME.XXXXXXXX.ext``).
+TMP_NAME_KEPT = 200
+
+
 def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], None]) -> None:
     """Call ``write(tmp)`` on a temporary file next to ``path``, flush it to disk, then rename
     it into place: a failure (or a crash) never leaves a half-written file. An OS error is an
@@ -136,7 +140,8 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], None]) ->
     if not folder.is_dir():
         raise ImageError(f"cannot write {path}: folder {folder} does not exist")
     try:
-        fd, tmp_name = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=path.suffix)
+        kept = os.fsdecode(os.fsencode(path.name)[:TMP_NAME_KEPT])  # within a file name's 255 bytes
+        fd, tmp_name = tempfile.mkstemp(dir=folder, prefix=f".{kept}.", suffix=path.suffix)
     except OSError as exc:
         raise _write_error(path, exc) from exc
     os.close(fd)

@@ -14,7 +14,6 @@ import os
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -87,9 +86,9 @@ class StereoMatcher:
     warning; a number: the same within that many MB.
     """
 
-    def __init__(self, model_path: str | os.PathLike[str] | None = None, providers: str | Sequence[str] | None = None, *,
-                 strict_providers: bool = False, threads: int | None = None, precision: str = "auto",
-                 max_memory: float | str | None = None) -> None:
+    def __init__(self, model_path: str | os.PathLike[str] | None = None,
+                 providers: str | Sequence[str] | None = None, *, strict_providers: bool = False,
+                 threads: int | None = None, precision: str = "auto", max_memory: float | str | None = None) -> None:
         if not (max_memory is None or max_memory == "auto" or (isinstance(max_memory, (int, float))
                                                                  and max_memory > 0)):
             raise ValueError(f"max_memory must be None, 'auto' or a positive number of MB, got {max_memory!r}")

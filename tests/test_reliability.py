@@ -329,6 +329,26 @@ def test_write_failure_names_the_file_and_leaves_nothing(tmp_path, model, monkey
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.pfm"]  # no temporary file, no half-written c.png
 
 
+def test_long_output_names_are_written_or_refused_before_inference(tmp_path, model):
+    """A 250-byte name is written (its temporary file's name is cut to fit); a name past the
+    filesystem's limit, output or input, is one line before the model is loaded."""
+    long = tmp_path / ("d" * 246 + ".pfm")
+    r = invoke(LEFT, RIGHT, "-o", long, "--model", model)
+    assert r.exit_code == 0, r.output
+    assert sio.read_pfm(long).shape == (96, 144) and [p.name for p in tmp_path.iterdir()] == [long.name]
+    too_long = tmp_path / ("d" * 300 + ".pfm")
+    line = one_line_error(invoke(LEFT, RIGHT, "-o", too_long, "--model", model))
+    assert line.endswith(f"{too_long}: File name too long"), line
+    line = one_line_error(invoke(tmp_path / ("l" * 300 + ".png"), RIGHT, "-o", tmp_path / "x.pfm", "--model", model))
+    assert line.endswith(f"{tmp_path / ('l' * 300 + '.png')}: File name too long"), line
+
+
+def test_skip_existing_redoes_an_empty_output(tmp_path, model):
+    (tmp_path / "d.pfm").write_bytes(b"")
+    r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, "--skip-existing")
+    assert r.exit_code == 0 and sio.read_pfm(tmp_path / "d.pfm").shape == (96, 144), r.output
+
+
 def test_batch_stops_when_the_disk_is_full(tmp_path, model, reference_pair, monkeypatch):
     """Every later pair would fail the same way: no more inference, the rest counted as not run,
     and --skip-existing resumes once there is room."""
@@ -674,3 +694,24 @@ def test_openvino_messages_give_what_went_wrong(tmp_path, model):
         r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", truncated, "--provider", provider)
         line = one_line_error(r)
         assert f"not a loadable ONNX model: {truncated} (" in line and "Exception from src/" not in line, line
+
+
+def test_an_unforeseen_failure_is_one_line_unless_the_traceback_is_asked_for(monkeypatch, capsys):
+    from icvp_infer.cli.common import TRACEBACK_ENV, make_app, run_app
+
+    app = make_app("test")
+
+    @app.command()
+    def broken() -> None:
+        raise KeyError("no such layer")
+
+    monkeypatch.setattr(sys, "argv", ["icvp-test"])
+    monkeypatch.delenv(TRACEBACK_ENV, raising=False)
+    with pytest.raises(SystemExit) as caught:
+        run_app(app, "icvp-test")
+    assert caught.value.code == 1
+    assert capsys.readouterr().err == (f"icvp-test: error: KeyError: 'no such layer' (set {TRACEBACK_ENV}=1 for the "
+                                       "traceback)\n")
+    monkeypatch.setenv(TRACEBACK_ENV, "1")
+    with pytest.raises(KeyError):
+        run_app(app, "icvp-test")

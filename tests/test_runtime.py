@@ -201,13 +201,21 @@ def test_png16_and_npy_roundtrip(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.npy", "d.png"]
 
 
-def test_atomic_write_leaves_nothing_on_failure(tmp_path):
+@pytest.mark.parametrize("error,kind,message", [
+    (OSError("connection to the server lost"), "ImageError", "connection to the server lost"),
+    (OSError(28, "No space left on device"), "OutputStorageError", "No space left on device"),
+    (OSError(30, "Read-only file system"), "OutputStorageError", "Read-only file system"),
+])
+def test_atomic_write_leaves_nothing_on_failure(tmp_path, error, kind, message):
+    """A failed write leaves no file and names the output; a full or read-only filesystem is
+    the error that stops a batch."""
     def broken(tmp):
         tmp.write_bytes(b"half")
-        raise OSError("disk full")
+        raise error
 
-    with pytest.raises(OSError):
+    with pytest.raises(sio.ImageError, match=f"^cannot write {tmp_path / 'x.pfm'}: {message}$") as caught:
         sio.atomic_write(tmp_path / "x.pfm", broken)
+    assert type(caught.value).__name__ == kind
     assert list(tmp_path.iterdir()) == []
 
 

@@ -6,6 +6,7 @@ The CLI (local loop) and any distributed engine share ``plan_batch`` and ``proce
 
 from __future__ import annotations
 
+import numbers
 import os
 import re
 import time
@@ -25,6 +26,7 @@ from .io import (
     write_disparity,
     write_mask,
 )
+from .runtime import check_match_options
 
 GLOB_CHARS = "*?["
 
@@ -45,6 +47,12 @@ class Outputs:
     color: Path | None = None
     depth: Path | None = None
     ply: Path | None = None
+
+    def __post_init__(self) -> None:  # str and other path-likes are taken too
+        for kind in OUTPUT_KINDS:
+            value = getattr(self, kind)
+            if value is not None and not isinstance(value, Path):
+                object.__setattr__(self, kind, Path(value))
 
     def paths(self) -> list[Path]:
         return [p for p in (self.disparity, self.mask, self.color, self.depth, self.ply) if p is not None]
@@ -77,6 +85,15 @@ class PairOptions:
     color_range: tuple[float, float] | None = None  # None: 0..the model's max disparity
     calibration: Calibration | None = None
     max_depth: float | None = None  # metres; farther points are invalid
+
+    def __post_init__(self) -> None:
+        """Options that would fail every pair fail here, before a batch starts."""
+        check_match_options(self.scale, self.size, self.lr_check)
+        if self.color_range is not None and not (len(self.color_range) == 2
+                                                 and float(self.color_range[0]) < float(self.color_range[1])):
+            raise InputError(f"color_range must be (min, max) with min < max, got {self.color_range!r}")
+        if self.max_depth is not None and not (isinstance(self.max_depth, numbers.Real) and self.max_depth > 0):
+            raise InputError(f"max_depth must be a positive number of metres, got {self.max_depth!r}")
 
 
 @dataclass

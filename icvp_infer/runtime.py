@@ -26,7 +26,7 @@ from .metadata import ModelInfo
 from .models import resolve_model
 
 __all__ = ["SCALE_RANGE", "InputError", "ModelError", "Padding", "Prediction", "ProviderUnavailableError",
-           "StereoMatcher", "left_right_consistent"]
+           "StereoMatcher", "check_match_options", "left_right_consistent"]
 
 #: Resize factors ``match`` accepts (and so the CLIs' ``--scale``).
 SCALE_RANGE = (0.05, 8.0)
@@ -219,10 +219,7 @@ class StereoMatcher:
         px; pixels beyond it (or matched outside the right image) become invalid. A pair
         smaller than ``min_size`` on a side, as matched, raises InputError. Both checks, and
         the memory check, come before the images are converted to float32."""
-        if lr_check is not None and not isinstance(lr_check, numbers.Real):
-            raise TypeError(f"lr_check must be a number of px, got {lr_check!r}")
-        if lr_check is not None and not (np.isfinite(lr_check) and lr_check >= 0):
-            raise InputError(f"lr_check must be a threshold of at least 0 px, got {lr_check}")
+        check_match_options(scale, size, lr_check)
         left, right = rgb_layout(left), rgb_layout(right)  # their own type until the size checks pass
         if left.shape != right.shape:
             raise InputError(f"left and right differ in size: {left.shape[1]}x{left.shape[0]} "
@@ -256,22 +253,35 @@ class StereoMatcher:
 
     @staticmethod
     def _target_size(h: int, w: int, scale: float | None, size: tuple[int, int] | None) -> tuple[int, int]:
-        if scale is not None and size is not None:
-            raise InputError("give either scale or size, not both")
         if size is not None:
-            pair = not isinstance(size, str) and hasattr(size, "__len__") and len(size) == 2
-            if not (pair and all(isinstance(v, numbers.Integral) for v in size)):
-                raise TypeError(f"size must be (height, width) in whole px, got {size!r}")
-            if size[0] <= 0 or size[1] <= 0:
-                raise InputError(f"size must be positive, got {size}")
             return int(size[0]), int(size[1])
         if scale is not None:
-            if not isinstance(scale, numbers.Real):
-                raise TypeError(f"scale must be a number, got {scale!r}")
-            if not SCALE_RANGE[0] <= scale <= SCALE_RANGE[1]:
-                raise InputError(f"scale must be from {SCALE_RANGE[0]:g} to {SCALE_RANGE[1]:g}, got {scale}")
             return max(1, round(h * scale)), max(1, round(w * scale))
         return h, w
+
+
+def check_match_options(scale: float | None = None, size: tuple[int, int] | None = None,
+                        lr_check: float | None = None) -> None:
+    """TypeError or InputError for ``match`` options that fail whatever the pair: a scale
+    outside ``SCALE_RANGE``, a size that is not two positive whole numbers, both, a negative
+    or non-finite ``lr_check``. ``batch.PairOptions`` checks with it before a batch starts."""
+    if lr_check is not None and not isinstance(lr_check, numbers.Real):
+        raise TypeError(f"lr_check must be a number of px, got {lr_check!r}")
+    if lr_check is not None and not (np.isfinite(lr_check) and lr_check >= 0):
+        raise InputError(f"lr_check must be a threshold of at least 0 px, got {lr_check}")
+    if scale is not None and size is not None:
+        raise InputError("give either scale or size, not both")
+    if size is not None:
+        pair = not isinstance(size, str) and hasattr(size, "__len__") and len(size) == 2
+        if not (pair and all(isinstance(v, numbers.Integral) for v in size)):
+            raise TypeError(f"size must be (height, width) in whole px, got {size!r}")
+        if size[0] <= 0 or size[1] <= 0:
+            raise InputError(f"size must be positive, got {size}")
+    if scale is not None:
+        if not isinstance(scale, numbers.Real):
+            raise TypeError(f"scale must be a number, got {scale!r}")
+        if not SCALE_RANGE[0] <= scale <= SCALE_RANGE[1]:
+            raise InputError(f"scale must be from {SCALE_RANGE[0]:g} to {SCALE_RANGE[1]:g}, got {scale}")
 
 
 def _graph_problem(inputs: dict[str, tuple[str, list]], outputs: dict[str, list]) -> str | None:

@@ -511,6 +511,34 @@ def test_match_options_of_the_wrong_type_are_named(reference_onnx, kwargs, messa
     assert m.match(img, img, size=np.array([48, 96])).disparity.shape == (96, 144)
 
 
+@pytest.mark.parametrize("kwargs,error,message", [
+    ({"scale": "0.5"}, TypeError, "scale must be a number, got '0.5'"),
+    ({"scale": 0.01}, InputError, "scale must be from 0.05 to 8, got 0.01"),
+    ({"scale": 0.5, "size": (96, 96)}, InputError, "give either scale or size, not both"),
+    ({"lr_check": float("nan")}, InputError, "lr_check must be a threshold of at least 0 px, got nan"),
+    ({"color_range": (5.0, 1.0)}, InputError, "color_range must be (min, max) with min < max"),
+    ({"max_depth": 0}, InputError, "max_depth must be a positive number of metres, got 0"),
+])
+def test_batch_options_that_fail_every_pair_fail_before_the_batch(kwargs, error, message):
+    from icvp_infer.batch import PairOptions
+
+    with pytest.raises(error, match=re.escape(message)):
+        PairOptions(**kwargs)
+
+
+def test_batch_api_takes_string_paths(tmp_path, reference_onnx, reference_pair):
+    from icvp_infer.batch import Outputs, PairOptions, plan, run_batch
+
+    for side, image in (("L", reference_pair[0]), ("R", reference_pair[1])):
+        (tmp_path / side).mkdir()
+        write_rgb(tmp_path / side / "a.png", image)
+    jobs, problems = plan(str(tmp_path / "L"), str(tmp_path / "R"), Outputs(str(tmp_path / "o"),
+                                                                              color=str(tmp_path / "c")))
+    report = run_batch(StereoMatcher(reference_onnx["general"], providers=["cpu"]), jobs, PairOptions())
+    assert report.ok and not problems and jobs[0].outputs.color == tmp_path / "c" / "a.png"
+    assert sio.read_pfm(tmp_path / "o" / "a.pfm").shape == reference_pair[0].shape[:2]
+
+
 def test_skip_existing_leaves_a_single_pairs_outputs_alone(tmp_path, model):
     disp, color = tmp_path / "d.pfm", tmp_path / "c.png"
     disp.write_bytes(b"earlier result")

@@ -148,11 +148,7 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], None]) ->
     tmp = Path(tmp_name)
     try:
         write(tmp)
-        fd = os.open(tmp, os.O_RDWR)
-        try:  # a full disk or an NFS server may report the failure only here
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+        _flush_to_disk(tmp)
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; a new file gets the umask's mode
         os.replace(tmp, path)
     except OSError as exc:
@@ -161,6 +157,19 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], None]) ->
     except BaseException:  # Ctrl-C included: no temporary file is left behind
         tmp.unlink(missing_ok=True)
         raise
+
+
+def _flush_to_disk(path: Path) -> None:
+    """fsync ``path``: a full disk or an NFS server may report a failed write only here. A
+    filesystem without fsync (some FUSE mounts) is let be: the write itself succeeded."""
+    fd = os.open(path, os.O_RDWR)
+    try:
+        os.fsync(fd)
+    except OSError as exc:
+        if exc.errno not in (errno.EINVAL, errno.ENOTSUP, getattr(errno, "EOPNOTSUPP", errno.ENOTSUP)):
+            raise
+    finally:
+        os.close(fd)
 
 
 #: errno values after which every later write to the same filesystem fails too.

@@ -219,6 +219,18 @@ def test_atomic_write_leaves_nothing_on_failure(tmp_path, error, kind, message):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_atomic_write_on_a_filesystem_without_fsync(tmp_path, monkeypatch):
+    import errno
+    import os
+
+    def no_fsync(fd):
+        raise OSError(errno.EINVAL, "Invalid argument")
+
+    monkeypatch.setattr(os, "fsync", no_fsync)
+    sio.write_pfm(tmp_path / "x.pfm", np.ones((2, 3), np.float32))
+    assert np.array_equal(sio.read_pfm(tmp_path / "x.pfm"), np.ones((2, 3), np.float32))
+
+
 def test_read_image_channel_order(tmp_path, reference_pair):
     left, _ = reference_pair
     path = write_rgb(tmp_path / "l.png", left)

@@ -6,8 +6,9 @@ import math
 import os
 import signal
 import sys
+import time
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from typing import NoReturn
 
 import typer
@@ -63,6 +64,42 @@ def number(minimum: float | None = None, maximum: float | None = None, *,
         return value
 
     return parse
+
+
+#: Seconds between progress lines where stderr is not a terminal (a log file, a Slurm job).
+PROGRESS_LINE_SECONDS = 60.0
+
+
+def progress(program: str, label: str, verbose: bool = False) -> Callable[[Iterable], Iterator]:
+    """The progress of a loop over pairs, for ``run_batch``/``evaluate``: a bar on a terminal;
+    in a log (stderr not a terminal), or with ``verbose``, a line ``PROGRAM: K of N pairs
+    done, S s/pair, about T left`` every ``PROGRESS_LINE_SECONDS`` (``verbose``: every pair)."""
+
+    def bar(items: Iterable) -> Iterator:
+        with typer.progressbar(items, label=label, file=sys.stderr) as shown:
+            yield from shown
+
+    def lines(items: Iterable) -> Iterator:
+        total, start = len(items), time.monotonic()
+        last = start
+        for done, item in enumerate(items):
+            now = time.monotonic()
+            if done and (verbose or now - last >= PROGRESS_LINE_SECONDS):
+                per_pair = (now - start) / done
+                typer.echo(f"{program}: {done} of {total} pairs done, {per_pair:.2f} s/pair, about "
+                           f"{_duration(per_pair * (total - done))} left", err=True)
+                last = now
+            yield item
+
+    return lines if verbose or not sys.stderr.isatty() else bar
+
+
+def _duration(seconds: float) -> str:
+    """``45 s``, ``12 min``, ``3 h 05 min``."""
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    minutes = round(seconds / 60)
+    return f"{minutes} min" if minutes < 90 else f"{minutes // 60} h {minutes % 60:02d} min"
 
 
 #: Set to show the traceback of a failure no tool foresaw instead of its one line.

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import enum
 import json
-import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -18,7 +17,17 @@ from icvp_infer.datasets import DATASETS
 from icvp_infer.evaluation import SUBMISSION_LAYOUTS
 from icvp_infer.runtime import SCALE_RANGE
 
-from .common import MAX_MEMORY_HELP, fail, make_app, max_memory_option, number, one_line, run_app, warnings_as_lines
+from .common import (
+    MAX_MEMORY_HELP,
+    fail,
+    make_app,
+    max_memory_option,
+    number,
+    one_line,
+    progress,
+    run_app,
+    warnings_as_lines,
+)
 
 PROG = "icvp-eval"
 app = make_app(__doc__)
@@ -99,10 +108,7 @@ def main(
             settings = SGBMSettings(num_disparities=sgbm_disparities, fill_holes=fill)
             methods[f"SGBM {'hole-filled' if fill else 'raw'}"] = (sgbm_matcher(settings), False)
 
-    def tracked(items):
-        with typer.progressbar(items, label="evaluating", file=sys.stderr) as bar:
-            yield from bar
-
+    tracked = progress(PROG, "evaluating")
     results = {}
     for name, (matcher, is_network) in methods.items():
         sub = (submission.value, submission_dir) if submission and is_network else None

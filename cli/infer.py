@@ -7,7 +7,6 @@ the batch loop live in icvp_infer.batch, depth and point clouds in icvp_infer.ge
 from __future__ import annotations
 
 import enum
-import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -16,7 +15,17 @@ import typer
 from icvp_infer.backends import PRECISIONS
 from icvp_infer.runtime import SCALE_RANGE
 
-from .common import MAX_MEMORY_HELP, fail, make_app, max_memory_option, number, one_line, run_app, warnings_as_lines
+from .common import (
+    MAX_MEMORY_HELP,
+    fail,
+    make_app,
+    max_memory_option,
+    number,
+    one_line,
+    progress,
+    run_app,
+    warnings_as_lines,
+)
 
 PROG = "icvp-infer"
 app = make_app(__doc__)
@@ -164,21 +173,18 @@ def main(
             typer.echo(f"{left}: {seconds:.3f} s -> {output}", err=True)
         return
 
-    def progress(items):
-        with typer.progressbar(items, label="matching", file=sys.stderr) as bar:
-            yield from bar
-
+    tracked = progress(PROG, "matching", verbose)
     if engine == Engine.ray:
         kwargs = dict(providers=provider or None, strict_providers=strict_providers, precision=precision.value,
                       max_memory=budget)
         del matcher  # checked here; each worker loads its own
         try:
             report = run_batch_ray(str(model_path), jobs, options, RayOptions(ray_address, workers, threads, kwargs),
-                                   skip_existing=skip_existing, problems=problems, progress=progress)
+                                   skip_existing=skip_existing, problems=problems, progress=tracked)
         except (InputError, RuntimeError) as exc:
             fail(PROG, one_line(exc), 2 if isinstance(exc, UsageError) else 1)
     else:
-        report = run_batch(matcher, jobs, options, skip_existing=skip_existing, problems=problems, progress=progress)
+        report = run_batch(matcher, jobs, options, skip_existing=skip_existing, problems=problems, progress=tracked)
     for f in report.failures:
         typer.echo(f"{PROG}: failed: {f}", err=True)
     typer.echo(report.summary(output), err=True)

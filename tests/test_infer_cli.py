@@ -98,6 +98,22 @@ def test_batch_skips_corrupt_pair_and_exits_nonzero(tmp_path, model, reference_p
     assert sio.read_disparity(out / "a.png").shape == (96, 144)
 
 
+@pytest.mark.parametrize("verbose", [True, False])
+def test_batch_in_a_log_prints_progress_lines(tmp_path, model, reference_pair, monkeypatch, verbose):
+    """stderr is not a terminal here (as in a log file): lines instead of a bar, every pair with
+    -v, else every PROGRESS_LINE_SECONDS (0 here)."""
+    from icvp_infer.cli import common
+
+    monkeypatch.setattr(common, "PROGRESS_LINE_SECONDS", 60.0 if verbose else 0.0)
+    left_dir, right_dir = make_batch(tmp_path, reference_pair, corrupt=False)
+    r = invoke(left_dir, right_dir, "-o", tmp_path / "out", "--model", model, *(["-v"] if verbose else []))
+    assert r.exit_code == 0, r.output
+    lines = [line for line in r.output.splitlines() if " pairs done, " in line]
+    assert [line.split(" pairs done")[0] for line in lines] == ["icvp-infer: 1 of 3", "icvp-infer: 2 of 3"], r.output
+    assert all(re.fullmatch(r"icvp-infer: \d of 3 pairs done, [\d.]+ s/pair, about \d+ s left", x) for x in lines)
+    assert "matching" not in r.output  # no progress bar
+
+
 def test_batch_by_glob(tmp_path, model, reference_pair):
     left, right = reference_pair
     for i in range(2):

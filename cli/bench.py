@@ -87,7 +87,7 @@ def main(
             check_output_file(path)
         if gt is not None and gt.exists() and not gt.is_dir():
             fail(PROG, f"--gt must be a dataset folder, got the file {gt}")
-        if gt is not None and next(iter_dataset("folder", gt), None) is None:
+        if gt is not None and not any(sample.gt_path for sample in iter_dataset("folder", gt)):
             fail(PROG, f"no pairs with ground truth found in {gt} (folder layout)")
     except (InputError, OSError) as exc:
         fail(PROG, one_line(exc))

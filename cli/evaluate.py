@@ -93,8 +93,17 @@ def main(
         samples = list(iter_dataset(dataset.value, root))
     except (InputError, ModelError, FileNotFoundError, ValueError, OSError) as exc:
         fail(PROG, one_line(exc), 2 if isinstance(exc, UsageError) else 1)
+    samples = samples[:limit] if limit else samples
+    unscored = sum(s.gt_path is None for s in samples)
+    predicts = submission is not None and not only_baseline  # the baseline writes no submission
     if not samples:
-        fail(PROG, f"no pairs with ground truth found in {root} ({dataset.value} layout)")
+        fail(PROG, f"no pairs found in {root} ({dataset.value} layout)")
+    if unscored == len(samples) and not predicts:
+        fail(PROG, f"no pairs with ground truth found in {root} ({dataset.value} layout): {unscored} without; "
+                   "--submission writes the network's predictions for them")
+    if unscored:
+        typer.echo(f"{PROG}: {unscored} of {len(samples)} pairs have no ground truth: "
+                   + ("predicted for the submission, not scored" if predicts else "not scored"), err=True)
 
     methods = {}
     if not only_baseline:
@@ -112,7 +121,7 @@ def main(
     results = {}
     for name, (matcher, is_network) in methods.items():
         sub = (submission.value, submission_dir) if submission and is_network else None
-        results[name] = evaluate(matcher, samples, max_disp=max_disp, limit=limit, submission=sub, progress=tracked)
+        results[name] = evaluate(matcher, samples, max_disp=max_disp, submission=sub, progress=tracked)
         for f in results[name].failed:
             typer.echo(f"{PROG}: failed: {f.name}: {f.error}", err=True)
     for name, r in results.items():
@@ -128,6 +137,10 @@ def main(
             atomic_write(json_path, lambda tmp: tmp.write_text(text))
         except (OSError, ValueError) as exc:
             fail(PROG, f"{one_line(exc)} (the results are printed above)")
+    if predicts:
+        network = next(iter(results.values()))
+        typer.echo(f"{PROG}: {len(samples) - len(network.failed)} of {len(samples)} predictions written to "
+                   f"{submission_dir} ({submission.value} layout)", err=True)
     if any(r.failed for r in results.values()):
         raise typer.Exit(1)
 

@@ -1,5 +1,7 @@
 """Readers for stereo datasets: each yields ``Sample`` records, whose ground truth is read when
 the pair is evaluated (listing a dataset reads no disparity file, and a bad one fails its pair).
+A pair without a ground truth file (a benchmark's test split) is a sample too, with
+``gt_path`` None: it can be predicted for a submission, not scored.
 
 Layouts (``root`` is the folder given to ``icvp-eval --root``):
 - ``sceneflow``: ``frames_{finalpass,cleanpass}/**/left/*.png`` (+ ``right/``) and
@@ -32,21 +34,24 @@ DATASETS = ("sceneflow", "kitti2015", "kitti2012", "middlebury", "eth3d", "folde
 
 @dataclass
 class Sample:
-    """One pair of a dataset. ``gt_path``: disparity (PFM, NPY or 16-bit KITTI PNG); ``noc_path``:
-    the non-occluded region, a mask PNG (255 = non-occluded) or, with ``noc_is_disparity``, a
-    KITTI ``disp_noc`` PNG (valid = non-occluded)."""
+    """One pair of a dataset. ``gt_path``: disparity (PFM, NPY or 16-bit KITTI PNG), None where the
+    dataset has none for the pair; ``noc_path``: the non-occluded region, a mask PNG (255 =
+    non-occluded) or, with ``noc_is_disparity``, a KITTI ``disp_noc`` PNG (valid = non-occluded)."""
 
     name: str
     left: Path
     right: Path
-    gt_path: Path
+    gt_path: Path | None
     noc_path: Path | None = None
     noc_is_disparity: bool = False
     info: dict[str, str] = field(default_factory=dict)
     calibration: Calibration | None = None  # for depth errors, where the dataset has one
 
     def read_gt(self) -> np.ndarray:
-        """(H, W) float32 disparity px, inf where invalid; ImageError for an unreadable file."""
+        """(H, W) float32 disparity px, inf where invalid; ImageError for an unreadable file or
+        a pair without ground truth."""
+        if self.gt_path is None:
+            raise ImageError(f"{self.name} has no ground truth")
         return read_disparity(self.gt_path)
 
     def read_noc_mask(self) -> np.ndarray | None:
@@ -85,6 +90,11 @@ def _calibration(scene: Path, entries: dict[str, str] | None = None) -> Calibrat
     return None
 
 
+def _existing(path: Path) -> Path | None:
+    """``path`` if it is a file, else None (no ground truth for that pair)."""
+    return path if path.is_file() else None
+
+
 def _mask_png(path: Path) -> np.ndarray:
     import cv2
 
@@ -99,10 +109,8 @@ def _kitti(root: Path, left: str, right: str, occ: str, noc: str) -> Iterator[Sa
     if not (base / left).is_dir():
         raise FileNotFoundError(f"no {left}/ folder under {root}")
     for lp in sorted((base / left).glob("*_10.png")):
-        gt_path = base / occ / lp.name
-        if not gt_path.is_file():
-            continue
-        yield Sample(lp.stem, lp, base / right / lp.name, gt_path, base / noc / lp.name, noc_is_disparity=True)
+        yield Sample(lp.stem, lp, base / right / lp.name, _existing(base / occ / lp.name), base / noc / lp.name,
+                     noc_is_disparity=True)
 
 
 def _scene_folders(root: Path, left: str, right: str, gt: str, mask: str | None) -> Iterator[Sample]:
@@ -112,12 +120,9 @@ def _scene_folders(root: Path, left: str, right: str, gt: str, mask: str | None)
     if not scenes:
         raise FileNotFoundError(f"no scene folders with {left} under {root}")
     for scene in scenes:
-        gt_path = scene / gt
-        if not gt_path.is_file():
-            continue
         info = _calib_entries(scene)
-        yield Sample(scene.name, scene / left, scene / right, gt_path, scene / mask if mask else None, info=info,
-                     calibration=_calibration(scene, info))
+        yield Sample(scene.name, scene / left, scene / right, _existing(scene / gt), scene / mask if mask else None,
+                     info=info, calibration=_calibration(scene, info))
 
 
 def _sceneflow(root: Path) -> Iterator[Sample]:
@@ -127,10 +132,9 @@ def _sceneflow(root: Path) -> Iterator[Sample]:
         raise FileNotFoundError(f"no frames_finalpass/ or frames_cleanpass/ under {root}")
     for lp in lefts:
         rel = lp.relative_to(root)
-        gt_path = root / "disparity" / Path(*rel.parts[1:]).with_suffix(".pfm")
-        if gt_path.is_file():
-            name = "_".join(p for p in rel.parts[1:-1] if p != "left") + "_" + lp.stem
-            yield Sample(name, lp, lp.parent.parent / "right" / lp.name, gt_path)
+        gt_path = _existing(root / "disparity" / Path(*rel.parts[1:]).with_suffix(".pfm"))
+        name = "_".join(p for p in rel.parts[1:-1] if p != "left") + "_" + lp.stem
+        yield Sample(name, lp, lp.parent.parent / "right" / lp.name, gt_path)
 
 
 def _folder(root: Path) -> Iterator[Sample]:
@@ -143,8 +147,6 @@ def _folder(root: Path) -> Iterator[Sample]:
     for scene in scenes:
         gt_path = next((scene / f"disp{ext}" for ext in (".pfm", ".npy", ".png") if (scene / f"disp{ext}").is_file()),
                        None)
-        if gt_path is None:
-            continue
         yield Sample(scene.name, scene / "left.png", scene / "right.png", gt_path, scene / "mask_noc.png",
                      calibration=_calibration(scene))
 

@@ -20,8 +20,9 @@ from .errors import InputError, one_line
 from .io import read_image, write_disparity
 
 #: Matcher: (left, right, gt) -> (H, W) disparity px, inf = hole; left, right are (H, W, 3)
-#: RGB float32 0..255, gt the pair's (H, W) ground truth px, there for methods that need a
-#: per-pair setting (SGBM's disparity range); networks ignore it.
+#: RGB float32 0..255, gt the pair's (H, W) ground truth px (None for a pair without, predicted
+#: for a submission), there for methods that need a per-pair setting (SGBM's disparity range);
+#: networks ignore it.
 Matcher = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
 
@@ -94,10 +95,12 @@ class Failure:
 
 @dataclass
 class EvaluationResult:
-    """Per-pair results of one method, the pairs it failed on, and the means."""
+    """Per-pair results of one method, the pairs it failed on, the pairs without ground truth
+    (``unscored``: predicted only for a submission), and the means."""
 
     pairs: list[PairResult] = field(default_factory=list)
     failed: list[Failure] = field(default_factory=list)
+    unscored: list[str] = field(default_factory=list)
 
     @property
     def mean(self) -> dict[str, float]:
@@ -110,7 +113,7 @@ class EvaluationResult:
 
     def to_dict(self) -> dict:
         return {"pairs": [{"name": p.name, "seconds": p.seconds, **p.metrics} for p in self.pairs],
-                "mean": self.mean, "failed": [asdict(f) for f in self.failed]}
+                "mean": self.mean, "failed": [asdict(f) for f in self.failed], "unscored": self.unscored}
 
 
 #: Layouts ``evaluate`` can write predictions in (``submission``).
@@ -140,17 +143,21 @@ def markdown_table(results: dict[str, EvaluationResult]) -> str:
 def evaluate(matcher: Matcher, samples: Iterable[Sample], *, max_disp: float | None = None, limit: int | None = None,
              submission: tuple[str, Path] | None = None, progress: Callable[[Iterable], Iterable] | None = None,
              ) -> EvaluationResult:
-    """Run ``matcher`` on each sample; a pair that fails is recorded and the others go on.
+    """Run ``matcher`` on each sample; a pair that fails is recorded and the others go on. A
+    pair without ground truth is listed in ``unscored``, and matched only for a submission.
 
     ``submission``: ("kitti", DIR) writes DIR/disp_0/<name>.png; ("eth3d", DIR) writes
     DIR/low_res_two_view/<name>.pfm and <name>.txt with the runtime.
     """
     samples = list(samples)[:limit] if limit else list(samples)
-    result = EvaluationResult()
+    result = EvaluationResult(unscored=[s.name for s in samples if s.gt_path is None])
+    if submission is None:
+        samples = [s for s in samples if s.gt_path is not None]
     for sample in progress(samples) if progress else samples:
         try:
             left, right = read_image(sample.left), read_image(sample.right)
-            gt, noc_mask = sample.read_gt(), sample.read_noc_mask()
+            scored = sample.gt_path is not None
+            gt, noc_mask = (sample.read_gt(), sample.read_noc_mask()) if scored else (None, None)
             for what, array in (("ground truth", gt), ("non-occluded mask", noc_mask)):
                 if array is not None and array.shape != left.shape[:2]:
                     raise InputError(f"{what} is {array.shape[1]}x{array.shape[0]}, the images "
@@ -161,11 +168,15 @@ def evaluate(matcher: Matcher, samples: Iterable[Sample], *, max_disp: float | N
         except (ValueError, OSError, MemoryError, RuntimeError) as exc:
             result.failed.append(Failure(sample.name, one_line(exc)))
             continue
-        calibration = sample.calibration.for_image(left.shape[1], left.shape[0]) if sample.calibration else None
-        scores = metrics.pair_metrics(pred, gt, max_disp=max_disp, noc_mask=noc_mask, calibration=calibration)
-        result.pairs.append(PairResult(sample.name, seconds, scores))
+        if scored:
+            calibration = sample.calibration.for_image(left.shape[1], left.shape[0]) if sample.calibration else None
+            scores = metrics.pair_metrics(pred, gt, max_disp=max_disp, noc_mask=noc_mask, calibration=calibration)
+            result.pairs.append(PairResult(sample.name, seconds, scores))
         if submission is not None:
-            _write_submission(submission, sample.name, pred, seconds)
+            try:
+                _write_submission(submission, sample.name, pred, seconds)
+            except (OSError, ValueError) as exc:
+                result.failed.append(Failure(sample.name, one_line(exc)))
     return result
 
 
@@ -201,7 +212,9 @@ def tightest_range(gt: np.ndarray) -> int:
 
 
 def sgbm_matcher(settings: SGBMSettings) -> Matcher:
-    def run(left: np.ndarray, right: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    def run(left: np.ndarray, right: np.ndarray, gt: np.ndarray | None) -> np.ndarray:
+        if settings.num_disparities is None and gt is None:
+            raise InputError("no ground truth to take the SGBM disparity range from: give num_disparities")
         nd = settings.num_disparities or tightest_range(gt)
         disp = sgbm_disparity(left, right, nd, settings.block_size)
         return fill_holes(disp) if settings.fill_holes else disp

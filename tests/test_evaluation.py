@@ -16,6 +16,8 @@ from icvp_infer.cli.evaluate import app
 from icvp_infer.datasets import iter_dataset
 from icvp_infer.evaluation import fill_holes
 
+from .conftest import FIXTURES
+
 MIDDLEBURY = Path(__file__).resolve().parents[2] / "shared" / "data" / "middlebury2014_motorcycle_q"
 
 
@@ -244,3 +246,42 @@ def test_eval_errors(tmp_path):
     assert r.exit_code == 1 and "not found" in r.output
     r = runner.invoke(app, ["--dataset", "folder", "--root", str(tmp_path), *sgbm])
     assert r.exit_code == 1 and "no left.png" in r.output
+
+
+def _kitti_split(root: Path, names_with_gt: tuple[str, ...], names_without: tuple[str, ...]) -> None:
+    """A KITTI 2015 folder of 96x144 pairs (the reference pair), ground truth for some."""
+    for name in (*names_with_gt, *names_without):
+        for side, image in (("image_2", FIXTURES / "left.png"), ("image_3", FIXTURES / "right.png")):
+            (root / side).mkdir(parents=True, exist_ok=True)
+            (root / side / f"{name}_10.png").write_bytes(image.read_bytes())
+    for name in names_with_gt:
+        (root / "disp_occ_0").mkdir(exist_ok=True)
+        sio.write_png16(root / "disp_occ_0" / f"{name}_10.png", np.full((96, 144), 20.0, np.float32))
+
+
+def test_a_test_split_without_ground_truth_gets_its_submission(tmp_path, reference_onnx):
+    """KITTI's test split has no ground truth: every pair is predicted in the submission layout,
+    none scored; without --submission that is one line saying what to do."""
+    _kitti_split(tmp_path / "testing", (), ("000000", "000001"))
+    args = ["--dataset", "kitti2015", "--root", str(tmp_path / "testing"), "--model", str(reference_onnx["general"])]
+    r = runner.invoke(app, [*args, "--submission", "kitti", "--submission-dir", str(tmp_path / "sub")])
+    assert r.exit_code == 0, r.output
+    assert "2 of 2 pairs have no ground truth: predicted for the submission, not scored" in r.output
+    assert f"2 of 2 predictions written to {tmp_path / 'sub'} (kitti layout)" in r.output
+    for name in ("000000_10", "000001_10"):
+        disp = sio.read_disparity(tmp_path / "sub" / "disp_0" / f"{name}.png")
+        assert disp.shape == (96, 144) and np.isfinite(disp).mean() > 0.9
+    r = runner.invoke(app, args)
+    assert r.exit_code == 1 and "Traceback" not in r.output
+    assert ("no pairs with ground truth found in" in r.output and "2 without; --submission writes the network's "
+            "predictions for them" in r.output), r.output
+
+
+def test_pairs_without_ground_truth_are_named_not_dropped(tmp_path):
+    _kitti_split(tmp_path, ("000000",), ("000001", "000002"))
+    r = runner.invoke(app, ["--dataset", "kitti2015", "--root", str(tmp_path), "--baseline", "sgbm",
+                            "--only-baseline", "--json", str(tmp_path / "r.json")])
+    assert r.exit_code == 0, r.output
+    assert "2 of 3 pairs have no ground truth: not scored" in r.output
+    raw = json.loads((tmp_path / "r.json").read_text())["SGBM raw"]
+    assert [p["name"] for p in raw["pairs"]] == ["000000_10"] and raw["unscored"] == ["000001_10", "000002_10"]

@@ -55,7 +55,7 @@ def pair_folder(name: str, roots: tuple[Path, ...] = PAIR_ROOTS) -> Path:
 def real_pairs(roots: tuple[Path, ...] = PAIR_ROOTS) -> list[Sample]:
     """Every folder-layout pair with ground truth under ``roots`` (missing roots are skipped),
     sorted by display name."""
-    samples = [s for root in roots if root.is_dir() for s in iter_dataset("folder", root)]
+    samples = [s for root in roots if root.is_dir() for s in iter_dataset("folder", root) if s.gt_path]
     return sorted(samples, key=lambda s: PAIR_NAMES.get(s.name, s.name))
 
 

@@ -1,8 +1,8 @@
 """Evaluation pipeline: a matcher (ICVP through ONNX Runtime, or OpenCV SGBM) over a dataset.
 
 ``evaluate`` returns per-pair and mean metrics plus runtime per pair; it can write the
-KITTI (``disp_0/*.png``) and ETH3D (``low_res_two_view/*.pfm`` + ``*.txt``) submission
-layouts.
+KITTI (``disp_0/*.png``), ETH3D (``low_res_two_view/*.pfm`` + ``*.txt``) and Middlebury
+(``SCENE/disp0ICVP.pfm`` + ``SCENE/timeICVP.txt``) submission layouts.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import numpy as np
 from . import metrics
 from .datasets import Sample, iter_dataset
 from .errors import InputError, one_line
-from .io import read_image, write_disparity
+from .io import atomic_write, read_image, write_disparity
 
 #: Matcher: (left, right, gt) -> (H, W) disparity px, inf = hole; left, right are (H, W, 3)
 #: RGB float32 0..255, gt the pair's (H, W) ground truth px (None for a pair without, predicted
@@ -117,7 +117,9 @@ class EvaluationResult:
 
 
 #: Layouts ``evaluate`` can write predictions in (``submission``).
-SUBMISSION_LAYOUTS = ("kitti", "eth3d")
+SUBMISSION_LAYOUTS = ("kitti", "eth3d", "middlebury")
+#: The method name in Middlebury's file names (``disp0ICVP.pfm``, ``timeICVP.txt``).
+MIDDLEBURY_METHOD = "ICVP"
 SHOWN = ("epe", "bad_1", "bad_2", "bad_3", "d1", "density")
 
 
@@ -147,7 +149,8 @@ def evaluate(matcher: Matcher, samples: Iterable[Sample], *, max_disp: float | N
     pair without ground truth is listed in ``unscored``, and matched only for a submission.
 
     ``submission``: ("kitti", DIR) writes DIR/disp_0/<name>.png; ("eth3d", DIR) writes
-    DIR/low_res_two_view/<name>.pfm and <name>.txt with the runtime.
+    DIR/low_res_two_view/<name>.pfm and <name>.txt with the runtime; ("middlebury", DIR)
+    writes DIR/<name>/disp0ICVP.pfm and timeICVP.txt (seconds).
     """
     samples = list(samples)[:limit] if limit else list(samples)
     result = EvaluationResult(unscored=[s.name for s in samples if s.gt_path is None])
@@ -181,18 +184,25 @@ def evaluate(matcher: Matcher, samples: Iterable[Sample], *, max_disp: float | N
 
 
 def _write_submission(submission: tuple[str, Path], name: str, pred: np.ndarray, seconds: float) -> None:
+    """One pair's prediction in a benchmark's layout; holes are 0 for KITTI and ETH3D, ``inf``
+    (unknown) for Middlebury."""
     kind, folder = submission
-    pred = np.where(np.isfinite(pred), pred, 0.0).astype(np.float32)
+    if kind not in SUBMISSION_LAYOUTS:
+        raise ValueError(f"unknown submission layout {kind!r}; use {', '.join(SUBMISSION_LAYOUTS)}")
+    dense = np.where(np.isfinite(pred), pred, 0.0).astype(np.float32)
     if kind == "kitti":
         (folder / "disp_0").mkdir(parents=True, exist_ok=True)
-        write_disparity(folder / "disp_0" / f"{name}.png", pred)
-    elif kind == "eth3d":
-        out = folder / "low_res_two_view"
-        out.mkdir(parents=True, exist_ok=True)
-        write_disparity(out / f"{name}.pfm", pred)
-        (out / f"{name}.txt").write_text(f"runtime {seconds:.4f}\n")
-    else:
-        raise ValueError(f"unknown submission layout {kind!r}; use kitti or eth3d")
+        write_disparity(folder / "disp_0" / f"{name}.png", dense)
+        return
+    if kind == "eth3d":
+        out, disparity, runtime = folder / "low_res_two_view", f"{name}.pfm", f"{name}.txt"
+        text = f"runtime {seconds:.4f}\n"
+    else:  # MiddEval3: SCENE/disp0METHOD.pfm and SCENE/timeMETHOD.txt (seconds)
+        out, disparity, runtime = folder / name, f"disp0{MIDDLEBURY_METHOD}.pfm", f"time{MIDDLEBURY_METHOD}.txt"
+        text, dense = f"{seconds:.4f}\n", np.asarray(pred, np.float32)
+    out.mkdir(parents=True, exist_ok=True)
+    write_disparity(out / disparity, dense)
+    atomic_write(out / runtime, lambda tmp: tmp.write_text(text))
 
 
 def onnx_matcher(model_path: str | Path, providers: Sequence[str] | None = None, precision: str = "auto",

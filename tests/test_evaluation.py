@@ -285,3 +285,18 @@ def test_pairs_without_ground_truth_are_named_not_dropped(tmp_path):
     assert "2 of 3 pairs have no ground truth: not scored" in r.output
     raw = json.loads((tmp_path / "r.json").read_text())["SGBM raw"]
     assert [p["name"] for p in raw["pairs"]] == ["000000_10"] and raw["unscored"] == ["000001_10", "000002_10"]
+
+
+def test_middlebury_submission_layout(tmp_path, reference_onnx):
+    """MiddEval3's layout: SCENE/disp0ICVP.pfm and SCENE/timeICVP.txt (seconds), here for a test
+    scene without ground truth."""
+    scene = tmp_path / "test" / "Australia"
+    scene.mkdir(parents=True)
+    (scene / "im0.png").write_bytes((FIXTURES / "left.png").read_bytes())
+    (scene / "im1.png").write_bytes((FIXTURES / "right.png").read_bytes())
+    r = runner.invoke(app, ["--dataset", "middlebury", "--root", str(tmp_path / "test"), "--model",
+                            str(reference_onnx["general"]), "--submission", "middlebury", "--submission-dir",
+                            str(tmp_path / "sub")])
+    assert r.exit_code == 0, r.output
+    assert sio.read_pfm(tmp_path / "sub" / "Australia" / "disp0ICVP.pfm").shape == (96, 144)
+    assert float((tmp_path / "sub" / "Australia" / "timeICVP.txt").read_text()) > 0

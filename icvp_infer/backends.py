@@ -11,7 +11,8 @@ import importlib.util
 import os
 import threading
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
@@ -171,7 +172,7 @@ class OpenVinoEngine:
         try:
             self.model = self.core.read_model(str(path))
         except Exception as exc:
-            raise ModelError(f"not a loadable ONNX model: {path} ({one_line(exc)[:200]})") from exc
+            raise ModelError(f"not a loadable ONNX model: {path} ({openvino_message(exc)[:200]})") from exc
         # The ONNX frontend keeps metadata_props under rt_info["framework"].
         framework = self.model.get_rt_info()["framework"] if self.model.has_rt_info(["framework"]) else {}
         self.props = {k: str(v.astype(str)) for k, v in dict(framework).items()}
@@ -196,8 +197,9 @@ class OpenVinoEngine:
             return self._compiled[shape]
         while len(self._compiled) >= OPENVINO_CACHED_SHAPES:
             self._compiled.pop(next(iter(self._compiled)))
-        self.model.reshape({"left": list(shape), "right": list(shape)})
-        compiled = self.core.compile_model(self.model, "CPU", self.config)
+        with _openvino_errors():
+            self.model.reshape({"left": list(shape), "right": list(shape)})
+            compiled = self.core.compile_model(self.model, "CPU", self.config)
         self.precision = compiled.get_property("INFERENCE_PRECISION_HINT").get_type_name()  # what runs
         self._compiled[shape] = compiled.create_infer_request()
         return self._compiled[shape]
@@ -207,8 +209,25 @@ class OpenVinoEngine:
         failed with "Infer Request is busy")."""
         with self._lock:
             request = self._request(tuple(left.shape))
-            request.infer({"left": left, "right": right})
+            with _openvino_errors():
+                request.infer({"left": left, "right": right})
             return np.array(request.get_tensor("disparity").data, copy=True)
+
+
+def openvino_message(exc: BaseException) -> str:
+    """What went wrong, in one line: OpenVINO's messages start with the C++ source line
+    ("Exception from src/...") and end with it."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    return lines[-1] if lines and lines[0].startswith("Exception from src/") else one_line(exc)
+
+
+@contextmanager
+def _openvino_errors() -> Iterator[None]:
+    """OpenVINO's RuntimeErrors re-raised with ``openvino_message``."""
+    try:
+        yield
+    except RuntimeError as exc:
+        raise RuntimeError(openvino_message(exc)) from exc
 
 
 def session_options(threads: int | None = None):

@@ -36,8 +36,7 @@ class OutputStorageError(ImageError):
 
 def one_line(exc: BaseException) -> str:
     """The first line of an exception's message, or its type name when it has none; an OS
-    error as ``FILE: what went wrong``. OpenVINO's messages start with the C++ source line
-    ("Exception from src/...") and end with what went wrong; their last line is taken."""
+    error as ``FILE: what went wrong``."""
     if isinstance(exc, OSError) and exc.strerror:  # not "[Errno 36] File name too long: '...'"
         name = exc.filename
         if name is None:
@@ -46,4 +45,4 @@ def one_line(exc: BaseException) -> str:
     text = [line for line in str(exc).strip().splitlines() if line.strip()]
     if not text:
         return type(exc).__name__
-    return text[-1].strip() if text[0].startswith("Exception from src/") else text[0]
+    return text[0]

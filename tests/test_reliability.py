@@ -709,12 +709,17 @@ def test_broken_pfm_files_are_one_image_error(tmp_path, content, message):
 
 
 def test_openvino_messages_give_what_went_wrong(tmp_path, model):
+    from icvp_infer.backends import _openvino_errors, openvino_message
     from icvp_infer.errors import one_line
 
     message = ("Exception from src/inference/src/cpp/core.cpp:84:\nCheck 'x' failed at src/a.cpp:561:\n"
                "Model can't be parsed\n\n")
-    assert one_line(RuntimeError(message)) == "Model can't be parsed"
-    assert one_line(RuntimeError("first\nsecond")) == "first" and one_line(RuntimeError("")) == "RuntimeError"
+    assert openvino_message(RuntimeError(message)) == "Model can't be parsed"
+    with pytest.raises(RuntimeError, match="^Model can't be parsed$"):
+        with _openvino_errors():  # around the engine's compile and infer calls
+            raise RuntimeError(message)
+    assert openvino_message(RuntimeError("first\nsecond")) == "first" == one_line(RuntimeError("first\nsecond"))
+    assert one_line(RuntimeError("")) == "RuntimeError"
     truncated = tmp_path / "truncated.onnx"
     data = Path(model).read_bytes()
     truncated.write_bytes(data[: len(data) // 2])

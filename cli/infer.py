@@ -92,6 +92,9 @@ def main(
         parser=number(0.0, above=True), metavar="M", help="Depth and points beyond this (m) are invalid.")] = None,
     skip_existing: Annotated[bool, typer.Option(help="Leave pairs whose outputs all exist (resumes a batch).")]
     = False,
+    shard: Annotated[str | None, typer.Option(
+        metavar="K/N", help="Run part K (from 0) of N of a batch, for N independent jobs (a Slurm array: "
+                            "--shard $SLURM_ARRAY_TASK_ID/N); every pair goes to exactly one part.")] = None,
     engine: Annotated[Engine, typer.Option(help="Batch engine: local (this process) or ray (an actor pool on a "
                                                 "local or existing Ray cluster; pip install \"icvp-infer[ray]\")."
                                            )] = Engine.local,
@@ -110,6 +113,7 @@ def main(
         done,
         is_batch,
         parse_range,
+        parse_shard,
         parse_size,
         plan,
         process_pair,
@@ -140,7 +144,12 @@ def main(
 
             import_ray()
             check_address(ray_address)
+        part = parse_shard(shard) if shard is not None else None
+        if part is not None and not is_batch(left):
+            raise UsageError("--shard splits a batch (folders or globs); a single pair is not split")
         jobs, problems = plan(left, right, Outputs(output, mask, color, depth, ply), fmt)
+        if part is not None:
+            jobs, problems = part.take(jobs, problems)
         if engine == Engine.ray and not is_batch(left):
             typer.echo(f"{PROG}: warning: --engine ray runs batches; a single pair runs in this process", err=True)
     except (InputError, ImageError, ModelError, OSError) as exc:  # OSError: a name too long, a folder not searchable
@@ -187,7 +196,7 @@ def main(
         report = run_batch(matcher, jobs, options, skip_existing=skip_existing, problems=problems, progress=tracked)
     for f in report.failures:
         typer.echo(f"{PROG}: failed: {f}", err=True)
-    typer.echo(report.summary(output), err=True)
+    typer.echo(report.summary(output) + (f" ({part})" if part is not None else ""), err=True)
     if not report.ok:
         raise typer.Exit(1)
 

@@ -341,6 +341,39 @@ def check_output_file(path: Path) -> None:
     check_folder(path.parent, create=False)
 
 
+@dataclass(frozen=True)
+class Shard:
+    """Part ``index`` (0-based) of ``count``: a batch split among independent processes, such as
+    the tasks of a Slurm job array (``--shard $SLURM_ARRAY_TASK_ID/10`` with ``--array=0-9``).
+    Every pair goes to exactly one part (the planned order, dealt round-robin); the pairing
+    problems are reported by part 0 only."""
+
+    index: int
+    count: int
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.index, int) and isinstance(self.count, int) and 0 <= self.index < self.count):
+            raise UsageError(f"shard K/N needs 0 <= K < N, got {self.index}/{self.count}")
+
+    def take(self, jobs: list[Job], problems: list[str]) -> tuple[list[Job], list[str]]:
+        """This part's jobs and problems."""
+        return jobs[self.index::self.count], problems if self.index == 0 else []
+
+    def __str__(self) -> str:
+        return f"shard {self.index}/{self.count}"
+
+
+def parse_shard(text: str) -> Shard:
+    """``K/N`` -> Shard(K, N); UsageError for anything else."""
+    m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", text)
+    if not m:
+        raise UsageError(f"--shard must be K/N (part K of N, counting from 0), got {text!r}")
+    try:
+        return Shard(int(m.group(1)), int(m.group(2)))
+    except UsageError as exc:
+        raise UsageError(f"--{exc}") from None
+
+
 def parse_size(text: str, option: str = "--size") -> tuple[int, int]:
     """``HxW`` -> (H, W), both positive; a bad value names ``option`` in its one-line error."""
     m = re.fullmatch(r"\s*(\d+)[xX](\d+)\s*", text)

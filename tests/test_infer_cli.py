@@ -114,6 +114,36 @@ def test_batch_in_a_log_prints_progress_lines(tmp_path, model, reference_pair, m
     assert "matching" not in r.output  # no progress bar
 
 
+def test_shards_split_a_batch_exactly(tmp_path, model, reference_pair):
+    """N independent jobs (a Slurm array) with --shard K/N: every pair written by exactly one,
+    the pairing problems reported by shard 0 only."""
+    left_dir, right_dir = make_batch(tmp_path, reference_pair, corrupt=False)
+    for name in "defg":
+        write_rgb(left_dir / f"{name}.png", reference_pair[0])
+        write_rgb(right_dir / f"{name}.png", reference_pair[1])
+    write_rgb(left_dir / "lonely.png", reference_pair[0])
+    written = []
+    for k in range(3):
+        out = tmp_path / f"out{k}"
+        r = invoke(left_dir, right_dir, "-o", out, "--model", model, "--shard", f"{k}/3")
+        assert r.exit_code == (1 if k == 0 else 0), r.output
+        assert ("lonely.png: no right image" in r.output) == (k == 0) and f"(shard {k}/3)" in r.output
+        written += [p.name for p in out.iterdir()]
+    assert sorted(written) == [f"{n}.pfm" for n in "abcdefg"]
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--shard", "3/3"], "--shard K/N needs 0 <= K < N, got 3/3"),
+    (["--shard", "1"], "--shard must be K/N (part K of N, counting from 0), got '1'"),
+])
+def test_bad_shards_are_refused(tmp_path, model, reference_pair, args, message):
+    left_dir, right_dir = make_batch(tmp_path, reference_pair, corrupt=False)
+    r = invoke(left_dir, right_dir, "-o", tmp_path / "out", "--model", model, *args)
+    assert r.exit_code == 2 and r.output.strip().endswith(message) and not (tmp_path / "out").exists(), r.output
+    r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, "--shard", "0/2")
+    assert r.exit_code == 2 and "a single pair is not split" in r.output
+
+
 def test_batch_by_glob(tmp_path, model, reference_pair):
     left, right = reference_pair
     for i in range(2):

@@ -35,7 +35,7 @@ GLOB_CHARS = "*?["
 class Pair:
     left: Path
     right: Path
-    name: str  # output stem, mirrors the left input
+    name: str  # output stem, mirrors the left input; "SCENE/im0" for a glob over folders
 
 
 @dataclass(frozen=True)
@@ -184,7 +184,8 @@ def find_pairs(left: str, right: str) -> tuple[list[Pair], list[str]]:
         lefts = {m.groups(): Path(p) for p in sorted(glob(left)) if (m := lre.match(p)) and _is_image_file(Path(p))}
         rights = {m.groups(): Path(p) for p in sorted(glob(right)) if (m := rre.match(p)) and _is_image_file(Path(p))}
         where = (f"for {right}", f"for {left}")  # no {name}: the patterns say which
-    pairs = [Pair(path, rights[key], path.stem) for key, path in lefts.items() if key in rights]
+    root = None if Path(left).is_dir() else _literal_root(left)
+    pairs = [Pair(path, rights[key], _output_stem(path, root)) for key, path in lefts.items() if key in rights]
     problems = [f"{path}: no right image " + where[0].format(name=path.name) for key, path in lefts.items()
                 if key not in rights]
     problems += [f"{path}: no left image " + where[1].format(name=path.name) for key, path in rights.items()
@@ -193,6 +194,23 @@ def find_pairs(left: str, right: str) -> tuple[list[Pair], list[str]]:
         problems[0] += _near_miss(left, right, list(lefts.values()), list(rights.values()))
     notes = [_no_images(pattern) for pattern, images in ((left, lefts), (right, rights)) if not images]
     return pairs, [note for note in notes if note] + problems
+
+
+def _literal_root(pattern: str) -> str:
+    """The folder a glob starts from: its leading components without a wildcard
+    (``data/*/im0.png`` -> ``data``; ``f?_left.png`` -> ``.``)."""
+    parts = Path(pattern).parts
+    literal = next(i for i, part in enumerate(parts) if any(c in part for c in GLOB_CHARS))
+    return str(Path(*parts[:literal])) if literal else "."
+
+
+def _output_stem(path: Path, root: str | None) -> str:
+    """A pair's output name: the left file's stem; for a glob, its path below the glob's
+    literal root without the extension (``data/*/im0.png`` -> ``Adirondack/im0``), so that
+    scenes in folders of their own (Middlebury, ETH3D) do not all write ``im0``."""
+    if root is None:
+        return path.stem
+    return Path(os.path.relpath(path, root)).with_suffix("").as_posix()
 
 
 def _no_images(pattern: str) -> str:
@@ -303,6 +321,8 @@ def plan(left: str, right: str, outputs: Outputs, fmt: str = "pfm") -> tuple[lis
         check_creatable(folder)
     for folder in outputs.paths():
         check_folder(folder, create=True)
+    for sub in sorted({path.parent for job in jobs for path in job.outputs.paths()} - set(outputs.paths())):
+        check_folder(sub, create=True)  # SCENE/ of a glob over scene folders
     return jobs, problems
 
 

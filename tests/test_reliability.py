@@ -219,6 +219,23 @@ def test_one_folder_under_two_names_is_refused(tmp_path, model):
     assert not (tmp_path / "o").exists()
 
 
+def test_a_glob_over_scene_folders_mirrors_them(tmp_path, model, reference_pair):
+    """Middlebury / ETH3D keep each scene in a folder of its own (``SCENE/im0.png``): outputs
+    mirror the tree below the glob's literal root instead of all being ``im0``."""
+    for scene in ("Adirondack", "Jadeplant"):
+        (tmp_path / "mb" / scene).mkdir(parents=True)
+        write_rgb(tmp_path / "mb" / scene / "im0.png", reference_pair[0])
+        write_rgb(tmp_path / "mb" / scene / "im1.png", reference_pair[1])
+    r = invoke(tmp_path / "mb" / "*" / "im0.png", tmp_path / "mb" / "*" / "im1.png", "-o", tmp_path / "o",
+               "--mask", tmp_path / "m", "--model", model)
+    assert r.exit_code == 0, r.output
+    for scene in ("Adirondack", "Jadeplant"):
+        assert sio.read_pfm(tmp_path / "o" / scene / "im0.pfm").shape == reference_pair[0].shape[:2]
+        assert (tmp_path / "m" / scene / "im0.png").is_file()
+    assert sorted(p.relative_to(tmp_path).as_posix() for p in (tmp_path / "o").rglob("*.pfm")) == [
+        "o/Adirondack/im0.pfm", "o/Jadeplant/im0.pfm"]
+
+
 def test_two_inputs_mapping_to_one_output_are_refused(tmp_path, model, reference_pair):
     for side, img in (("L", reference_pair[0]), ("R", reference_pair[1])):
         (tmp_path / side).mkdir()

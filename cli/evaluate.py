@@ -93,7 +93,6 @@ def main(
         samples = list(iter_dataset(dataset.value, root))
     except (InputError, ModelError, FileNotFoundError, ValueError, OSError) as exc:
         fail(PROG, one_line(exc), 2 if isinstance(exc, UsageError) else 1)
-    samples = samples[:limit] if limit else samples
     unscored = sum(s.gt_path is None for s in samples)
     predicts = submission is not None and not only_baseline  # the baseline writes no submission
     if not samples:
@@ -121,7 +120,7 @@ def main(
     results = {}
     for name, (matcher, is_network) in methods.items():
         sub = (submission.value, submission_dir) if submission and is_network else None
-        results[name] = evaluate(matcher, samples, max_disp=max_disp, submission=sub, progress=tracked)
+        results[name] = evaluate(matcher, samples, max_disp=max_disp, limit=limit, submission=sub, progress=tracked)
         for f in results[name].failed:
             typer.echo(f"{PROG}: failed: {f.name}: {f.error}", err=True)
     for name, r in results.items():
@@ -139,8 +138,8 @@ def main(
             fail(PROG, f"{one_line(exc)} (the results are printed above)")
     if predicts:
         network = next(iter(results.values()))
-        typer.echo(f"{PROG}: {len(samples) - len(network.failed)} of {len(samples)} predictions written to "
-                   f"{submission_dir} ({submission.value} layout)", err=True)
+        typer.echo(f"{PROG}: {len(network.submitted)} of {len(network.submitted) + len(network.failed)} predictions "
+                   f"written to {submission_dir} ({submission.value} layout)", err=True)
     if any(r.failed for r in results.values()):
         raise typer.Exit(1)
 

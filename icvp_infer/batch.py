@@ -200,7 +200,7 @@ def _literal_root(pattern: str) -> str:
     """The folder a glob starts from: its leading components without a wildcard
     (``data/*/im0.png`` -> ``data``; ``f?_left.png`` -> ``.``)."""
     parts = Path(pattern).parts
-    literal = next(i for i, part in enumerate(parts) if any(c in part for c in GLOB_CHARS))
+    literal = next((i for i, part in enumerate(parts) if any(c in part for c in GLOB_CHARS)), len(parts) - 1)
     return str(Path(*parts[:literal])) if literal else "."
 
 

@@ -95,12 +95,14 @@ class Failure:
 
 @dataclass
 class EvaluationResult:
-    """Per-pair results of one method, the pairs it failed on, the pairs without ground truth
-    (``unscored``: predicted only for a submission), and the means."""
+    """Per-pair results of one method, the pairs it failed on, the dataset's pairs without
+    ground truth (``unscored``: predicted only for a submission), those written to the
+    submission, and the means."""
 
     pairs: list[PairResult] = field(default_factory=list)
     failed: list[Failure] = field(default_factory=list)
     unscored: list[str] = field(default_factory=list)
+    submitted: list[str] = field(default_factory=list)  # pairs whose prediction is in the submission
 
     @property
     def mean(self) -> dict[str, float]:
@@ -113,7 +115,8 @@ class EvaluationResult:
 
     def to_dict(self) -> dict:
         return {"pairs": [{"name": p.name, "seconds": p.seconds, **p.metrics} for p in self.pairs],
-                "mean": self.mean, "failed": [asdict(f) for f in self.failed], "unscored": self.unscored}
+                "mean": self.mean, "failed": [asdict(f) for f in self.failed], "unscored": self.unscored,
+                "submitted": self.submitted}
 
 
 #: Layouts ``evaluate`` can write predictions in (``submission``).
@@ -147,15 +150,17 @@ def evaluate(matcher: Matcher, samples: Iterable[Sample], *, max_disp: float | N
              ) -> EvaluationResult:
     """Run ``matcher`` on each sample; a pair that fails is recorded and the others go on. A
     pair without ground truth is listed in ``unscored``, and matched only for a submission.
+    ``limit``: the first N pairs run (with ground truth, unless for a submission).
 
     ``submission``: ("kitti", DIR) writes DIR/disp_0/<name>.png; ("eth3d", DIR) writes
     DIR/low_res_two_view/<name>.pfm and <name>.txt with the runtime; ("middlebury", DIR)
     writes DIR/<name>/disp0ICVP.pfm and timeICVP.txt (seconds).
     """
-    samples = list(samples)[:limit] if limit else list(samples)
+    samples = list(samples)
     result = EvaluationResult(unscored=[s.name for s in samples if s.gt_path is None])
     if submission is None:
         samples = [s for s in samples if s.gt_path is not None]
+    samples = samples[:limit] if limit else samples
     for sample in progress(samples) if progress else samples:
         try:
             left, right = read_image(sample.left), read_image(sample.right)
@@ -178,6 +183,7 @@ def evaluate(matcher: Matcher, samples: Iterable[Sample], *, max_disp: float | N
         if submission is not None:
             try:
                 _write_submission(submission, sample.name, pred, seconds)
+                result.submitted.append(sample.name)
             except (OSError, ValueError) as exc:
                 result.failed.append(Failure(sample.name, one_line(exc)))
     return result

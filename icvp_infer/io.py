@@ -128,6 +128,8 @@ def sha256_file(path: str | os.PathLike[str]) -> str:
 
 #: Bytes of an output's name kept in its temporary file's name (``.NAME.XXXXXXXX.ext``).
 TMP_NAME_KEPT = 200
+#: errno values after which every later write to the same filesystem fails too.
+STORAGE_ERRNOS = frozenset({errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC), errno.EROFS})
 
 
 def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], None]) -> None:
@@ -170,10 +172,6 @@ def _flush_to_disk(path: Path) -> None:
             raise
     finally:
         os.close(fd)
-
-
-#: errno values after which every later write to the same filesystem fails too.
-STORAGE_ERRNOS = frozenset({errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC), errno.EROFS})
 
 
 def _write_error(path: Path, exc: OSError) -> ImageError:

@@ -74,7 +74,8 @@ def main(
     fmt: Annotated[str, typer.Option("--format", help="Output format in batch mode: pfm, png or npy.")] = "pfm",
     max_memory: Annotated[str | None, typer.Option(help=MAX_MEMORY_HELP)] = None,
     calib: Annotated[Path | None, typer.Option(
-        help="Calibration for --depth / --ply: a Middlebury calib.txt or a KITTI calibration (P2/P3).")] = None,
+        help="Calibration for --depth / --ply: a Middlebury calib.txt or a KITTI calibration (P2/P3); for LEFT/RIGHT "
+             "globs, a glob with the same wildcards gives each pair its own (e.g. 'mb/*/calib.txt').")] = None,
     focal: Annotated[float | None, typer.Option(help="Plain calibration: focal length (px).")] = None,
     baseline: Annotated[float | None, typer.Option(help="Plain calibration: baseline (m).")] = None,
     doffs: Annotated[float | None, typer.Option(help="Plain calibration: disparity offset (px, default 0).")] = None,
@@ -110,8 +111,11 @@ def main(
     from icvp_infer.batch import (
         Outputs,
         PairOptions,
+        calibrate_each,
+        check_calibration_glob,
         done,
         is_batch,
+        is_calibration_glob,
         parse_range,
         parse_shard,
         parse_size,
@@ -131,8 +135,14 @@ def main(
         if scale is not None and size is not None:
             raise UsageError("give --scale or --size, not both")
         budget = max_memory_option(max_memory)
-        calibration = calibration_from_options(calib, focal=focal, baseline=baseline, doffs=doffs, cx=cx, cy=cy)
-        if (depth or ply) and calibration is None:
+        each = is_calibration_glob(calib)
+        calibration = calibration_from_options(None if each else calib, focal=focal, baseline=baseline, doffs=doffs,
+                                               cx=cx, cy=cy)
+        if each and calibration is not None:
+            raise UsageError("give --calib or plain values, not both")
+        if each:
+            check_calibration_glob(left, str(calib))
+        if (depth or ply) and calibration is None and not each:
             raise UsageError("--depth and --ply need a calibration: --calib FILE or --focal F --baseline B")
         options = PairOptions(scale=scale, size=parse_size(size) if size else None, lr_check=lr_check,
                               color_range=parse_range(color_range) if color_range else None,
@@ -150,6 +160,9 @@ def main(
         jobs, problems = plan(left, right, Outputs(output, mask, color, depth, ply), fmt)
         if part is not None:
             jobs, problems = part.take(jobs, problems)
+        if each:  # this part's files only
+            jobs, missing = calibrate_each(jobs, left, str(calib))
+            problems += missing
         if engine == Engine.ray and not is_batch(left):
             typer.echo(f"{PROG}: warning: --engine ray runs batches; a single pair runs in this process", err=True)
     except (InputError, ImageError, ModelError, OSError) as exc:  # OSError: a name too long, a folder not searchable

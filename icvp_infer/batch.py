@@ -11,12 +11,12 @@ import os
 import re
 import time
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from glob import glob
 from pathlib import Path
 
 from .errors import ImageError, InputError, OutputStorageError, UsageError, one_line
-from .geometry import DEPTH_FORMATS, Calibration, write_depth, write_ply
+from .geometry import DEPTH_FORMATS, Calibration, CalibrationError, write_depth, write_ply
 from .io import (
     DISPARITY_FORMATS,
     IMAGE_EXTENSIONS,
@@ -36,6 +36,7 @@ class Pair:
     left: Path
     right: Path
     name: str  # output stem, mirrors the left input; "SCENE/im0" for a glob over folders
+    key: tuple[str, ...] = ()  # what a glob's wildcards stand for in the left path (pairs them)
 
 
 @dataclass(frozen=True)
@@ -71,6 +72,7 @@ BATCH_NAMES = {"disparity": "{name}.{fmt}", "mask": "{name}.png", "color": "{nam
 class Job:
     pair: Pair
     outputs: Outputs
+    calibration: Calibration | None = None  # the pair's own (a calibration glob); else PairOptions'
 
 
 @dataclass(frozen=True)
@@ -185,7 +187,8 @@ def find_pairs(left: str, right: str) -> tuple[list[Pair], list[str]]:
         rights = {m.groups(): Path(p) for p in sorted(glob(right)) if (m := rre.match(p)) and _is_image_file(Path(p))}
         where = (f"for {right}", f"for {left}")  # no {name}: the patterns say which
     root = None if Path(left).is_dir() else _literal_root(left)
-    pairs = [Pair(path, rights[key], _output_stem(path, root)) for key, path in lefts.items() if key in rights]
+    pairs = [Pair(path, rights[key], _output_stem(path, root), key if root else ()) for key, path in lefts.items()
+             if key in rights]
     problems = [f"{path}: no right image " + where[0].format(name=path.name) for key, path in lefts.items()
                 if key not in rights]
     problems += [f"{path}: no left image " + where[1].format(name=path.name) for key, path in rights.items()
@@ -361,6 +364,42 @@ def check_output_file(path: Path) -> None:
     check_folder(path.parent, create=False)
 
 
+def is_calibration_glob(calib: str | os.PathLike[str] | None) -> bool:
+    """``--calib`` names one calibration file per pair (a glob, not an existing file)."""
+    return calib is not None and not Path(calib).exists() and any(c in str(calib) for c in GLOB_CHARS)
+
+
+def check_calibration_glob(left: str, calib: str) -> None:
+    """UsageError unless ``left`` is a glob with as many wildcards as the calibration glob."""
+    if not is_batch(left) or Path(left).is_dir():
+        raise UsageError(f"--calib {calib} is a glob: that needs LEFT and RIGHT globs, whose wildcards pick each "
+                         "pair's file")
+    if glob_regex(calib).groups != glob_regex(left).groups:
+        raise UsageError(f"--calib {calib} and {left} have different wildcards: each pair's calibration is found by "
+                         "what they stand for")
+
+
+def calibrate_each(jobs: list[Job], left: str, calib: str) -> tuple[list[Job], list[str]]:
+    """Each job with its own calibration: the file of the glob ``calib`` whose wildcards stand
+    for what they stand for in the glob ``left`` (``mb/*/im0.png`` with ``mb/*/calib.txt``),
+    read and checked now. A pair without one, or with one that cannot be read, is a problem
+    and is left out. UsageError as ``check_calibration_glob``."""
+    check_calibration_glob(left, calib)
+    pattern = glob_regex(calib)
+    files = {m.groups(): Path(p) for p in sorted(glob(calib)) if (m := pattern.match(p))}
+    kept, problems = [], []
+    for job in jobs:
+        path = files.get(job.pair.key)
+        if path is None:
+            problems.append(f"{job.pair.left}: no calibration for it ({calib})")
+            continue
+        try:
+            kept.append(replace(job, calibration=Calibration.from_file(path)))
+        except CalibrationError as exc:
+            problems.append(f"{job.pair.left}: {one_line(exc)}")
+    return kept, problems
+
+
 @dataclass(frozen=True)
 class Shard:
     """Part ``index`` (0-based) of ``count``: a batch split among independent processes, such as
@@ -414,7 +453,8 @@ def parse_range(text: str) -> tuple[float, float]:
 def process_pair(matcher, job: Job, options: PairOptions) -> float:
     """Read, match and write one pair (each file atomically); returns the matching seconds."""
     left, right = decode_image(job.pair.left), decode_image(job.pair.right)  # match checks sizes, then converts
-    calibration = options.calibration.for_image(left.shape[1], left.shape[0]) if options.calibration else None
+    calibration = job.calibration or options.calibration
+    calibration = calibration.for_image(left.shape[1], left.shape[0]) if calibration else None
     start = time.perf_counter()
     pred = matcher.match(left, right, scale=options.scale, size=options.size, lr_check=options.lr_check)
     seconds = time.perf_counter() - start

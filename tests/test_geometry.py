@@ -229,3 +229,42 @@ def test_eval_reports_depth_errors_where_there_is_a_calibration(tmp_path):
     assert "depth AbsRel | depth RMSE (m)" in r.output
     filled = json.loads((tmp_path / "r.json").read_text())["SGBM hole-filled"]["mean"]
     assert 0 < filled["depth_abs_rel"] < 0.2 and 0 < filled["depth_rmse"] < 1.0
+
+
+def _calib_text(focal: float) -> str:
+    """A Middlebury calib.txt for the 144x96 reference pair."""
+    return (f"cam0=[{focal} 0 72; 0 {focal} 48; 0 0 1]\ncam1=[{focal} 0 72; 0 {focal} 48; 0 0 1]\ndoffs=0\n"
+            "baseline=100\nwidth=144\nheight=96\n")
+
+
+def test_a_calibration_glob_gives_each_scene_its_own(tmp_path, model):
+    """'mb/*/calib.txt' beside 'mb/*/im0.png': each scene's depth from its own file (Z = f B / d);
+    a scene without one is reported and the others are written."""
+    for scene, focal in (("A", 500.0), ("B", 1000.0), ("C", None)):
+        (tmp_path / "mb" / scene).mkdir(parents=True)
+        (tmp_path / "mb" / scene / "im0.png").write_bytes(Path(LEFT).read_bytes())
+        (tmp_path / "mb" / scene / "im1.png").write_bytes(Path(RIGHT).read_bytes())
+        if focal:
+            (tmp_path / "mb" / scene / "calib.txt").write_text(_calib_text(focal))
+    mb = tmp_path / "mb"
+    r = runner.invoke(app, [str(mb / "*" / "im0.png"), str(mb / "*" / "im1.png"), "-o", str(tmp_path / "d"),
+                            "--calib", str(mb / "*" / "calib.txt"), "--depth", str(tmp_path / "z"), "--model", model])
+    assert r.exit_code == 1 and "Traceback" not in r.output
+    assert f"failed: {mb / 'C' / 'im0.png'}: no calibration for it" in r.output and "2 of 3 pairs written" in r.output
+    for scene, focal in (("A", 500.0), ("B", 1000.0)):
+        disp, depth = sio.read_pfm(tmp_path / "d" / scene / "im0.pfm"), sio.read_pfm(tmp_path / "z" / scene / "im0.pfm")
+        valid = np.isfinite(depth)
+        np.testing.assert_allclose(depth[valid] * disp[valid], focal * 0.1, rtol=1e-5)
+
+
+@pytest.mark.parametrize("left,calib,message", [
+    ("L", "mb/*/calib.txt", "is a glob: that needs LEFT and RIGHT globs"),
+    ("mb/*/im0.png", "mb/*/*/calib.txt", "have different wildcards"),
+])
+def test_a_calibration_glob_needs_matching_globs(tmp_path, model, left, calib, message):
+    (tmp_path / "L").mkdir()
+    (tmp_path / "R").mkdir()
+    right = "R" if left == "L" else "mb/*/im1.png"
+    r = runner.invoke(app, [str(tmp_path / left), str(tmp_path / right), "-o", str(tmp_path / "d"), "--calib",
+                            str(tmp_path / calib), "--depth", str(tmp_path / "z"), "--model", model])
+    assert r.exit_code == 2 and message in r.output and not (tmp_path / "d").exists(), r.output

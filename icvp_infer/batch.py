@@ -370,18 +370,20 @@ def is_calibration_glob(calib: str | os.PathLike[str] | None) -> bool:
 
 
 def check_calibration_glob(left: str, calib: str) -> None:
-    """UsageError unless ``left`` is a glob with as many wildcards as the calibration glob."""
+    """UsageError unless ``left`` is a glob with at least as many wildcards as the calibration
+    glob (whose wildcards stand for the left glob's first ones)."""
     if not is_batch(left) or Path(left).is_dir():
         raise UsageError(f"--calib {calib} is a glob: that needs LEFT and RIGHT globs, whose wildcards pick each "
                          "pair's file")
-    if glob_regex(calib).groups != glob_regex(left).groups:
-        raise UsageError(f"--calib {calib} and {left} have different wildcards: each pair's calibration is found by "
-                         "what they stand for")
+    if glob_regex(calib).groups > glob_regex(left).groups:
+        raise UsageError(f"--calib {calib} has more wildcards than {left}: each pair's calibration is found by what "
+                         "the left glob's first wildcards stand for")
 
 
 def calibrate_each(jobs: list[Job], left: str, calib: str) -> tuple[list[Job], list[str]]:
     """Each job with its own calibration: the file of the glob ``calib`` whose wildcards stand
-    for what they stand for in the glob ``left`` (``mb/*/im0.png`` with ``mb/*/calib.txt``),
+    for what the first wildcards of the glob ``left`` stand for (``mb/*/im0.png`` with
+    ``mb/*/calib.txt``; ``raw/*/*/image_02/data/*.png`` with ``raw/*/calib_cam_to_cam.txt``),
     read and checked now. A pair without one, or with one that cannot be read, is a problem
     and is left out. UsageError as ``check_calibration_glob``."""
     check_calibration_glob(left, calib)
@@ -389,7 +391,7 @@ def calibrate_each(jobs: list[Job], left: str, calib: str) -> tuple[list[Job], l
     files = {m.groups(): Path(p) for p in sorted(glob(calib)) if (m := pattern.match(p))}
     kept, problems = [], []
     for job in jobs:
-        path = files.get(job.pair.key)
+        path = files.get(job.pair.key[:pattern.groups])
         if path is None:
             problems.append(f"{job.pair.left}: no calibration for it ({calib})")
             continue

@@ -259,7 +259,7 @@ def test_a_calibration_glob_gives_each_scene_its_own(tmp_path, model):
 
 @pytest.mark.parametrize("left,calib,message", [
     ("L", "mb/*/calib.txt", "is a glob: that needs LEFT and RIGHT globs"),
-    ("mb/*/im0.png", "mb/*/*/calib.txt", "have different wildcards"),
+    ("mb/*/im0.png", "mb/*/*/calib.txt", "has more wildcards than"),
 ])
 def test_a_calibration_glob_needs_matching_globs(tmp_path, model, left, calib, message):
     (tmp_path / "L").mkdir()
@@ -268,3 +268,22 @@ def test_a_calibration_glob_needs_matching_globs(tmp_path, model, left, calib, m
     r = runner.invoke(app, [str(tmp_path / left), str(tmp_path / right), "-o", str(tmp_path / "d"), "--calib",
                             str(tmp_path / calib), "--depth", str(tmp_path / "z"), "--model", model])
     assert r.exit_code == 2 and message in r.output and not (tmp_path / "d").exists(), r.output
+
+
+def test_a_calibration_glob_may_sit_higher_up_the_tree(tmp_path, model):
+    """KITTI raw: one calib_cam_to_cam.txt per day for every drive's frames; its one wildcard
+    stands for the left glob's first."""
+    kitti = ("P_rect_02: 721.5 0 72 44.9 0 721.5 48 0.2 0 0 1 0.003\n"
+             "P_rect_03: 721.5 0 72 -339.6 0 721.5 48 2.2 0 0 1 0.003\n")
+    for day in ("2011_09_26", "2011_09_29"):
+        (tmp_path / day).mkdir()
+        (tmp_path / day / "calib_cam_to_cam.txt").write_text(kitti)
+        for side, image in (("image_02", LEFT), ("image_03", RIGHT)):
+            (tmp_path / day / "drive_0001" / side).mkdir(parents=True, exist_ok=True)
+            (tmp_path / day / "drive_0001" / side / "0000.png").write_bytes(Path(image).read_bytes())
+    r = runner.invoke(app, [str(tmp_path / "*" / "*" / "image_02" / "*.png"), str(tmp_path / "*" / "*" / "image_03" /
+                            "*.png"), "-o", str(tmp_path / "d"), "--calib", str(tmp_path / "*" / "calib_cam_to_cam.txt"),
+                            "--depth", str(tmp_path / "z"), "--model", model])
+    assert r.exit_code == 0, r.output
+    assert sorted(p.relative_to(tmp_path / "z").as_posix() for p in (tmp_path / "z").rglob("*.pfm")) == [
+        "2011_09_26/drive_0001/image_02/0000.pfm", "2011_09_29/drive_0001/image_02/0000.pfm"]

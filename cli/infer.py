@@ -7,6 +7,7 @@ the batch loop live in icvp_infer.batch, depth and point clouds in icvp_infer.ge
 from __future__ import annotations
 
 import enum
+import json
 from pathlib import Path
 from typing import Annotated
 
@@ -93,6 +94,9 @@ def main(
         parser=number(0.0, above=True), metavar="M", help="Depth and points beyond this (m) are invalid.")] = None,
     skip_existing: Annotated[bool, typer.Option(help="Leave pairs whose outputs all exist (resumes a batch).")]
     = False,
+    report_path: Annotated[Path | None, typer.Option(
+        "--report", help="Write a batch's outcome as JSON (.json): pairs written, already there, failed with "
+                         "the reason, not run; seconds per pair.")] = None,
     shard: Annotated[str | None, typer.Option(
         metavar="K/N", help="Run part K (from 0) of N of a batch, for N independent jobs (a Slurm array: "
                             "--shard $SLURM_ARRAY_TASK_ID/N); every pair goes to exactly one part.")] = None,
@@ -113,6 +117,8 @@ def main(
         PairOptions,
         calibrate_each,
         check_calibration_glob,
+        check_output_file,
+        check_output_suffix,
         done,
         is_batch,
         is_calibration_glob,
@@ -125,6 +131,7 @@ def main(
     )
     from icvp_infer.errors import ImageError, InputError, UsageError
     from icvp_infer.geometry import calibration_from_options
+    from icvp_infer.io import atomic_write
     from icvp_infer.models import resolve_model
 
     warnings_as_lines(PROG)
@@ -157,6 +164,11 @@ def main(
         part = parse_shard(shard) if shard is not None else None
         if part is not None and not is_batch(left):
             raise UsageError("--shard splits a batch (folders or globs); a single pair is not split")
+        if report_path is not None:
+            if not is_batch(left):
+                raise UsageError("--report is for a batch (folders or globs); one pair's outcome is its exit code")
+            check_output_suffix(report_path, (".json",), "report")
+            check_output_file(report_path)
         jobs, problems = plan(left, right, Outputs(output, mask, color, depth, ply), fmt)
         if part is not None:
             jobs, problems = part.take(jobs, problems)
@@ -210,6 +222,12 @@ def main(
     for f in report.failures:
         typer.echo(f"{PROG}: failed: {f}", err=True)
     typer.echo(report.summary(output) + (f" ({part})" if part is not None else ""), err=True)
+    if report_path is not None:
+        text = json.dumps(report.to_dict(), indent=2)
+        try:
+            atomic_write(report_path, lambda tmp: tmp.write_text(text))
+        except (OSError, ValueError) as exc:
+            fail(PROG, f"{one_line(exc)} (the outcome is printed above)")
     if not report.ok:
         raise typer.Exit(1)
 

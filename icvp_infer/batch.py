@@ -105,7 +105,7 @@ class BatchReport:
     failures: list[str] = field(default_factory=list)  # "PATH: reason", pairing problems included
     not_run: list[str] = field(default_factory=list)  # left images never tried once the batch stopped
     stopped: str = ""  # why the batch stopped early (a full or read-only output filesystem)
-    seconds: list[float] = field(default_factory=list)
+    seconds: list[float] = field(default_factory=list)  # matching time of each written pair, in order
     nodes: dict[str, int] = field(default_factory=dict)  # pairs written per Ray node (engine ray)
 
     @property
@@ -115,6 +115,13 @@ class BatchReport:
     def stop(self, reason: str) -> None:
         """Try no further pair: each later one would fail for the same ``reason``."""
         self.stopped = self.stopped or reason
+
+    def to_dict(self) -> dict:
+        """The outcome as plain data (``icvp-infer --report``): left image paths by outcome,
+        each written one with its matching seconds, failures as "PATH: reason"."""
+        return {"written": [{"left": left, "seconds": round(t, 4)} for left, t in zip(self.written, self.seconds)],
+                "skipped": self.skipped, "failures": self.failures, "not_run": self.not_run, "stopped": self.stopped,
+                "nodes": self.nodes}
 
     def summary(self, output: Path) -> str:
         mean = f", {sum(self.seconds) / len(self.seconds):.3f} s/pair" if self.seconds else ""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 import re
 import shutil
 import subprocess
@@ -142,6 +143,22 @@ def test_bad_shards_are_refused(tmp_path, model, reference_pair, args, message):
     assert r.exit_code == 2 and r.output.strip().endswith(message) and not (tmp_path / "out").exists(), r.output
     r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, "--shard", "0/2")
     assert r.exit_code == 2 and "a single pair is not split" in r.output
+
+
+def test_batch_report_is_json_of_the_outcome(tmp_path, model, reference_pair):
+    left_dir, right_dir = make_batch(tmp_path, reference_pair, corrupt=True)
+    r = invoke(left_dir, right_dir, "-o", tmp_path / "out", "--model", model, "--report", tmp_path / "report.json")
+    assert r.exit_code == 1, r.output
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert [w["left"] for w in report["written"]] == [str(left_dir / "a.png"), str(left_dir / "c.png")]
+    assert all(w["seconds"] > 0 for w in report["written"]) and report["not_run"] == [] and not report["stopped"]
+    assert len(report["failures"]) == 1 and report["failures"][0].startswith(f"{left_dir / 'b.png'}: cannot decode")
+    for args, message in (([left_dir, right_dir, "-o", tmp_path / "o2", "--report", tmp_path / "r.txt"],
+                           "unknown report format '.txt'"),
+                          ([LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--report", tmp_path / "r.json"],
+                           "--report is for a batch")):
+        r = invoke(*args, "--model", model)
+        assert r.exit_code == 2 and message in r.output and not (tmp_path / "o2").exists(), r.output
 
 
 def test_batch_by_glob(tmp_path, model, reference_pair):

@@ -45,6 +45,7 @@ def test_python_api_example_runs(tmp_path, monkeypatch):
     report = names["report"]
     assert names["problems"] == [] and [Path(p).name for p in names["batch"].written] == ["a.png", "b.png"]
     assert sio.read_pfm(tmp_path / "out" / "a.pfm").shape == left_rgb.shape[:2]
+    assert [w["left"] for w in names["outcome"]["written"]] == names["batch"].written
     assert (tmp_path / "out_color" / "b.png").is_file()
     assert report.summary() and (tmp_path / "icvp.onnx").stat().st_size > 0
     assert np.isfinite(names["disp"].detach().numpy()).all()

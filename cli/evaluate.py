@@ -78,6 +78,8 @@ def main(
     warnings_as_lines(PROG)
     if only_baseline and baseline is None:
         fail(PROG, "nothing to evaluate: --only-baseline needs --baseline sgbm", 2)
+    if only_baseline and submission is not None:
+        fail(PROG, "--submission writes the network's predictions; with --only-baseline there are none", 2)
     try:  # options and outputs first: a bad option or a failure to write must not come after the work
         if provider:
             provider_names(provider)
@@ -94,7 +96,7 @@ def main(
     except (InputError, ModelError, FileNotFoundError, ValueError, OSError) as exc:
         fail(PROG, one_line(exc), 2 if isinstance(exc, UsageError) else 1)
     unscored = sum(s.gt_path is None for s in samples)
-    predicts = submission is not None and not only_baseline  # the baseline writes no submission
+    predicts = submission is not None
     if not samples:
         fail(PROG, f"no pairs found in {root} ({dataset.value} layout)")
     if unscored == len(samples) and not predicts:

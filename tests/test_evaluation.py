@@ -234,6 +234,9 @@ def test_eval_refuses_bad_options_before_listing_the_dataset(tmp_path):
     assert r.exit_code == 2 and "unknown provider 'openvno'" in r.output and "not found" not in r.output
     r = runner.invoke(app, ["--dataset", "folder", "--root", missing, "--only-baseline"])
     assert r.exit_code == 2 and "--only-baseline needs --baseline sgbm" in r.output
+    r = runner.invoke(app, ["--dataset", "folder", "--root", missing, "--baseline", "sgbm", "--only-baseline",
+                            "--submission", "kitti", "--submission-dir", str(tmp_path / "sub")])
+    assert r.exit_code == 2 and "with --only-baseline there are none" in r.output and not (tmp_path / "sub").exists()
     checkpoint = tmp_path / "ft.pt"
     checkpoint.write_bytes(b"PK\x03\x04" + bytes(60))  # a torch.save zip file
     r = runner.invoke(app, ["--dataset", "folder", "--root", missing, "--model", str(checkpoint)])

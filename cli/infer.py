@@ -115,8 +115,6 @@ def main(
     from icvp_infer.batch import (
         Outputs,
         PairOptions,
-        calibrate_each,
-        check_calibration_glob,
         check_output_file,
         check_output_suffix,
         done,
@@ -142,13 +140,11 @@ def main(
         if scale is not None and size is not None:
             raise UsageError("give --scale or --size, not both")
         budget = max_memory_option(max_memory)
-        each = is_calibration_glob(calib)
+        each = str(calib) if is_calibration_glob(calib) else None  # one calibration per pair
         calibration = calibration_from_options(None if each else calib, focal=focal, baseline=baseline, doffs=doffs,
                                                cx=cx, cy=cy)
         if each and calibration is not None:
             raise UsageError("give --calib or plain values, not both")
-        if each:
-            check_calibration_glob(left, str(calib))
         if (depth or ply) and calibration is None and not each:
             raise UsageError("--depth and --ply need a calibration: --calib FILE or --focal F --baseline B")
         options = PairOptions(scale=scale, size=parse_size(size) if size else None, lr_check=lr_check,
@@ -169,12 +165,9 @@ def main(
                 raise UsageError("--report is for a batch (folders or globs); one pair's outcome is its exit code")
             check_output_suffix(report_path, (".json",), "report")
             check_output_file(report_path)
-        jobs, problems = plan(left, right, Outputs(output, mask, color, depth, ply), fmt)
+        jobs, problems = plan(left, right, Outputs(output, mask, color, depth, ply), fmt, calibrations=each)
         if part is not None:
             jobs, problems = part.take(jobs, problems)
-        if each:  # this part's files only
-            jobs, missing = calibrate_each(jobs, left, str(calib))
-            problems += missing
         if engine == Engine.ray and not is_batch(left):
             typer.echo(f"{PROG}: warning: --engine ray runs batches; a single pair runs in this process", err=True)
     except (InputError, ImageError, ModelError, OSError) as exc:  # OSError: a name too long, a folder not searchable

@@ -304,11 +304,15 @@ def _check_plan(jobs: list[Job]) -> None:
             owner[key] = job.pair.left
 
 
-def plan(left: str, right: str, outputs: Outputs, fmt: str = "pfm") -> tuple[list[Job], list[str]]:
+def plan(left: str, right: str, outputs: Outputs, fmt: str = "pfm",
+         calibrations: str | None = None) -> tuple[list[Job], list[str]]:
     """All jobs of one run and the pairing problems. ``outputs``: files for a single pair, or
-    folders for a batch of folders / globs. Every input is found and every output folder made
-    and checked writable first. InputError (or ImageError for a missing image) when the run
-    cannot start."""
+    folders for a batch of folders / globs. ``calibrations``: a glob giving each pair of a glob
+    batch its own calibration (``calibrate_each``; a pair without one is a problem). Every
+    input is found and every output folder made and checked writable first. InputError (or
+    ImageError for a missing image) when the run cannot start."""
+    if calibrations is not None:
+        check_calibration_glob(left, calibrations)
     if not is_batch(left):
         _check_same_kind(left, right)
         for kind, (what, suffixes) in OUTPUT_KINDS.items():  # before the suffix check, which would say '(none)'
@@ -327,6 +331,9 @@ def plan(left: str, right: str, outputs: Outputs, fmt: str = "pfm") -> tuple[lis
     if not pairs:
         raise InputError(f"no image pairs found for {left} and {right}" + (f" ({problems[0]})" if problems else ""))
     jobs = plan_batch(pairs, outputs, fmt)
+    if calibrations is not None:
+        jobs, missing = calibrate_each(jobs, left, calibrations)
+        problems += missing
     for folder in outputs.paths():  # all checked before any is made: a refused run leaves no folder behind
         check_creatable(folder)
     for folder in outputs.paths():

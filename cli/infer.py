@@ -94,6 +94,9 @@ def main(
         parser=number(0.0, above=True), metavar="M", help="Depth and points beyond this (m) are invalid.")] = None,
     skip_existing: Annotated[bool, typer.Option(help="Leave pairs whose outputs all exist (resumes a batch).")]
     = False,
+    dry_run: Annotated[bool, typer.Option(
+        "--dry-run", help="Print each pair and its outputs (and the pairing problems) without loading the model "
+                          "or making any folder.")] = False,
     report_path: Annotated[Path | None, typer.Option(
         "--report", help="Write a batch's outcome as JSON (.json): pairs written, already there, failed with "
                          "the reason, not run; seconds per pair.")] = None,
@@ -165,9 +168,19 @@ def main(
                 raise UsageError("--report is for a batch (folders or globs); one pair's outcome is its exit code")
             check_output_suffix(report_path, (".json",), "report")
             check_output_file(report_path)
-        jobs, problems = plan(left, right, Outputs(output, mask, color, depth, ply), fmt, calibrations=each)
+        jobs, problems = plan(left, right, Outputs(output, mask, color, depth, ply), fmt, calibrations=each,
+                              make_folders=not dry_run)
         if part is not None:
             jobs, problems = part.take(jobs, problems)
+        if dry_run:
+            for job in jobs:
+                typer.echo(f"{job.pair.left} + {job.pair.right} -> {', '.join(map(str, job.outputs.paths()))}")
+            for problem in problems:
+                typer.echo(f"{PROG}: would fail: {problem}", err=True)
+            typer.echo(f"{len(jobs)} pair{'s' if len(jobs) != 1 else ''} planned" + (f" ({part})" if part else "")
+                       + (f", {len(problems)} problem{'s' if len(problems) != 1 else ''}" if problems else ""),
+                       err=True)
+            raise typer.Exit(1 if problems else 0)
         if engine == Engine.ray and not is_batch(left):
             typer.echo(f"{PROG}: warning: --engine ray runs batches; a single pair runs in this process", err=True)
     except (InputError, ImageError, ModelError, OSError) as exc:  # OSError: a name too long, a folder not searchable

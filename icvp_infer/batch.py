@@ -304,13 +304,14 @@ def _check_plan(jobs: list[Job]) -> None:
             owner[key] = job.pair.left
 
 
-def plan(left: str, right: str, outputs: Outputs, fmt: str = "pfm",
-         calibrations: str | None = None) -> tuple[list[Job], list[str]]:
+def plan(left: str, right: str, outputs: Outputs, fmt: str = "pfm", calibrations: str | None = None,
+         make_folders: bool = True) -> tuple[list[Job], list[str]]:
     """All jobs of one run and the pairing problems. ``outputs``: files for a single pair, or
     folders for a batch of folders / globs. ``calibrations``: a glob giving each pair of a glob
     batch its own calibration (``calibrate_each``; a pair without one is a problem). Every
-    input is found and every output folder made and checked writable first. InputError (or
-    ImageError for a missing image) when the run cannot start."""
+    input is found and every output folder made (``make_folders``; else only checked that it
+    can be) and checked writable first. InputError (or ImageError for a missing image) when the
+    run cannot start."""
     if calibrations is not None:
         check_calibration_glob(left, calibrations)
     if not is_batch(left):
@@ -336,6 +337,8 @@ def plan(left: str, right: str, outputs: Outputs, fmt: str = "pfm",
         problems += missing
     for folder in outputs.paths():  # all checked before any is made: a refused run leaves no folder behind
         check_creatable(folder)
+    if not make_folders:
+        return jobs, problems
     for folder in outputs.paths():
         check_folder(folder, create=True)
     for sub in sorted({path.parent for job in jobs for path in job.outputs.paths()} - set(outputs.paths())):

@@ -161,6 +161,23 @@ def test_batch_report_is_json_of_the_outcome(tmp_path, model, reference_pair):
         assert r.exit_code == 2 and message in r.output and not (tmp_path / "o2").exists(), r.output
 
 
+def test_dry_run_prints_the_plan_and_touches_nothing(tmp_path, model, reference_pair):
+    left_dir, right_dir = make_batch(tmp_path, reference_pair, corrupt=False)
+    write_rgb(left_dir / "lonely.png", reference_pair[0])
+    r = invoke(left_dir, right_dir, "-o", tmp_path / "out", "--color", tmp_path / "col", "--model",
+               tmp_path / "never_loaded.onnx", "--dry-run")
+    assert r.exit_code == 1 and "model not found" in r.output  # the model file is checked, not loaded
+    r = invoke(left_dir, right_dir, "-o", tmp_path / "out", "--color", tmp_path / "col", "--model", model,
+               "--dry-run")
+    assert r.exit_code == 1, r.output  # a pairing problem
+    lines = r.output.splitlines()
+    planned = f"{left_dir / 'a.png'} + {right_dir / 'a.png'} -> {tmp_path / 'out' / 'a.pfm'}, "
+    assert planned + str(tmp_path / "col" / "a.png") in lines
+    assert "icvp-infer: would fail: " + str(left_dir / "lonely.png") + ": no right image" in r.output
+    assert "3 pairs planned, 1 problem" in r.output
+    assert not (tmp_path / "out").exists() and not (tmp_path / "col").exists()
+
+
 def test_batch_by_glob(tmp_path, model, reference_pair):
     left, right = reference_pair
     for i in range(2):

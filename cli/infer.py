@@ -174,7 +174,8 @@ def main(
             jobs, problems = part.take(jobs, problems)
         if dry_run:
             for job in jobs:
-                typer.echo(f"{job.pair.left} + {job.pair.right} -> {', '.join(map(str, job.outputs.paths()))}")
+                there = " (all there: left alone)" if skip_existing and done(job) else ""
+                typer.echo(f"{job.pair.left} + {job.pair.right} -> {', '.join(map(str, job.outputs.paths()))}{there}")
             for problem in problems:
                 typer.echo(f"{PROG}: would fail: {problem}", err=True)
             typer.echo(f"{len(jobs)} pair{'s' if len(jobs) != 1 else ''} planned" + (f" ({part})" if part else "")

@@ -176,6 +176,11 @@ def test_dry_run_prints_the_plan_and_touches_nothing(tmp_path, model, reference_
     assert "icvp-infer: would fail: " + str(left_dir / "lonely.png") + ": no right image" in r.output
     assert "3 pairs planned, 1 problem" in r.output
     assert not (tmp_path / "out").exists() and not (tmp_path / "col").exists()
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "a.pfm").write_bytes(b"Pf")
+    r = invoke(left_dir, right_dir, "-o", tmp_path / "out", "--model", model, "--dry-run", "--skip-existing")
+    assert f"-> {tmp_path / 'out' / 'a.pfm'} (all there: left alone)" in r.output
+    assert f"-> {tmp_path / 'out' / 'b.pfm'}\n" in r.output
 
 
 def test_batch_by_glob(tmp_path, model, reference_pair):

@@ -40,8 +40,9 @@ class Engine(str, enum.Enum):
 
 @app.command()
 def main(
-    left: Annotated[str, typer.Argument(help="Left image, folder of left images, or a glob (quote it).")],
-    right: Annotated[str, typer.Argument(help="Right image, folder, or glob matching LEFT.")],
+    left: Annotated[str, typer.Argument(
+        metavar="LEFT", help="Left image, folder of left images, or a glob (quote it).")],
+    right: Annotated[str, typer.Argument(metavar="RIGHT", help="Right image, folder, or glob matching LEFT.")],
     output: Annotated[Path, typer.Option("-o", "--output",
                                          help="Disparity file (.pfm, .png 16-bit KITTI, .npy), or a folder "
                                               "for a batch.")],
@@ -49,19 +50,21 @@ def main(
         help="ICVP .onnx graph. Default: $ICVP_MODEL, else the bundled default model (trained on synthetic "
              "scenes; demonstration grade).")] = None,
     provider: Annotated[list[str] | None, typer.Option(
-        help="Provider in order of preference: openvino, cuda, tensorrt, cpu (ONNX Runtime CPU); repeatable. "
-             "Default: CUDA if available, else OpenVINO, else ONNX Runtime CPU.")] = None,
+        metavar="NAME", help="Provider in order of preference: openvino, cuda, tensorrt, cpu (ONNX Runtime CPU); "
+                             "repeatable. Default: CUDA if available, else OpenVINO, else ONNX Runtime CPU.")] = None,
     precision: Annotated[Precision, typer.Option(
         help="OpenVINO precision: auto (bf16 where the CPU has native bf16, else f32), f32 or bf16.")]
     = Precision.auto,
-    strict_providers: Annotated[bool, typer.Option(help="Fail instead of falling back when a provider is missing.")]
+    strict_providers: Annotated[bool, typer.Option(
+        "--strict-providers", help="Fail instead of falling back when a provider is missing.")]
     = False,
-    threads: Annotated[int | None, typer.Option(min=1, help="CPU threads (default: one per core).")] = None,
+    threads: Annotated[int | None, typer.Option(min=1, metavar="N",
+        help="CPU threads (default: one per core).")] = None,
     scale: Annotated[float | None, typer.Option(
         parser=number(*SCALE_RANGE), metavar="FLOAT",
         help=f"Resize the pair by this factor ({SCALE_RANGE[0]:g} to {SCALE_RANGE[1]:g}) before matching (for "
              "disparities beyond the model's max); output comes back at input size, values rescaled.")] = None,
-    size: Annotated[str | None, typer.Option(help="Resize the pair to HxW before matching.")] = None,
+    size: Annotated[str | None, typer.Option(metavar="HxW", help="Resize the pair to HxW before matching.")] = None,
     lr_check: Annotated[float | None, typer.Option(
         parser=number(0.0), metavar="PX",
         help="Left-right consistency threshold in px; inconsistent pixels become invalid (inf in PFM/NPY, 0 in PNG).")]
@@ -71,18 +74,22 @@ def main(
     color: Annotated[Path | None, typer.Option(
         help="Write a colourised view (.png/.jpg; a folder for a batch).")] = None,
     color_range: Annotated[str | None, typer.Option(
-        help="Colour range MIN:MAX in px (default 0:max disparity of the model).")] = None,
-    fmt: Annotated[str, typer.Option("--format", help="Output format in batch mode: pfm, png or npy.")] = "pfm",
-    max_memory: Annotated[str | None, typer.Option(help=MAX_MEMORY_HELP)] = None,
+        metavar="MIN:MAX", help="Colour range MIN:MAX in px (default 0:max disparity of the model).")] = None,
+    fmt: Annotated[str, typer.Option("--format", metavar="pfm|png|npy",
+        help="Output format in batch mode: pfm, png or npy.")] = "pfm",
+    max_memory: Annotated[str | None, typer.Option(metavar="auto|MB", help=MAX_MEMORY_HELP)] = None,
     calib: Annotated[Path | None, typer.Option(
         help="Calibration for --depth / --ply: a Middlebury calib.txt or a KITTI calibration (P2/P3); for LEFT/RIGHT "
              "globs, a glob with the same wildcards gives each pair its own (e.g. 'mb/*/calib.txt').")] = None,
-    focal: Annotated[float | None, typer.Option(help="Plain calibration: focal length (px).")] = None,
-    baseline: Annotated[float | None, typer.Option(help="Plain calibration: baseline (m).")] = None,
-    doffs: Annotated[float | None, typer.Option(help="Plain calibration: disparity offset (px, default 0).")] = None,
-    cx: Annotated[float | None, typer.Option(help="Plain calibration: principal point x (px, default centre).")]
+    focal: Annotated[float | None, typer.Option(metavar="PX", help="Plain calibration: focal length (px).")] = None,
+    baseline: Annotated[float | None, typer.Option(metavar="M", help="Plain calibration: baseline (m).")] = None,
+    doffs: Annotated[float | None, typer.Option(metavar="PX",
+        help="Plain calibration: disparity offset (px, default 0).")] = None,
+    cx: Annotated[float | None, typer.Option(metavar="PX",
+        help="Plain calibration: principal point x (px, default centre).")]
     = None,
-    cy: Annotated[float | None, typer.Option(help="Plain calibration: principal point y (px, default centre).")]
+    cy: Annotated[float | None, typer.Option(metavar="PX",
+        help="Plain calibration: principal point y (px, default centre).")]
     = None,
     depth: Annotated[Path | None, typer.Option(
         help="Write depth: .pfm/.npy metres, .png uint16 millimetres (0 = invalid); a folder for a batch.")]
@@ -92,7 +99,8 @@ def main(
     = None,
     max_depth: Annotated[float | None, typer.Option(
         parser=number(0.0, above=True), metavar="M", help="Depth and points beyond this (m) are invalid.")] = None,
-    skip_existing: Annotated[bool, typer.Option(help="Leave pairs whose outputs all exist (resumes a batch).")]
+    skip_existing: Annotated[bool, typer.Option(
+        "--skip-existing", help="Leave pairs whose outputs all exist (resumes a batch).")]
     = False,
     dry_run: Annotated[bool, typer.Option(
         "--dry-run", help="Print each pair and its outputs (and the pairing problems) without loading the model "
@@ -106,9 +114,11 @@ def main(
     engine: Annotated[Engine, typer.Option(help="Batch engine: local (this process) or ray (an actor pool on a "
                                                 "local or existing Ray cluster; pip install \"icvp-infer[ray]\")."
                                            )] = Engine.local,
-    workers: Annotated[int | None, typer.Option(min=1, help="Ray workers (default: one per GPU, else cores / 4).")]
+    workers: Annotated[int | None, typer.Option(min=1, metavar="N",
+        help="Ray workers (default: one per GPU, else cores / 4).")]
     = None,
-    ray_address: Annotated[str | None, typer.Option(help="Ray cluster to join (default: $RAY_ADDRESS, else a local "
+    ray_address: Annotated[str | None, typer.Option(metavar="HOST:PORT",
+        help="Ray cluster to join (default: $RAY_ADDRESS, else a local "
                                                          "Ray for this run).")] = None,
     verbose: Annotated[bool, typer.Option("-v", "--verbose", help="Print model, provider and timings.")] = False,
 ) -> None:

@@ -70,6 +70,9 @@ def rgb_layout(img: np.ndarray) -> np.ndarray:
     if img.ndim == 3 and img.shape[0] in (1, 3, 4) and img.shape[2] > 4:
         raise ImageError(f"expected an (H, W, 3) image, got shape {img.shape}: channels first? "
                          "use img.transpose(1, 2, 0)")
+    if img.ndim == 4:
+        raise ImageError(f"expected one (H, W, 3) image, got a batch of shape {img.shape}: match one pair at a time "
+                         "(img[0]), or use the batch API (icvp_infer.batch)")
     if img.ndim != 3 or img.shape[2] not in (3, 4):
         raise ImageError(f"expected an (H, W), (H, W, 3) or (H, W, 4) image, got shape {img.shape}")
     if img.shape[0] == 0 or img.shape[1] == 0:

@@ -308,6 +308,7 @@ def test_float_image_in_unit_range_is_scaled(tmp_path):
     (np.full((4, 5, 3), 4000.0, np.float32), "float image with values in [4000, 4000]"),
     (np.full((4, 5, 3), 4000, np.int32), "int32 image with values in [4000, 4000]: expected 0..255, or uint16"),
     ("left.png", "got the path 'left.png': use match_files"),
+    (np.zeros((1, 40, 60, 3), np.uint8), "got a batch of shape (1, 40, 60, 3): match one pair at a time (img[0])"),
     (Path("left.png"), "got the path 'left.png': use match_files"),
 ])
 def test_images_of_another_layout_or_range_are_refused(image, message):

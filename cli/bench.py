@@ -39,10 +39,11 @@ app = make_app(__doc__)
 @app.command()
 def main(
     variant: Annotated[list[str] | None, typer.Option(
-        help=f"{', '.join(PRESETS)}, PATH.pt or PATH.onnx; repeatable.")] = None,
-    backend: Annotated[list[str] | None, typer.Option(help=f"{', '.join(BACKENDS)}; repeatable.")] = None,
-    resolution: Annotated[list[str] | None, typer.Option(help="HxW input size; repeatable. Default: the paper's "
-                                                               "512x960 and 540x960.")] = None,
+        metavar="NAME", help=f"{', '.join(PRESETS)}, PATH.pt or PATH.onnx; repeatable.")] = None,
+    backend: Annotated[list[str] | None, typer.Option(metavar="NAME", help=f"{', '.join(BACKENDS)}; repeatable.")]
+    = None,
+    resolution: Annotated[list[str] | None, typer.Option(
+        metavar="HxW", help="Input size; repeatable. Default: the paper's 512x960 and 540x960.")] = None,
     runs: Annotated[int, typer.Option(min=1, help="Timed runs per row.")] = 5,
     warmup: Annotated[int, typer.Option(min=0, help="Untimed runs first (the first is reported apart).")] = 1,
     max_disp: Annotated[int, typer.Option(help="Max disparity (multiple of 48).")] = 192,

@@ -56,11 +56,12 @@ def main(
     max_disp: Annotated[float | None, typer.Option(
         parser=number(0.0, above=True), metavar="PX", help="Ignore ground truth >= this (the authors' cut).")]
     = None,
-    provider: Annotated[list[str] | None, typer.Option(help="Provider(s): openvino, cuda, cpu, ...")] = None,
+    provider: Annotated[list[str] | None, typer.Option(metavar="NAME", help="Provider(s): openvino, cuda, cpu, ...")]
+    = None,
     scale: Annotated[float | None, typer.Option(
         parser=number(*SCALE_RANGE), metavar="FLOAT",
         help=f"Resize pairs by this factor ({SCALE_RANGE[0]:g} to {SCALE_RANGE[1]:g}) before matching.")] = None,
-    max_memory: Annotated[str | None, typer.Option(help=MAX_MEMORY_HELP)] = None,
+    max_memory: Annotated[str | None, typer.Option(metavar="auto|MB", help=MAX_MEMORY_HELP)] = None,
     json_path: Annotated[Path | None, typer.Option("--json", help="Write per-pair and mean metrics.")] = None,
     submission: Annotated[Submission | None, typer.Option(help="Also write predictions in this layout.")] = None,
     submission_dir: Annotated[Path, typer.Option(help="Folder for --submission.")] = Path("submission"),

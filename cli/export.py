@@ -35,6 +35,7 @@ def main(
     random_init: Annotated[Preset | None, typer.Option(
         help="Export an untrained preset (runtime/memory benchmarks) instead of a checkpoint.")] = None,
     trust_checkpoint: Annotated[bool, typer.Option(
+        "--trust-checkpoint",
         help="Allow full unpickling (can run code) for trusted checkpoints with non-tensor entries.")] = False,
     tolerance: Annotated[float | None, typer.Option(
         parser=number(0.0, above=True), metavar="PX", help="Validation tolerance in px.")] = None,

@@ -187,11 +187,10 @@ def find_pairs(left: str, right: str) -> tuple[list[Pair], list[str]]:
         rights = {p.name: p for p in sorted(Path(right).iterdir()) if _is_image_file(p)}
         where = (f"named {{name}} in {right}", f"named {{name}} in {left}")
     else:
-        lre, rre = glob_regex(left), glob_regex(right)
-        if lre.groups != rre.groups:
+        if glob_regex(_split_glob(left)[1]).groups != glob_regex(_split_glob(right)[1]).groups:
             raise UsageError(f"{left} and {right} have different wildcards: pairs match by what they stand for")
-        lefts = {m.groups(): Path(p) for p in sorted(glob(left)) if (m := lre.match(p)) and _is_image_file(Path(p))}
-        rights = {m.groups(): Path(p) for p in sorted(glob(right)) if (m := rre.match(p)) and _is_image_file(Path(p))}
+        lefts = {key: path for key, path in glob_matches(left) if _is_image_file(path)}
+        rights = {key: path for key, path in glob_matches(right) if _is_image_file(path)}
         where = (f"for {right}", f"for {left}")  # no {name}: the patterns say which
     root = None if Path(left).is_dir() else _literal_root(left)
     pairs = [Pair(path, rights[key], _output_stem(path, root), key if root else ()) for key, path in lefts.items()
@@ -206,12 +205,31 @@ def find_pairs(left: str, right: str) -> tuple[list[Pair], list[str]]:
     return pairs, [note for note in notes if note] + problems
 
 
-def _literal_root(pattern: str) -> str:
-    """The folder a glob starts from: its leading components without a wildcard
-    (``data/*/im0.png`` -> ``data``; ``f?_left.png`` -> ``.``)."""
+def _split_glob(pattern: str) -> tuple[Path, str]:
+    """(the longest leading folder of ``pattern`` that exists as named, the rest). Such a
+    folder is taken as it is even with ``[`` or ``*`` in its name (``run[2]/*.png``)."""
     parts = Path(pattern).parts
+    for i in range(len(parts) - 1, 0, -1):
+        if Path(*parts[:i]).is_dir():
+            return Path(*parts[:i]), str(Path(*parts[i:]))
+    return Path("."), pattern
+
+
+def glob_matches(pattern: str) -> list[tuple[tuple[str, ...], Path]]:
+    """(what the wildcards stand for, path) of every path ``pattern`` matches, sorted; the
+    leading folders that exist as named are literal (``_split_glob``)."""
+    base, rest = _split_glob(pattern)
+    regex = glob_regex(rest)
+    return [(m.groups(), base / p) for p in sorted(glob(rest, root_dir=base)) if (m := regex.match(p))]
+
+
+def _literal_root(pattern: str) -> str:
+    """The folder a glob starts from: its leading components without a wildcard, and folders
+    that exist as named (``data/*/im0.png`` -> ``data``; ``f?_left.png`` -> ``.``)."""
+    base, rest = _split_glob(pattern)
+    parts = Path(rest).parts
     literal = next((i for i, part in enumerate(parts) if any(c in part for c in GLOB_CHARS)), len(parts) - 1)
-    return str(Path(*parts[:literal])) if literal else "."
+    return str(base / Path(*parts[:literal])) if literal else str(base)
 
 
 def _output_stem(path: Path, root: str | None) -> str:
@@ -226,7 +244,7 @@ def _output_stem(path: Path, root: str | None) -> str:
 def _no_images(pattern: str) -> str:
     """For a folder or glob with no image file: how many entries it has instead, or '' if none."""
     folder = Path(pattern).is_dir()
-    n = len(list(Path(pattern).iterdir())) if folder else len(glob(pattern))
+    n = len(list(Path(pattern).iterdir())) if folder else len(glob_matches(pattern))
     if not n:
         return ""
     return (f"{pattern} {'holds' if folder else 'matches'} {n} entr{'y' if n == 1 else 'ies'}, none an image "
@@ -392,7 +410,7 @@ def check_calibration_glob(left: str, calib: str) -> None:
     if not is_batch(left) or Path(left).is_dir():
         raise UsageError(f"--calib {calib} is a glob: that needs LEFT and RIGHT globs, whose wildcards pick each "
                          "pair's file")
-    if glob_regex(calib).groups > glob_regex(left).groups:
+    if glob_regex(_split_glob(calib)[1]).groups > glob_regex(_split_glob(left)[1]).groups:
         raise UsageError(f"--calib {calib} has more wildcards than {left}: each pair's calibration is found by what "
                          "the left glob's first wildcards stand for")
 
@@ -404,11 +422,11 @@ def calibrate_each(jobs: list[Job], left: str, calib: str) -> tuple[list[Job], l
     read and checked now. A pair without one, or with one that cannot be read, is a problem
     and is left out. UsageError as ``check_calibration_glob``."""
     check_calibration_glob(left, calib)
-    pattern = glob_regex(calib)
-    files = {m.groups(): Path(p) for p in sorted(glob(calib)) if (m := pattern.match(p))}
+    files = dict(glob_matches(calib))
+    wildcards = glob_regex(_split_glob(calib)[1]).groups
     kept, problems = [], []
     for job in jobs:
-        path = files.get(job.pair.key[:pattern.groups])
+        path = files.get(job.pair.key[:wildcards])
         if path is None:
             problems.append(f"{job.pair.left}: no calibration for it ({calib})")
             continue

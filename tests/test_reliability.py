@@ -200,6 +200,19 @@ def test_an_existing_file_with_glob_characters_is_one_pair(tmp_path, model, refe
     assert sio.read_pfm(tmp_path / "d.pfm").shape == reference_pair[0].shape[:2]
 
 
+def test_a_glob_inside_a_folder_with_brackets_in_its_name(tmp_path, model, reference_pair):
+    """``run[2]/*_left.png``: the folder exists as named, so its brackets are no character class
+    (as a glob, ``run[2]`` would only match ``run2``)."""
+    folder = tmp_path / "run[2]"
+    folder.mkdir()
+    for i in range(2):
+        write_rgb(folder / f"f{i}_left.png", reference_pair[0])
+        write_rgb(folder / f"f{i}_right.png", reference_pair[1])
+    r = invoke(folder / "*_left.png", folder / "*_right.png", "-o", tmp_path / "o", "--model", model)
+    assert r.exit_code == 0 and "2 of 2 pairs written" in r.output, r.output
+    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["f0_left.pfm", "f1_left.pfm"]
+
+
 @pytest.mark.parametrize("link", ["symlink", "hardlink"])
 def test_one_file_under_two_names_is_not_a_pair(tmp_path, model, reference_pair, link):
     left = write_rgb(tmp_path / "left.png", reference_pair[0])

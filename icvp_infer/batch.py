@@ -133,10 +133,15 @@ class BatchReport:
         return f"{len(self.written)} of {total} pairs written to {output}{skipped}{mean}{nodes}{stopped}"
 
 
+def is_glob(text: str | os.PathLike[str]) -> bool:
+    """A pattern (``*``, ``?``, ``[...]``) rather than a path: a path that exists is taken as it
+    is even with glob characters in its name (``scene[1]/left.png``)."""
+    return any(c in str(text) for c in GLOB_CHARS) and not Path(text).exists()
+
+
 def is_batch(left: str) -> bool:
-    """A folder or a glob (``*``, ``?``, ``[...]``) rather than one image file. A file that
-    exists is one image even with glob characters in its name (``scene[1]/left.png``)."""
-    return Path(left).is_dir() or (not Path(left).is_file() and any(c in left for c in GLOB_CHARS))
+    """A folder or a glob rather than one image file."""
+    return Path(left).is_dir() or is_glob(left)
 
 
 def _same_file(a: Path, b: Path) -> bool:
@@ -187,7 +192,7 @@ def find_pairs(left: str, right: str) -> tuple[list[Pair], list[str]]:
         rights = {p.name: p for p in sorted(Path(right).iterdir()) if _is_image_file(p)}
         where = (f"named {{name}} in {right}", f"named {{name}} in {left}")
     else:
-        if glob_regex(_split_glob(left)[1]).groups != glob_regex(_split_glob(right)[1]).groups:
+        if _wildcards(left) != _wildcards(right):
             raise UsageError(f"{left} and {right} have different wildcards: pairs match by what they stand for")
         lefts = {key: path for key, path in glob_matches(left) if _is_image_file(path)}
         rights = {key: path for key, path in glob_matches(right) if _is_image_file(path)}
@@ -221,6 +226,11 @@ def glob_matches(pattern: str) -> list[tuple[tuple[str, ...], Path]]:
     base, rest = _split_glob(pattern)
     regex = glob_regex(rest)
     return [(m.groups(), base / p) for p in sorted(glob(rest, root_dir=base)) if (m := regex.match(p))]
+
+
+def _wildcards(pattern: str) -> int:
+    """How many wildcards of ``pattern`` stand for something (its literal folders have none)."""
+    return glob_regex(_split_glob(pattern)[1]).groups
 
 
 def _literal_root(pattern: str) -> str:
@@ -326,7 +336,7 @@ def plan(left: str, right: str, outputs: Outputs, fmt: str = "pfm", calibrations
          make_folders: bool = True) -> tuple[list[Job], list[str]]:
     """All jobs of one run and the pairing problems. ``outputs``: files for a single pair, or
     folders for a batch of folders / globs. ``calibrations``: a glob giving each pair of a glob
-    batch its own calibration (``calibrate_each``; a pair without one is a problem). Every
+    batch its own calibration (``_calibrate_each``; a pair without one is a problem). Every
     input is found and every output folder made (``make_folders``; else only checked that it
     can be) and checked writable first. InputError (or ImageError for a missing image) when the
     run cannot start."""
@@ -351,7 +361,7 @@ def plan(left: str, right: str, outputs: Outputs, fmt: str = "pfm", calibrations
         raise InputError(f"no image pairs found for {left} and {right}" + (f" ({problems[0]})" if problems else ""))
     jobs = plan_batch(pairs, outputs, fmt)
     if calibrations is not None:
-        jobs, missing = calibrate_each(jobs, left, calibrations)
+        jobs, missing = _calibrate_each(jobs, calibrations)
         problems += missing
     for folder in outputs.paths():  # all checked before any is made: a refused run leaves no folder behind
         check_creatable(folder)
@@ -401,7 +411,7 @@ def check_output_file(path: Path) -> None:
 
 def is_calibration_glob(calib: str | os.PathLike[str] | None) -> bool:
     """``--calib`` names one calibration file per pair (a glob, not an existing file)."""
-    return calib is not None and not Path(calib).exists() and any(c in str(calib) for c in GLOB_CHARS)
+    return calib is not None and is_glob(calib)
 
 
 def check_calibration_glob(left: str, calib: str) -> None:
@@ -410,20 +420,19 @@ def check_calibration_glob(left: str, calib: str) -> None:
     if not is_batch(left) or Path(left).is_dir():
         raise UsageError(f"--calib {calib} is a glob: that needs LEFT and RIGHT globs, whose wildcards pick each "
                          "pair's file")
-    if glob_regex(_split_glob(calib)[1]).groups > glob_regex(_split_glob(left)[1]).groups:
+    if _wildcards(calib) > _wildcards(left):
         raise UsageError(f"--calib {calib} has more wildcards than {left}: each pair's calibration is found by what "
                          "the left glob's first wildcards stand for")
 
 
-def calibrate_each(jobs: list[Job], left: str, calib: str) -> tuple[list[Job], list[str]]:
+def _calibrate_each(jobs: list[Job], calib: str) -> tuple[list[Job], list[str]]:
     """Each job with its own calibration: the file of the glob ``calib`` whose wildcards stand
-    for what the first wildcards of the glob ``left`` stand for (``mb/*/im0.png`` with
+    for what the first wildcards of the left glob stand for in ``job.pair.key`` (``mb/*/im0.png`` with
     ``mb/*/calib.txt``; ``raw/*/*/image_02/data/*.png`` with ``raw/*/calib_cam_to_cam.txt``),
     read and checked now. A pair without one, or with one that cannot be read, is a problem
-    and is left out. UsageError as ``check_calibration_glob``."""
-    check_calibration_glob(left, calib)
+    and is left out. ``plan`` has checked the globs with ``check_calibration_glob``."""
     files = dict(glob_matches(calib))
-    wildcards = glob_regex(_split_glob(calib)[1]).groups
+    wildcards = _wildcards(calib)
     kept, problems = [], []
     for job in jobs:
         path = files.get(job.pair.key[:wildcards])

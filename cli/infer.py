@@ -45,7 +45,7 @@ def main(
     right: Annotated[str, typer.Argument(metavar="RIGHT", help="Right image, folder, or glob matching LEFT.")],
     output: Annotated[Path, typer.Option("-o", "--output",
                                          help="Disparity file (.pfm, .png 16-bit KITTI, .npy), or a folder "
-                                              "for a batch.")],
+                                              "(files named after the left images).")],
     model: Annotated[Path | None, typer.Option(
         help="ICVP .onnx graph. Default: $ICVP_MODEL, else the bundled default model (trained on synthetic "
              "scenes; demonstration grade).")] = None,
@@ -76,7 +76,7 @@ def main(
     color_range: Annotated[str | None, typer.Option(
         metavar="MIN:MAX", help="Colour range MIN:MAX in px (default 0:max disparity of the model).")] = None,
     fmt: Annotated[str, typer.Option("--format", metavar="pfm|png|npy",
-        help="Output format in batch mode: pfm, png or npy.")] = "pfm",
+        help="Disparity format of the files in an output folder: pfm, png or npy.")] = "pfm",
     max_memory: Annotated[str | None, typer.Option(metavar="auto|MB", help=MAX_MEMORY_HELP)] = None,
     calib: Annotated[Path | None, typer.Option(
         help="Calibration for --depth / --ply: a Middlebury calib.txt or a KITTI calibration (P2/P3); for LEFT/RIGHT "
@@ -221,7 +221,7 @@ def main(
         except (OSError, ValueError, MemoryError, RuntimeError) as exc:
             fail(PROG, one_line(exc))
         if verbose:
-            typer.echo(f"{left}: {seconds:.3f} s -> {output}", err=True)
+            typer.echo(f"{left}: {seconds:.3f} s -> {jobs[0].outputs.disparity}", err=True)
         return
 
     tracked = progress(PROG, "matching", verbose)

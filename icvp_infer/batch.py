@@ -284,14 +284,36 @@ def _near_miss(left: str, right: str, lefts: list[Path], rights: list[Path]) -> 
 
 
 def check_output_suffix(path: Path, kinds: tuple[str, ...], what: str) -> None:
+    if not path.suffix:  # a folder to be, for one pair (a batch makes its folders)
+        raise UsageError(f"{path} has no extension: give a file ({', '.join(kinds)}) or a folder that exists")
     if path.suffix.lower() not in kinds:
-        raise UsageError(f"unknown {what} format {path.suffix or '(none)'!r} for {path}; use {', '.join(kinds)}")
+        raise UsageError(f"unknown {what} format {path.suffix!r} for {path}; use {', '.join(kinds)}")
 
 
-def plan_single(pair: Pair, outputs: Outputs) -> Job:
-    """The job of one pair, with every output path checked before any inference."""
-    _check_plan([Job(pair, outputs)])
-    return Job(pair, outputs)
+def _check_format(fmt: str) -> None:
+    if f".{fmt}" not in DISPARITY_FORMATS:
+        raise UsageError(f"--format must be one of {', '.join(f[1:] for f in DISPARITY_FORMATS)}, got {fmt!r}")
+
+
+def _in_folder(folder: Path, kind: str, name: str, fmt: str) -> Path:
+    """The file of output ``kind`` of the pair ``name`` in ``folder`` (``BATCH_NAMES``)."""
+    return folder / BATCH_NAMES[kind].format(name=name, fmt=fmt)
+
+
+def plan_single(pair: Pair, outputs: Outputs, fmt: str = "pfm") -> Job:
+    """The job of one pair, with every output path checked before any inference. An output
+    that is an existing folder gets the file a batch would write there (``left.pfm``, by
+    ``fmt`` for the disparity), as ``cp`` does."""
+    paths = {}
+    for kind in OUTPUT_KINDS:
+        path = getattr(outputs, kind)
+        if path is not None and path.is_dir():
+            _check_format(fmt)
+            path = _in_folder(path, kind, pair.name, fmt)
+        paths[kind] = path
+    job = Job(pair, Outputs(**paths))
+    _check_plan([job])
+    return job
 
 
 def plan_batch(pairs: Iterable[Pair], folders: Outputs, fmt: str) -> list[Job]:
@@ -300,11 +322,10 @@ def plan_batch(pairs: Iterable[Pair], folders: Outputs, fmt: str) -> list[Job]:
     Refused before any inference: two pairs that map to one output (``a.png`` and ``a.jpg``),
     an output that is an input or another output of the run (``--color`` folder = ``-o`` folder),
     a pair whose left and right are one file."""
-    if f".{fmt}" not in DISPARITY_FORMATS:
-        raise UsageError(f"--format must be one of {', '.join(f[1:] for f in DISPARITY_FORMATS)}, got {fmt!r}")
+    _check_format(fmt)
     jobs = []
     for p in pairs:
-        paths = {kind: getattr(folders, kind) / BATCH_NAMES[kind].format(name=p.name, fmt=fmt)
+        paths = {kind: _in_folder(getattr(folders, kind), kind, p.name, fmt)
                  for kind in OUTPUT_KINDS if getattr(folders, kind) is not None}
         jobs.append(Job(p, Outputs(**paths)))
     _check_plan(jobs)
@@ -334,9 +355,10 @@ def _check_plan(jobs: list[Job]) -> None:
 
 def plan(left: str, right: str, outputs: Outputs, fmt: str = "pfm", calibrations: str | None = None,
          make_folders: bool = True) -> tuple[list[Job], list[str]]:
-    """All jobs of one run and the pairing problems. ``outputs``: files for a single pair, or
-    folders for a batch of folders / globs. ``calibrations``: a glob giving each pair of a glob
-    batch its own calibration (``_calibrate_each``; a pair without one is a problem). Every
+    """All jobs of one run and the pairing problems. ``outputs``: files (or existing folders,
+    see ``plan_single``) for a single pair, or folders for a batch of folders / globs.
+    ``calibrations``: a glob giving each pair of a glob batch its own calibration
+    (``_calibrate_each``; a pair without one is a problem). Every
     input is found and every output folder made (``make_folders``; else only checked that it
     can be) and checked writable first. InputError (or ImageError for a missing image) when the
     run cannot start."""
@@ -344,16 +366,11 @@ def plan(left: str, right: str, outputs: Outputs, fmt: str = "pfm", calibrations
         check_calibration_glob(left, calibrations)
     if not is_batch(left):
         _check_same_kind(left, right)
-        for kind, (what, suffixes) in OUTPUT_KINDS.items():  # before the suffix check, which would say '(none)'
-            path = getattr(outputs, kind)
-            if path is not None and path.is_dir():
-                example = path / f"out{suffixes[0]}"
-                raise UsageError(f"{path} is a folder; the {what} of one pair is a file, e.g. {example}")
         for image in (left, right):
             if not Path(image).is_file():
                 raise ImageError(f"image not found: {image}")
-        jobs = [plan_single(Pair(Path(left), Path(right), Path(left).stem), outputs)]
-        for path in outputs.paths():
+        jobs = [plan_single(Pair(Path(left), Path(right), Path(left).stem), outputs, fmt)]
+        for path in jobs[0].outputs.paths():
             check_output_file(path)
         return jobs, []
     pairs, problems = find_pairs(left, right)

@@ -288,11 +288,21 @@ def test_folder_with_a_file_is_explained(tmp_path, model, folder_side):
     assert f"{tmp_path / 'L'} is a folder but {RIGHT} is not" in line
 
 
-def test_folder_as_a_single_pairs_output_is_explained(tmp_path, model):
+def test_a_single_pairs_output_into_an_existing_folder_is_named_after_the_left_image(tmp_path, model):
+    """As ``cp a.png dir/``: the file a batch would write there, by --format for the disparity."""
     (tmp_path / "o").mkdir()
-    line = one_line_error(invoke(LEFT, RIGHT, "-o", tmp_path / "o", "--model", model), 2)
-    assert f"{tmp_path / 'o'} is a folder; the output of one pair is a file, e.g. {tmp_path / 'o' / 'out.pfm'}" in line
-    assert not list((tmp_path / "o").iterdir())
+    (tmp_path / "c").mkdir()
+    stem = Path(LEFT).stem
+    result = invoke(LEFT, RIGHT, "-o", tmp_path / "o", "--format", "npy", "--color", tmp_path / "c", "--model", model)
+    assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == [f"{stem}.npy"]
+    assert sorted(p.name for p in (tmp_path / "c").iterdir()) == [f"{stem}.png"]
+    assert np.load(tmp_path / "o" / f"{stem}.npy").shape == sio.read_image(LEFT).shape[:2]
+    clash = one_line_error(invoke(LEFT, RIGHT, "-o", tmp_path / "o", "--format", "png", "--color", tmp_path / "o",
+                                  "--model", model), 2)
+    assert f"{tmp_path / 'o' / stem}.png is given for two outputs of {LEFT}" in clash
+    bad = one_line_error(invoke(LEFT, RIGHT, "-o", tmp_path / "o", "--format", "jpg", "--model", model), 2)
+    assert "--format must be one of pfm, png, npy, got 'jpg'" in bad
 
 
 # --- Formats ---
@@ -420,6 +430,8 @@ def test_outputs_get_the_umask_mode(tmp_path, model):
     (["--color-range", "0:1.2.3"], "--color-range must be MIN:MAX"),
     (["--mask", "MASK.jpg"], "unknown mask format '.jpg'"),
     (["--color", "C.tif"], "unknown colour view format '.tif'"),
+    (["--depth", "DEPTH", "--focal", "500", "--baseline", "0.1"],
+     "has no extension: give a file (.pfm, .npy, .png) or a folder that exists"),
     (["--max-memory", "lots"], "--max-memory must be"),
     (["--workers", "3"], "--workers and --ray-address need --engine ray"),
     (["--ray-address", "auto"], "--workers and --ray-address need --engine ray"),

@@ -10,6 +10,7 @@ import typer
 
 from icvp_infer.config import MAX_DISP_MULTIPLE, PRESETS, check_max_disp
 from icvp_infer.errors import MemoryLimitError
+from icvp_infer.models import BUNDLED_DIR
 
 from .common import fail, make_app, number, one_line, run_app, unforeseen
 
@@ -54,6 +55,9 @@ def main(
         fail(PROG, f"--regression-window must be in [0, {max_disp}), got {regression_window}", 2)
     if output.suffix.lower() != ".onnx":
         fail(PROG, f"output must end in .onnx: {output}", 2)
+    if output.is_file() and output.resolve().parent == BUNDLED_DIR.resolve():
+        fail(PROG, f"{output} is a model shipped with the package: refusing to overwrite it "
+                   "(training/package.py replaces the default model)", 2)
 
     from icvp_infer.export import (
         CheckpointError,

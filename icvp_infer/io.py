@@ -62,6 +62,9 @@ def rgb_layout(img: np.ndarray) -> np.ndarray:
     if isinstance(img, (str, bytes, os.PathLike)):
         raise ImageError(f"expected an image array, got the path {os.fsdecode(img)!r}: use match_files, or read it "
                          "with icvp_infer.io.read_image")
+    if img is None:  # what cv2.imread returns for a file it cannot read
+        raise ImageError("expected an image array, got None (cv2.imread gives None for a missing or unreadable "
+                         "file): use match_files, which names the file")
     img = np.asarray(img)
     if img.ndim == 3 and img.shape[2] == 1:
         img = img[:, :, 0]

@@ -24,6 +24,7 @@ from icvp_infer.export import (  # noqa: E402
     load_checkpoint,
 )
 from icvp_infer.export.onnx_export import NEAR_TIE_FRACTION, ExportCheck, synthetic_pair, verify_onnx  # noqa: E402
+from icvp_infer.models import DEFAULT_MODEL_NAME  # noqa: E402
 
 from .conftest import FIXTURES, MANIFEST, REFERENCE_MAX_DISP  # noqa: E402
 
@@ -193,6 +194,8 @@ def test_cli_random_init(tmp_path):
         ([str(FIXTURES / "paper_small.pt"), "-o", "{tmp}/no/such/dir/m.onnx"], "does not exist"),
         ([str(FIXTURES / "paper_small.pt"), "-o", "{tmp}"], "must end in .onnx"),
         ([str(FIXTURES / "paper_small.pt"), "-o", "{tmp}/adir.onnx"], "it is a folder"),
+        (["--random-init", "tiny", "-o", str(FIXTURES.parents[1] / "icvp_infer" / "models" / DEFAULT_MODEL_NAME)],
+         "is a model shipped with the package: refusing to overwrite it"),
         ([], "give a CHECKPOINT or --random-init"),
         (["--variant", "huge"], "huge"),
     ],

@@ -333,6 +333,7 @@ def test_float_image_in_unit_range_is_scaled(tmp_path):
     ("left.png", "got the path 'left.png': use match_files"),
     (np.zeros((1, 40, 60, 3), np.uint8), "got a batch of shape (1, 40, 60, 3): match one pair at a time (img[0])"),
     (Path("left.png"), "got the path 'left.png': use match_files"),
+    (None, "got None (cv2.imread gives None for a missing or unreadable file)"),
 ])
 def test_images_of_another_layout_or_range_are_refused(image, message):
     with pytest.raises(ImageError, match=re.escape(message)):

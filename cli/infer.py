@@ -75,8 +75,8 @@ def main(
         help="Write a colourised view (.png/.jpg; a folder for a batch).")] = None,
     color_range: Annotated[str | None, typer.Option(
         metavar="MIN:MAX", help="Colour range MIN:MAX in px (default 0:max disparity of the model).")] = None,
-    fmt: Annotated[str, typer.Option("--format", metavar="pfm|png|npy",
-        help="Disparity format of the files in an output folder: pfm, png or npy.")] = "pfm",
+    fmt: Annotated[str | None, typer.Option("--format", metavar="pfm|png|npy",
+        help="Disparity format of the files in an output folder: pfm (default), png or npy.")] = None,
     max_memory: Annotated[str | None, typer.Option(metavar="auto|MB", help=MAX_MEMORY_HELP)] = None,
     calib: Annotated[Path | None, typer.Option(
         help="Calibration for --depth / --ply: a Middlebury calib.txt or a KITTI calibration (P2/P3); for LEFT/RIGHT "
@@ -160,6 +160,13 @@ def main(
             raise UsageError("give --calib or plain values, not both")
         if (depth or ply) and calibration is None and not each:
             raise UsageError("--depth and --ply need a calibration: --calib FILE or --focal F --baseline B")
+        if not (depth or ply):  # options that would change nothing are a mistake in the command
+            if calibration is not None or each:
+                raise UsageError("a calibration is for --depth and --ply: give one of them, or no calibration")
+            if max_depth is not None:
+                raise UsageError("--max-depth limits --depth and --ply: give one of them")
+        if color_range is not None and color is None:
+            raise UsageError("--color-range is the range of --color: give --color too")
         options = PairOptions(scale=scale, size=parse_size(size) if size else None, lr_check=lr_check,
                               color_range=parse_range(color_range) if color_range else None,
                               calibration=calibration, max_depth=max_depth)

@@ -63,6 +63,8 @@ class Outputs:
 OUTPUT_KINDS = {"disparity": ("output", DISPARITY_FORMATS), "mask": ("mask", (".png",)),
                 "color": ("colour view", (".png", ".jpg", ".jpeg")), "depth": ("depth", DEPTH_FORMATS),
                 "ply": ("point cloud", (".ply",))}
+#: The disparity's format in an output folder without --format.
+DEFAULT_FORMAT = "pfm"
 #: The file each kind of output gets in a batch folder, by pair name ("{fmt}": --format).
 BATCH_NAMES = {"disparity": "{name}.{fmt}", "mask": "{name}.png", "color": "{name}.png", "depth": "{name}.pfm",
                "ply": "{name}.ply"}
@@ -291,7 +293,7 @@ def check_output_suffix(path: Path, kinds: tuple[str, ...], what: str) -> None:
 
 
 def _check_format(fmt: str) -> None:
-    if f".{fmt}" not in DISPARITY_FORMATS:
+    if not isinstance(fmt, str) or f".{fmt}" not in DISPARITY_FORMATS:
         raise UsageError(f"--format must be one of {', '.join(f[1:] for f in DISPARITY_FORMATS)}, got {fmt!r}")
 
 
@@ -300,28 +302,34 @@ def _in_folder(folder: Path, kind: str, name: str, fmt: str) -> Path:
     return folder / BATCH_NAMES[kind].format(name=name, fmt=fmt)
 
 
-def plan_single(pair: Pair, outputs: Outputs, fmt: str = "pfm") -> Job:
+def plan_single(pair: Pair, outputs: Outputs, fmt: str | None = None) -> Job:
     """The job of one pair, with every output path checked before any inference. An output
     that is an existing folder gets the file a batch would write there (``left.pfm``, by
-    ``fmt`` for the disparity), as ``cp`` does."""
+    ``fmt`` for the disparity), as ``cp`` does. A ``fmt`` given where no output is a folder is
+    refused: the file names' extensions give the formats."""
     paths = {}
     for kind in OUTPUT_KINDS:
         path = getattr(outputs, kind)
         if path is not None and path.is_dir():
-            _check_format(fmt)
-            path = _in_folder(path, kind, pair.name, fmt)
+            _check_format(fmt or DEFAULT_FORMAT)
+            path = _in_folder(path, kind, pair.name, fmt or DEFAULT_FORMAT)
         paths[kind] = path
+    if fmt is not None and not outputs.disparity.is_dir():
+        raise UsageError(f"--format is for an output folder; {outputs.disparity} is a file, whose extension gives "
+                         "the format")
     job = Job(pair, Outputs(**paths))
     _check_plan([job])
     return job
 
 
-def plan_batch(pairs: Iterable[Pair], folders: Outputs, fmt: str) -> list[Job]:
+def plan_batch(pairs: Iterable[Pair], folders: Outputs, fmt: str | None = None) -> list[Job]:
     """One job per pair: ``folders.disparity/NAME.fmt``, and for each other kind of output
     given a folder, ``NAME.png`` (mask, colour), ``NAME.pfm`` (depth) or ``NAME.ply``.
     Refused before any inference: two pairs that map to one output (``a.png`` and ``a.jpg``),
     an output that is an input or another output of the run (``--color`` folder = ``-o`` folder),
-    a pair whose left and right are one file."""
+    a pair whose left and right are one file. ``fmt``: the disparity's format (pfm, png or npy;
+    None: pfm)."""
+    fmt = fmt or DEFAULT_FORMAT
     _check_format(fmt)
     jobs = []
     for p in pairs:
@@ -353,7 +361,7 @@ def _check_plan(jobs: list[Job]) -> None:
             owner[key] = job.pair.left
 
 
-def plan(left: str, right: str, outputs: Outputs, fmt: str = "pfm", calibrations: str | None = None,
+def plan(left: str, right: str, outputs: Outputs, fmt: str | None = None, calibrations: str | None = None,
          make_folders: bool = True) -> tuple[list[Job], list[str]]:
     """All jobs of one run and the pairing problems. ``outputs``: files (or existing folders,
     see ``plan_single``) for a single pair, or folders for a batch of folders / globs.

@@ -64,7 +64,8 @@ def main(
     max_memory: Annotated[str | None, typer.Option(metavar="auto|MB", help=MAX_MEMORY_HELP)] = None,
     json_path: Annotated[Path | None, typer.Option("--json", help="Write per-pair and mean metrics.")] = None,
     submission: Annotated[Submission | None, typer.Option(help="Also write predictions in this layout.")] = None,
-    submission_dir: Annotated[Path, typer.Option(help="Folder for --submission.")] = Path("submission"),
+    submission_dir: Annotated[Path | None, typer.Option(
+        help="Folder for --submission (default: submission).")] = None,
 ) -> None:
     """Print per-pair and mean EPE / bad-n / D1 with runtime per pair."""
     from icvp_infer import ModelError
@@ -81,6 +82,16 @@ def main(
         fail(PROG, "nothing to evaluate: --only-baseline needs --baseline sgbm", 2)
     if only_baseline and submission is not None:
         fail(PROG, "--submission writes the network's predictions; with --only-baseline there are none", 2)
+    network_options = [name for name, value in (("--model", model), ("--provider", provider), ("--scale", scale),
+                                                ("--max-memory", max_memory)) if value is not None]
+    if only_baseline and network_options:  # options that would change nothing are a mistake in the command
+        fail(PROG, f"{', '.join(network_options)} set{'s' if len(network_options) == 1 else ''} up the network; "
+                   "--only-baseline runs none", 2)
+    if sgbm_disparities is not None and baseline is None:
+        fail(PROG, "--sgbm-disparities is the range of --baseline sgbm: give --baseline sgbm too", 2)
+    if submission_dir is not None and submission is None:
+        fail(PROG, "--submission-dir is the folder of --submission: give --submission LAYOUT too", 2)
+    submission_dir = submission_dir or Path("submission")
     try:  # options and outputs first: a bad option or a failure to write must not come after the work
         if provider:
             provider_names(provider)

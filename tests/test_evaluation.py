@@ -237,6 +237,15 @@ def test_eval_refuses_bad_options_before_listing_the_dataset(tmp_path):
     r = runner.invoke(app, ["--dataset", "folder", "--root", missing, "--baseline", "sgbm", "--only-baseline",
                             "--submission", "kitti", "--submission-dir", str(tmp_path / "sub")])
     assert r.exit_code == 2 and "with --only-baseline there are none" in r.output and not (tmp_path / "sub").exists()
+    for args, message in [  # options that would change nothing
+        (["--baseline", "sgbm", "--only-baseline", "--scale", "0.5", "--provider", "cpu"],
+         "--provider, --scale set up the network; --only-baseline runs none"),
+        (["--sgbm-disparities", "64"], "--sgbm-disparities is the range of --baseline sgbm: give --baseline sgbm too"),
+        (["--submission-dir", str(tmp_path / "sub")], "--submission-dir is the folder of --submission"),
+    ]:
+        r = runner.invoke(app, ["--dataset", "folder", "--root", missing, *args])
+        assert r.exit_code == 2 and message in r.output and "Traceback" not in r.output, r.output
+    assert not (tmp_path / "sub").exists()
     checkpoint = tmp_path / "ft.pt"
     checkpoint.write_bytes(b"PK\x03\x04" + bytes(60))  # a torch.save zip file
     r = runner.invoke(app, ["--dataset", "folder", "--root", missing, "--model", str(checkpoint)])

@@ -47,6 +47,11 @@ def main(
     """Export CHECKPOINT (or --random-init PRESET) to ONNX with dynamic batch, height and width."""
     if (checkpoint is None) == (random_init is None):
         fail(PROG, "give a CHECKPOINT or --random-init PRESET (one of them)", 2)
+    if random_init is not None and (variant != Variant.auto or trust_checkpoint):  # would change nothing
+        fail(PROG, f"{'--variant' if variant != Variant.auto else '--trust-checkpoint'} is about a CHECKPOINT; "
+                   "--random-init names the preset", 2)
+    if tolerance is not None and not verify:
+        fail(PROG, "--tolerance is the validation's; --no-verify skips it", 2)
     try:
         check_max_disp(max_disp)
     except ValueError as exc:

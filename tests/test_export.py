@@ -197,6 +197,9 @@ def test_cli_random_init(tmp_path):
         (["--random-init", "tiny", "-o", str(FIXTURES.parents[1] / "icvp_infer" / "models" / DEFAULT_MODEL_NAME)],
          "is a model shipped with the package: refusing to overwrite it"),
         ([], "give a CHECKPOINT or --random-init"),
+        (["--random-init", "tiny", "--variant", "paper"], "--variant is about a CHECKPOINT; --random-init names"),
+        (["--random-init", "tiny", "--trust-checkpoint"], "--trust-checkpoint is about a CHECKPOINT"),
+        (["--random-init", "tiny", "--no-verify", "--tolerance", "0.1"], "--tolerance is the validation's"),
         (["--variant", "huge"], "huge"),
     ],
 )

@@ -1,7 +1,8 @@
 """icvp-infer: disparity from a rectified stereo pair (or folders / globs of pairs).
 
-Over 100 lines only for its 25 option declarations with their help text; the pairing, checks and
-the batch loop live in icvp_infer.batch, depth and point clouds in icvp_infer.geometry.
+Over 100 lines only for its 25 option declarations with their help text; the pairing lives in
+icvp_infer.pairing, the checks and the batch loop in icvp_infer.batch, depth and point clouds in
+icvp_infer.geometry.
 """
 
 from __future__ import annotations
@@ -131,7 +132,6 @@ def main(
         check_output_file,
         check_output_suffix,
         done,
-        is_batch,
         is_calibration_glob,
         parse_range,
         parse_shard,
@@ -144,6 +144,7 @@ def main(
     from icvp_infer.geometry import calibration_from_options
     from icvp_infer.io import atomic_write
     from icvp_infer.models import resolve_model
+    from icvp_infer.pairing import is_batch
 
     warnings_as_lines(PROG)
     try:  # every input and output is checked before the model is loaded

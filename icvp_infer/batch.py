@@ -1,4 +1,4 @@
-"""Batches of stereo pairs: pairing folders or globs, planning every output path before any
+"""Batches of stereo pairs (``pairing`` finds them): planning every output path before any
 inference, and the per-pair pipeline (read -> match -> write atomically) with a failure report.
 
 The CLI (local loop) and any distributed engine share ``plan_batch`` and ``process_pair``.
@@ -12,31 +12,29 @@ import re
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field, replace
-from glob import glob
 from pathlib import Path
 
 from .errors import ImageError, InputError, OutputStorageError, UsageError, one_line
 from .geometry import DEPTH_FORMATS, Calibration, CalibrationError, write_depth, write_ply
 from .io import (
     DISPARITY_FORMATS,
-    IMAGE_EXTENSIONS,
     decode_image,
     to_rgb_float,
     write_color,
     write_disparity,
     write_mask,
 )
+from .pairing import (
+    Pair,
+    check_same_kind,
+    find_pairs,
+    glob_matches,
+    is_batch,
+    is_glob,
+    same_file,
+    wildcard_count,
+)
 from .runtime import check_match_options
-
-GLOB_CHARS = "*?["
-
-
-@dataclass(frozen=True)
-class Pair:
-    left: Path
-    right: Path
-    name: str  # output stem, mirrors the left input; "SCENE/im0" for a glob over folders
-    key: tuple[str, ...] = ()  # what a glob's wildcards stand for in the left path (pairs them)
 
 
 @dataclass(frozen=True)
@@ -135,156 +133,6 @@ class BatchReport:
         return f"{len(self.written)} of {total} pairs written to {output}{skipped}{mean}{nodes}{stopped}"
 
 
-def is_glob(text: str | os.PathLike[str]) -> bool:
-    """A pattern (``*``, ``?``, ``[...]``) rather than a path: a path that exists is taken as it
-    is even with glob characters in its name (``scene[1]/left.png``)."""
-    return any(c in str(text) for c in GLOB_CHARS) and not Path(text).exists()
-
-
-def is_batch(left: str) -> bool:
-    """A folder or a glob rather than one image file."""
-    return Path(left).is_dir() or is_glob(left)
-
-
-def _same_file(a: Path, b: Path) -> bool:
-    """One file (or folder) under two names: the same path, a symlink or a hard link."""
-    try:
-        return os.path.samefile(a, b)
-    except OSError:  # one of them does not exist
-        return a.resolve() == b.resolve()
-
-
-def glob_regex(pattern: str) -> re.Pattern[str]:
-    """A regex matching what ``glob(pattern)`` matches, with one group per wildcard (``*``,
-    ``?``, ``[...]``), so that left and right files pair by what their wildcards stand for."""
-    out, i = [], 0
-    while i < len(pattern):
-        c = pattern[i]
-        if c == "*":
-            out.append("([^/]*)")
-        elif c == "?":
-            out.append("([^/])")
-        elif c == "[" and (end := pattern.find("]", i + 2 if pattern[i + 1: i + 2] in ("!", "]") else i + 1)) > 0:
-            body = pattern[i + 1: end]
-            body = "^" + body[1:] if body.startswith("!") else body
-            out.append("([" + body.replace("\\", "\\\\") + "])")
-            i = end
-        else:
-            out.append(re.escape(c))
-        i += 1
-    return re.compile("^" + "".join(out) + "$")
-
-
-def _check_same_kind(left: str, right: str) -> None:
-    """UsageError when one side is a folder and the other is not."""
-    if Path(left).is_dir() != Path(right).is_dir():
-        folder, other = (left, right) if Path(left).is_dir() else (right, left)
-        raise UsageError(f"{folder} is a folder but {other} is not: give two folders, two globs or two images")
-
-
-def find_pairs(left: str, right: str) -> tuple[list[Pair], list[str]]:
-    """Pairs of image files from two folders (matched by file name) or two globs (matched by
-    what the wildcards stand for). Returns (pairs, problems), problems naming left-only and
-    right-only images."""
-    _check_same_kind(left, right)
-    if Path(left).is_dir() and _same_file(Path(left), Path(right)):
-        raise UsageError(f"{left} and {right} are the same folder: each image would be matched with itself")
-    if Path(left).is_dir():
-        lefts = {p.name: p for p in sorted(Path(left).iterdir()) if _is_image_file(p)}
-        rights = {p.name: p for p in sorted(Path(right).iterdir()) if _is_image_file(p)}
-        where = (f"named {{name}} in {right}", f"named {{name}} in {left}")
-    else:
-        if _wildcards(left) != _wildcards(right):
-            raise UsageError(f"{left} and {right} have different wildcards: pairs match by what they stand for")
-        lefts = {key: path for key, path in glob_matches(left) if _is_image_file(path)}
-        rights = {key: path for key, path in glob_matches(right) if _is_image_file(path)}
-        where = (f"for {right}", f"for {left}")  # no {name}: the patterns say which
-    root = None if Path(left).is_dir() else _literal_root(left)
-    pairs = [Pair(path, rights[key], _output_stem(path, root), key if root else ()) for key, path in lefts.items()
-             if key in rights]
-    problems = [f"{path}: no right image " + where[0].format(name=path.name) for key, path in lefts.items()
-                if key not in rights]
-    problems += [f"{path}: no left image " + where[1].format(name=path.name) for key, path in rights.items()
-                 if key not in lefts]
-    if Path(left).is_dir() and not pairs and lefts and rights:
-        problems[0] += _near_miss(left, right, list(lefts.values()), list(rights.values()))
-    notes = [_no_images(pattern) for pattern, images in ((left, lefts), (right, rights)) if not images]
-    return pairs, [note for note in notes if note] + problems
-
-
-def _split_glob(pattern: str) -> tuple[Path, str]:
-    """(the longest leading folder of ``pattern`` that exists as named, the rest). Such a
-    folder is taken as it is even with ``[`` or ``*`` in its name (``run[2]/*.png``)."""
-    parts = Path(pattern).parts
-    for i in range(len(parts) - 1, 0, -1):
-        if Path(*parts[:i]).is_dir():
-            return Path(*parts[:i]), str(Path(*parts[i:]))
-    return Path("."), pattern
-
-
-def glob_matches(pattern: str) -> list[tuple[tuple[str, ...], Path]]:
-    """(what the wildcards stand for, path) of every path ``pattern`` matches, sorted; the
-    leading folders that exist as named are literal (``_split_glob``)."""
-    base, rest = _split_glob(pattern)
-    regex = glob_regex(rest)
-    return [(m.groups(), base / p) for p in sorted(glob(rest, root_dir=base)) if (m := regex.match(p))]
-
-
-def _wildcards(pattern: str) -> int:
-    """How many wildcards of ``pattern`` stand for something (its literal folders have none)."""
-    return glob_regex(_split_glob(pattern)[1]).groups
-
-
-def _literal_root(pattern: str) -> str:
-    """The folder a glob starts from: its leading components without a wildcard, and folders
-    that exist as named (``data/*/im0.png`` -> ``data``; ``f?_left.png`` -> ``.``)."""
-    base, rest = _split_glob(pattern)
-    parts = Path(rest).parts
-    literal = next((i for i, part in enumerate(parts) if any(c in part for c in GLOB_CHARS)), len(parts) - 1)
-    return str(base / Path(*parts[:literal])) if literal else str(base)
-
-
-def _output_stem(path: Path, root: str | None) -> str:
-    """A pair's output name: the left file's stem; for a glob, its path below the glob's
-    literal root without the extension (``data/*/im0.png`` -> ``Adirondack/im0``), so that
-    scenes in folders of their own (Middlebury, ETH3D) do not all write ``im0``."""
-    if root is None:
-        return path.stem
-    return Path(os.path.relpath(path, root)).with_suffix("").as_posix()
-
-
-def _no_images(pattern: str) -> str:
-    """For a folder or glob with no image file: how many entries it has instead, or '' if none."""
-    folder = Path(pattern).is_dir()
-    n = len(list(Path(pattern).iterdir())) if folder else len(glob_matches(pattern))
-    if not n:
-        return ""
-    return (f"{pattern} {'holds' if folder else 'matches'} {n} entr{'y' if n == 1 else 'ies'}, none an image "
-            "file: " + ", ".join(IMAGE_EXTENSIONS))
-
-
-def _is_image_file(path: Path) -> bool:
-    """What a folder or a glob contributes to a batch: files with an image extension (a
-    ``*`` also matches notes, earlier outputs and subfolders)."""
-    return path.suffix.lower() in IMAGE_EXTENSIONS and path.is_file()
-
-
-def _near_miss(left: str, right: str, lefts: list[Path], rights: list[Path]) -> str:
-    """For two folders with no name in common: a hint when names differ only in extension
-    (``a.png`` / ``a.jpg``) or in case (``a.png`` / ``A.png``), else nothing."""
-    by_stem = {p.stem: p for p in rights}
-    by_lower = {p.name.lower(): p for p in rights}
-    for path in lefts:
-        if path.stem in by_stem:
-            other = by_stem[path.stem]
-            globs = f"'{Path(left) / ('*' + path.suffix)}' '{Path(right) / ('*' + other.suffix)}'"
-            return (f"; {right} has {other.name}: folders pair by exact file name, globs such as {globs} by what * "
-                    "stands for")
-        if path.name.lower() in by_lower:
-            return f"; {right} has {by_lower[path.name.lower()].name}: file names pair exactly, case included"
-    return ""
-
-
 def check_output_suffix(path: Path, kinds: tuple[str, ...], what: str) -> None:
     if not path.suffix:  # a folder to be, for one pair (a batch makes its folders)
         raise UsageError(f"{path} has no extension: give a file ({', '.join(kinds)}) or a folder that exists")
@@ -345,7 +193,7 @@ def _check_plan(jobs: list[Job]) -> None:
     inputs = set(resolved.values())
     owner: dict[Path, Path] = {}
     for job in jobs:
-        if _same_file(job.pair.left, job.pair.right):
+        if same_file(job.pair.left, job.pair.right):
             raise UsageError(f"{job.pair.left} is given as both the left and the right image")
         for kind, (what, suffixes) in OUTPUT_KINDS.items():
             if getattr(job.outputs, kind) is not None:
@@ -373,7 +221,7 @@ def plan(left: str, right: str, outputs: Outputs, fmt: str | None = None, calibr
     if calibrations is not None:
         check_calibration_glob(left, calibrations)
     if not is_batch(left):
-        _check_same_kind(left, right)
+        check_same_kind(left, right)
         for image in (left, right):
             if not Path(image).is_file():
                 raise ImageError(f"image not found: {image}")
@@ -445,7 +293,7 @@ def check_calibration_glob(left: str, calib: str) -> None:
     if not is_batch(left) or Path(left).is_dir():
         raise UsageError(f"--calib {calib} is a glob: that needs LEFT and RIGHT globs, whose wildcards pick each "
                          "pair's file")
-    if _wildcards(calib) > _wildcards(left):
+    if wildcard_count(calib) > wildcard_count(left):
         raise UsageError(f"--calib {calib} has more wildcards than {left}: each pair's calibration is found by what "
                          "the left glob's first wildcards stand for")
 
@@ -457,7 +305,7 @@ def _calibrate_each(jobs: list[Job], calib: str) -> tuple[list[Job], list[str]]:
     read and checked now. A pair without one, or with one that cannot be read, is a problem
     and is left out. ``plan`` has checked the globs with ``check_calibration_glob``."""
     files = dict(glob_matches(calib))
-    wildcards = _wildcards(calib)
+    wildcards = wildcard_count(calib)
     kept, problems = [], []
     for job in jobs:
         path = files.get(job.pair.key[:wildcards])

@@ -217,7 +217,8 @@ def test_a_full_disk_stops_the_ray_batch(monkeypatch):
     from pathlib import Path
 
     from icvp_infer import distributed
-    from icvp_infer.batch import Job, Outputs, Pair, PairOptions
+    from icvp_infer.batch import Job, Outputs, PairOptions
+    from icvp_infer.pairing import Pair
 
     kinds = iter(["full", "healthy"])
 

@@ -45,7 +45,9 @@ def decode_image(path: str | os.PathLike[str]) -> np.ndarray:
     if not path.is_file():
         raise ImageError(f"image not found: {path}")
     data = np.fromfile(str(path), dtype=np.uint8)
-    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if not data.size:  # left by a crashed or unfinished copy
+        raise ImageError(f"cannot decode image: {path} is empty (0 bytes)")
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise ImageError(f"cannot decode image: {path}")
     if img.ndim == 3 and img.shape[2] == 4:

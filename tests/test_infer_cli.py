@@ -234,6 +234,7 @@ def test_folders_with_names_differing_in_extension_or_case_say_so(tmp_path, mode
     [
         ("missing", "image not found", 1),
         ("corrupt", "cannot decode image", 1),
+        ("empty", "bad.png is empty (0 bytes)", 1),
         ("size", "differ in size", 1),
         ("not_onnx", "not a loadable ONNX model", 1),
         ("checkpoint", "is a PyTorch checkpoint, not an ONNX graph: export it first with `icvp-export", 1),
@@ -254,6 +255,9 @@ def test_errors(tmp_path, model, reference_pair, case, message, code):
     elif case == "corrupt":
         left = tmp_path / "bad.png"
         left.write_bytes(b"\x89PNG\r\n\x1a\n truncated")
+    elif case == "empty":
+        left = tmp_path / "bad.png"
+        left.write_bytes(b"")
     elif case == "size":
         right = write_rgb(tmp_path / "small.png", reference_pair[1][:, :100])
     elif case == "not_onnx":

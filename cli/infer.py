@@ -174,7 +174,13 @@ def main(
         if engine != Engine.ray and (workers is not None or ray_address is not None):
             raise UsageError("--workers and --ray-address need --engine ray")
         if engine == Engine.ray and is_batch(left):  # before plan, which makes the output folders
-            from icvp_infer.distributed import RayOptions, check_address, import_ray, run_batch_ray
+            from icvp_infer.distributed import (
+                RayOptions,
+                check_address,
+                import_ray,
+                run_batch_ray,
+                worker_memory_mb,
+            )
 
             import_ray()
             check_address(ray_address)
@@ -236,10 +242,11 @@ def main(
     if engine == Engine.ray:
         kwargs = dict(providers=provider or None, strict_providers=strict_providers, precision=precision.value,
                       max_memory=budget)
+        ray_options = RayOptions(ray_address, workers, threads, kwargs, worker_memory_mb(matcher, jobs, options))
         del matcher  # checked here; each worker loads its own
         try:
-            report = run_batch_ray(str(model_path), jobs, options, RayOptions(ray_address, workers, threads, kwargs),
-                                   skip_existing=skip_existing, problems=problems, progress=tracked)
+            report = run_batch_ray(str(model_path), jobs, options, ray_options, skip_existing=skip_existing,
+                                   problems=problems, progress=tracked)
         except (InputError, RuntimeError) as exc:
             fail(PROG, one_line(exc), 2 if isinstance(exc, UsageError) else 1)
     else:

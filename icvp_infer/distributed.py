@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 from .batch import BatchReport, Job, PairOptions, done, process_pair
 from .errors import InputError, OutputStorageError, UsageError, one_line
+from .io import decode_image
 
 #: Intra-op threads per CPU worker by default: conv networks scale sub-linearly with threads, so
 #: several 4-thread workers outrun one worker with all cores.
@@ -25,13 +26,31 @@ THREADS_PER_CPU_WORKER = 4
 
 @dataclass(frozen=True)
 class RayOptions:
-    """``workers`` None: one per GPU with CUDA, else cores // threads; ``threads`` None: the
-    cores divided among the workers (CPU), so that workers x threads = cores."""
+    """``workers`` None: one per GPU with CUDA, else as many as the nodes seat (cores //
+    threads, and node memory // ``worker_mb``); ``threads`` None: the cores divided among the
+    workers (CPU), so that workers x threads = cores. ``worker_mb``: the memory each CPU worker
+    reserves on its node (Ray's ``memory`` resource; ``worker_memory_mb``), so that workers on
+    one node never start more pairs at once than its memory holds; None: none reserved."""
 
     address: str | None = None
     workers: int | None = None
     threads: int | None = None
     matcher_kwargs: dict = field(default_factory=dict)  # providers, precision, max_memory
+    worker_mb: float | None = None
+
+
+def worker_memory_mb(matcher, jobs: list[Job], options: PairOptions) -> float | None:
+    """The peak memory of matching the first pair of ``jobs`` as ``options`` say (it stands for
+    the batch; each worker still checks every pair), from ``matcher``'s memory rule. None
+    without a rule (GPU providers), without jobs, or when the first image cannot be read (its
+    pair fails by name in the batch)."""
+    if not jobs:
+        return None
+    try:
+        height, width = decode_image(jobs[0].pair.left).shape[:2]
+    except (OSError, ValueError):
+        return None
+    return matcher.pair_memory_mb(height, width, scale=options.scale, size=options.size, lr_check=options.lr_check)
 
 
 def import_ray():
@@ -60,25 +79,44 @@ def check_address(address: str | None) -> None:
                          f"{exc.strerror or type(exc).__name__}") from None
 
 
-def plan_workers(node_cpus: list[int], gpus: int, cuda: bool, workers: int | None,
-                 threads: int | None) -> tuple[int, int]:
+def _seats(node_cpus: list[int], threads: int, node_mb: list[float] | None = None,
+           worker_mb: float | None = None) -> int:
+    """How many workers of ``threads`` CPUs (and ``worker_mb`` MB each) the nodes hold at once."""
+    seats = [n // threads for n in node_cpus]
+    if worker_mb and node_mb:
+        seats = [min(s, int(m // worker_mb)) for s, m in zip(seats, node_mb)]
+    return sum(seats)
+
+
+def reservation_mb(node_mb: list[float], worker_mb: float | None) -> float | None:
+    """What a CPU worker reserves: ``worker_mb``, but never more than the largest node offers
+    (one worker there then, which checks or downscales its pairs itself, as in the local loop)."""
+    if not worker_mb or not node_mb:
+        return None
+    return min(worker_mb, max(node_mb))
+
+
+def plan_workers(node_cpus: list[int], gpus: int, cuda: bool, workers: int | None, threads: int | None,
+                 node_mb: list[float] | None = None, worker_mb: float | None = None) -> tuple[int, int]:
     """(workers, intra-op threads per worker) for a cluster whose nodes have ``node_cpus`` cores
-    and ``gpus`` GPUs in all. A worker's threads are its CPUs, so they never exceed one node's;
-    CPU workers by default are as many as fit on the nodes at ``THREADS_PER_CPU_WORKER`` threads
-    each (fewer on smaller nodes), then given the most threads that still seat them all."""
+    (and ``node_mb`` MB of Ray's memory resource) and ``gpus`` GPUs in all. A worker's threads
+    are its CPUs, so they never exceed one node's; CPU workers by default are as many as the
+    nodes seat at ``THREADS_PER_CPU_WORKER`` threads each (fewer on smaller nodes) and
+    ``worker_mb`` MB each, then given the most threads that still seat them all."""
     total, largest = sum(node_cpus), max(node_cpus, default=1)
     if cuda and gpus:
         workers = workers or gpus
     elif workers is None:
         base = threads or min(THREADS_PER_CPU_WORKER, largest)
-        workers = max(1, sum(n // base for n in node_cpus))
+        workers = max(1, _seats(node_cpus, base, node_mb, worker_mb))
         if threads is None:  # the most threads that still seat every worker (6 cores: one 6-thread worker)
-            threads = max((t for t in range(base, largest + 1) if sum(n // t for n in node_cpus) >= workers),
-                          default=base)
+            threads = max((t for t in range(base, largest + 1)
+                           if _seats(node_cpus, t, node_mb, worker_mb) >= workers), default=base)
     return workers, threads or max(1, min(largest, total // workers))
 
 
-def check_fits(node_cpus: list[int], cuda: bool, workers: int, threads: int) -> str | None:
+def check_fits(node_cpus: list[int], cuda: bool, workers: int, threads: int, node_mb: list[float] | None = None,
+               worker_mb: float | None = None) -> str | None:
     """UsageError when no node can hold one worker (Ray would wait for it forever); a warning
     text when not all workers fit the cluster as it is now (the rest wait for it to grow)."""
     if cuda:
@@ -87,11 +125,14 @@ def check_fits(node_cpus: list[int], cuda: bool, workers: int, threads: int) -> 
     if threads > largest:
         raise UsageError(f"a worker with {threads} threads needs a Ray node with {threads} CPUs; the largest has "
                          f"{largest}: use --threads {largest} or fewer")
-    fit = sum(n // threads for n in node_cpus)
-    if workers > fit:
-        return (f"{workers} workers of {threads} threads need {workers * threads} CPUs, the Ray cluster has "
-                f"{sum(node_cpus)}: {fit} start now, the others only if the cluster grows")
-    return None
+    fit = _seats(node_cpus, threads, node_mb, worker_mb)
+    if workers <= fit:
+        return None
+    if fit < _seats(node_cpus, threads):
+        return (f"{workers} workers need about {worker_mb:.0f} MB each for pairs of this size, the Ray nodes' memory "
+                f"holds {fit} at once: {fit} start now, the others only if the cluster grows")
+    return (f"{workers} workers of {threads} threads need {workers * threads} CPUs, the Ray cluster has "
+            f"{sum(node_cpus)}: {fit} start now, the others only if the cluster grows")
 
 
 class _PairWorker:
@@ -151,17 +192,21 @@ def _run(ray, model_path, jobs, options, ray_options, skip_existing, problems, p
     if not todo:
         return report
     resources = ray.cluster_resources()
-    node_cpus = [int(n["Resources"].get("CPU", 0)) for n in ray.nodes() if n.get("Alive")]
+    alive = [n["Resources"] for n in ray.nodes() if n.get("Alive")]
+    node_cpus = [int(n.get("CPU", 0)) for n in alive]
     providers = ray_options.matcher_kwargs.get("providers") or ()
     cuda = bool(resources.get("GPU")) and (not providers or any(p in ("cuda", "tensorrt") for p in providers))
+    node_mb = [n.get("memory", 0) / 2**20 for n in alive]
+    reserve = None if cuda else reservation_mb(node_mb, ray_options.worker_mb)
     workers, threads = plan_workers(node_cpus, int(resources.get("GPU", 0)), cuda, ray_options.workers,
-                                    ray_options.threads)
+                                    ray_options.threads, node_mb, reserve)
     workers = min(workers, len(todo))
-    note = check_fits(node_cpus, cuda, workers, threads)
+    note = check_fits(node_cpus, cuda, workers, threads, node_mb, reserve)
     if note:
         warnings.warn(note, RuntimeWarning, stacklevel=3)
+    memory = {"memory": int(reserve * 2**20)} if reserve else {}
     actor = ray.remote(_PairWorker).options(num_cpus=0 if cuda else threads, num_gpus=1 if cuda else 0,
-                                            max_restarts=1, max_task_retries=0)
+                                            max_restarts=1, max_task_retries=0, **memory)
     kwargs = {**ray_options.matcher_kwargs, "threads": threads}
     pool = [actor.remote(model_path, kwargs, options) for _ in range(workers)]
     try:

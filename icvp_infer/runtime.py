@@ -161,6 +161,13 @@ class StereoMatcher:
         return self.memory_rule.estimate_mb(*Padding(height, width, self.info.pad_multiple).padded,
                                             self.max_disp, batch)
 
+    def pair_memory_mb(self, height: int, width: int, *, scale: float | None = None,
+                       size: tuple[int, int] | None = None, lr_check: float | None = None) -> float | None:
+        """Estimated peak MB of ``match`` on an (H, W) pair with these options (before any
+        downscaling by ``max_memory``); None without a rule (GPU providers)."""
+        target = self._target_size(height, width, scale, size)
+        return self.estimate_memory_mb(*target, 2 if lr_check is not None else 1)
+
     def _fit_memory(self, h: int, w: int, target: tuple[int, int], batch: int) -> tuple[int, int]:
         """``target`` if its estimated peak fits the budget, else a smaller size that does
         (``max_memory`` given) or ``MemoryLimitError`` with the scale to use."""

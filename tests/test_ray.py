@@ -3,6 +3,8 @@ local engine, failures reported, --skip-existing rewrites nothing."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -10,7 +12,7 @@ from typer.testing import CliRunner
 from icvp_infer import io as sio
 from icvp_infer.cli.infer import app
 
-from .conftest import write_rgb
+from .conftest import LEFT, RIGHT, write_rgb
 
 ray = pytest.importorskip("ray")
 runner = CliRunner()
@@ -75,6 +77,45 @@ def test_ray_plan_fills_the_cores_without_oversubscribing():
     assert plan_workers([2, 2], 0, False, 1, None) == (1, 2)
     assert plan_workers([6], 0, False, None, None) == (1, 6)  # all six cores, as before nodes were counted
     assert plan_workers([8, 6], 0, False, None, None) == (3, 4)
+
+
+def test_workers_reserve_the_memory_of_a_pair_so_a_node_never_runs_more_than_it_holds(model, reference_pair):
+    """Each CPU worker reserves its pair's estimated peak (Ray's memory resource): the default
+    count is what the nodes' memory seats, never more than a node offers (one worker there)."""
+    from icvp_infer import StereoMatcher
+    from icvp_infer.batch import Job, Outputs, PairOptions
+    from icvp_infer.distributed import check_fits, plan_workers, reservation_mb, worker_memory_mb
+    from icvp_infer.pairing import Pair
+
+    assert plan_workers([64], 0, False, None, None, [16000.0], 4000.0) == (4, 16)  # memory seats 4, not 16
+    assert plan_workers([8, 8], 0, False, None, None, [4000.0, 12000.0], 4000.0) == (3, 4)
+    assert plan_workers([64], 0, False, None, None, [16000.0], None) == (16, 4)  # nothing reserved
+    assert check_fits([64], False, 16, 4, [16000.0], 4000.0) == (
+        "16 workers need about 4000 MB each for pairs of this size, the Ray nodes' memory holds 4 at once: 4 start "
+        "now, the others only if the cluster grows")
+    assert reservation_mb([3000.0, 8000.0], 20000.0) == 8000.0 and reservation_mb([3000.0], None) is None
+
+    matcher = StereoMatcher(model, providers=["cpu"])
+    h, w = reference_pair[0].shape[:2]
+    job = Job(Pair(Path(LEFT), Path(RIGHT), "left"), Outputs(Path("o.pfm")))
+    assert worker_memory_mb(matcher, [job], PairOptions()) == matcher.estimate_memory_mb(h, w) > 0
+    checked = worker_memory_mb(matcher, [job], PairOptions(lr_check=1.0, scale=2.0))
+    assert checked == matcher.estimate_memory_mb(2 * h, 2 * w, batch=2) > matcher.estimate_memory_mb(h, w)
+    assert worker_memory_mb(matcher, [], PairOptions()) is None
+
+
+def test_a_pair_larger_than_any_node_still_runs_on_one_worker(tmp_path, model, reference_pair, local_ray,
+                                                              monkeypatch):
+    """A reservation beyond every node's memory would make Ray wait forever: it is cut to the
+    largest node's, which then runs one worker (named in the warning)."""
+    from icvp_infer import StereoMatcher
+
+    monkeypatch.setattr(StereoMatcher, "pair_memory_mb", lambda self, *a, **k: 1e9)  # the driver's estimate
+    left_dir, right_dir = pair_folders(tmp_path, reference_pair)
+    r = runner.invoke(app, [str(left_dir), str(right_dir), "-o", str(tmp_path / "out"), "--model", model,
+                            "--provider", "cpu", "--engine", "ray", "--workers", "2", "--threads", "1"])
+    assert r.exit_code == 1 and "4 of 6 pairs written" in r.output, r.output
+    assert "2 workers need about" in r.output and "the Ray nodes' memory holds 1 at once: 1 start now" in r.output
 
 
 def test_workers_that_cannot_all_start_are_named():
@@ -240,3 +281,32 @@ def test_a_full_disk_stops_the_ray_batch(monkeypatch):
     assert not report.ok and report.stopped == "cannot write o/a.pfm: No space left on device"
     assert report.summary(Path("o")).endswith("; stopped (cannot write o/a.pfm: No space left on device), 3 pairs "
                                               "not run: rerun with --skip-existing to resume")
+
+
+@pytest.mark.parametrize("worker_mb,reserved_mb,actors", [(5000.0, 5000.0, 1), (1e9, 8000.0, 1), (None, None, 2)])
+def test_actors_reserve_the_pairs_memory_on_their_node(worker_mb, reserved_mb, actors):
+    """What the pool asks Ray for: ``worker_mb`` of memory per actor, cut to the largest node's,
+    and by default as many actors as the node's memory seats (8 CPUs, 8000 MB)."""
+    from icvp_infer import distributed
+    from icvp_infer.batch import Job, Outputs, PairOptions
+    from icvp_infer.pairing import Pair
+
+    asked, started = [], []
+
+    class Cluster(_FakeRay):
+        cluster_resources = staticmethod(lambda: {"CPU": 8.0, "memory": 8000.0 * 2**20})
+        nodes = staticmethod(lambda: [{"Alive": True, "Resources": {"CPU": 8.0, "memory": 8000.0 * 2**20}}])
+        kill = staticmethod(lambda worker: None)
+
+        @staticmethod
+        def remote(cls):
+            start = staticmethod(lambda *args: started.append(1) or _FakeWorker("healthy"))
+            actor = type("Actor", (), {"remote": start})
+            return type("Remote", (), {"options": staticmethod(lambda **kw: asked.append(kw) or actor)})
+
+    jobs = [Job(Pair(Path(f"L/{i}.png"), Path(f"R/{i}.png"), str(i)), Outputs(Path(f"o/{i}.pfm"))) for i in range(3)]
+    report = distributed._run(Cluster, "m.onnx", jobs, PairOptions(), distributed.RayOptions(worker_mb=worker_mb),
+                              False, (), iter)
+    assert report.ok and len(report.written) == 3
+    assert asked[0].get("memory") == (int(reserved_mb * 2**20) if reserved_mb else None)
+    assert len(started) == actors

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import numbers
 import os
+import time
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -203,6 +204,19 @@ class StereoMatcher:
         warnings.warn(message + f": matching at {fitted[1]}x{fitted[0]} (scale {scale:.2f})", RuntimeWarning,
                       stacklevel=3)
         return fitted
+
+    def warm_up(self, height: int, width: int, *, scale: float | None = None, size: tuple[int, int] | None = None,
+                lr_check: float | None = None) -> float:
+        """Match one blank (H, W) pair with these ``match`` options, so that the first real pair
+        of that size runs at full speed (a camera's first frame): OpenVINO compiles the graph
+        for each input shape and ONNX Runtime allocates on its first run, seconds either way.
+        The same checks as ``match`` (size, memory) apply. Returns the seconds it took."""
+        if not all(isinstance(n, numbers.Integral) and n > 0 for n in (height, width)):
+            raise InputError(f"warm_up needs a positive height and width in px, got {height!r}x{width!r}")
+        blank = np.zeros((int(height), int(width), 3), np.uint8)
+        start = time.perf_counter()
+        self.match(blank, blank, scale=scale, size=size, lr_check=lr_check)
+        return time.perf_counter() - start
 
     def predict(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """Disparity (H, W) float32 in pixels of the input images.

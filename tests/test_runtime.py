@@ -10,6 +10,7 @@ import pytest
 
 from icvp_infer import InputError, ModelError, ProviderUnavailableError, StereoMatcher, left_right_consistent
 from icvp_infer import io as sio
+from icvp_infer.runtime import Padding
 
 from .conftest import FIXTURES, write_rgb
 
@@ -91,6 +92,26 @@ def test_resize_rescales_disparity(matcher, reference_pair):
     assert np.abs(full - expected).max() < 1e-3
     by_size = matcher.match(left, right, size=(48, 72)).disparity
     assert np.array_equal(by_size, full)
+
+
+def test_warm_up_compiles_the_size_a_camera_will_send(reference_onnx, reference_pair):
+    """OpenVINO compiles per input shape: after ``warm_up(H, W)`` the graph for that padded
+    shape (two pairs with the left-right check) is compiled, and real pairs of that size match
+    as they would without the warm-up."""
+    left, right = reference_pair
+    h, w = left.shape[:2]
+    cold = StereoMatcher(reference_onnx["general"], providers=["openvino"], precision="f32")
+    warm = StereoMatcher(reference_onnx["general"], providers=["openvino"], precision="f32")
+    assert warm.warm_up(h - 5, w - 7, lr_check=1.0) > 0
+    padded = (2, 3, *Padding(h - 5, w - 7, warm.info.pad_multiple).padded)
+    assert list(warm._engine._compiled) == [padded]
+    real = warm.match(left[:-5, :-7], right[:-5, :-7], lr_check=1.0)
+    assert list(warm._engine._compiled) == [padded]  # no second compilation
+    assert np.array_equal(real.disparity, cold.match(left[:-5, :-7], right[:-5, :-7], lr_check=1.0).disparity)
+    with pytest.raises(InputError, match="smaller than 48x48"):
+        warm.warm_up(20, 640)
+    with pytest.raises(InputError, match="warm_up needs a positive height and width in px, got 480.0x640"):
+        warm.warm_up(480.0, 640)
 
 
 def test_input_errors(matcher, reference_pair):

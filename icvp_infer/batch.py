@@ -229,6 +229,11 @@ def plan(left: str, right: str, outputs: Outputs, fmt: str | None = None, calibr
         for path in jobs[0].outputs.paths():
             check_output_file(path)
         return jobs, []
+    for kind, (what, suffixes) in OUTPUT_KINDS.items():  # a file name where a batch needs a folder
+        path = getattr(outputs, kind)
+        if path is not None and path.suffix.lower() in suffixes and not path.is_dir():
+            raise UsageError(f"{path} names a {what} file, but a batch writes one per pair into a folder: give a "
+                             f"folder, e.g. {path.with_suffix('')}")
     pairs, problems = find_pairs(left, right)
     if not pairs:
         raise InputError(f"no image pairs found for {left} and {right}" + (f" ({problems[0]})" if problems else ""))

@@ -288,6 +288,19 @@ def test_folder_with_a_file_is_explained(tmp_path, model, folder_side):
     assert f"{tmp_path / 'L'} is a folder but {RIGHT} is not" in line
 
 
+@pytest.mark.parametrize("flag,name,what", [("-o", "out.pfm", "output"), ("--color", "col.png", "colour view")])
+def test_a_file_name_as_a_batchs_folder_is_refused(tmp_path, model, flag, name, what):
+    """``-o out.pfm`` for a batch made a folder named out.pfm: likely a single pair meant."""
+    for side, image in (("L", LEFT), ("R", RIGHT)):
+        (tmp_path / side).mkdir()
+        write_rgb(tmp_path / side / "a.png", sio.read_image(image))
+    args = {"-o": tmp_path / "o", flag: tmp_path / name}
+    line = one_line_error(invoke(tmp_path / "L", tmp_path / "R", *[x for kv in args.items() for x in kv],
+                                 "--model", model), 2)
+    assert f"{tmp_path / name} names a {what} file, but a batch writes one per pair into a folder" in line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["L", "R"]
+
+
 def test_a_single_pairs_output_into_an_existing_folder_is_named_after_the_left_image(tmp_path, model):
     """As ``cp a.png dir/``: the file a batch would write there, by --format for the disparity."""
     (tmp_path / "o").mkdir()

@@ -133,9 +133,12 @@ class BatchReport:
         return f"{len(self.written)} of {total} pairs written to {output}{skipped}{mean}{nodes}{stopped}"
 
 
-def check_output_suffix(path: Path, kinds: tuple[str, ...], what: str) -> None:
-    if not path.suffix:  # a folder to be, for one pair (a batch makes its folders)
-        raise UsageError(f"{path} has no extension: give a file ({', '.join(kinds)}) or a folder that exists")
+def check_output_suffix(path: Path, kinds: tuple[str, ...], what: str, folder_too: bool = False) -> None:
+    """UsageError unless ``path`` ends in one of ``kinds``; ``folder_too``: an existing folder
+    would have been taken as well (named in the message for a path without extension)."""
+    if not path.suffix:
+        raise UsageError(f"{path} has no extension: give a file for the {what} ({', '.join(kinds)})"
+                         + (" or a folder that exists" if folder_too else ""))
     if path.suffix.lower() not in kinds:
         raise UsageError(f"unknown {what} format {path.suffix!r} for {path}; use {', '.join(kinds)}")
 
@@ -197,7 +200,7 @@ def _check_plan(jobs: list[Job]) -> None:
             raise UsageError(f"{job.pair.left} is given as both the left and the right image")
         for kind, (what, suffixes) in OUTPUT_KINDS.items():
             if getattr(job.outputs, kind) is not None:
-                check_output_suffix(getattr(job.outputs, kind), suffixes, what)
+                check_output_suffix(getattr(job.outputs, kind), suffixes, what, folder_too=True)
         for out in job.outputs.paths():
             key = out.resolve()
             if key in inputs:

@@ -155,6 +155,8 @@ def test_batch_report_is_json_of_the_outcome(tmp_path, model, reference_pair):
     assert len(report["failures"]) == 1 and report["failures"][0].startswith(f"{left_dir / 'b.png'}: cannot decode")
     for args, message in (([left_dir, right_dir, "-o", tmp_path / "o2", "--report", tmp_path / "r.txt"],
                            "unknown report format '.txt'"),
+                          ([left_dir, right_dir, "-o", tmp_path / "o2", "--report", tmp_path / "run"],
+                           "run has no extension: give a file for the report (.json)\n"),
                           ([LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--report", tmp_path / "r.json"],
                            "--report is for a batch")):
         r = invoke(*args, "--model", model)

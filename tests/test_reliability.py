@@ -449,7 +449,7 @@ def test_outputs_get_the_umask_mode(tmp_path, model):
     (["--mask", "MASK.jpg"], "unknown mask format '.jpg'"),
     (["--color", "C.tif"], "unknown colour view format '.tif'"),
     (["--depth", "DEPTH", "--focal", "500", "--baseline", "0.1"],
-     "has no extension: give a file (.pfm, .npy, .png) or a folder that exists"),
+     "has no extension: give a file for the depth (.pfm, .npy, .png) or a folder that exists"),
     (["--max-memory", "lots"], "--max-memory must be"),
     (["--workers", "3"], "--workers and --ray-address need --engine ray"),
     (["--ray-address", "auto"], "--workers and --ray-address need --engine ray"),

@@ -107,7 +107,7 @@ def _timed(run, warmup: int, runs: int, sync=lambda: None) -> list[float]:
     return times
 
 
-def run_torch(args, backend: BenchBackend, h: int, w: int) -> dict:
+def run_torch(args: argparse.Namespace, backend: BenchBackend, h: int, w: int) -> dict:
     import torch
 
     from icvp_infer.export import ICVP, GraphOptions, ICVPConfig, load_checkpoint
@@ -148,7 +148,7 @@ def run_torch(args, backend: BenchBackend, h: int, w: int) -> dict:
     return out
 
 
-def run_engine(args, backend: BenchBackend, h: int, w: int) -> dict:
+def run_engine(args: argparse.Namespace, backend: BenchBackend, h: int, w: int) -> dict:
     from icvp_infer.backends import open_engine, resolve_backend
 
     rss, base_gpu = RssPeak(), nvml_used_mb() if backend.gpu else None

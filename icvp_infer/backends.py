@@ -16,10 +16,14 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .errors import ModelError, ProviderUnavailableError, UsageError, one_line
+
+if TYPE_CHECKING:
+    import onnxruntime
 
 #: Short provider names -> ONNX Runtime execution providers. ``openvino`` is not among them:
 #: it names the OpenVINO runtime itself (``OPENVINO``), which reads the same ONNX file.
@@ -230,7 +234,7 @@ def _openvino_errors() -> Iterator[None]:
         raise RuntimeError(openvino_message(exc)) from exc
 
 
-def session_options(threads: int | None = None):
+def session_options(threads: int | None = None) -> onnxruntime.SessionOptions:
     """ONNX Runtime session options used for ICVP graphs (also by icvp-bench).
 
     Memory-pattern planning is off: with dynamic shapes it doubled the CPU peak from the

@@ -34,7 +34,7 @@ from .pairing import (
     same_file,
     wildcard_count,
 )
-from .runtime import check_match_options
+from .runtime import StereoMatcher, check_match_options
 
 
 @dataclass(frozen=True)
@@ -377,7 +377,7 @@ def parse_range(text: str) -> tuple[float, float]:
     return float(m.group(1)), float(m.group(2))
 
 
-def process_pair(matcher, job: Job, options: PairOptions) -> float:
+def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions) -> float:
     """Read, match and write one pair (each file atomically); returns the matching seconds."""
     left, right = decode_image(job.pair.left), decode_image(job.pair.right)  # match checks sizes, then converts
     calibration = job.calibration or options.calibration
@@ -405,7 +405,7 @@ def done(job: Job) -> bool:
     return all(p.is_file() and p.stat().st_size > 0 for p in job.outputs.paths())
 
 
-def run_batch(matcher, jobs: list[Job], options: PairOptions, *, skip_existing: bool = False,
+def run_batch(matcher: StereoMatcher, jobs: list[Job], options: PairOptions, *, skip_existing: bool = False,
               problems: Iterable[str] = (), progress: Callable[[Iterable[Job]], Iterator[Job]] = iter) -> BatchReport:
     """Every job in turn; a pair that fails (unreadable, wrong size, out of memory) is reported
     and the batch goes on. An output filesystem that is full, over quota or read-only stops

@@ -14,10 +14,12 @@ import socket
 import warnings
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
+from types import ModuleType
 
 from .batch import BatchReport, Job, PairOptions, done, process_pair
 from .errors import InputError, OutputStorageError, UsageError, one_line
 from .io import decode_image
+from .runtime import StereoMatcher
 
 #: Intra-op threads per CPU worker by default: conv networks scale sub-linearly with threads, so
 #: several 4-thread workers outrun one worker with all cores.
@@ -39,7 +41,7 @@ class RayOptions:
     worker_mb: float | None = None
 
 
-def worker_memory_mb(matcher, jobs: list[Job], options: PairOptions) -> float | None:
+def worker_memory_mb(matcher: StereoMatcher, jobs: list[Job], options: PairOptions) -> float | None:
     """The peak memory of matching the first pair of ``jobs`` as ``options`` say (it stands for
     the batch; each worker still checks every pair), from ``matcher``'s memory rule. None
     without a rule (GPU providers), without jobs, or when the first image cannot be read (its
@@ -53,7 +55,7 @@ def worker_memory_mb(matcher, jobs: list[Job], options: PairOptions) -> float | 
     return matcher.pair_memory_mb(height, width, scale=options.scale, size=options.size, lr_check=options.lr_check)
 
 
-def import_ray():
+def import_ray() -> ModuleType:
     try:
         import ray
     except ImportError:

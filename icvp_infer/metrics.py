@@ -8,7 +8,12 @@ threshold and is left out of the end-point error; ``density`` says how many ther
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+if TYPE_CHECKING:
+    from .geometry import Calibration
 
 DEFAULT_THRESHOLDS = (0.5, 1.0, 2.0, 3.0, 4.0)
 
@@ -64,7 +69,7 @@ def density(pred: np.ndarray, valid: np.ndarray) -> float:
     return float(100.0 * np.isfinite(p).mean()) if p.size else float("nan")
 
 
-def depth_errors(pred: np.ndarray, gt: np.ndarray, calibration, valid: np.ndarray) -> dict[str, float]:
+def depth_errors(pred: np.ndarray, gt: np.ndarray, calibration: Calibration, valid: np.ndarray) -> dict[str, float]:
     """Depth errors where both disparities give a depth: ``depth_abs_rel`` (mean |Zp - Zg| / Zg)
     and ``depth_rmse`` (m). ``calibration``: an ``icvp_infer.geometry.Calibration``."""
     zp, zg = calibration.depth(pred), calibration.depth(gt)
@@ -76,7 +81,8 @@ def depth_errors(pred: np.ndarray, gt: np.ndarray, calibration, valid: np.ndarra
 
 
 def pair_metrics(pred: np.ndarray, gt: np.ndarray, *, max_disp: float | None = None, noc_mask: np.ndarray | None = None,
-             thresholds: tuple[float, ...] = DEFAULT_THRESHOLDS, calibration=None) -> dict[str, float]:
+             thresholds: tuple[float, ...] = DEFAULT_THRESHOLDS, calibration: Calibration | None = None,
+                 ) -> dict[str, float]:
     """All metrics for one pair: ``epe``, ``bad_<t>`` (%), ``d1`` (%), ``density`` (%), and,
     with a non-occlusion mask, the same with a ``_noc`` suffix (the plain ones are "all");
     with a calibration, ``depth_abs_rel`` and ``depth_rmse`` (m) over all valid pixels."""

@@ -70,6 +70,8 @@ BATCH_NAMES = {"disparity": "{name}.{fmt}", "mask": "{name}.png", "color": "{nam
 
 @dataclass(frozen=True)
 class Job:
+    """One pair of a run and the files its results go to."""
+
     pair: Pair
     outputs: Outputs
     calibration: Calibration | None = None  # the pair's own (a calibration glob); else PairOptions'
@@ -100,6 +102,8 @@ class PairOptions:
 
 @dataclass
 class BatchReport:
+    """The outcome of a batch, by left image path."""
+
     written: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)  # outputs already there (skip_existing)
     failures: list[str] = field(default_factory=list)  # "PATH: reason", pairing problems included

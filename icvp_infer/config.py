@@ -92,6 +92,7 @@ PRESETS: dict[str, ICVPConfig] = {c.name: c for c in (PAPER, GENERAL, SMALL, TIN
 
 
 def get_preset(name: str) -> ICVPConfig:
+    """The preset named ``name`` (``PRESETS``); ValueError listing them otherwise."""
     try:
         return PRESETS[name]
     except KeyError:

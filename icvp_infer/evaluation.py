@@ -228,6 +228,9 @@ def tightest_range(gt: np.ndarray) -> int:
 
 
 def sgbm_matcher(settings: SGBMSettings) -> Matcher:
+    """A ``Matcher`` running OpenCV SGBM as ``settings`` say (range from the ground truth when
+    ``num_disparities`` is None)."""
+
     def run(left: np.ndarray, right: np.ndarray, gt: np.ndarray | None) -> np.ndarray:
         if settings.num_disparities is None and gt is None:
             raise InputError("no ground truth to take the SGBM disparity range from: give num_disparities")

@@ -285,6 +285,7 @@ def read_png16(path: str | os.PathLike[str]) -> np.ndarray:
 
 
 def write_npy(path: str | os.PathLike[str], disp: np.ndarray) -> None:
+    """(H, W) disparity px as float32 NPY, ``inf`` kept where invalid; written atomically."""
     def write(tmp: Path) -> None:
         with open(tmp, "wb") as f:
             np.save(f, np.asarray(disp, dtype=np.float32))
@@ -302,6 +303,8 @@ def write_disparity(path: str | os.PathLike[str], disp: np.ndarray) -> None:
 
 
 def read_disparity(path: str | os.PathLike[str]) -> np.ndarray:
+    """A disparity file by extension (.pfm, 16-bit KITTI .png, .npy) -> float32 px, ``inf``
+    where the file marks no value."""
     suffix = Path(path).suffix.lower()
     if suffix == ".pfm":
         return read_pfm(path)
@@ -327,6 +330,7 @@ def colorize(disp: np.ndarray, vmin: float, vmax: float) -> np.ndarray:
 
 
 def write_color(path: str | os.PathLike[str], disp: np.ndarray, vmin: float, vmax: float) -> None:
+    """``colorize`` written as .png or .jpg (atomically)."""
     suffix = Path(path).suffix.lower()
     if suffix not in (".png", ".jpg", ".jpeg"):
         raise ImageError(f"colour view must be .png or .jpg: {path}")

@@ -24,6 +24,8 @@ def engine_key(engine: str, precision: str) -> str:
 
 @dataclass(frozen=True)
 class MemoryRule:
+    """``base_mb + H * W / 1e6 * (mb_per_mpx + mb_per_mpx_disp * D)`` MB (see the module)."""
+
     base_mb: float
     mb_per_mpx: float
     mb_per_mpx_disp: float

@@ -97,9 +97,11 @@ def usable_cpus() -> int:
 def available_mb() -> float | None:
     """Memory this process may still take, in MB: the least of the system's available memory,
     the memory left under a cgroup limit, and the address-space limit (``ulimit -v``) less the
-    address space in use. None where none of them can be read."""
-    import resource
-
+    address space in use. None where none of them can be read (Windows, macOS: no check)."""
+    try:
+        import resource  # Unix only
+    except ImportError:
+        resource = None
     limits: list[float] = []
     meminfo = _read_kib("/proc/meminfo", "MemAvailable:")
     if meminfo is not None:
@@ -107,8 +109,8 @@ def available_mb() -> float | None:
     cgroup = cgroup_memory_left_mb()
     if cgroup is not None:
         limits.append(cgroup)
-    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
-    if soft != resource.RLIM_INFINITY:
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS) if resource else (None, None)
+    if soft is not None and soft != resource.RLIM_INFINITY:
         used = _read_kib("/proc/self/status", "VmSize:") or 0.0
         limits.append((soft / 1024 - used) / 1024)
     return min(limits) if limits else None

@@ -557,6 +557,17 @@ def test_available_memory_follows_the_cgroup_limit(tmp_path, monkeypatch, versio
         assert limits.available_mb() <= expected
 
 
+def test_available_memory_without_unix_limits(monkeypatch):
+    """Windows has no ``resource`` module and no /proc: the memory check is then skipped (None),
+    instead of failing every pair with an ImportError."""
+    monkeypatch.setitem(sys.modules, "resource", None)  # import resource -> ImportError
+    with_proc = limits.available_mb()
+    assert with_proc is not None and with_proc > 0  # /proc/meminfo here
+    monkeypatch.setattr(limits, "_read_kib", lambda path, field: None)
+    monkeypatch.setattr(limits, "cgroup_memory_left_mb", lambda: None)
+    assert limits.available_mb() is None
+
+
 @pytest.mark.parametrize("kwargs,message", [
     ({"size": "96x144"}, "size must be (height, width) in whole px, got '96x144'"),
     ({"size": 96}, "size must be (height, width) in whole px, got 96"),

@@ -30,7 +30,7 @@ from icvp_infer.datasets import iter_dataset
 from icvp_infer.errors import ImageError, InputError
 from icvp_infer.io import atomic_write
 
-from .common import fail, make_app, one_line, run_app
+from .common import fail, make_app, one_line, run_app, version_option
 
 PROG = "icvp-bench"
 app = make_app(__doc__)
@@ -55,6 +55,7 @@ def main(
     csv_path: Annotated[Path | None, typer.Option("--csv", help="Write rows as CSV.")] = None,
     plot_path: Annotated[Path | None, typer.Option("--plot", help="Runtime vs memory plot (needs matplotlib).")]
     = None,
+    version: Annotated[bool, version_option(PROG)] = False,
 ) -> None:
     """Measure seconds per pair (first run apart) and peak memory; prints a Markdown table."""
     backends = backend or ["default", "torch-authors"]

@@ -111,6 +111,37 @@ def unforeseen(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {one_line(exc)}"
 
 
+#: Distributions whose versions ``--version`` reports beside the package's (those installed).
+ENGINE_DISTRIBUTIONS = ("onnxruntime", "onnxruntime-gpu", "openvino", "torch", "ray")
+
+
+def version_line(program: str) -> str:
+    """``icvp-infer 0.1.0 (Python 3.11.9; onnxruntime 1.22.0, openvino 2025.2.0)``: what a bug
+    report needs, read from the installed distributions' metadata (nothing is imported)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    from icvp_infer import __version__
+
+    found = []
+    for name in ENGINE_DISTRIBUTIONS:
+        try:
+            found.append(f"{name} {version(name)}")
+        except PackageNotFoundError:
+            pass
+    return f"{program} {__version__} (Python {sys.version.split()[0]}; {', '.join(found) or 'no engine installed'})"
+
+
+def version_option(program: str):
+    """An eager ``--version`` option for a command: prints ``version_line`` and exits 0."""
+
+    def show(value: bool) -> None:
+        if value:
+            typer.echo(version_line(program))
+            raise typer.Exit()
+
+    return typer.Option("--version", callback=show, is_eager=True, help="Print the versions and exit.")
+
+
 def make_app(help_text: str) -> typer.Typer:
     return typer.Typer(help=help_text, add_completion=False, pretty_exceptions_enable=False,
                        no_args_is_help=False, context_settings={"help_option_names": ["-h", "--help"]})

@@ -26,6 +26,7 @@ from .common import (
     one_line,
     progress,
     run_app,
+    version_option,
     warnings_as_lines,
 )
 
@@ -66,6 +67,7 @@ def main(
     submission: Annotated[Submission | None, typer.Option(help="Also write predictions in this layout.")] = None,
     submission_dir: Annotated[Path | None, typer.Option(
         help="Folder for --submission (default: submission).")] = None,
+    version: Annotated[bool, version_option(PROG)] = False,
 ) -> None:
     """Print per-pair and mean EPE / bad-n / D1 with runtime per pair."""
     from icvp_infer import ModelError

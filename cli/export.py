@@ -12,7 +12,7 @@ from icvp_infer.config import MAX_DISP_MULTIPLE, PRESETS, check_max_disp
 from icvp_infer.errors import MemoryLimitError
 from icvp_infer.models import BUNDLED_DIR
 
-from .common import fail, make_app, number, one_line, run_app, unforeseen
+from .common import fail, make_app, number, one_line, run_app, unforeseen, version_option
 
 PROG = "icvp-export"
 app = make_app(__doc__)
@@ -43,6 +43,7 @@ def main(
     regression_window: Annotated[int, typer.Option(
         help="0: the authors' soft-argmax over all disparities. R > 0: soft-argmax within R px of the "
              "argmax (sharper depth edges, fewer flying pixels; not the authors' output).")] = 0,
+    version: Annotated[bool, version_option(PROG)] = False,
 ) -> None:
     """Export CHECKPOINT (or --random-init PRESET) to ONNX with dynamic batch, height and width."""
     if (checkpoint is None) == (random_init is None):

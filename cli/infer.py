@@ -26,6 +26,7 @@ from .common import (
     one_line,
     progress,
     run_app,
+    version_option,
     warnings_as_lines,
 )
 
@@ -122,6 +123,7 @@ def main(
         help="Ray cluster to join (default: $RAY_ADDRESS, else a local "
                                                          "Ray for this run).")] = None,
     verbose: Annotated[bool, typer.Option("-v", "--verbose", help="Print model, provider and timings.")] = False,
+    version: Annotated[bool, version_option(PROG)] = False,
 ) -> None:
     """Compute disparity for LEFT/RIGHT, e.g. `icvp-infer left.png right.png -o disp.pfm`."""
     from icvp_infer import ModelError, ProviderUnavailableError, StereoMatcher

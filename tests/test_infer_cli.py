@@ -338,3 +338,17 @@ def test_real_odd_size_pair_formats_agree(tmp_path, model):
     assert outs["pfm"].shape == (500, 741)
     assert np.array_equal(outs["pfm"], outs["npy"])
     assert np.abs(outs["png"] - np.maximum(outs["pfm"], 1 / 256)).max() <= 0.5 / 256 + 1e-6
+
+
+@pytest.mark.parametrize("program", ["infer", "export", "bench", "evaluate"])
+def test_version_names_the_package_and_its_engines(program):
+    import importlib
+    from importlib.metadata import version
+
+    import icvp_infer
+
+    app_of = importlib.import_module(f"icvp_infer.cli.{program}")
+    r = CliRunner().invoke(app_of.app, ["--version"])
+    assert r.exit_code == 0, r.output
+    assert r.output.startswith(f"{app_of.PROG} {icvp_infer.__version__} (Python ")
+    assert f"onnxruntime {version('onnxruntime')}" in r.output and f"openvino {version('openvino')}" in r.output

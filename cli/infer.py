@@ -127,7 +127,7 @@ def main(
 ) -> None:
     """Compute disparity for LEFT/RIGHT, e.g. `icvp-infer left.png right.png -o disp.pfm`."""
     from icvp_infer import ModelError, ProviderUnavailableError, StereoMatcher
-    from icvp_infer.backends import provider_names
+    from icvp_infer.backends import check_precision, provider_names
     from icvp_infer.batch import (
         Outputs,
         PairOptions,
@@ -153,6 +153,7 @@ def main(
         model_path, source = resolve_model(model)
         if provider:
             provider_names(provider)
+            check_precision(provider, precision.value)
         if scale is not None and size is not None:
             raise UsageError("give --scale or --size, not both")
         budget = max_memory_option(max_memory)

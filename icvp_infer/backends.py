@@ -86,6 +86,13 @@ def provider_names(requested: str | Sequence[str]) -> list[str]:
     return [OPENVINO if n.lower() == OPENVINO else ORT_PROVIDERS.get(n.lower(), n) for n in names]
 
 
+def check_precision(requested: str | Sequence[str] | None, precision: str) -> None:
+    """UsageError for bf16 asked of requested providers none of which is OpenVINO, before any
+    engine is opened (ONNX Runtime runs the graph's own precision)."""
+    if precision == "bf16" and requested is not None and OPENVINO not in provider_names(requested):
+        raise UsageError(f"precision {precision} needs the openvino provider (ONNX Runtime runs the graph's own)")
+
+
 def resolve_backend(requested: str | Sequence[str] | None, strict: bool = False) -> BackendChoice:
     """Choose the engine from a preference list of short names ('openvino', 'cuda', 'cpu', ...)
     or ONNX Runtime provider names.

@@ -451,6 +451,7 @@ def test_outputs_get_the_umask_mode(tmp_path, model):
     (["--depth", "DEPTH", "--focal", "500", "--baseline", "0.1"],
      "has no extension: give a file for the depth (.pfm, .npy, .png) or a folder that exists"),
     (["--max-memory", "lots"], "--max-memory must be"),
+    (["--provider", "cpu", "--precision", "bf16"], "precision bf16 needs the openvino provider"),
     (["--workers", "3"], "--workers and --ray-address need --engine ray"),
     (["--ray-address", "auto"], "--workers and --ray-address need --engine ray"),
 ])

@@ -135,6 +135,7 @@ def main(
         check_output_suffix,
         done,
         is_calibration_glob,
+        make_output_folders,
         parse_range,
         parse_shard,
         parse_size,
@@ -176,7 +177,7 @@ def main(
                               calibration=calibration, max_depth=max_depth)
         if engine != Engine.ray and (workers is not None or ray_address is not None):
             raise UsageError("--workers and --ray-address need --engine ray")
-        if engine == Engine.ray and is_batch(left):  # before plan, which makes the output folders
+        if engine == Engine.ray and is_batch(left):  # before the model loads and the output folders are made
             from icvp_infer.distributed import (
                 RayOptions,
                 check_address,
@@ -196,7 +197,7 @@ def main(
             check_output_suffix(report_path, (".json",), "report")
             check_output_file(report_path)
         jobs, problems = plan(left, right, Outputs(output, mask, color, depth, ply), fmt, calibrations=each,
-                              make_folders=not dry_run)
+                              make_folders=False)  # made once the model has loaded
         if part is not None:
             jobs, problems = part.take(jobs, problems)
         if dry_run:
@@ -223,6 +224,10 @@ def main(
             matcher.check_size(*options.size, f"--size {size.strip()}")
     except InputError as exc:
         fail(PROG, one_line(exc), 2)
+    try:
+        make_output_folders(jobs)
+    except InputError as exc:
+        fail(PROG, one_line(exc))
     if verbose:
         info = matcher.info
         typer.echo(f"model {model_path} ({source}): variant {info.variant}, max disparity {info.max_disp}, "

@@ -250,13 +250,18 @@ def plan(left: str, right: str, outputs: Outputs, fmt: str | None = None, calibr
         problems += missing
     for folder in outputs.paths():  # all checked before any is made: a refused run leaves no folder behind
         check_creatable(folder)
-    if not make_folders:
-        return jobs, problems
-    for folder in outputs.paths():
-        check_folder(folder, create=True)
-    for sub in sorted({path.parent for job in jobs for path in job.outputs.paths()} - set(outputs.paths())):
-        check_folder(sub, create=True)  # SCENE/ of a glob over scene folders
+    if make_folders:
+        make_output_folders(jobs)
     return jobs, problems
+
+
+def make_output_folders(jobs: Iterable[Job]) -> None:
+    """Make the folder of every output of ``jobs`` (a batch's, with the SCENE/ subfolders of a
+    glob over scene folders), each checked writable; InputError otherwise. ``plan`` calls it
+    unless told not to, so that a caller can load the model first and leave no folder behind
+    when that fails."""
+    for folder in sorted({path.parent for job in jobs for path in job.outputs.paths()}):
+        check_folder(folder, create=True)
 
 
 def check_creatable(path: Path) -> None:

@@ -301,6 +301,20 @@ def test_a_file_name_as_a_batchs_folder_is_refused(tmp_path, model, flag, name, 
     assert sorted(p.name for p in tmp_path.iterdir()) == ["L", "R"]
 
 
+def test_a_batch_whose_model_fails_to_load_leaves_no_output_folder(tmp_path):
+    """The output folders are made once the model has loaded: a graph that cannot be read (or a
+    provider that cannot run it) fails in one line and leaves nothing behind."""
+    for side, image in (("L", LEFT), ("R", RIGHT)):
+        (tmp_path / "in" / side / "scene").mkdir(parents=True)
+        write_rgb(tmp_path / "in" / side / "scene" / "a.png", sio.read_image(image))
+    fake = tmp_path / "fake.onnx"
+    fake.write_text("not a graph")
+    line = one_line_error(invoke(str(tmp_path / "in" / "L" / "*" / "a.png"), str(tmp_path / "in" / "R" / "*" / "a.png"),
+                                 "-o", tmp_path / "out" / "disp", "--color", tmp_path / "col", "--model", fake))
+    assert "not a loadable ONNX model" in line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fake.onnx", "in"]
+
+
 def test_a_single_pairs_output_into_an_existing_folder_is_named_after_the_left_image(tmp_path, model):
     """As ``cp a.png dir/``: the file a batch would write there, by --format for the disparity."""
     (tmp_path / "o").mkdir()

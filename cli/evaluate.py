@@ -72,7 +72,7 @@ def main(
     """Print per-pair and mean EPE / bad-n / D1 with runtime per pair."""
     from icvp_infer import ModelError
     from icvp_infer.backends import provider_names
-    from icvp_infer.batch import check_folder, check_output_file
+    from icvp_infer.batch import check_creatable, check_folder, check_output_file
     from icvp_infer.datasets import iter_dataset
     from icvp_infer.errors import InputError, UsageError
     from icvp_infer.evaluation import SGBMSettings, evaluate, markdown_table, onnx_matcher, sgbm_matcher
@@ -105,7 +105,7 @@ def main(
             if not only_baseline and json_path.resolve() == model_path.resolve():
                 raise UsageError(f"--json {json_path} is the model: refusing to overwrite it")
         if submission is not None:
-            check_folder(submission_dir, create=True)
+            check_creatable(submission_dir)  # made once the model has loaded
         samples = list(iter_dataset(dataset.value, root))
     except (InputError, ModelError, FileNotFoundError, ValueError, OSError) as exc:
         fail(PROG, one_line(exc), 2 if isinstance(exc, UsageError) else 1)
@@ -127,6 +127,11 @@ def main(
         except (ModelError, ValueError) as exc:
             fail(PROG, one_line(exc))
         methods[f"ICVP {sm.info.variant} ({Path(model_path).name})"] = (matcher, True)
+    if submission is not None:
+        try:
+            check_folder(submission_dir, create=True)
+        except InputError as exc:
+            fail(PROG, one_line(exc))
     if baseline is not None:
         for fill in (False, True):
             settings = SGBMSettings(num_disparities=sgbm_disparities, fill_holes=fill)

@@ -289,6 +289,16 @@ def test_a_test_split_without_ground_truth_gets_its_submission(tmp_path, referen
             "predictions for them" in r.output), r.output
 
 
+def test_a_model_that_fails_to_load_leaves_no_submission_folder(tmp_path):
+    _kitti_split(tmp_path / "testing", (), ("000000",))
+    fake = tmp_path / "fake.onnx"
+    fake.write_text("not a graph")
+    r = runner.invoke(app, ["--dataset", "kitti2015", "--root", str(tmp_path / "testing"), "--model", str(fake),
+                            "--submission", "kitti", "--submission-dir", str(tmp_path / "sub" / "run1")])
+    assert r.exit_code == 1 and "not a loadable ONNX model" in r.output and "Traceback" not in r.output
+    assert not (tmp_path / "sub").exists()
+
+
 def test_pairs_without_ground_truth_are_named_not_dropped(tmp_path):
     _kitti_split(tmp_path, ("000000",), ("000001", "000002"))
     r = runner.invoke(app, ["--dataset", "kitti2015", "--root", str(tmp_path), "--baseline", "sgbm",

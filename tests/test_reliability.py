@@ -755,7 +755,8 @@ def test_eval_checks_its_outputs_before_evaluating(tmp_path):
     (tmp_path / "file").write_text("")
     r = runner.invoke(eval_app, ["--dataset", "folder", "--root", str(scene), "--submission", "eth3d",
                                  "--submission-dir", str(tmp_path / "file")])
-    assert r.exit_code == 1 and "cannot create folder" in r.output and "Traceback" not in r.output
+    assert r.exit_code == 1 and "Traceback" not in r.output
+    assert f"{tmp_path / 'file'} is a file, not a folder" in r.output
     r = runner.invoke(eval_app, ["--dataset", "folder", "--root", str(scene), "--baseline", "sgbm",
                                  "--only-baseline", "--json", str(tmp_path / "r.json")])
     assert r.exit_code == 0 and json.loads((tmp_path / "r.json").read_text())["SGBM raw"]["pairs"]

@@ -30,7 +30,7 @@ from icvp_infer.datasets import iter_dataset
 from icvp_infer.errors import ImageError, InputError
 from icvp_infer.io import atomic_write
 
-from .common import fail, make_app, one_line, run_app, version_option
+from .common import export_extra_hint, fail, make_app, one_line, run_app, version_option
 
 PROG = "icvp-bench"
 app = make_app(__doc__)
@@ -70,6 +70,11 @@ def main(
         models = parse_models(variant or ["tiny"], ablation)
     except ValueError as exc:
         fail(PROG, str(exc), 2)
+    needs_torch = [*dict.fromkeys(f"--variant {m.label.split()[0]}" for m in models if m.onnx is None),
+                   *(f"--backend {b}" for b in backends if BACKENDS[b].kind == "torch")]
+    hint = export_extra_hint(*needs_torch) if needs_torch else ""
+    if hint:  # an exported PATH.onnx on the engine backends needs neither
+        fail(PROG, f"{hint}, or measure an exported PATH.onnx on the engine backends")
     outputs = {name: path for name, path in (("--json", json_path), ("--csv", csv_path), ("--plot", plot_path))
                if path is not None}
     for path in outputs.values():

@@ -111,6 +111,27 @@ def unforeseen(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {one_line(exc)}"
 
 
+#: What the ``export`` extra installs, which icvp-export (and icvp-bench's torch rows) need.
+EXPORT_MODULES = ("torch", "onnx")
+
+
+def missing_export_modules() -> list[str]:
+    """The modules of the ``export`` extra that are not installed (none: an empty list)."""
+    import importlib.util
+
+    return [name for name in EXPORT_MODULES if importlib.util.find_spec(name) is None]
+
+
+def export_extra_hint(*what: str) -> str:
+    """``WHAT needs torch and onnx (the export extra): pip install "icvp-infer[export]"``, or
+    '' when they are installed."""
+    missing = missing_export_modules()
+    if not missing:
+        return ""
+    return (f"{' and '.join(what)} need{'s' if len(what) == 1 else ''} {' and '.join(missing)} (the export extra): "
+            "pip install \"icvp-infer[export]\"")
+
+
 #: Distributions whose versions ``--version`` reports beside the package's (those installed).
 ENGINE_DISTRIBUTIONS = ("onnxruntime", "onnxruntime-gpu", "openvino", "torch", "ray")
 

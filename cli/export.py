@@ -12,7 +12,7 @@ from icvp_infer.config import MAX_DISP_MULTIPLE, PRESETS, check_max_disp
 from icvp_infer.errors import MemoryLimitError
 from icvp_infer.models import BUNDLED_DIR
 
-from .common import fail, make_app, number, one_line, run_app, unforeseen, version_option
+from .common import export_extra_hint, fail, make_app, number, one_line, run_app, unforeseen, version_option
 
 PROG = "icvp-export"
 app = make_app(__doc__)
@@ -46,6 +46,9 @@ def main(
     version: Annotated[bool, version_option(PROG)] = False,
 ) -> None:
     """Export CHECKPOINT (or --random-init PRESET) to ONNX with dynamic batch, height and width."""
+    hint = export_extra_hint("icvp-export")
+    if hint:
+        fail(PROG, hint)
     if (checkpoint is None) == (random_init is None):
         fail(PROG, "give a CHECKPOINT or --random-init PRESET (one of them)", 2)
     if random_init is not None and (variant != Variant.auto or trust_checkpoint):  # would change nothing

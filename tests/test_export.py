@@ -288,3 +288,20 @@ def test_windowed_regression_export(tmp_path):
     got = run(out, left, right)
     assert np.abs(got - expected).max() < 5e-3
     assert np.abs(got - authors).max() > 0.1  # not the authors' regression
+
+
+def test_tools_without_torch_name_the_export_extra(monkeypatch, tmp_path):
+    """The runtime installs without torch (``pip install icvp-infer``): icvp-export, and
+    icvp-bench rows that export or run torch, then say which extra to install, before any work."""
+    import importlib.util
+
+    from icvp_infer.cli.bench import app as bench_app
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "torch" else real(name, *a))
+    r = runner.invoke(app, ["--random-init", "tiny", "-o", str(tmp_path / "t.onnx")])
+    assert r.exit_code == 1
+    assert 'icvp-export needs torch (the export extra): pip install "icvp-infer[export]"' in r.output
+    r = runner.invoke(bench_app, ["--variant", "tiny", "--backend", "default", "--backend", "torch-authors"])
+    assert r.exit_code == 1 and "--variant tiny and --backend torch-authors need torch (the export extra)" in r.output
+    assert "or measure an exported PATH.onnx on the engine backends" in r.output and not list(tmp_path.iterdir())

@@ -7,6 +7,11 @@ if __name__ != "icvp_infer.export":  # installed under icvp_infer; not a top-lev
     raise ImportError("this folder is the package icvp_infer.export: install the project (pip install -e .) and "
                       "import icvp_infer.export")
 
+try:  # onnx itself is imported where it is used
+    import torch  # noqa: F401
+except ImportError:
+    raise ImportError("icvp_infer.export needs torch (the export extra): pip install \"icvp-infer[export]\"",
+                      name="torch") from None
 
 from icvp_infer.config import GENERAL, PAPER, PRESETS, SMALL, TINY, GraphOptions, ICVPConfig, get_preset
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import enum
 import math
 import os
 import signal
@@ -13,7 +14,12 @@ from typing import NoReturn
 
 import typer
 
+from icvp_infer.backends import PRECISIONS
 from icvp_infer.errors import one_line
+
+#: --precision of icvp-infer and icvp-eval (OpenVINO's; ONNX Runtime runs the graph's own).
+Precision = enum.Enum("Precision", {p: p for p in PRECISIONS}, type=str)
+PRECISION_HELP = "OpenVINO precision: auto (bf16 where the CPU has native bf16, else f32), f32 or bf16."
 
 #: --max-memory of icvp-infer and icvp-eval (parsed by ``icvp_infer.memory.parse_max_memory``).
 MAX_MEMORY_HELP = ("Default: a pair whose estimated peak memory does not fit the available memory fails with the "

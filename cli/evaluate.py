@@ -19,6 +19,8 @@ from icvp_infer.runtime import SCALE_RANGE
 
 from .common import (
     MAX_MEMORY_HELP,
+    PRECISION_HELP,
+    Precision,
     fail,
     make_app,
     max_memory_option,
@@ -59,6 +61,13 @@ def main(
     = None,
     provider: Annotated[list[str] | None, typer.Option(metavar="NAME", help="Provider(s): openvino, cuda, cpu, ...")]
     = None,
+    precision: Annotated[Precision, typer.Option(help=PRECISION_HELP)] = Precision.auto,
+    threads: Annotated[int | None, typer.Option(min=1, metavar="N", help="CPU threads (default: one per core).")]
+    = None,
+    lr_check: Annotated[float | None, typer.Option(
+        parser=number(0.0), metavar="PX",
+        help="Left-right check threshold in px: inconsistent pixels are holes (scored as bad, density below 100).")]
+    = None,
     scale: Annotated[float | None, typer.Option(
         parser=number(*SCALE_RANGE), metavar="FLOAT",
         help=f"Resize pairs by this factor ({SCALE_RANGE[0]:g} to {SCALE_RANGE[1]:g}) before matching.")] = None,
@@ -71,7 +80,7 @@ def main(
 ) -> None:
     """Print per-pair and mean EPE / bad-n / D1 with runtime per pair."""
     from icvp_infer import ModelError
-    from icvp_infer.backends import provider_names
+    from icvp_infer.backends import check_precision, provider_names
     from icvp_infer.batch import check_creatable, check_folder, check_output_file
     from icvp_infer.datasets import iter_dataset
     from icvp_infer.errors import InputError, UsageError
@@ -85,7 +94,10 @@ def main(
     if only_baseline and submission is not None:
         fail(PROG, "--submission writes the network's predictions; with --only-baseline there are none", 2)
     network_options = [name for name, value in (("--model", model), ("--provider", provider), ("--scale", scale),
-                                                ("--max-memory", max_memory)) if value is not None]
+                                                ("--max-memory", max_memory), ("--threads", threads),
+                                                ("--lr-check", lr_check)) if value is not None]
+    if precision != Precision.auto:
+        network_options.append("--precision")
     if only_baseline and network_options:  # options that would change nothing are a mistake in the command
         fail(PROG, f"{', '.join(network_options)} set{'s' if len(network_options) == 1 else ''} up the network; "
                    "--only-baseline runs none", 2)
@@ -97,6 +109,7 @@ def main(
     try:  # options and outputs first: a bad option or a failure to write must not come after the work
         if provider:
             provider_names(provider)
+            check_precision(provider, precision.value)
         budget = max_memory_option(max_memory)
         if not only_baseline:
             model_path, _ = resolve_model(model)
@@ -123,10 +136,12 @@ def main(
     methods = {}
     if not only_baseline:
         try:
-            matcher, sm = onnx_matcher(model_path, provider, max_memory=budget, scale=scale)
+            matcher, sm = onnx_matcher(model_path, provider, precision.value, budget, threads, scale=scale,
+                                       lr_check=lr_check)
         except (ModelError, ValueError) as exc:
             fail(PROG, one_line(exc))
-        methods[f"ICVP {sm.info.variant} ({Path(model_path).name})"] = (matcher, True)
+        checked = f", left-right check {lr_check:g} px" if lr_check is not None else ""
+        methods[f"ICVP {sm.info.variant} ({Path(model_path).name}){checked}"] = (matcher, True)
     if submission is not None:
         try:
             check_folder(submission_dir, create=True)

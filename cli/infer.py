@@ -14,11 +14,12 @@ from typing import Annotated
 
 import typer
 
-from icvp_infer.backends import PRECISIONS
 from icvp_infer.runtime import SCALE_RANGE
 
 from .common import (
     MAX_MEMORY_HELP,
+    PRECISION_HELP,
+    Precision,
     fail,
     make_app,
     max_memory_option,
@@ -32,7 +33,6 @@ from .common import (
 
 PROG = "icvp-infer"
 app = make_app(__doc__)
-Precision = enum.Enum("Precision", {p: p for p in PRECISIONS}, type=str)
 
 
 class Engine(str, enum.Enum):
@@ -54,8 +54,7 @@ def main(
     provider: Annotated[list[str] | None, typer.Option(
         metavar="NAME", help="Provider in order of preference: openvino, cuda, tensorrt, cpu (ONNX Runtime CPU); "
                              "repeatable. Default: CUDA if available, else OpenVINO, else ONNX Runtime CPU.")] = None,
-    precision: Annotated[Precision, typer.Option(
-        help="OpenVINO precision: auto (bf16 where the CPU has native bf16, else f32), f32 or bf16.")]
+    precision: Annotated[Precision, typer.Option(help=PRECISION_HELP)]
     = Precision.auto,
     strict_providers: Annotated[bool, typer.Option(
         "--strict-providers", help="Fail instead of falling back when a provider is missing.")]

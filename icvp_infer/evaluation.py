@@ -11,6 +11,7 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -18,6 +19,9 @@ from . import metrics
 from .datasets import Sample, iter_dataset
 from .errors import InputError, one_line
 from .io import atomic_write, read_image, write_disparity
+
+if TYPE_CHECKING:
+    from .runtime import StereoMatcher
 
 #: Matcher: (left, right, gt) -> (H, W) disparity px, inf = hole; left, right are (H, W, 3)
 #: RGB float32 0..255, gt the pair's (H, W) ground truth px (None for a pair without, predicted
@@ -212,12 +216,13 @@ def _write_submission(submission: tuple[str, Path], name: str, pred: np.ndarray,
 
 
 def onnx_matcher(model_path: str | Path, providers: Sequence[str] | None = None, precision: str = "auto",
-                 max_memory: float | str | None = None, **match_kwargs) -> tuple[Matcher, object]:
+                 max_memory: float | str | None = None, threads: int | None = None,
+                 **match_kwargs) -> tuple[Matcher, StereoMatcher]:
     """A ``Matcher`` running an ICVP .onnx (``StereoMatcher`` options; ``match_kwargs``: ``scale``,
     ``size``, ``lr_check``), and the ``StereoMatcher``."""
     from .runtime import StereoMatcher
 
-    sm = StereoMatcher(model_path, providers=providers, precision=precision, max_memory=max_memory)
+    sm = StereoMatcher(model_path, providers=providers, precision=precision, max_memory=max_memory, threads=threads)
     return (lambda left, right, _gt: sm.match(left, right, **match_kwargs).disparity), sm
 
 

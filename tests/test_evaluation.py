@@ -322,3 +322,18 @@ def test_middlebury_submission_layout(tmp_path, reference_onnx):
     assert r.exit_code == 0, r.output
     assert sio.read_pfm(tmp_path / "sub" / "Australia" / "disp0ICVP.pfm").shape == (96, 144)
     assert float((tmp_path / "sub" / "Australia" / "timeICVP.txt").read_text()) > 0
+
+
+def test_eval_runs_the_network_as_icvp_infer_does(tmp_path, reference_onnx):
+    """--lr-check makes the network's result sparse (holes scored as bad, density below 100);
+    --precision and --threads reach the engine; bf16 on ONNX Runtime is refused first."""
+    _kitti_split(tmp_path, ("000000",), ())
+    args = ["--dataset", "kitti2015", "--root", str(tmp_path), "--model", str(reference_onnx["general"])]
+    r = runner.invoke(app, [*args, "--provider", "openvino", "--precision", "f32", "--threads", "1", "--lr-check",
+                            "1", "--json", str(tmp_path / "r.json")])
+    assert r.exit_code == 0, r.output
+    (name, result), = json.loads((tmp_path / "r.json").read_text()).items()
+    assert name.startswith("ICVP ") and name.endswith("(general.onnx), left-right check 1 px")
+    assert 0 < result["mean"]["density"] < 100
+    r = runner.invoke(app, [*args, "--provider", "cpu", "--precision", "bf16"])
+    assert r.exit_code == 2 and "precision bf16 needs the openvino provider" in r.output

@@ -160,8 +160,8 @@ def _in_folder(folder: Path, kind: str, name: str, fmt: str) -> Path:
 def plan_single(pair: Pair, outputs: Outputs, fmt: str | None = None) -> Job:
     """The job of one pair, with every output path checked before any inference. An output
     that is an existing folder gets the file a batch would write there (``left.pfm``, by
-    ``fmt`` for the disparity), as ``cp`` does. A ``fmt`` given where no output is a folder is
-    refused: the file names' extensions give the formats."""
+    ``fmt`` for the disparity), as ``cp`` does. A ``fmt`` that contradicts a disparity file's
+    extension is refused."""
     paths = {}
     for kind in OUTPUT_KINDS:
         path = getattr(outputs, kind)
@@ -169,9 +169,9 @@ def plan_single(pair: Pair, outputs: Outputs, fmt: str | None = None) -> Job:
             _check_format(fmt or DEFAULT_FORMAT)
             path = _in_folder(path, kind, pair.name, fmt or DEFAULT_FORMAT)
         paths[kind] = path
-    if fmt is not None and not outputs.disparity.is_dir():
-        raise UsageError(f"--format is for an output folder; {outputs.disparity} is a file, whose extension gives "
-                         "the format")
+    if fmt is not None and not outputs.disparity.is_dir() and outputs.disparity.suffix.lower() != f".{fmt}":
+        raise UsageError(f"--format {fmt} contradicts {outputs.disparity}: a file's extension gives its format "
+                         "(--format is for an output folder)")
     job = Job(pair, Outputs(**paths))
     _check_plan([job])
     return job

@@ -457,7 +457,7 @@ def test_outputs_get_the_umask_mode(tmp_path, model):
 @pytest.mark.parametrize("args,message", [
     (["--color-range", "0:1.2.3", "--color", "C.png"], "--color-range must be MIN:MAX"),
     (["--color-range", "0:50"], "--color-range is the range of --color: give --color too"),
-    (["--format", "png"], "--format is for an output folder; "),
+    (["--format", "png"], "--format png contradicts"),
     (["--focal", "500", "--baseline", "0.1"], "a calibration is for --depth and --ply: give one of them"),
     (["--max-depth", "5"], "--max-depth limits --depth and --ply: give one of them"),
     (["--mask", "MASK.jpg"], "unknown mask format '.jpg'"),

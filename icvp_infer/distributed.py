@@ -41,18 +41,25 @@ class RayOptions:
     worker_mb: float | None = None
 
 
+#: Pairs, spread over the batch, whose sizes decide what each Ray worker reserves.
+MEMORY_SAMPLE_PAIRS = 8
+
+
 def worker_memory_mb(matcher: StereoMatcher, jobs: list[Job], options: PairOptions) -> float | None:
-    """The peak memory of matching the first pair of ``jobs`` as ``options`` say (it stands for
-    the batch; each worker still checks every pair), from ``matcher``'s memory rule. None
-    without a rule (GPU providers), without jobs, or when the first image cannot be read (its
-    pair fails by name in the batch)."""
-    if not jobs:
-        return None
-    try:
-        height, width = decode_image(jobs[0].pair.left).shape[:2]
-    except (OSError, ValueError):
-        return None
-    return matcher.pair_memory_mb(height, width, scale=options.scale, size=options.size, lr_check=options.lr_check)
+    """The largest peak memory of matching, as ``options`` say, the pairs of a sample of
+    ``MEMORY_SAMPLE_PAIRS`` spread over ``jobs`` (they stand for the batch; each worker still
+    checks every pair), from ``matcher``'s memory rule. None without a rule (GPU providers),
+    without jobs, or when no sampled image can be read (those pairs fail by name in the batch)."""
+    sample = jobs[::max(1, len(jobs) // MEMORY_SAMPLE_PAIRS)][:MEMORY_SAMPLE_PAIRS]
+    peaks = []
+    for job in sample:
+        try:
+            height, width = decode_image(job.pair.left).shape[:2]
+        except (OSError, ValueError):
+            continue
+        peaks.append(matcher.pair_memory_mb(height, width, scale=options.scale, size=options.size,
+                                            lr_check=options.lr_check))
+    return max((p for p in peaks if p is not None), default=None)
 
 
 def import_ray() -> ModuleType:

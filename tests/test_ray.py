@@ -79,7 +79,8 @@ def test_ray_plan_fills_the_cores_without_oversubscribing():
     assert plan_workers([8, 6], 0, False, None, None) == (3, 4)
 
 
-def test_workers_reserve_the_memory_of_a_pair_so_a_node_never_runs_more_than_it_holds(model, reference_pair):
+def test_workers_reserve_the_memory_of_a_pair_so_a_node_never_runs_more_than_it_holds(tmp_path, model,
+                                                                                    reference_pair):
     """Each CPU worker reserves its pair's estimated peak (Ray's memory resource): the default
     count is what the nodes' memory seats, never more than a node offers (one worker there)."""
     from icvp_infer import StereoMatcher
@@ -102,6 +103,11 @@ def test_workers_reserve_the_memory_of_a_pair_so_a_node_never_runs_more_than_it_
     checked = worker_memory_mb(matcher, [job], PairOptions(lr_check=1.0, scale=2.0))
     assert checked == matcher.estimate_memory_mb(2 * h, 2 * w, batch=2) > matcher.estimate_memory_mb(h, w)
     assert worker_memory_mb(matcher, [], PairOptions()) is None
+    big = write_rgb(tmp_path / "big.png", np.zeros((2 * h, 3 * w, 3), np.uint8))
+    jobs = [job, Job(Pair(big, big, "big"), Outputs(Path("b.pfm"))), job]  # the largest sampled pair decides
+    assert worker_memory_mb(matcher, jobs, PairOptions()) == matcher.estimate_memory_mb(2 * h, 3 * w)
+    unreadable = Job(Pair(tmp_path / "gone.png", tmp_path / "gone.png", "gone"), Outputs(Path("g.pfm")))
+    assert worker_memory_mb(matcher, [unreadable, job], PairOptions()) == matcher.estimate_memory_mb(h, w)
 
 
 def test_a_pair_larger_than_any_node_still_runs_on_one_worker(tmp_path, model, reference_pair, local_ray,

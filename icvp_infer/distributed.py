@@ -55,7 +55,7 @@ def worker_memory_mb(matcher: StereoMatcher, jobs: list[Job], options: PairOptio
     for job in sample:
         try:
             height, width = decode_image(job.pair.left).shape[:2]
-        except (OSError, ValueError):
+        except (OSError, ValueError, MemoryError):  # its worker reports it
             continue
         peaks.append(matcher.pair_memory_mb(height, width, scale=options.scale, size=options.size,
                                             lr_check=options.lr_check))

@@ -23,11 +23,12 @@ from .io import atomic_write, read_image, write_disparity
 if TYPE_CHECKING:
     from .runtime import StereoMatcher
 
-#: Matcher: (left, right, gt) -> (H, W) disparity px, inf = hole; left, right are (H, W, 3)
-#: RGB float32 0..255, gt the pair's (H, W) ground truth px (None for a pair without, predicted
-#: for a submission), there for methods that need a per-pair setting (SGBM's disparity range);
-#: networks ignore it.
-Matcher = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+#: Matcher: (left, right, top) -> (H, W) disparity px, inf = hole; left, right are (H, W, 3)
+#: RGB float32 0..255, ``top`` the largest ground-truth disparity of the pair in px (None for a
+#: pair without ground truth, predicted for a submission), there for methods that need a
+#: per-pair range (SGBM's oracle range); networks ignore it. The ground truth itself never
+#: reaches a matcher.
+Matcher = Callable[[np.ndarray, np.ndarray, float | None], np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -175,7 +176,7 @@ def evaluate(matcher: Matcher, samples: Iterable[Sample], *, max_disp: float | N
                     raise InputError(f"{what} is {array.shape[1]}x{array.shape[0]}, the images "
                                      f"{left.shape[1]}x{left.shape[0]}")
             start = time.perf_counter()
-            pred = matcher(left, right, gt)
+            pred = matcher(left, right, largest_disparity(gt) if scored else None)
             seconds = time.perf_counter() - start
         except (ValueError, OSError, MemoryError, RuntimeError) as exc:
             result.failed.append(Failure(sample.name, one_line(exc)))
@@ -223,23 +224,27 @@ def onnx_matcher(model_path: str | Path, providers: Sequence[str] | None = None,
     from .runtime import StereoMatcher
 
     sm = StereoMatcher(model_path, providers=providers, precision=precision, max_memory=max_memory, threads=threads)
-    return (lambda left, right, _gt: sm.match(left, right, **match_kwargs).disparity), sm
+    return (lambda left, right, _top: sm.match(left, right, **match_kwargs).disparity), sm
 
 
-def tightest_range(gt: np.ndarray) -> int:
-    """Smallest multiple of 16 above the largest valid ground-truth disparity."""
-    top = float(np.max(gt[np.isfinite(gt)], initial=15.0))
-    return int(np.ceil((top + 1) / 16) * 16)
+def largest_disparity(gt: np.ndarray) -> float:
+    """The largest finite ground-truth disparity (px), 0 where there is none."""
+    return float(np.max(gt[np.isfinite(gt)], initial=0.0))
+
+
+def tightest_range(top: float) -> int:
+    """Smallest multiple of 16 above a largest disparity ``top`` (px), at least 16."""
+    return max(16, int(np.ceil((top + 1) / 16) * 16))
 
 
 def sgbm_matcher(settings: SGBMSettings) -> Matcher:
     """A ``Matcher`` running OpenCV SGBM as ``settings`` say (range from the ground truth when
     ``num_disparities`` is None)."""
 
-    def run(left: np.ndarray, right: np.ndarray, gt: np.ndarray | None) -> np.ndarray:
-        if settings.num_disparities is None and gt is None:
+    def run(left: np.ndarray, right: np.ndarray, top: float | None) -> np.ndarray:
+        if settings.num_disparities is None and top is None:
             raise InputError("no ground truth to take the SGBM disparity range from: give num_disparities")
-        nd = settings.num_disparities or tightest_range(gt)
+        nd = settings.num_disparities or tightest_range(top)
         disp = sgbm_disparity(left, right, nd, settings.block_size)
         return fill_holes(disp) if settings.fill_holes else disp
 

@@ -337,3 +337,17 @@ def test_eval_runs_the_network_as_icvp_infer_does(tmp_path, reference_onnx):
     assert 0 < result["mean"]["density"] < 100
     r = runner.invoke(app, [*args, "--provider", "cpu", "--precision", "bf16"])
     assert r.exit_code == 2 and "precision bf16 needs the openvino provider" in r.output
+
+
+def test_a_matcher_gets_the_pairs_largest_disparity_never_its_ground_truth(tmp_path):
+    """SGBM's oracle range needs only the largest ground-truth disparity: that is all a matcher
+    is given (None for a pair without ground truth), so no method can peek at the answer."""
+    from icvp_infer.evaluation import evaluate, largest_disparity, tightest_range
+
+    _kitti_split(tmp_path, ("000000",), ("000001",))
+    seen = []
+    result = evaluate(lambda left, right, top: seen.append(top) or np.full(left.shape[:2], 20.0, np.float32),
+                      iter_dataset("kitti2015", tmp_path), submission=("kitti", tmp_path / "sub"))
+    assert seen == [20.0, None] and result.pairs[0].metrics["epe"] == 0.0
+    assert largest_disparity(np.array([[np.inf, 3.5], [80.25, 0.0]])) == 80.25
+    assert [tightest_range(t) for t in (0.0, 14.9, 15.0, 80.25)] == [16, 16, 16, 96]

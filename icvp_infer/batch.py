@@ -48,6 +48,8 @@ class Outputs:
     ply: Path | None = None
 
     def __post_init__(self) -> None:  # str and other path-likes are taken too
+        if self.disparity is None:
+            raise InputError("Outputs needs a disparity path: a file for one pair, a folder for a batch")
         for kind in OUTPUT_KINDS:
             value = getattr(self, kind)
             if value is not None and not isinstance(value, Path):

@@ -624,6 +624,8 @@ def test_batch_api_takes_string_paths(tmp_path, reference_onnx, reference_pair):
     report = run_batch(StereoMatcher(reference_onnx["general"], providers=["cpu"]), jobs, PairOptions())
     assert report.ok and not problems and jobs[0].outputs.color == tmp_path / "c" / "a.png"
     assert sio.read_pfm(tmp_path / "o" / "a.pfm").shape == reference_pair[0].shape[:2]
+    with pytest.raises(InputError, match="Outputs needs a disparity path: a file for one pair, a folder for a batch"):
+        Outputs(None, depth=tmp_path / "z.pfm")  # planned, then every pair would fail writing it
 
 
 def test_skip_existing_leaves_a_single_pairs_outputs_alone(tmp_path, model):

@@ -100,6 +100,9 @@ class PairOptions:
             raise InputError(f"color_range must be (min, max) with min < max, got {self.color_range!r}")
         if self.max_depth is not None and not (isinstance(self.max_depth, numbers.Real) and self.max_depth > 0):
             raise InputError(f"max_depth must be a positive number of metres, got {self.max_depth!r}")
+        if self.calibration is not None and not isinstance(self.calibration, Calibration):
+            raise InputError(f"calibration must be a Calibration (e.g. Calibration.from_file(path)), got "
+                             f"{self.calibration!r}")
 
 
 @dataclass

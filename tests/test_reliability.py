@@ -604,6 +604,8 @@ def test_match_options_of_the_wrong_type_are_named(reference_onnx, kwargs, messa
     ({"scale": 0.5, "size": (96, 96)}, InputError, "give either scale or size, not both"),
     ({"lr_check": float("nan")}, InputError, "lr_check must be a threshold of at least 0 px, got nan"),
     ({"color_range": (5.0, 1.0)}, InputError, "color_range must be (min, max) with min < max"),
+    ({"calibration": "calib.txt"}, InputError, "calibration must be a Calibration (e.g. Calibration.from_file(path)), "
+                                               "got 'calib.txt'"),
     ({"max_depth": 0}, InputError, "max_depth must be a positive number of metres, got 0"),
 ])
 def test_batch_options_that_fail_every_pair_fail_before_the_batch(kwargs, error, message):

@@ -10,7 +10,7 @@ import sys
 import time
 import warnings
 from collections.abc import Callable, Iterable, Iterator
-from typing import NoReturn
+from typing import Annotated, NoReturn
 
 import typer
 
@@ -19,11 +19,21 @@ from icvp_infer.errors import one_line
 
 #: --precision of icvp-infer and icvp-eval (OpenVINO's; ONNX Runtime runs the graph's own).
 Precision = enum.Enum("Precision", {p: p for p in PRECISIONS}, type=str)
-PRECISION_HELP = "OpenVINO precision: auto (bf16 where the CPU has native bf16, else f32), f32 or bf16."
 
-#: --max-memory of icvp-infer and icvp-eval (parsed by ``icvp_infer.memory.parse_max_memory``).
-MAX_MEMORY_HELP = ("Default: a pair whose estimated peak memory does not fit the available memory fails with the "
-                   "scale to use. auto: downscale such pairs to fit (with a warning); N or NGB: the same within N MB.")
+#: The engine options icvp-infer and icvp-eval share, declared once.
+ProviderOption = Annotated[list[str] | None, typer.Option(
+    "--provider", metavar="NAME", help="Provider in order of preference: openvino, cuda, tensorrt, cpu (ONNX Runtime "
+                                       "CPU); repeatable. Default: CUDA if available, else OpenVINO, else ONNX Runtime "
+                                       "CPU.")]
+PrecisionOption = Annotated[Precision, typer.Option(
+    "--precision", help="OpenVINO precision: auto (bf16 where the CPU has native bf16, else f32), f32 or bf16.")]
+ThreadsOption = Annotated[int | None, typer.Option("--threads", min=1, metavar="N",
+                                                   help="CPU threads (default: one per core).")]
+#: --max-memory, parsed by ``max_memory_option``.
+MaxMemoryOption = Annotated[str | None, typer.Option(
+    "--max-memory", metavar="auto|MB",
+    help="Default: a pair whose estimated peak memory does not fit the available memory fails with the scale to use. "
+         "auto: downscale such pairs to fit (with a warning); N or NGB: the same within N MB.")]
 
 
 def max_memory_option(text: str | None) -> float | str | None:

@@ -18,9 +18,11 @@ from icvp_infer.evaluation import SUBMISSION_LAYOUTS
 from icvp_infer.runtime import SCALE_RANGE
 
 from .common import (
-    MAX_MEMORY_HELP,
-    PRECISION_HELP,
+    MaxMemoryOption,
     Precision,
+    PrecisionOption,
+    ProviderOption,
+    ThreadsOption,
     fail,
     make_app,
     max_memory_option,
@@ -59,11 +61,9 @@ def main(
     max_disp: Annotated[float | None, typer.Option(
         parser=number(0.0, above=True), metavar="PX", help="Ignore ground truth >= this (the authors' cut).")]
     = None,
-    provider: Annotated[list[str] | None, typer.Option(metavar="NAME", help="Provider(s): openvino, cuda, cpu, ...")]
-    = None,
-    precision: Annotated[Precision, typer.Option(help=PRECISION_HELP)] = Precision.auto,
-    threads: Annotated[int | None, typer.Option(min=1, metavar="N", help="CPU threads (default: one per core).")]
-    = None,
+    provider: ProviderOption = None,
+    precision: PrecisionOption = Precision.auto,
+    threads: ThreadsOption = None,
     lr_check: Annotated[float | None, typer.Option(
         parser=number(0.0), metavar="PX",
         help="Left-right check threshold in px: inconsistent pixels are holes (scored as bad, density below 100).")]
@@ -71,7 +71,7 @@ def main(
     scale: Annotated[float | None, typer.Option(
         parser=number(*SCALE_RANGE), metavar="FLOAT",
         help=f"Resize pairs by this factor ({SCALE_RANGE[0]:g} to {SCALE_RANGE[1]:g}) before matching.")] = None,
-    max_memory: Annotated[str | None, typer.Option(metavar="auto|MB", help=MAX_MEMORY_HELP)] = None,
+    max_memory: MaxMemoryOption = None,
     json_path: Annotated[Path | None, typer.Option("--json", help="Write per-pair and mean metrics.")] = None,
     submission: Annotated[Submission | None, typer.Option(help="Also write predictions in this layout.")] = None,
     submission_dir: Annotated[Path | None, typer.Option(
@@ -80,7 +80,7 @@ def main(
 ) -> None:
     """Print per-pair and mean EPE / bad-n / D1 with runtime per pair."""
     from icvp_infer import ModelError
-    from icvp_infer.backends import check_precision, provider_names
+    from icvp_infer.backends import check_providers
     from icvp_infer.batch import check_creatable, check_folder, check_output_file
     from icvp_infer.datasets import iter_dataset
     from icvp_infer.errors import InputError, UsageError
@@ -107,9 +107,7 @@ def main(
         fail(PROG, "--submission-dir is the folder of --submission: give --submission LAYOUT too", 2)
     submission_dir = submission_dir or Path("submission")
     try:  # options and outputs first: a bad option or a failure to write must not come after the work
-        if provider:
-            provider_names(provider)
-            check_precision(provider, precision.value)
+        check_providers(provider or None, precision.value)
         budget = max_memory_option(max_memory)
         if not only_baseline:
             model_path, _ = resolve_model(model)

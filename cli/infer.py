@@ -17,9 +17,11 @@ import typer
 from icvp_infer.runtime import SCALE_RANGE
 
 from .common import (
-    MAX_MEMORY_HELP,
-    PRECISION_HELP,
+    MaxMemoryOption,
     Precision,
+    PrecisionOption,
+    ProviderOption,
+    ThreadsOption,
     fail,
     make_app,
     max_memory_option,
@@ -51,16 +53,12 @@ def main(
     model: Annotated[Path | None, typer.Option(
         help="ICVP .onnx graph. Default: $ICVP_MODEL, else the bundled default model (trained on synthetic "
              "scenes; demonstration grade).")] = None,
-    provider: Annotated[list[str] | None, typer.Option(
-        metavar="NAME", help="Provider in order of preference: openvino, cuda, tensorrt, cpu (ONNX Runtime CPU); "
-                             "repeatable. Default: CUDA if available, else OpenVINO, else ONNX Runtime CPU.")] = None,
-    precision: Annotated[Precision, typer.Option(help=PRECISION_HELP)]
-    = Precision.auto,
+    provider: ProviderOption = None,
+    precision: PrecisionOption = Precision.auto,
     strict_providers: Annotated[bool, typer.Option(
         "--strict-providers", help="Fail instead of falling back when a provider is missing.")]
     = False,
-    threads: Annotated[int | None, typer.Option(min=1, metavar="N",
-        help="CPU threads (default: one per core).")] = None,
+    threads: ThreadsOption = None,
     scale: Annotated[float | None, typer.Option(
         parser=number(*SCALE_RANGE), metavar="FLOAT",
         help=f"Resize the pair by this factor ({SCALE_RANGE[0]:g} to {SCALE_RANGE[1]:g}) before matching (for "
@@ -78,7 +76,7 @@ def main(
         metavar="MIN:MAX", help="Colour range MIN:MAX in px (default 0:max disparity of the model).")] = None,
     fmt: Annotated[str | None, typer.Option("--format", metavar="pfm|png|npy",
         help="Disparity format of the files in an output folder: pfm (default), png or npy.")] = None,
-    max_memory: Annotated[str | None, typer.Option(metavar="auto|MB", help=MAX_MEMORY_HELP)] = None,
+    max_memory: MaxMemoryOption = None,
     calib: Annotated[Path | None, typer.Option(
         help="Calibration for --depth / --ply: a Middlebury calib.txt or a KITTI calibration (P2/P3); for LEFT/RIGHT "
              "globs, a glob with the same wildcards gives each pair its own (e.g. 'mb/*/calib.txt').")] = None,
@@ -126,7 +124,7 @@ def main(
 ) -> None:
     """Compute disparity for LEFT/RIGHT, e.g. `icvp-infer left.png right.png -o disp.pfm`."""
     from icvp_infer import ModelError, ProviderUnavailableError, StereoMatcher
-    from icvp_infer.backends import check_precision, provider_names
+    from icvp_infer.backends import check_providers
     from icvp_infer.batch import (
         Outputs,
         PairOptions,
@@ -151,9 +149,7 @@ def main(
     warnings_as_lines(PROG)
     try:  # every input and output is checked before the model is loaded
         model_path, source = resolve_model(model)
-        if provider:
-            provider_names(provider)
-            check_precision(provider, precision.value)
+        check_providers(provider or None, precision.value)
         if scale is not None and size is not None:
             raise UsageError("give --scale or --size, not both")
         budget = max_memory_option(max_memory)

@@ -86,10 +86,14 @@ def provider_names(requested: str | Sequence[str]) -> list[str]:
     return [OPENVINO if n.lower() == OPENVINO else ORT_PROVIDERS.get(n.lower(), n) for n in names]
 
 
-def check_precision(requested: str | Sequence[str] | None, precision: str) -> None:
-    """UsageError for bf16 asked of requested providers none of which is OpenVINO, before any
-    engine is opened (ONNX Runtime runs the graph's own precision)."""
-    if precision == "bf16" and requested is not None and OPENVINO not in provider_names(requested):
+def check_providers(requested: str | Sequence[str] | None, precision: str = "auto") -> None:
+    """Before any engine is opened: UsageError for an unknown provider name (``provider_names``)
+    or for bf16 asked of providers none of which is OpenVINO (ONNX Runtime runs the graph's own
+    precision). ``requested`` None: the default choice, always valid."""
+    if requested is None:
+        return
+    names = provider_names(requested)
+    if precision == "bf16" and OPENVINO not in names:
         raise UsageError(f"precision {precision} needs the openvino provider (ONNX Runtime runs the graph's own)")
 
 

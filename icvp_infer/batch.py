@@ -167,16 +167,17 @@ def plan_single(pair: Pair, outputs: Outputs, fmt: str | None = None) -> Job:
     that is an existing folder gets the file a batch would write there (``left.pfm``, by
     ``fmt`` for the disparity), as ``cp`` does. A ``fmt`` that contradicts a disparity file's
     extension is refused."""
+    if fmt is not None:
+        _check_format(fmt)
     paths = {}
     for kind in OUTPUT_KINDS:
         path = getattr(outputs, kind)
         if path is not None and path.is_dir():
-            _check_format(fmt or DEFAULT_FORMAT)
             path = _in_folder(path, kind, pair.name, fmt or DEFAULT_FORMAT)
+        elif kind == "disparity" and fmt is not None and path.suffix.lower() != f".{fmt}":
+            raise UsageError(f"--format {fmt} contradicts {path}: a file's extension gives its format (--format is "
+                             "for an output folder)")
         paths[kind] = path
-    if fmt is not None and not outputs.disparity.is_dir() and outputs.disparity.suffix.lower() != f".{fmt}":
-        raise UsageError(f"--format {fmt} contradicts {outputs.disparity}: a file's extension gives its format "
-                         "(--format is for an output folder)")
     job = Job(pair, Outputs(**paths))
     _check_plan([job])
     return job

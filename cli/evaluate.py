@@ -68,6 +68,10 @@ def main(
         parser=number(0.0), metavar="PX",
         help="Left-right check threshold in px: inconsistent pixels are holes (scored as bad, density below 100).")]
     = None,
+    min_confidence: Annotated[float | None, typer.Option(
+        parser=number(0.0, 1.0), metavar="C",
+        help="Pixels whose confidence is below C are holes, as with --lr-check (a model with the confidence "
+             "output).")] = None,
     scale: Annotated[float | None, typer.Option(
         parser=number(*SCALE_RANGE), metavar="FLOAT",
         help=f"Resize pairs by this factor ({SCALE_RANGE[0]:g} to {SCALE_RANGE[1]:g}) before matching.")] = None,
@@ -95,7 +99,8 @@ def main(
         fail(PROG, "--submission writes the network's predictions; with --only-baseline there are none", 2)
     network_options = [name for name, value in (("--model", model), ("--provider", provider), ("--scale", scale),
                                                 ("--max-memory", max_memory), ("--threads", threads),
-                                                ("--lr-check", lr_check)) if value is not None]
+                                                ("--lr-check", lr_check), ("--min-confidence", min_confidence))
+                       if value is not None]
     if precision != Precision.auto:
         network_options.append("--precision")
     if only_baseline and network_options:  # options that would change nothing are a mistake in the command
@@ -135,10 +140,13 @@ def main(
     if not only_baseline:
         try:
             matcher, sm = onnx_matcher(model_path, provider, precision.value, budget, threads, scale=scale,
-                                       lr_check=lr_check)
+                                       lr_check=lr_check, min_confidence=min_confidence)
+            if min_confidence is not None:
+                sm.check_confidence("--min-confidence")
         except (ModelError, ValueError) as exc:
-            fail(PROG, one_line(exc))
+            fail(PROG, one_line(exc), 2 if isinstance(exc, UsageError) else 1)
         checked = f", left-right check {lr_check:g} px" if lr_check is not None else ""
+        checked += f", confidence >= {min_confidence:g}" if min_confidence is not None else ""
         methods[f"ICVP {sm.info.variant} ({Path(model_path).name}){checked}"] = (matcher, True)
     if submission is not None:
         try:

@@ -43,6 +43,10 @@ def main(
     regression_window: Annotated[int, typer.Option(
         help="0: the authors' soft-argmax over all disparities. R > 0: soft-argmax within R px of the "
              "argmax (sharper depth edges, fewer flying pixels; not the authors' output).")] = 0,
+    confidence: Annotated[bool, typer.Option(
+        "--confidence", help="Add a second output, the confidence (0..1): the probability within the regression "
+                             "window of the argmax (icvp-infer --confidence, --min-confidence). Needs "
+                             "--regression-window.")] = False,
     version: Annotated[bool, version_option(PROG)] = False,
 ) -> None:
     """Export CHECKPOINT (or --random-init PRESET) to ONNX with dynamic batch, height and width."""
@@ -62,6 +66,8 @@ def main(
         fail(PROG, f"--max-disp: {exc}", 2)
     if not 0 <= regression_window < max_disp:
         fail(PROG, f"--regression-window must be in [0, {max_disp}), got {regression_window}", 2)
+    if confidence and regression_window == 0:
+        fail(PROG, "--confidence is the probability within the regression window: give --regression-window R > 0", 2)
     if output.suffix.lower() != ".onnx":
         fail(PROG, f"output must end in .onnx: {output}", 2)
     if output.is_file() and output.resolve().parent == BUNDLED_DIR.resolve():
@@ -78,7 +84,7 @@ def main(
         sha256_file,
     )
 
-    options = GraphOptions(regression_window=regression_window)
+    options = GraphOptions(regression_window=regression_window, confidence=confidence)
     try:
         if random_init is not None:
             model = build_model(random_init.value, max_disp=max_disp, options=options)

@@ -68,6 +68,13 @@ def main(
         parser=number(0.0), metavar="PX",
         help="Left-right consistency threshold in px; inconsistent pixels become invalid (inf in PFM/NPY, 0 in PNG).")]
     = None,
+    min_confidence: Annotated[float | None, typer.Option(
+        parser=number(0.0, 1.0), metavar="C",
+        help="Pixels whose confidence (0..1) is below C become invalid, like --lr-check's; about as selective as "
+             "--lr-check 1 at no extra time.")] = None,
+    confidence: Annotated[Path | None, typer.Option(
+        help="Write the confidence, 0..1 (.pfm/.npy float, .png 16-bit of confidence x 65535; a folder for a "
+             "batch).")] = None,
     mask: Annotated[Path | None, typer.Option(help="Write the validity mask (.png; a folder for a batch).")]
     = None,
     color: Annotated[Path | None, typer.Option(
@@ -128,6 +135,7 @@ def main(
     from icvp_infer.batch import (
         Outputs,
         PairOptions,
+        check_matcher,
         check_output_file,
         check_output_suffix,
         done,
@@ -168,6 +176,7 @@ def main(
         if color_range is not None and color is None:
             raise UsageError("--color-range is the range of --color: give --color too")
         options = PairOptions(scale=scale, size=parse_size(size) if size else None, lr_check=lr_check,
+                              min_confidence=min_confidence,
                               color_range=parse_range(color_range) if color_range else None,
                               calibration=calibration, max_depth=max_depth)
         if engine != Engine.ray and (workers is not None or ray_address is not None):
@@ -191,7 +200,8 @@ def main(
                 raise UsageError("--report is for a batch (folders or globs); one pair's outcome is its exit code")
             check_output_suffix(report_path, (".json",), "report")
             check_output_file(report_path)
-        jobs, problems = plan(left, right, Outputs(output, mask, color, depth, ply), fmt, calibrations=each,
+        jobs, problems = plan(left, right, Outputs(output, mask, color, depth, ply, confidence), fmt,
+                              calibrations=each,
                               make_folders=False)  # made once the model has loaded
         if part is not None:
             jobs, problems = part.take(jobs, problems)
@@ -214,9 +224,10 @@ def main(
                                 threads=threads, precision=precision.value, max_memory=budget)
     except (ModelError, ProviderUnavailableError, ValueError) as exc:
         fail(PROG, one_line(exc))
-    try:  # --size is known now; a --scale result depends on each pair's size
+    try:  # --size and the graph's outputs are known now; a --scale result depends on each pair's size
         if options.size:
             matcher.check_size(*options.size, f"--size {size.strip()}")
+        check_matcher(matcher, jobs, options)
     except InputError as exc:
         fail(PROG, one_line(exc), 2)
     try:

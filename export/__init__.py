@@ -32,8 +32,9 @@ from .onnx_export import (  # noqa: E402
     ExportShapeError,
     ExportValidationError,
     export_onnx,
+    output_names,
     sha256_file,
 )
 
 __all__ += ["ExportCheck", "ExportError", "ExportReport", "ExportRuntimeError", "ExportShapeError",
-            "ExportValidationError", "export_onnx", "sha256_file"]
+            "ExportValidationError", "export_onnx", "output_names", "sha256_file"]

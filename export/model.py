@@ -46,7 +46,8 @@ class ICVP(nn.Module):
 
     ``forward(left, right)``: float32 (N, 3, H, W) RGB images in 0..255, any H and W
     (multiples of ``cfg.pad_multiple`` are the cleanest). Returns (N, 1, H, W) disparity
-    in pixels of the input resolution, in [0, max_disp - 1]. ``state_dict()`` and
+    in pixels of the input resolution, in [0, max_disp - 1]; with ``options.confidence``,
+    (disparity, confidence), the confidence (N, 1, H, W) in (0, 1]. ``state_dict()`` and
     ``load_state_dict()`` use the keys of the authors' ``ICVP`` (``paper``) and
     ``ICVP_wo_1x1`` (``general``) checkpoints (``AUTHORS_KEY_MAP``).
     """
@@ -78,7 +79,7 @@ class ICVP(nn.Module):
         """Disparity planes of the cost volume (at 1/3 resolution)."""
         return self.max_disp // 3
 
-    def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+    def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         height, width = left.shape[-2:]
         left = 2 * (left / 255) - 1
         right = 2 * (right / 255) - 1

@@ -1,7 +1,8 @@
 """ONNX export with dynamic H and W (and batch), metadata, and validation against PyTorch.
 
 The graph contract is fixed by ``StereoExportWrapper``: inputs ``left`` and ``right``
-float32 (N, 3, H, W) RGB 0..255, output ``disparity`` float32 (N, 1, H, W). The
+float32 (N, 3, H, W) RGB 0..255, output ``disparity`` float32 (N, 1, H, W), and with
+``GraphOptions.confidence`` a second output ``confidence`` float32 (N, 1, H, W) in (0, 1]. The
 normalisation is inside the graph; padding to ``pad_multiple`` is not (the runtime pads).
 """
 
@@ -30,8 +31,7 @@ from icvp_infer.limits import available_mb
 from .model import ICVP
 
 INPUT_NAMES = ["left", "right"]
-OUTPUT_NAMES = ["disparity"]
-DYNAMIC_AXES = {name: {0: "batch", 2: "height", 3: "width"} for name in INPUT_NAMES + OUTPUT_NAMES}
+DISPARITY, CONFIDENCE = "disparity", "confidence"
 #: Output channels per ConvTranspose3d node in the exported graph (memory; see CNA.deconv_chunk).
 DECONV_CHUNK = 8
 #: Disparity planes per soft-argmax chunk in the exported graph (see regress_disparity).
@@ -103,13 +103,14 @@ class ExportValidationError(ExportError):
     """An engine's output differs from PyTorch's beyond the tolerance."""
 
     def __init__(self, engine: str, size: tuple[int, int], diff: float, tolerance: float, kind: str = "max",
-                 share: float | None = None) -> None:
+                 share: float | None = None, unit: str = "px") -> None:
         self.engine, self.size, self.diff, self.tolerance, self.kind = engine, size, diff, tolerance, kind
         self.share = share
         where = "" if share is None else (f" at {share:.2%} of the pixels (near ties may exceed it at "
                                           f"{NEAR_TIE_FRACTION:.1%})")
+        unit = f" {unit}" if unit else ""
         super().__init__(f"{engine} differs from PyTorch at {size[0]}x{size[1]}: "
-                         f"{kind} |diff| {diff:.3g} px > tolerance {tolerance:.3g} px{where}")
+                         f"{kind} |diff| {diff:.3g}{unit} > tolerance {tolerance:.3g}{unit}{where}")
 
 
 @dataclass(frozen=True)
@@ -122,7 +123,8 @@ class ExportCheck:
     (``held_mean``), since one near tie between distant peaks moves a pixel by up to the max
     disparity (model v16: 69.6 px at 1 pixel of 13,824 under OpenVINO f32, the rest within 1e-5
     px). ``beyond``: share of the pixels with |diff| > ``bound``. ``fp32_noise``: max |torch
-    fp32 - torch fp64| at this size."""
+    fp32 - torch fp64| at this size. ``unit``: ``px`` for the disparity, none for the
+    confidence (a probability)."""
 
     engine: str
     size: tuple[int, int]
@@ -133,30 +135,38 @@ class ExportCheck:
     fp32_noise: float
     beyond: float
     held_mean: float
+    unit: str = "px"
 
     @classmethod
     def measure(cls, engine: str, size: tuple[int, int], diff: np.ndarray, bound: float, kind: str,
-                fp32_noise: float) -> ExportCheck:
-        """The check of ``diff`` = |engine - torch| (px, any layout)."""
+                fp32_noise: float, unit: str = "px") -> ExportCheck:
+        """The check of ``diff`` = |engine - torch| (``unit``, any layout)."""
         flat = np.sort(diff, axis=None)
         ties = int(NEAR_TIE_FRACTION * flat.size) if kind == "max" else 0
         return cls(engine, size, float(flat[-1]), float(flat.mean()), bound, kind, fp32_noise,
-                   float((flat > bound).mean()), float(flat[: flat.size - ties].mean()))
+                   float((flat > bound).mean()), float(flat[: flat.size - ties].mean()), unit)
 
     def failure(self) -> ExportValidationError | None:
         """Why this check fails, or None where it passes."""
         if self.held_mean > self.bound:
-            return ExportValidationError(self.engine, self.size, self.held_mean, self.bound, "mean")
+            return ExportValidationError(self.engine, self.size, self.held_mean, self.bound, "mean", unit=self.unit)
         if self.kind == "max" and self.beyond > NEAR_TIE_FRACTION:
-            return ExportValidationError(self.engine, self.size, self.max_diff, self.bound, "max", self.beyond)
+            return ExportValidationError(self.engine, self.size, self.max_diff, self.bound, "max", self.beyond,
+                                         self.unit)
         return None
 
     def line(self) -> str:
         beyond = f", beyond the bound at {self.beyond:.3%} of pixels" if self.kind == "max" and self.beyond else ""
         held = f" ({self.held_mean:.2e} without near ties)" if self.held_mean != self.mean_diff else ""
-        return (f"  check {self.engine} {self.size[0]}x{self.size[1]}: |diff| max {self.max_diff:.2e} px, "
-                f"mean {self.mean_diff:.2e} px{held}{beyond} ({self.kind} bound {self.bound:.1e}; "
+        unit = f" {self.unit}" if self.unit else ""
+        return (f"  check {self.engine} {self.size[0]}x{self.size[1]}: |diff| max {self.max_diff:.2e}{unit}, "
+                f"mean {self.mean_diff:.2e}{unit}{held}{beyond} ({self.kind} bound {self.bound:.1e}; "
                 f"torch fp32 vs fp64 {self.fp32_noise:.1e})")
+
+
+def output_names(options: GraphOptions) -> list[str]:
+    """The graph's outputs, in order: ``disparity``, then ``confidence`` where ``options`` ask for it."""
+    return [DISPARITY, CONFIDENCE] if options.confidence else [DISPARITY]
 
 
 def export_options(options: GraphOptions) -> GraphOptions:
@@ -168,15 +178,16 @@ def export_options(options: GraphOptions) -> GraphOptions:
 
 
 class StereoExportWrapper(nn.Module):
-    """Fixes the graph's contract: positional inputs ``left``, ``right`` -> ``disparity``,
-    H and W multiples of ``pad_multiple`` (the runtime pads). The network is rebuilt with
-    ``export_options`` of the model's own options (same weights, less memory)."""
+    """Fixes the graph's contract: positional inputs ``left``, ``right`` -> ``disparity``
+    (and ``confidence``, ``output_names``), H and W multiples of ``pad_multiple`` (the runtime
+    pads). The network is rebuilt with ``export_options`` of the model's own options (same
+    weights, less memory)."""
 
     def __init__(self, model: ICVP) -> None:
         super().__init__()
         self.model = model.with_options(export_options(model.options))
 
-    def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+    def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         return self.model(left, right)
 
 
@@ -210,7 +221,7 @@ def _metadata(model: ICVP, trained: bool, source_sha256: str, precision: str,
         meta.MAX_DISP: str(model.max_disp),
         meta.PAD_MULTIPLE: str(model.cfg.pad_multiple),
         meta.INPUT: meta.INPUT_CONTRACT,
-        meta.OUTPUT: meta.OUTPUT_CONTRACT,
+        meta.OUTPUT: meta.OUTPUT_CONTRACT + ("; " + meta.CONFIDENCE_CONTRACT if model.options.confidence else ""),
         meta.CONFIG: json.dumps(model.cfg.to_dict()),
         meta.VERSION: __version__,
         meta.SOURCE_SHA256: source_sha256,
@@ -246,9 +257,11 @@ def _trace(model: ICVP, path: Path, opset: int) -> None:
         warnings.simplefilter("ignore")
         # The TorchScript-based exporter: seconds instead of minutes for this graph, and
         # it keeps batch, height and width symbolic.
+        outputs = output_names(model.options)
         torch.onnx.export(StereoExportWrapper(model).eval(), example, str(path), dynamo=False,
-                          input_names=INPUT_NAMES, output_names=OUTPUT_NAMES,
-                          dynamic_axes=DYNAMIC_AXES, opset_version=opset, do_constant_folding=True)
+                          input_names=INPUT_NAMES, output_names=outputs,
+                          dynamic_axes={name: {0: "batch", 2: "height", 3: "width"} for name in INPUT_NAMES + outputs},
+                          opset_version=opset, do_constant_folding=True)
 
 
 def _to_fp16(path: Path) -> None:
@@ -302,6 +315,10 @@ def synthetic_pair(rng: np.random.Generator, h: int, w: int, shift: int = 6) -> 
 #: at 192). bf16 keeps 8 mantissa bits (fp16: 11): on image-like pairs the bundled model moves
 #: by 0.2 px mean, random weights with perturbed BatchNorm statistics by up to 0.9 px.
 BF16_MEAN_FRACTION = 0.01
+#: Bounds of the confidence output (a probability): max |diff| of fp32 engines (or twice the
+#: network's float32 noise floor), and mean |diff| of half-width runs.
+CONFIDENCE_TOLERANCE = 1e-3
+CONFIDENCE_MEAN_BOUND = 0.02
 
 
 def validation_engines(precision: str) -> list[tuple[str, object, str]]:
@@ -329,7 +346,8 @@ def verify_onnx(path: Path, model: ICVP, tolerance: float, sizes: list[tuple[int
     ``NEAR_TIE_FRACTION`` of the pixels may exceed the bound, the mean of the others staying
     within it.
     Half-width runs (an fp16 graph, OpenVINO bf16): mean |diff| within ``tolerance`` (fp16) or
-    ``BF16_MEAN_FRACTION`` of the max disparity.
+    ``BF16_MEAN_FRACTION`` of the max disparity. A confidence output is checked the same way,
+    against ``CONFIDENCE_TOLERANCE`` and ``CONFIDENCE_MEAN_BOUND``.
     """
     import onnx
 
@@ -344,29 +362,45 @@ def verify_onnx(path: Path, model: ICVP, tolerance: float, sizes: list[tuple[int
     model64 = copy.deepcopy(model).double()
     rng = np.random.default_rng(seed)
     checks = []
+    names = output_names(model.options)
     for h, w in sizes:
         left, right = synthetic_pair(rng, h, w)
         with torch.no_grad():
-            expected = model(torch.from_numpy(left), torch.from_numpy(right)).numpy()
-            exact = model64(torch.from_numpy(left).double(), torch.from_numpy(right).double()).numpy()
-        noise = float(np.abs(expected - exact).max())
+            expected = _outputs(model(torch.from_numpy(left), torch.from_numpy(right)), names)
+            exact = _outputs(model64(torch.from_numpy(left).double(), torch.from_numpy(right).double()), names)
         for label, engine in engines:
             try:
                 got = engine.run(left, right)
             except Exception as exc:
                 raise ExportRuntimeError(f"{label} fails at {h}x{w}: {type(exc).__name__}: {one_line(exc)}") from exc
-            if got.shape != expected.shape:
-                raise ExportShapeError(f"{label} output shape {got.shape} != torch {expected.shape} at {h}x{w}")
-            diff = np.abs(got - expected)
-            if label.endswith("bf16") or fp16:
-                kind, bound = "mean", BF16_MEAN_FRACTION * model.max_disp if label.endswith("bf16") else tolerance
-            else:
-                kind, bound = "max", max(tolerance, 2 * noise)
-            check = ExportCheck.measure(label, (h, w), diff, bound, kind, noise)
-            if (failure := check.failure()) is not None:
-                raise failure
-            checks.append(check)
+            if sorted(got) != sorted(names):
+                raise ExportShapeError(f"{label} outputs {', '.join(sorted(got))}, not {', '.join(names)}")
+            for name in names:
+                if got[name].shape != expected[name].shape:
+                    raise ExportShapeError(f"{label} {name} shape {got[name].shape} != torch "
+                                           f"{expected[name].shape} at {h}x{w}")
+                noise = float(np.abs(expected[name] - exact[name]).max())
+                half = label.endswith("bf16") or fp16
+                if name == CONFIDENCE:
+                    kind, bound = ("mean", CONFIDENCE_MEAN_BOUND) if half else ("max", max(CONFIDENCE_TOLERANCE,
+                                                                                           2 * noise))
+                elif half:
+                    kind, bound = "mean", BF16_MEAN_FRACTION * model.max_disp if label.endswith("bf16") else tolerance
+                else:
+                    kind, bound = "max", max(tolerance, 2 * noise)
+                check = ExportCheck.measure(label if name == DISPARITY else f"{label} {name}", (h, w),
+                                            np.abs(got[name] - expected[name]), bound, kind, noise,
+                                            "px" if name == DISPARITY else "")
+                if (failure := check.failure()) is not None:
+                    raise failure
+                checks.append(check)
     return checks
+
+
+def _outputs(result: torch.Tensor | tuple[torch.Tensor, ...], names: list[str]) -> dict[str, np.ndarray]:
+    """The network's output(s) by graph output name, as float arrays."""
+    tensors = result if isinstance(result, tuple) else (result,)
+    return {name: t.numpy() for name, t in zip(names, tensors, strict=True)}
 
 
 def export_onnx(model: ICVP, output: str | os.PathLike[str], *, opset: int = DEFAULT_OPSET,

@@ -50,9 +50,11 @@ def authors_regression(cost: torch.Tensor, height: int, width: int, max_disp: in
 
 
 def regress_disparity(cost: torch.Tensor, height: int, width: int, max_disp: int, chunk: int = 0,
-                      window: int = 0) -> torch.Tensor:
+                      window: int = 0, confidence: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """cost: (N, 1, D, h, w) final volume, D = max_disp // 3. Returns (N, 1, H, W)
-    disparity in pixels of the input resolution, in [0, max_disp - 1].
+    disparity in pixels of the input resolution, in [0, max_disp - 1]; with ``confidence``
+    (needs ``window`` > 0) also the (N, 1, H, W) share of the softmax probability within
+    ``window`` px of the argmax, in (0, 1] (``GraphOptions.confidence``).
 
     The authors resize with 5-D trilinear interpolation (align_corners=True) to
     (max_disp, H, W), take a softmax over disparities and its expectation. Linear
@@ -85,7 +87,9 @@ def regress_disparity(cost: torch.Tensor, height: int, width: int, max_disp: int
                              align_corners=True)
 
     if window > 0:
-        return _windowed_soft_argmax(planes_at, starts, weights, window)
+        return _windowed_soft_argmax(planes_at, starts, weights, window, confidence)
+    if confidence:
+        raise ValueError("the confidence output needs a regression window > 0")
     peak = moments = None
     for start in starts:
         planes = planes_at(start)
@@ -101,10 +105,12 @@ def regress_disparity(cost: torch.Tensor, height: int, width: int, max_disp: int
 
 
 def _windowed_soft_argmax(planes_at: Callable[[int], torch.Tensor], starts: range, weights: torch.Tensor,
-                          window: int) -> torch.Tensor:
+                          window: int, confidence: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """Two passes over the chunks of full-resolution planes: the first finds each pixel's
     peak value and its plane (the first one on ties), the second sums exp(V - peak) over
-    the planes within ``window`` of it. Unchunked, the planes are resized once, not twice."""
+    the planes within ``window`` of it (and, for ``confidence``, over all planes: the
+    softmax's normaliser, by a 1x1 conv like the other sums). Unchunked, the planes are
+    resized once, not twice."""
     if len(starts) == 1:
         whole = planes_at(starts[0])
         planes_at = lambda start: whole  # noqa: E731
@@ -118,26 +124,32 @@ def _windowed_soft_argmax(planes_at: Callable[[int], torch.Tensor], starts: rang
             better = part_peak > peak
             peak = torch.where(better, part_peak, peak)
             index = torch.where(better, part_index, index)
-    moments = None
+    moments = total = None
     for start in starts:
         planes = planes_at(start)
         plane_k = weights[0, start: start + planes.shape[1]][None]  # (1, n, 1, 1) disparity of each plane
         inside = ((plane_k - index).abs() <= window).to(planes.dtype)
-        part = F.conv2d(torch.exp(planes - peak) * inside, weights[:, start: start + planes.shape[1]])
+        scores = torch.exp(planes - peak)
+        part = F.conv2d(scores * inside, weights[:, start: start + planes.shape[1]])
         moments = part if moments is None else moments + part
-    return moments[:, :1] / moments[:, 1:]
+        if confidence:
+            part_total = F.conv2d(scores, weights[1:, start: start + planes.shape[1]])
+            total = part_total if total is None else total + part_total
+    disparity = moments[:, :1] / moments[:, 1:]
+    return (disparity, moments[:, 1:] / total) if confidence else disparity
 
 
 class DisparityRegression(nn.Module):
     """(N, 1, D, h, w) final volume -> (N, 1, H, W) disparity px, as ``options`` say: the
-    authors' formulation, or ``regress_disparity`` with its chunk and window (no weights)."""
+    authors' formulation, or ``regress_disparity`` with its chunk and window (no weights);
+    with ``options.confidence``, (disparity, confidence), each (N, 1, H, W)."""
 
     def __init__(self, max_disp: int, options: GraphOptions) -> None:
         super().__init__()
         self.max_disp, self.options = max_disp, options
 
-    def forward(self, cost: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    def forward(self, cost: torch.Tensor, height: int, width: int) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         if self.options.authors_regression:
             return authors_regression(cost, height, width, self.max_disp)
         return regress_disparity(cost, height, width, self.max_disp, self.options.regression_chunk,
-                                 self.options.regression_window)
+                                 self.options.regression_window, self.options.confidence)

@@ -165,8 +165,10 @@ class OrtEngine:
         self.providers: list[str] = self.session.get_providers()
         self.precision = self.props.get("icvp.precision", "fp32")
 
-    def run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        return self.session.run(["disparity"], {"left": left, "right": right})[0]
+    def run(self, left: np.ndarray, right: np.ndarray) -> dict[str, np.ndarray]:
+        """(N, 3, H, W) float32 RGB pair -> {output name: (N, 1, H, W) float32}, every output."""
+        names = list(self.outputs)
+        return dict(zip(names, self.session.run(names, {"left": left, "right": right})))
 
 
 class OpenVinoEngine:
@@ -219,14 +221,15 @@ class OpenVinoEngine:
         self._compiled[shape] = compiled.create_infer_request()
         return self._compiled[shape]
 
-    def run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        """Thread-safe: calls from several threads run one after another (two at once had
+    def run(self, left: np.ndarray, right: np.ndarray) -> dict[str, np.ndarray]:
+        """(N, 3, H, W) float32 RGB pair -> {output name: (N, 1, H, W) float32}, every output.
+        Thread-safe: calls from several threads run one after another (two at once had
         failed with "Infer Request is busy")."""
         with self._lock:
             request = self._request(tuple(left.shape))
             with _openvino_errors():
                 request.infer({"left": left, "right": right})
-            return np.array(request.get_tensor("disparity").data, copy=True)
+            return {name: np.array(request.get_tensor(name).data, copy=True) for name in self.outputs}
 
 
 def openvino_message(exc: BaseException) -> str:

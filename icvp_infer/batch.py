@@ -17,10 +17,12 @@ from pathlib import Path
 from .errors import ImageError, InputError, OutputStorageError, UsageError, one_line
 from .geometry import DEPTH_FORMATS, Calibration, CalibrationError, write_depth, write_ply
 from .io import (
+    CONFIDENCE_FORMATS,
     DISPARITY_FORMATS,
     decode_image,
     to_rgb_float,
     write_color,
+    write_confidence,
     write_disparity,
     write_mask,
 )
@@ -46,6 +48,7 @@ class Outputs:
     color: Path | None = None
     depth: Path | None = None
     ply: Path | None = None
+    confidence: Path | None = None
 
     def __post_init__(self) -> None:  # str and other path-likes are taken too
         if self.disparity is None:
@@ -56,18 +59,19 @@ class Outputs:
                 object.__setattr__(self, kind, Path(value))
 
     def paths(self) -> list[Path]:
-        return [p for p in (self.disparity, self.mask, self.color, self.depth, self.ply) if p is not None]
+        return [p for p in (self.disparity, self.mask, self.color, self.depth, self.ply, self.confidence)
+                if p is not None]
 
 
 #: Extensions of each kind of output ("what" in error messages, allowed suffixes).
 OUTPUT_KINDS = {"disparity": ("output", DISPARITY_FORMATS), "mask": ("mask", (".png",)),
                 "color": ("colour view", (".png", ".jpg", ".jpeg")), "depth": ("depth", DEPTH_FORMATS),
-                "ply": ("point cloud", (".ply",))}
+                "ply": ("point cloud", (".ply",)), "confidence": ("confidence", CONFIDENCE_FORMATS)}
 #: The disparity's format in an output folder without --format.
 DEFAULT_FORMAT = "pfm"
 #: The file each kind of output gets in a batch folder, by pair name ("{fmt}": --format).
 BATCH_NAMES = {"disparity": "{name}.{fmt}", "mask": "{name}.png", "color": "{name}.png", "depth": "{name}.pfm",
-               "ply": "{name}.ply"}
+               "ply": "{name}.ply", "confidence": "{name}.pfm"}
 
 
 @dataclass(frozen=True)
@@ -88,13 +92,14 @@ class PairOptions:
     scale: float | None = None
     size: tuple[int, int] | None = None
     lr_check: float | None = None
+    min_confidence: float | None = None  # 0..1; needs a graph with the confidence output
     color_range: tuple[float, float] | None = None  # None: 0..the model's max disparity
     calibration: Calibration | None = None
     max_depth: float | None = None  # metres; farther points are invalid
 
     def __post_init__(self) -> None:
         """Options that would fail every pair fail here, before a batch starts."""
-        check_match_options(self.scale, self.size, self.lr_check)
+        check_match_options(self.scale, self.size, self.lr_check, self.min_confidence)
         if self.color_range is not None and not (len(self.color_range) == 2
                                                  and float(self.color_range[0]) < float(self.color_range[1])):
             raise InputError(f"color_range must be (min, max) with min < max, got {self.color_range!r}")
@@ -398,7 +403,8 @@ def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions) -> floa
     calibration = job.calibration or options.calibration
     calibration = calibration.for_image(left.shape[1], left.shape[0]) if calibration else None
     start = time.perf_counter()
-    pred = matcher.match(left, right, scale=options.scale, size=options.size, lr_check=options.lr_check)
+    pred = matcher.match(left, right, scale=options.scale, size=options.size, lr_check=options.lr_check,
+                         min_confidence=options.min_confidence)
     seconds = time.perf_counter() - start
     out = job.outputs
     write_disparity(out.disparity, pred.disparity)
@@ -411,7 +417,20 @@ def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions) -> floa
         write_depth(out.depth, calibration.depth(pred.disparity, options.max_depth))
     if out.ply is not None:
         write_ply(out.ply, *calibration.points(pred.disparity, to_rgb_float(left), options.max_depth))
+    if out.confidence is not None:
+        if pred.confidence is None:
+            raise UsageError(f"{matcher.model_path.name} has no confidence output")  # check_matcher says so first
+        write_confidence(out.confidence, pred.confidence)
     return seconds
+
+
+def check_matcher(matcher: StereoMatcher, jobs: Iterable[Job], options: PairOptions) -> None:
+    """UsageError, before any pair, when the run asks of the model what it cannot give: a
+    confidence file or threshold from a graph without the confidence output."""
+    if options.min_confidence is not None:
+        matcher.check_confidence("--min-confidence")
+    if any(job.outputs.confidence is not None for job in jobs):
+        matcher.check_confidence("--confidence")
 
 
 def done(job: Job) -> bool:
@@ -425,7 +444,8 @@ def run_batch(matcher: StereoMatcher, jobs: list[Job], options: PairOptions, *, 
     """Every job in turn; a pair that fails (unreadable, wrong size, out of memory) is reported
     and the batch goes on. An output filesystem that is full, over quota or read-only stops
     it: the pairs after it are counted as not run. ``progress`` wraps the iteration (a
-    progress bar)."""
+    progress bar). ``check_matcher`` runs first."""
+    check_matcher(matcher, jobs, options)
     report = BatchReport(failures=list(problems))
     for job in progress(jobs):
         if skip_existing and done(job):

@@ -103,13 +103,19 @@ def get_preset(name: str) -> ICVPConfig:
 class GraphOptions:
     """What changes how the graph computes, never its weights; passed at construction.
 
-    Only ``regression_window`` changes the output (it is not the authors' regression); the
-    other fields trade memory for nothing but float rounding, and are tested to be exact.
+    Only ``regression_window`` changes the output (it is not the authors' regression), and
+    ``confidence`` adds one; the other fields trade memory for nothing but float rounding, and
+    are tested to be exact.
     """
 
     #: 0: the authors' soft-argmax over all planes. r > 0: soft-argmax over the planes within
     #: r px of each pixel's argmax (see ``regress_disparity``).
     regression_window: int = 0
+    #: True: a second output, ``confidence`` (N, 1, H, W) in (0, 1]: the share of each pixel's
+    #: softmax probability that lies within ``regression_window`` px of its argmax, which is the
+    #: mass the windowed soft-argmax averages (low where the cost has several modes or none).
+    #: Needs ``regression_window`` > 0.
+    confidence: bool = False
     #: Full-resolution disparity planes resized and reduced at a time (0 = all at once).
     regression_chunk: int = 0
     #: Output channels per 3D transposed-conv call (0 = all at once).
@@ -128,6 +134,8 @@ class GraphOptions:
         for name in ("regression_window", "regression_chunk", "deconv_chunk"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.confidence and self.regression_window <= 0:
+            raise ValueError("the confidence output needs a regression window > 0 (the mass within it of the argmax)")
         if not 1 <= self.strips <= MAX_STRIPS:
             raise ValueError(f"strips must be in [1, {MAX_STRIPS}], got {self.strips}")
 

@@ -220,7 +220,7 @@ def onnx_matcher(model_path: str | Path, providers: Sequence[str] | None = None,
                  max_memory: float | str | None = None, threads: int | None = None,
                  **match_kwargs) -> tuple[Matcher, StereoMatcher]:
     """A ``Matcher`` running an ICVP .onnx (``StereoMatcher`` options; ``match_kwargs``: ``scale``,
-    ``size``, ``lr_check``), and the ``StereoMatcher``."""
+    ``size``, ``lr_check``, ``min_confidence``), and the ``StereoMatcher``."""
     from .runtime import StereoMatcher
 
     sm = StereoMatcher(model_path, providers=providers, precision=precision, max_memory=max_memory, threads=threads)

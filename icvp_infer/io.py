@@ -302,6 +302,24 @@ def write_disparity(path: str | os.PathLike[str], disp: np.ndarray) -> None:
     writers[suffix](path, disp)
 
 
+#: Confidence files: float32 .pfm or .npy, or a 16-bit .png of round(confidence * 65535).
+CONFIDENCE_FORMATS = (".pfm", ".png", ".npy")
+CONFIDENCE_PNG_SCALE = 65535.0
+
+
+def write_confidence(path: str | os.PathLike[str], confidence: np.ndarray) -> None:
+    """(H, W) confidence in 0..1 by extension: .pfm or .npy float32, .png 16-bit
+    (round(confidence * ``CONFIDENCE_PNG_SCALE``); 1 / 65535 steps)."""
+    suffix = Path(path).suffix.lower()
+    confidence = np.clip(np.asarray(confidence, dtype=np.float32), 0.0, 1.0)
+    if suffix == ".png":
+        write_encoded(path, np.round(confidence * CONFIDENCE_PNG_SCALE).astype(np.uint16), ".png")
+    elif suffix in (".pfm", ".npy"):
+        (write_pfm if suffix == ".pfm" else write_npy)(path, confidence)
+    else:
+        raise ImageError(f"unknown confidence format {suffix or '(none)'} for {path}; use .pfm, .png or .npy")
+
+
 def read_disparity(path: str | os.PathLike[str]) -> np.ndarray:
     """A disparity file by extension (.pfm, 16-bit KITTI .png, .npy) -> float32 px, ``inf``
     where the file marks no value."""

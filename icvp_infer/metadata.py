@@ -26,6 +26,8 @@ OPTIONS = PREFIX + "options"
 
 INPUT_CONTRACT = "left,right: float32 (N, 3, H, W), RGB, 0..255; H, W multiples of icvp.pad_multiple"
 OUTPUT_CONTRACT = "disparity: float32 (N, 1, H, W), pixels of the input resolution, >= 0"
+#: Added to OUTPUT_CONTRACT where the graph has the confidence output (GraphOptions.confidence).
+CONFIDENCE_CONTRACT = "confidence: float32 (N, 1, H, W), in (0, 1], the probability within the regression window"
 SOFT_ARGMAX = "soft-argmax"  # the authors' regression over all disparity planes
 REQUIRED = (VARIANT, MAX_DISP, PAD_MULTIPLE, INPUT)
 

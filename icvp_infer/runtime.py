@@ -3,7 +3,7 @@
 It owns the engine (OpenVINO or ONNX Runtime, see ``backends``) and its providers, reads the
 graph's contract from its metadata, normalises inputs (RGB order, grayscale, alpha, 16-bit),
 pads to the model's multiple and crops back, optionally resizes (rescaling disparities), and
-runs the left-right check.
+runs the left-right check and the confidence threshold.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .backends import open_engine, resolve_backend
-from .errors import InputError, MemoryLimitError, ModelError, ProviderUnavailableError, one_line
+from .errors import InputError, MemoryLimitError, ModelError, ProviderUnavailableError, UsageError, one_line
 from .io import decode_image, rgb_layout, to_rgb_float
 from .limits import available_mb, usable_cpus
 from .memory import rule_for
@@ -59,10 +59,14 @@ class Padding:
 @dataclass
 class Prediction:
     """``disparity``: (H, W) float32 px of the input images, ``inf`` where invalid.
-    ``valid``: (H, W) bool (all True without the left-right check)."""
+    ``valid``: (H, W) bool (all True without the left-right check or a confidence threshold).
+    ``confidence``: (H, W) float32 in (0, 1], the probability within the regression window of
+    the argmax (``GraphOptions.confidence``), also where invalid; None where the graph has no
+    confidence output."""
 
     disparity: np.ndarray
     valid: np.ndarray
+    confidence: np.ndarray | None = None
 
 
 class StereoMatcher:
@@ -142,8 +146,20 @@ class StereoMatcher:
             raise InputError(f"{what or f'a {width}x{height} pair'} is smaller than {self.min_size}x{self.min_size} "
                              "px, the smallest size the model matches")
 
-    def _run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        """(B, H', W', 3) padded float32 RGB -> (B, H', W') disparity."""
+    @property
+    def has_confidence(self) -> bool:
+        """Whether the graph has the ``confidence`` output (``Prediction.confidence``)."""
+        return "confidence" in self._engine.outputs
+
+    def check_confidence(self, what: str = "a confidence threshold") -> None:
+        """UsageError when the graph has no confidence output, naming ``what`` needs it."""
+        if not self.has_confidence:
+            raise UsageError(f"{what} needs a model with a confidence output; {self.model_path.name} has none "
+                             "(export one with icvp-export --confidence)")
+
+    def _run(self, left: np.ndarray, right: np.ndarray) -> dict[str, np.ndarray]:
+        """(B, H', W', 3) padded float32 RGB -> {output: (B, H', W')}: ``disparity``, and
+        ``confidence`` where the graph has it."""
         try:
             out = self._engine.run(np.ascontiguousarray(left.transpose(0, 3, 1, 2)),
                                    np.ascontiguousarray(right.transpose(0, 3, 1, 2)))
@@ -153,7 +169,7 @@ class StereoMatcher:
                 raise MemoryError(f"out of memory at {left.shape[2]}x{left.shape[1]} ({self.engine}: "
                                   f"{message[:160]}); try a smaller --scale") from None
             raise RuntimeError(f"{self.engine} failed: {message[:200]}") from None
-        return out[:, 0]
+        return {name: values[:, 0] for name, values in out.items() if name in ("disparity", "confidence")}
 
     def estimate_memory_mb(self, height: int, width: int, batch: int = 1) -> float | None:
         """Estimated peak MB of matching an (H, W) pair (padded here); None without a rule (GPU)."""
@@ -228,19 +244,25 @@ class StereoMatcher:
 
     def match_files(self, left: str | os.PathLike[str], right: str | os.PathLike[str], *,
                     scale: float | None = None, size: tuple[int, int] | None = None,
-                    lr_check: float | None = None) -> Prediction:
+                    lr_check: float | None = None, min_confidence: float | None = None) -> Prediction:
         """Read two image files (BGR on disk via OpenCV -> RGB) and ``match`` them."""
-        return self.match(decode_image(left), decode_image(right), scale=scale, size=size, lr_check=lr_check)
+        return self.match(decode_image(left), decode_image(right), scale=scale, size=size, lr_check=lr_check,
+                          min_confidence=min_confidence)
 
     def match(self, left: np.ndarray, right: np.ndarray, *, scale: float | None = None,
-              size: tuple[int, int] | None = None, lr_check: float | None = None) -> Prediction:
+              size: tuple[int, int] | None = None, lr_check: float | None = None,
+              min_confidence: float | None = None) -> Prediction:
         """Full pipeline. ``scale`` or ``size=(H, W)`` resize the pair before matching (for
         disparities beyond ``max_disp``); the result comes back at the input resolution with
         values multiplied by the width ratio. ``lr_check``: max left-right disagreement in
-        px; pixels beyond it (or matched outside the right image) become invalid. A pair
-        smaller than ``min_size`` on a side, as matched, raises InputError. Both checks, and
-        the memory check, come before the images are converted to float32."""
-        check_match_options(scale, size, lr_check)
+        px; pixels beyond it (or matched outside the right image) become invalid.
+        ``min_confidence`` (0..1, a graph with the confidence output): pixels whose confidence
+        is below it become invalid. A pair smaller than ``min_size`` on a side, as matched,
+        raises InputError. These checks, and the memory check, come before the images are
+        converted to float32."""
+        check_match_options(scale, size, lr_check, min_confidence)
+        if min_confidence is not None:
+            self.check_confidence("min_confidence")
         left, right = rgb_layout(left), rgb_layout(right)  # their own type until the size checks pass
         if left.shape != right.shape:
             raise InputError(f"left and right differ in size: {left.shape[1]}x{left.shape[0]} "
@@ -255,22 +277,29 @@ class StereoMatcher:
             left, right = _resize(left, target), _resize(right, target)
         pad = Padding(*target, self.info.pad_multiple)
         if lr_check is None:
-            disp = pad.unpad(self._run(pad.pad(left)[None], pad.pad(right)[None]))[0]
+            out = {name: pad.unpad(v) for name, v in self._run(pad.pad(left)[None], pad.pad(right)[None]).items()}
+            disp = out["disparity"][0]
             valid = np.ones(disp.shape, bool)
         else:
             # Right-view disparity from the mirrored, swapped pair, in the same batch.
             batch_left = np.stack([pad.pad(left), pad.pad(right[:, ::-1])])
             batch_right = np.stack([pad.pad(right), pad.pad(left[:, ::-1])])
-            out = pad.unpad(self._run(batch_left, batch_right))
-            disp, disp_right = out[0], out[1][:, ::-1]
+            out = {name: pad.unpad(v) for name, v in self._run(batch_left, batch_right).items()}
+            disp, disp_right = out["disparity"][0], out["disparity"][1][:, ::-1]
             valid = left_right_consistent(disp, disp_right, lr_check)
+        confidence = out["confidence"][0] if "confidence" in out else None
         if target != (h, w):
             ratio = w / target[1]
             disp = _resize(disp, (h, w)) * ratio
             valid = _resize(valid.astype(np.float32), (h, w)) > 0.5
+            confidence = _resize(confidence, (h, w)) if confidence is not None else None
+        if confidence is not None:
+            confidence = np.clip(confidence, 0.0, 1.0).astype(np.float32)  # resizing and float rounding stay inside
+        if min_confidence is not None:
+            valid &= confidence >= min_confidence
         disp = disp.astype(np.float32)
         disp[~valid] = np.inf
-        return Prediction(disp, valid)
+        return Prediction(disp, valid, confidence)
 
     @staticmethod
     def _target_size(h: int, w: int, scale: float | None, size: tuple[int, int] | None) -> tuple[int, int]:
@@ -282,14 +311,19 @@ class StereoMatcher:
 
 
 def check_match_options(scale: float | None = None, size: tuple[int, int] | None = None,
-                        lr_check: float | None = None) -> None:
+                        lr_check: float | None = None, min_confidence: float | None = None) -> None:
     """TypeError or InputError for ``match`` options that fail whatever the pair: a scale
     outside ``SCALE_RANGE``, a size that is not two positive whole numbers, both, a negative
-    or non-finite ``lr_check``. ``batch.PairOptions`` checks with it before a batch starts."""
+    or non-finite ``lr_check``, a ``min_confidence`` outside 0..1. ``batch.PairOptions``
+    checks with it before a batch starts."""
     if lr_check is not None and not isinstance(lr_check, numbers.Real):
         raise TypeError(f"lr_check must be a number of px, got {lr_check!r}")
     if lr_check is not None and not (np.isfinite(lr_check) and lr_check >= 0):
         raise InputError(f"lr_check must be a threshold of at least 0 px, got {lr_check}")
+    if min_confidence is not None and not isinstance(min_confidence, numbers.Real):
+        raise TypeError(f"min_confidence must be a number from 0 to 1, got {min_confidence!r}")
+    if min_confidence is not None and not 0 <= min_confidence <= 1:
+        raise InputError(f"min_confidence must be from 0 to 1, got {min_confidence}")
     if scale is not None and size is not None:
         raise InputError("give either scale or size, not both")
     if size is not None:
@@ -307,7 +341,7 @@ def check_match_options(scale: float | None = None, size: tuple[int, int] | None
 
 def _graph_problem(inputs: dict[str, tuple[str, list]], outputs: dict[str, list]) -> str | None:
     """What breaks the contract (inputs ``left``, ``right`` float32 (N, 3, H, W); output
-    ``disparity`` (N, 1, H, W)), or None."""
+    ``disparity`` (N, 1, H, W), and ``confidence`` (N, 1, H, W) where present), or None."""
     if set(inputs) != {"left", "right"}:
         return f"inputs are {', '.join(sorted(inputs)) or 'none'}, not left and right"
     for name, (dtype, shape) in sorted(inputs.items()):
@@ -315,9 +349,10 @@ def _graph_problem(inputs: dict[str, tuple[str, list]], outputs: dict[str, list]
             return f"input {name} is {dtype} {shape}, not float32 (N, 3, H, W)"
     if "disparity" not in outputs:
         return f"outputs are {', '.join(sorted(outputs)) or 'none'}, not disparity"
-    shape = outputs["disparity"]
-    if len(shape) != 4 or shape[1] != 1:
-        return f"output disparity has shape {shape}, not (N, 1, H, W)"
+    for name in ("disparity", "confidence"):
+        shape = outputs.get(name, [0, 1, 0, 0])
+        if len(shape) != 4 or shape[1] != 1:
+            return f"output {name} has shape {shape}, not (N, 1, H, W)"
     return None
 
 

@@ -13,6 +13,7 @@ F = torch.nn.functional
 
 from icvp_infer.export import (  # noqa: E402
     CheckpointError,
+    GraphOptions,
     build_model,
     count_parameters,
     infer_config,
@@ -261,3 +262,38 @@ def test_windowed_regression_is_soft_argmax_around_the_argmax(chunk, window):
     full = regress_disparity(cost, h, w, 48)
     assert (ours - full).abs().mean() > 0.5  # it is a different regression on a multi-modal volume
     assert (regress_disparity(cost, h, w, 48, chunk=chunk, window=48) - full).abs().max() < 1e-3
+
+
+@pytest.mark.parametrize("chunk", [0, 7, 48])
+def test_confidence_is_the_probability_within_the_window(chunk):
+    """The confidence output: the softmax mass within ``window`` px of the argmax of the
+    trilinearly upsampled volume, the same with or without chunks; the disparity beside it
+    is the windowed regression's, unchanged."""
+    torch.manual_seed(3)
+    h, w, window = 19, 31, 4
+    cost = torch.randn(2, 1, 16, 7, 11) * 5
+    cost[1, 0, 9] += 100.0  # one image with a single sharp peak: confidence near 1
+    volume = F.interpolate(cost, size=(48, h, w), mode="trilinear", align_corners=True)[:, 0]
+    planes = torch.arange(48.0)[None, :, None, None]
+    inside = (planes - volume.argmax(1, keepdim=True)).abs() <= window
+    ref = (torch.softmax(volume, 1) * inside).sum(1, keepdim=True)
+    disparity, confidence = regress_disparity(cost, h, w, 48, chunk=chunk, window=window, confidence=True)
+    assert confidence.shape == disparity.shape == (2, 1, h, w)
+    assert (confidence - ref).abs().max() < 1e-5
+    assert torch.equal(disparity, regress_disparity(cost, h, w, 48, chunk=chunk, window=window))
+    assert 0 < confidence.min() and confidence.max() <= 1 + 1e-6
+    assert confidence[0].mean() < 0.9 < confidence[1].min()  # the random volume is spread, the peaked one not
+    with pytest.raises(ValueError, match="window"):
+        regress_disparity(cost, h, w, 48, confidence=True)
+
+
+def test_confidence_option_adds_an_output_and_keeps_the_disparity():
+    model = build_model("tiny", 48, GraphOptions(regression_window=4))
+    with_confidence = model.with_options(GraphOptions(regression_window=4, confidence=True))
+    left, right = torch.rand(1, 3, 48, 96) * 255, torch.rand(1, 3, 48, 96) * 255
+    with torch.no_grad():
+        disparity, confidence = with_confidence(left, right)
+        assert torch.equal(disparity, model(left, right))
+    assert confidence.shape == (1, 1, 48, 96) and 0 < confidence.min() and confidence.max() <= 1 + 1e-6
+    with pytest.raises(ValueError, match="regression window"):
+        GraphOptions(confidence=True)

@@ -150,6 +150,7 @@ def run_torch(args: argparse.Namespace, backend: BenchBackend, h: int, w: int) -
 
 def run_engine(args: argparse.Namespace, backend: BenchBackend, h: int, w: int) -> dict:
     from icvp_infer.backends import open_engine, resolve_backend
+    from icvp_infer.metadata import DISPARITY
 
     rss, base_gpu = RssPeak(), nvml_used_mb() if backend.gpu else None
     rng = np.random.default_rng(0)
@@ -157,7 +158,8 @@ def run_engine(args: argparse.Namespace, backend: BenchBackend, h: int, w: int) 
     right = (rng.random((1, 3, h, w)) * 255).astype(np.float32)
     start = time.perf_counter()
     choice = resolve_backend(backend.providers, strict=True)
-    engine = open_engine(args.onnx, choice, backend.precision, args.threads or None)
+    # The disparity alone, as StereoMatcher runs by default (OpenVINO then leaves a confidence output out).
+    engine = open_engine(args.onnx, choice, backend.precision, args.threads or None, outputs=(DISPARITY,))
     if backend.providers and backend.gpu and engine.providers[0] not in ("CUDAExecutionProvider",
                                                                          "TensorrtExecutionProvider"):
         raise RuntimeError(f"{backend.providers[0]} could not be initialised")

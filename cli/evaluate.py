@@ -141,10 +141,10 @@ def main(
         try:
             matcher, sm = onnx_matcher(model_path, provider, precision.value, budget, threads, scale=scale,
                                        lr_check=lr_check, min_confidence=min_confidence)
-            if min_confidence is not None:
-                sm.check_confidence("--min-confidence")
+        except UsageError as exc:  # a graph without the confidence output
+            fail(PROG, f"--min-confidence: {one_line(exc)}", 2)
         except (ModelError, ValueError) as exc:
-            fail(PROG, one_line(exc), 2 if isinstance(exc, UsageError) else 1)
+            fail(PROG, one_line(exc))
         checked = f", left-right check {lr_check:g} px" if lr_check is not None else ""
         checked += f", confidence >= {min_confidence:g}" if min_confidence is not None else ""
         methods[f"ICVP {sm.info.variant} ({Path(model_path).name}){checked}"] = (matcher, True)

@@ -135,12 +135,12 @@ def main(
     from icvp_infer.batch import (
         Outputs,
         PairOptions,
-        check_matcher,
         check_output_file,
         check_output_suffix,
         done,
         is_calibration_glob,
         make_output_folders,
+        needs_confidence,
         parse_range,
         parse_shard,
         parse_size,
@@ -219,15 +219,20 @@ def main(
             typer.echo(f"{PROG}: warning: --engine ray runs batches; a single pair runs in this process", err=True)
     except (InputError, ImageError, ModelError, OSError) as exc:  # OSError: a name too long, a folder not searchable
         fail(PROG, one_line(exc), 2 if isinstance(exc, UsageError) else 1)
+    wants_confidence = needs_confidence(jobs, options)
     try:
         matcher = StereoMatcher(model_path, providers=provider or None, strict_providers=strict_providers,
-                                threads=threads, precision=precision.value, max_memory=budget)
+                                threads=threads, precision=precision.value, max_memory=budget,
+                                confidence=wants_confidence)
+    except UsageError as exc:  # a graph without the confidence output
+        asked = [flag for flag, value in (("--confidence", confidence), ("--min-confidence", min_confidence))
+                 if value is not None]
+        fail(PROG, f"{' and '.join(asked)}: {one_line(exc)}", 2)
     except (ModelError, ProviderUnavailableError, ValueError) as exc:
         fail(PROG, one_line(exc))
-    try:  # --size and the graph's outputs are known now; a --scale result depends on each pair's size
+    try:  # --size is known now; a --scale result depends on each pair's size
         if options.size:
             matcher.check_size(*options.size, f"--size {size.strip()}")
-        check_matcher(matcher, jobs, options)
     except InputError as exc:
         fail(PROG, one_line(exc), 2)
     try:
@@ -255,7 +260,7 @@ def main(
     tracked = progress(PROG, "matching", verbose)
     if engine == Engine.ray:
         kwargs = dict(providers=provider or None, strict_providers=strict_providers, precision=precision.value,
-                      max_memory=budget)
+                      max_memory=budget)  # run_batch_ray adds confidence=True where the jobs need it
         ray_options = RayOptions(ray_address, workers, threads, kwargs, worker_memory_mb(matcher, jobs, options))
         del matcher  # checked here; each worker loads its own
         try:

@@ -31,7 +31,7 @@ from icvp_infer.limits import available_mb
 from .model import ICVP
 
 INPUT_NAMES = ["left", "right"]
-DISPARITY, CONFIDENCE = "disparity", "confidence"
+DISPARITY, CONFIDENCE = meta.DISPARITY, meta.CONFIDENCE
 #: Output channels per ConvTranspose3d node in the exported graph (memory; see CNA.deconv_chunk).
 DECONV_CHUNK = 8
 #: Disparity planes per soft-argmax chunk in the exported graph (see regress_disparity).

@@ -152,7 +152,8 @@ class OrtEngine:
 
     engine = "onnxruntime"
 
-    def __init__(self, path: Path, providers: Sequence[str], threads: int | None) -> None:
+    def __init__(self, path: Path, providers: Sequence[str], threads: int | None,
+                 outputs: Sequence[str] | None = None) -> None:
         import onnxruntime as ort
 
         try:
@@ -162,22 +163,24 @@ class OrtEngine:
         self.props = dict(self.session.get_modelmeta().custom_metadata_map)
         self.inputs = {i.name: (i.type, list(i.shape)) for i in self.session.get_inputs()}
         self.outputs = {o.name: list(o.shape) for o in self.session.get_outputs()}
+        #: What ``run`` returns (ONNX Runtime computes every output whatever is fetched).
+        self.fetched = [n for n in self.outputs if outputs is None or n in outputs]
         self.providers: list[str] = self.session.get_providers()
         self.precision = self.props.get("icvp.precision", "fp32")
 
     def run(self, left: np.ndarray, right: np.ndarray) -> dict[str, np.ndarray]:
-        """(N, 3, H, W) float32 RGB pair -> {output name: (N, 1, H, W) float32}, every output."""
-        names = list(self.outputs)
-        return dict(zip(names, self.session.run(names, {"left": left, "right": right})))
+        """(N, 3, H, W) float32 RGB pair -> {output name: (N, 1, H, W) float32} of ``fetched``."""
+        return dict(zip(self.fetched, self.session.run(self.fetched, {"left": left, "right": right})))
 
 
 class OpenVinoEngine:
     """OpenVINO CPU on an ICVP graph, compiled for each input shape (static shapes are 1.5x
-    faster and need 2.5x less memory than one dynamic-shape compilation here)."""
+    faster and need 2.5x less memory than one dynamic-shape compilation here). ``outputs``: the
+    graph outputs to compute (None: all); the others are left out of the compiled graph."""
 
     engine = OPENVINO
 
-    def __init__(self, path: Path, precision: str, threads: int | None) -> None:
+    def __init__(self, path: Path, precision: str, threads: int | None, outputs: Sequence[str] | None = None) -> None:
         import openvino as ov
 
         if precision not in PRECISIONS:
@@ -196,6 +199,10 @@ class OpenVinoEngine:
         self.inputs = {p.get_any_name(): (_ov_type(p.get_element_type()), _ov_shape(p.get_partial_shape()))
                        for p in self.model.inputs}
         self.outputs = {p.get_any_name(): _ov_shape(p.get_partial_shape()) for p in self.model.outputs}
+        for result in list(self.model.get_results()):  # an unused output's nodes are then not compiled
+            if outputs is not None and not result.output(0).get_names() & set(outputs):
+                self.model.remove_result(result)
+        self.fetched = [p.get_any_name() for p in self.model.outputs]
         self.precision = openvino_precision(precision)
         self.config = {"INFERENCE_PRECISION_HINT": self.precision, "PERFORMANCE_HINT": "LATENCY"}
         if self.precision == "bf16" and not cpu_has_native_bf16():
@@ -222,14 +229,14 @@ class OpenVinoEngine:
         return self._compiled[shape]
 
     def run(self, left: np.ndarray, right: np.ndarray) -> dict[str, np.ndarray]:
-        """(N, 3, H, W) float32 RGB pair -> {output name: (N, 1, H, W) float32}, every output.
+        """(N, 3, H, W) float32 RGB pair -> {output name: (N, 1, H, W) float32} of ``fetched``.
         Thread-safe: calls from several threads run one after another (two at once had
         failed with "Infer Request is busy")."""
         with self._lock:
             request = self._request(tuple(left.shape))
             with _openvino_errors():
                 request.infer({"left": left, "right": right})
-            return {name: np.array(request.get_tensor(name).data, copy=True) for name in self.outputs}
+            return {name: np.array(request.get_tensor(name).data, copy=True) for name in self.fetched}
 
 
 def openvino_message(exc: BaseException) -> str:
@@ -266,16 +273,17 @@ def session_options(threads: int | None = None) -> onnxruntime.SessionOptions:
 
 
 def open_engine(path: str | os.PathLike[str], choice: BackendChoice, precision: str = "auto",
-                threads: int | None = None) -> OrtEngine | OpenVinoEngine:
-    """The engine for ``choice`` on the graph at ``path``."""
+                threads: int | None = None, outputs: Sequence[str] | None = None) -> OrtEngine | OpenVinoEngine:
+    """The engine for ``choice`` on the graph at ``path``; ``outputs``: the graph outputs its
+    ``run`` returns (None: all of them)."""
     path = Path(path)
     if choice.engine == OPENVINO:
-        return OpenVinoEngine(path, precision, threads)
+        return OpenVinoEngine(path, precision, threads, outputs)
     if precision not in ("auto", "f32"):
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
         raise ValueError(f"precision {precision} needs the openvino provider (ONNX Runtime runs the graph's own)")
-    return OrtEngine(path, choice.ort_providers, threads)
+    return OrtEngine(path, choice.ort_providers, threads, outputs)
 
 
 def _ov_shape(shape) -> list[int | str]:

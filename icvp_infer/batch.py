@@ -419,18 +419,21 @@ def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions) -> floa
         write_ply(out.ply, *calibration.points(pred.disparity, to_rgb_float(left), options.max_depth))
     if out.confidence is not None:
         if pred.confidence is None:
-            raise UsageError(f"{matcher.model_path.name} has no confidence output")  # check_matcher says so first
+            raise UsageError("a confidence file needs StereoMatcher(..., confidence=True)")  # run_batch checks first
         write_confidence(out.confidence, pred.confidence)
     return seconds
 
 
+def needs_confidence(jobs: Iterable[Job], options: PairOptions) -> bool:
+    """Whether the run writes or thresholds the confidence (``StereoMatcher(confidence=True)``)."""
+    return options.min_confidence is not None or any(job.outputs.confidence is not None for job in jobs)
+
+
 def check_matcher(matcher: StereoMatcher, jobs: Iterable[Job], options: PairOptions) -> None:
-    """UsageError, before any pair, when the run asks of the model what it cannot give: a
-    confidence file or threshold from a graph without the confidence output."""
-    if options.min_confidence is not None:
-        matcher.check_confidence("--min-confidence")
-    if any(job.outputs.confidence is not None for job in jobs):
-        matcher.check_confidence("--confidence")
+    """UsageError, before any pair, when the run needs what ``matcher`` does not compute (the
+    confidence, see ``needs_confidence``)."""
+    if needs_confidence(jobs, options):
+        matcher.check_confidence("a confidence file or min_confidence")
 
 
 def done(job: Job) -> bool:

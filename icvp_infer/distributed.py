@@ -16,7 +16,7 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from types import ModuleType
 
-from .batch import BatchReport, Job, PairOptions, done, process_pair
+from .batch import BatchReport, Job, PairOptions, done, needs_confidence, process_pair
 from .errors import InputError, OutputStorageError, UsageError, one_line
 from .io import decode_image
 from .runtime import StereoMatcher
@@ -217,6 +217,7 @@ def _run(ray, model_path, jobs, options, ray_options, skip_existing, problems, p
     actor = ray.remote(_PairWorker).options(num_cpus=0 if cuda else threads, num_gpus=1 if cuda else 0,
                                             max_restarts=1, max_task_retries=0, **memory)
     kwargs = {**ray_options.matcher_kwargs, "threads": threads}
+    kwargs["confidence"] = kwargs.get("confidence", False) or needs_confidence(jobs, options)
     pool = [actor.remote(model_path, kwargs, options) for _ in range(workers)]
     try:
         for job, node, seconds, error, stop in progress(_counted(_pairs_done(ray, pool, todo), len(todo))):

@@ -223,7 +223,8 @@ def onnx_matcher(model_path: str | Path, providers: Sequence[str] | None = None,
     ``size``, ``lr_check``, ``min_confidence``), and the ``StereoMatcher``."""
     from .runtime import StereoMatcher
 
-    sm = StereoMatcher(model_path, providers=providers, precision=precision, max_memory=max_memory, threads=threads)
+    sm = StereoMatcher(model_path, providers=providers, precision=precision, max_memory=max_memory, threads=threads,
+                       confidence=match_kwargs.get("min_confidence") is not None)
     return (lambda left, right, _top: sm.match(left, right, **match_kwargs).disparity), sm
 
 

@@ -35,6 +35,19 @@ class MemoryRule:
         return self.base_mb + batch * height * width / 1e6 * (self.mb_per_mpx + self.mb_per_mpx_disp * max_disp)
 
 
+#: What computing the confidence output adds to a rule's ``mb_per_mpx_disp``, by engine.
+#: OpenVINO f32, the bundled ``small`` model at D = 192 (2-core AMD EPYC, peak RSS with and
+#: without it, one run each): +94, +297 and +526 MB at 288x480, 576x960 and 768x1248, about
+#: 2.8 MB per Mpx and disparity plane. ONNX Runtime CPU: no measurable change (935 MB both at 540x960).
+CONFIDENCE_MB_PER_MPX_DISP = {"openvino": 2.9}
+
+
+def with_confidence(rule: MemoryRule, engine: str) -> MemoryRule:
+    """``rule`` for a run that also computes the confidence output on ``engine``."""
+    extra = CONFIDENCE_MB_PER_MPX_DISP.get(engine, 0.0)
+    return MemoryRule(rule.base_mb, rule.mb_per_mpx, rule.mb_per_mpx_disp + extra)
+
+
 @cache
 def _rules() -> dict[str, dict]:
     return json.loads(RULES_PATH.read_text()) if RULES_PATH.is_file() else {}

@@ -25,6 +25,8 @@ REGRESSION = PREFIX + "regression"
 OPTIONS = PREFIX + "options"
 
 INPUT_CONTRACT = "left,right: float32 (N, 3, H, W), RGB, 0..255; H, W multiples of icvp.pad_multiple"
+#: The graph's output names: the disparity, and the optional confidence (GraphOptions.confidence).
+DISPARITY, CONFIDENCE = "disparity", "confidence"
 OUTPUT_CONTRACT = "disparity: float32 (N, 1, H, W), pixels of the input resolution, >= 0"
 #: Added to OUTPUT_CONTRACT where the graph has the confidence output (GraphOptions.confidence).
 CONFIDENCE_CONTRACT = "confidence: float32 (N, 1, H, W), in (0, 1], the probability within the regression window"

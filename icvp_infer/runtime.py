@@ -22,8 +22,8 @@ from .backends import open_engine, resolve_backend
 from .errors import InputError, MemoryLimitError, ModelError, ProviderUnavailableError, UsageError, one_line
 from .io import decode_image, rgb_layout, to_rgb_float
 from .limits import available_mb, usable_cpus
-from .memory import rule_for
-from .metadata import ModelInfo
+from .memory import rule_for, with_confidence
+from .metadata import CONFIDENCE, DISPARITY, ModelInfo
 from .models import resolve_model
 
 __all__ = ["SCALE_RANGE", "InputError", "ModelError", "Padding", "Prediction", "ProviderUnavailableError",
@@ -89,11 +89,16 @@ class StereoMatcher:
     this process may use (RAM, cgroup, ``ulimit -v``) raises ``MemoryLimitError`` naming the
     estimate and a scale that fits; ``"auto"``: such a pair is downscaled to fit, with a
     warning; a number: the same within that many MB.
+
+    ``confidence``: also compute the graph's confidence output (``Prediction.confidence``,
+    ``match(min_confidence=)``); UsageError where the graph has none. Off, OpenVINO leaves it
+    out of the compiled graph: with it, OpenVINO needs about a third more memory.
     """
 
     def __init__(self, model_path: str | os.PathLike[str] | None = None,
                  providers: str | Sequence[str] | None = None, *, strict_providers: bool = False,
-                 threads: int | None = None, precision: str = "auto", max_memory: float | str | None = None) -> None:
+                 threads: int | None = None, precision: str = "auto", max_memory: float | str | None = None,
+                 confidence: bool = False) -> None:
         if not (max_memory is None or max_memory == "auto" or (isinstance(max_memory, (int, float))
                                                                  and max_memory > 0)):
             raise ValueError(f"max_memory must be None, 'auto' or a positive number of MB, got {max_memory!r}")
@@ -105,7 +110,8 @@ class StereoMatcher:
             threads = usable_cpus()  # ONNX Runtime would start them all (10000 threads spun for minutes)
         self.model_path = resolve_model(model_path)[0]
         choice = resolve_backend(providers, strict_providers)
-        self._engine = open_engine(self.model_path, choice, precision, threads)
+        self._engine = open_engine(self.model_path, choice, precision, threads,
+                                   outputs=(DISPARITY, CONFIDENCE) if confidence else (DISPARITY,))
         try:
             self.info = ModelInfo.from_props(self._engine.props)
         except ValueError as exc:
@@ -113,11 +119,17 @@ class StereoMatcher:
         problem = _graph_problem(self._engine.inputs, self._engine.outputs)
         if problem:
             raise ModelError(f"{self.model_path}: not an ICVP graph: {problem}")
+        if confidence and CONFIDENCE not in self._engine.outputs:
+            raise UsageError(f"{self.model_path.name} has no confidence output (export one with icvp-export "
+                             "--confidence)")
+        self.confidence: bool = confidence
         self.engine: str = self._engine.engine
         self.providers: list[str] = list(self._engine.providers)
         self.max_memory = max_memory
         cpu = self.engine == "openvino" or self.providers[0] == "CPUExecutionProvider"
         self.memory_rule = rule_for(self.info.variant, self.engine, self.precision) if cpu else None
+        if self.memory_rule is not None and confidence:
+            self.memory_rule = with_confidence(self.memory_rule, self.engine)
 
     @property
     def precision(self) -> str:
@@ -146,20 +158,14 @@ class StereoMatcher:
             raise InputError(f"{what or f'a {width}x{height} pair'} is smaller than {self.min_size}x{self.min_size} "
                              "px, the smallest size the model matches")
 
-    @property
-    def has_confidence(self) -> bool:
-        """Whether the graph has the ``confidence`` output (``Prediction.confidence``)."""
-        return "confidence" in self._engine.outputs
-
-    def check_confidence(self, what: str = "a confidence threshold") -> None:
-        """UsageError when the graph has no confidence output, naming ``what`` needs it."""
-        if not self.has_confidence:
-            raise UsageError(f"{what} needs a model with a confidence output; {self.model_path.name} has none "
-                             "(export one with icvp-export --confidence)")
+    def check_confidence(self, what: str = "min_confidence") -> None:
+        """UsageError unless this matcher computes the confidence, naming ``what`` needs it."""
+        if not self.confidence:
+            raise UsageError(f"{what} needs the confidence: StereoMatcher(..., confidence=True)")
 
     def _run(self, left: np.ndarray, right: np.ndarray) -> dict[str, np.ndarray]:
         """(B, H', W', 3) padded float32 RGB -> {output: (B, H', W')}: ``disparity``, and
-        ``confidence`` where the graph has it."""
+        ``confidence`` where asked for (``confidence=True``)."""
         try:
             out = self._engine.run(np.ascontiguousarray(left.transpose(0, 3, 1, 2)),
                                    np.ascontiguousarray(right.transpose(0, 3, 1, 2)))
@@ -169,7 +175,7 @@ class StereoMatcher:
                 raise MemoryError(f"out of memory at {left.shape[2]}x{left.shape[1]} ({self.engine}: "
                                   f"{message[:160]}); try a smaller --scale") from None
             raise RuntimeError(f"{self.engine} failed: {message[:200]}") from None
-        return {name: values[:, 0] for name, values in out.items() if name in ("disparity", "confidence")}
+        return {name: values[:, 0] for name, values in out.items() if name in (DISPARITY, CONFIDENCE)}
 
     def estimate_memory_mb(self, height: int, width: int, batch: int = 1) -> float | None:
         """Estimated peak MB of matching an (H, W) pair (padded here); None without a rule (GPU)."""
@@ -278,16 +284,16 @@ class StereoMatcher:
         pad = Padding(*target, self.info.pad_multiple)
         if lr_check is None:
             out = {name: pad.unpad(v) for name, v in self._run(pad.pad(left)[None], pad.pad(right)[None]).items()}
-            disp = out["disparity"][0]
+            disp = out[DISPARITY][0]
             valid = np.ones(disp.shape, bool)
         else:
             # Right-view disparity from the mirrored, swapped pair, in the same batch.
             batch_left = np.stack([pad.pad(left), pad.pad(right[:, ::-1])])
             batch_right = np.stack([pad.pad(right), pad.pad(left[:, ::-1])])
             out = {name: pad.unpad(v) for name, v in self._run(batch_left, batch_right).items()}
-            disp, disp_right = out["disparity"][0], out["disparity"][1][:, ::-1]
+            disp, disp_right = out[DISPARITY][0], out[DISPARITY][1][:, ::-1]
             valid = left_right_consistent(disp, disp_right, lr_check)
-        confidence = out["confidence"][0] if "confidence" in out else None
+        confidence = out[CONFIDENCE][0] if CONFIDENCE in out else None
         if target != (h, w):
             ratio = w / target[1]
             disp = _resize(disp, (h, w)) * ratio
@@ -347,9 +353,9 @@ def _graph_problem(inputs: dict[str, tuple[str, list]], outputs: dict[str, list]
     for name, (dtype, shape) in sorted(inputs.items()):
         if dtype != "tensor(float)" or len(shape) != 4 or shape[1] != 3:
             return f"input {name} is {dtype} {shape}, not float32 (N, 3, H, W)"
-    if "disparity" not in outputs:
+    if DISPARITY not in outputs:
         return f"outputs are {', '.join(sorted(outputs)) or 'none'}, not disparity"
-    for name in ("disparity", "confidence"):
+    for name in (DISPARITY, CONFIDENCE):
         shape = outputs.get(name, [0, 1, 0, 0])
         if len(shape) != 4 or shape[1] != 1:
             return f"output {name} has shape {shape}, not (N, 1, H, W)"

@@ -44,6 +44,20 @@ def reference_onnx(tmp_path_factory) -> dict[str, Path]:
 
 
 @pytest.fixture(scope="session")
+def confidence_onnx(tmp_path_factory) -> Path:
+    """The reference ``paper`` checkpoint with the windowed regression (4 px) and the confidence
+    output, exported once per session without validation (test_confidence validates one)."""
+    pytest.importorskip("torch")
+    from icvp_infer.export import GraphOptions, export_onnx, load_checkpoint
+
+    path = tmp_path_factory.mktemp("confidence_onnx") / "paper_confidence.onnx"
+    model = load_checkpoint(FIXTURES / "paper_small.pt", max_disp=REFERENCE_MAX_DISP,
+                            options=GraphOptions(regression_window=4, confidence=True))
+    export_onnx(model, path, verify=False)
+    return path
+
+
+@pytest.fixture(scope="session")
 def model(reference_onnx) -> str:
     """The small ``general`` reference graph: the CLI tests' model (fast, max disparity 96)."""
     return str(reference_onnx["general"])

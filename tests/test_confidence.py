@@ -47,7 +47,7 @@ def exported(torch_model, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def matcher(exported):
-    return StereoMatcher(exported[0], providers=["cpu"])
+    return StereoMatcher(exported[0], providers=["cpu"], confidence=True)
 
 
 def test_export_checks_and_records_the_confidence(exported):
@@ -101,11 +101,30 @@ def test_confidence_comes_back_at_the_input_size(matcher, reference_pair):
 
 
 def test_a_graph_without_confidence_says_so(reference_onnx, reference_pair):
+    with pytest.raises(UsageError, match=r"paper.onnx has no confidence output \(export one with icvp-export"):
+        StereoMatcher(reference_onnx["paper"], providers=["cpu"], confidence=True)
     m = StereoMatcher(reference_onnx["paper"], providers=["cpu"])
-    assert not m.has_confidence
     assert m.match(*reference_pair).confidence is None
-    with pytest.raises(UsageError, match="min_confidence needs a model with a confidence output; paper.onnx has none"):
-        m.match(*reference_pair, min_confidence=0.5)
+
+
+@pytest.mark.parametrize("provider", ["openvino", "cpu"])
+def test_the_confidence_is_computed_only_when_asked_for(exported, reference_pair, provider):
+    """Without confidence=True OpenVINO compiles the graph without the confidence output (it
+    needs about a third more memory there); asked for, both engines give the same values."""
+    pytest.importorskip("openvino") if provider == "openvino" else None
+    plain = StereoMatcher(exported[0], providers=[provider])
+    assert plain._engine.fetched == ["disparity"] and plain.match(*reference_pair).confidence is None
+    with pytest.raises(UsageError, match=r"min_confidence needs the confidence: StereoMatcher\(..., confidence=True\)"):
+        plain.match(*reference_pair, min_confidence=0.5)
+    asked = StereoMatcher(exported[0], providers=[provider], confidence=True)
+    assert asked._engine.fetched == ["disparity", "confidence"]
+    reference = StereoMatcher(exported[0], providers=["cpu"], confidence=True).match(*reference_pair).confidence
+    assert np.abs(asked.match(*reference_pair).confidence - reference).max() < 1e-4
+    if provider == "openvino":
+        from icvp_infer.memory import CONFIDENCE_MB_PER_MPX_DISP
+
+        extra = CONFIDENCE_MB_PER_MPX_DISP["openvino"] * 576 * 960 / 1e6 * asked.max_disp
+        assert asked.estimate_memory_mb(576, 960) == pytest.approx(plain.estimate_memory_mb(576, 960) + extra)
 
 
 @pytest.mark.parametrize("value, error", [(1.5, InputError), (-0.1, InputError), ("0.5", TypeError)])
@@ -161,8 +180,8 @@ def test_cli_batch_writes_one_confidence_per_pair(exported, tmp_path, reference_
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--confidence", "{tmp}/c.pfm"], "--confidence needs a model with a confidence output; paper.onnx has none"),
-    (["--min-confidence", "0.5"], "--min-confidence needs a model with a confidence output"),
+    (["--confidence", "{tmp}/c.pfm"], "--confidence: paper.onnx has no confidence output (export one with"),
+    (["--min-confidence", "0.5"], "--min-confidence: paper.onnx has no confidence output"),
     (["--min-confidence", "1.5"], "expected a number from 0 to 1"),
     (["--confidence", "{tmp}/c.jpg"], "unknown confidence format '.jpg'"),
 ])
@@ -193,4 +212,4 @@ def test_eval_min_confidence_needs_the_output(reference_onnx, tmp_path):
     sio.write_pfm(scene / "disp.pfm", np.full((96, 144), 5.0, np.float32))
     r = CliRunner().invoke(app, ["--dataset", "folder", "--root", str(tmp_path / "data"), "--model",
                                  str(reference_onnx["paper"]), "--min-confidence", "0.5"])
-    assert r.exit_code == 2 and "--min-confidence needs a model with a confidence output" in r.output
+    assert r.exit_code == 2 and "--min-confidence: paper.onnx has no confidence output" in r.output

@@ -50,6 +50,8 @@ def test_bundled_files_and_metadata():
     card = json.loads((BUNDLED_DIR / DEFAULT_CARD_NAME).read_text())
     assert (card["model"], card["checkpoint"]) == (DEFAULT_MODEL_NAME, DEFAULT_CHECKPOINT_NAME)
     assert card["training"] == training and card["max_disp"] == m.max_disp
+    assert card["outputs"] == ["disparity", "confidence"]  # the graph has the confidence output
+    assert StereoMatcher(path, providers=["cpu"], confidence=True).confidence
 
 
 def test_checkpoint_loads_and_matches_onnx():
@@ -59,16 +61,47 @@ def test_checkpoint_loads_and_matches_onnx():
     pt = BUNDLED_DIR / DEFAULT_CHECKPOINT_NAME
     m = StereoMatcher(bundled_model(), providers=["cpu"])
     # As exported (the metadata test checks icvp.regression).
-    model = load_checkpoint(pt, max_disp=m.max_disp, options=GraphOptions(regression_window=4))
+    model = load_checkpoint(pt, max_disp=m.max_disp, options=GraphOptions(regression_window=4, confidence=True))
     assert model.cfg.name == BUNDLED_PRESET
     rng = np.random.default_rng(0)
     from icvp_infer.export.onnx_export import synthetic_pair
 
     left, right = synthetic_pair(rng, 96, 144)
     with torch.no_grad():
-        expected = model(torch.from_numpy(left), torch.from_numpy(right))[0, 0].numpy()
-    got = m.predict(left[0].transpose(1, 2, 0), right[0].transpose(1, 2, 0))
-    assert np.abs(got - expected).max() < 5e-3
+        expected, confidence = (t[0, 0].numpy() for t in model(torch.from_numpy(left), torch.from_numpy(right)))
+    got = StereoMatcher(bundled_model(), providers=["cpu"], confidence=True).match(
+        left[0].transpose(1, 2, 0), right[0].transpose(1, 2, 0))
+    assert np.abs(got.disparity - expected).max() < 5e-3
+    assert np.abs(got.confidence - confidence).max() < 1e-4
+
+
+#: The README's "Confidence" table on these pairs (per pair; the table gives the mean of seven),
+#: OpenVINO f32: the left-right check's density and bad-3 of kept pixels (%), the bad-3 of as many
+#: of the most confident pixels, and --min-confidence 0.95's density and bad-3.
+STATED_CONFIDENCE = {"motorcycle": (88.26, 4.56, 3.44, 94.65, 5.30), "aloe": (83.14, 3.37, 1.62, 90.43, 3.15)}
+
+
+@pytest.mark.parametrize("pair", sorted(PAIRS))
+def test_confidence_keeps_better_pixels_than_the_left_right_check(pair):
+    """As the README's table says: at the left-right check's density the most confident pixels
+    have fewer bad ones, and --min-confidence 0.95 keeps what the table states."""
+    if not PAIRS[pair].is_dir():
+        pytest.skip(f"{PAIRS[pair]} not present")
+    from icvp_infer import metrics
+
+    sample = next(iter_dataset("folder", PAIRS[pair]))
+    left, right, gt = sio.decode_image(sample.left), sio.decode_image(sample.right), sample.read_gt()
+    matcher = StereoMatcher(bundled_model(), providers=["openvino"], precision="f32", confidence=True)
+    dense, checked = matcher.match(left, right), matcher.match(left, right, lr_check=1.0)
+    valid = metrics.valid_gt(gt)
+    bad = (np.abs(dense.disparity - gt) > 3)[valid]
+    kept_by_check = checked.valid[valid]
+    most_confident = np.argsort(-dense.confidence[valid], kind="stable")[: kept_by_check.sum()]
+    above = dense.confidence[valid] >= 0.95
+    got = (100 * kept_by_check.mean(), 100 * bad[kept_by_check].mean(), 100 * bad[most_confident].mean(),
+           100 * above.mean(), 100 * bad[above].mean())
+    assert np.allclose(got, STATED_CONFIDENCE[pair], atol=0.1), got
+    assert got[2] < got[1]
 
 
 def test_icvp_infer_uses_it_by_default(tmp_path, monkeypatch):

@@ -66,6 +66,24 @@ def test_ray_writes_what_local_writes(tmp_path, model, reference_pair, local_ray
     assert {p.name: p.stat().st_mtime_ns for p in (tmp_path / "ray").iterdir()} == before
 
 
+def test_ray_writes_the_confidence(tmp_path, confidence_onnx, reference_pair, local_ray):
+    """The workers compute the confidence when the jobs need it (run_batch_ray asks for it), and
+    threshold it as the local engine does."""
+    left_dir, right_dir = pair_folders(tmp_path, reference_pair)
+    common = [str(left_dir), str(right_dir), "--model", str(confidence_onnx), "--provider", "cpu",
+              "--min-confidence", "0.9"]
+    local = runner.invoke(app, [*common, "-o", str(tmp_path / "local"), "--confidence", str(tmp_path / "lc")])
+    on_ray = runner.invoke(app, [*common, "-o", str(tmp_path / "ray"), "--confidence", str(tmp_path / "rc"),
+                                 "--engine", "ray", "--workers", "2"])
+    for r in (local, on_ray):
+        assert r.exit_code == 1 and "4 of 6 pairs written" in r.output, r.output
+    for name in ("a.pfm", "b.pfm", "c.pfm", "d.pfm"):
+        # 1 thread per worker against 2 locally: the sums may round differently
+        assert np.abs(sio.read_pfm(tmp_path / "lc" / name) - sio.read_pfm(tmp_path / "rc" / name)).max() < 1e-4
+        ray_disparity = sio.read_pfm(tmp_path / "ray" / name)
+        assert np.array_equal(np.isfinite(ray_disparity), sio.read_pfm(tmp_path / "rc" / name) >= 0.9)
+
+
 def test_ray_plan_fills_the_cores_without_oversubscribing():
     from icvp_infer.distributed import plan_workers
 

@@ -1,7 +1,7 @@
 """Package a trained checkpoint (any preset) as the bundled default model.
 
-    python -m training.package runs/tiny/last.pt [--max-disp 192] [--regression-window 4]
-    python -m training.package --reexport [--regression-window 4]   # same weights, current graph
+    python -m training.package runs/tiny/last.pt [--max-disp 192] [--regression-window 4 --confidence]
+    python -m training.package --reexport [--regression-window 4 --confidence]   # same weights, current graph
 
 Writes into this checkout's ``icvp_infer/models/`` (never an installed copy): the checkpoint
 in the authors' format (weights only, no optimizer), its validated fp32 ONNX export with
@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 
 from icvp_infer import metadata as meta
-from icvp_infer.export import GraphOptions, export_onnx, load_checkpoint, sha256_file
+from icvp_infer.export import GraphOptions, export_onnx, load_checkpoint, output_names, sha256_file
 from icvp_infer.models import DEFAULT_CARD_NAME, DEFAULT_CHECKPOINT_NAME, DEFAULT_MODEL_NAME
 
 from .train import training_so_far
@@ -34,6 +34,8 @@ def main() -> None:
     p.add_argument("--max-disp", type=int, default=192)
     p.add_argument("--regression-window", type=int, default=0,
                    help="0: the authors' soft-argmax; R > 0: soft-argmax within R px of the argmax")
+    p.add_argument("--confidence", action="store_true",
+                   help="add the confidence output (GraphOptions.confidence; needs --regression-window)")
     p.add_argument("--note", default="", help="how the run went (restarts, generator changes), for the card")
     args = p.parse_args()
     if args.reexport == (args.checkpoint is not None):
@@ -43,7 +45,8 @@ def main() -> None:
         training = json.loads(CARD_PATH.read_text())["training"]
     else:
         training = package_checkpoint(args.checkpoint, args.note, pt_path)
-    export_bundled(pt_path, training, args.max_disp, args.regression_window)
+    export_bundled(pt_path, training, args.max_disp, GraphOptions(regression_window=args.regression_window,
+                                                                  confidence=args.confidence))
 
 
 def package_checkpoint(checkpoint: Path, note: str, pt_path: Path) -> dict:
@@ -69,15 +72,15 @@ def package_checkpoint(checkpoint: Path, note: str, pt_path: Path) -> dict:
     return training
 
 
-def export_bundled(pt_path: Path, training: dict, max_disp: int, regression_window: int) -> None:
+def export_bundled(pt_path: Path, training: dict, max_disp: int, options: GraphOptions) -> None:
     """The validated ONNX export of ``pt_path`` with its training record, and the card."""
-    options = GraphOptions(regression_window=regression_window)
     model = load_checkpoint(pt_path, max_disp=max_disp, options=options)
     report = export_onnx(model, MODELS_DIR / DEFAULT_MODEL_NAME, source_sha256=sha256_file(pt_path),
                          extra_metadata={meta.TRAINING_INFO: json.dumps(training)})
     print(report.summary())
     card = {"model": DEFAULT_MODEL_NAME, "checkpoint": pt_path.name, "variant": model.cfg.name,
-            "max_disp": max_disp, "regression": report.regression, "training": training,
+            "max_disp": max_disp, "regression": report.regression, "outputs": output_names(options),
+            "training": training,
             "statement": "demonstration-grade model trained on synthetic scenes; for benchmark accuracy "
                          "bring ICVP weights trained on real data"}
     CARD_PATH.write_text(json.dumps(card, indent=2) + "\n")

@@ -240,6 +240,15 @@ def regression_name(window: int) -> str:
     return meta.SOFT_ARGMAX if window <= 0 else f"{meta.SOFT_ARGMAX} within {window} px of the argmax"
 
 
+def check_fp16(options: GraphOptions) -> None:
+    """ExportError for graph options the half-precision conversion cannot take: with a
+    regression window, onnxconverter-common mistypes the regression's Cast nodes and no engine
+    loads the result (seen with onnxconverter-common 1.16, torch 2.13)."""
+    if options.regression_window > 0:
+        raise ExportError("--fp16 cannot take a regression window yet (the float16 converter mistypes its casts; "
+                          "no engine would load the graph): export fp32, or fp16 with the authors' regression")
+
+
 def _check_writable(path: Path) -> None:
     parent = path.parent  # Path("m.onnx").parent is Path(".")
     if not parent.is_dir():
@@ -413,6 +422,8 @@ def export_onnx(model: ICVP, output: str | os.PathLike[str], *, opset: int = DEF
     ``tolerance`` defaults to a max of 5e-3 px (fp32) or a mean of 0.2 px (fp16)."""
     output = Path(output)
     _check_writable(output)
+    if fp16:
+        check_fp16(model.options)
     check_export_memory(model.cfg.name, model.max_disp, verify)
     precision = "fp16" if fp16 else "fp32"
     tolerance = tolerance if tolerance is not None else (0.2 if fp16 else 5e-3)

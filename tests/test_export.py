@@ -200,6 +200,7 @@ def test_cli_random_init(tmp_path):
         (["--random-init", "tiny", "--variant", "paper"], "--variant is about a CHECKPOINT; --random-init names"),
         (["--random-init", "tiny", "--trust-checkpoint"], "--trust-checkpoint is about a CHECKPOINT"),
         (["--random-init", "tiny", "--no-verify", "--tolerance", "0.1"], "--tolerance is the validation's"),
+        (["--random-init", "tiny", "--fp16", "--regression-window", "4"], "--fp16 cannot take a regression window"),
         (["--variant", "huge"], "huge"),
     ],
 )

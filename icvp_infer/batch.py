@@ -399,6 +399,8 @@ def parse_range(text: str) -> tuple[float, float]:
 
 def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions) -> float:
     """Read, match and write one pair (each file atomically); returns the matching seconds."""
+    if job.outputs.confidence is not None:
+        matcher.check_confidence("a confidence file")
     left, right = decode_image(job.pair.left), decode_image(job.pair.right)  # match checks sizes, then converts
     calibration = job.calibration or options.calibration
     calibration = calibration.for_image(left.shape[1], left.shape[0]) if calibration else None
@@ -418,8 +420,6 @@ def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions) -> floa
     if out.ply is not None:
         write_ply(out.ply, *calibration.points(pred.disparity, to_rgb_float(left), options.max_depth))
     if out.confidence is not None:
-        if pred.confidence is None:
-            raise UsageError("a confidence file needs StereoMatcher(..., confidence=True)")  # run_batch checks first
         write_confidence(out.confidence, pred.confidence)
     return seconds
 

@@ -311,13 +311,11 @@ def write_confidence(path: str | os.PathLike[str], confidence: np.ndarray) -> No
     """(H, W) confidence in 0..1 by extension: .pfm or .npy float32, .png 16-bit
     (round(confidence * ``CONFIDENCE_PNG_SCALE``); 1 / 65535 steps)."""
     suffix = Path(path).suffix.lower()
-    confidence = np.clip(np.asarray(confidence, dtype=np.float32), 0.0, 1.0)
-    if suffix == ".png":
-        write_encoded(path, np.round(confidence * CONFIDENCE_PNG_SCALE).astype(np.uint16), ".png")
-    elif suffix in (".pfm", ".npy"):
-        (write_pfm if suffix == ".pfm" else write_npy)(path, confidence)
-    else:
+    writers = {".pfm": write_pfm, ".npy": write_npy,
+               ".png": lambda p, values: write_uint16_png(p, values, CONFIDENCE_PNG_SCALE)}
+    if suffix not in writers:
         raise ImageError(f"unknown confidence format {suffix or '(none)'} for {path}; use .pfm, .png or .npy")
+    writers[suffix](path, np.clip(np.asarray(confidence, dtype=np.float32), 0.0, 1.0))
 
 
 def read_disparity(path: str | os.PathLike[str]) -> np.ndarray:

@@ -175,7 +175,7 @@ class StereoMatcher:
                 raise MemoryError(f"out of memory at {left.shape[2]}x{left.shape[1]} ({self.engine}: "
                                   f"{message[:160]}); try a smaller --scale") from None
             raise RuntimeError(f"{self.engine} failed: {message[:200]}") from None
-        return {name: values[:, 0] for name, values in out.items() if name in (DISPARITY, CONFIDENCE)}
+        return {name: values[:, 0] for name, values in out.items()}
 
     def estimate_memory_mb(self, height: int, width: int, batch: int = 1) -> float | None:
         """Estimated peak MB of matching an (H, W) pair (padded here); None without a rule (GPU)."""
@@ -356,9 +356,8 @@ def _graph_problem(inputs: dict[str, tuple[str, list]], outputs: dict[str, list]
     if DISPARITY not in outputs:
         return f"outputs are {', '.join(sorted(outputs)) or 'none'}, not disparity"
     for name in (DISPARITY, CONFIDENCE):
-        shape = outputs.get(name, [0, 1, 0, 0])
-        if len(shape) != 4 or shape[1] != 1:
-            return f"output {name} has shape {shape}, not (N, 1, H, W)"
+        if name in outputs and (len(outputs[name]) != 4 or outputs[name][1] != 1):
+            return f"output {name} has shape {outputs[name]}, not (N, 1, H, W)"
     return None
 
 

@@ -44,17 +44,17 @@ def reference_onnx(tmp_path_factory) -> dict[str, Path]:
 
 
 @pytest.fixture(scope="session")
-def confidence_onnx(tmp_path_factory) -> Path:
+def confidence_export(tmp_path_factory):
     """The reference ``paper`` checkpoint with the windowed regression (4 px) and the confidence
-    output, exported once per session without validation (test_confidence validates one)."""
+    output, exported and validated on every engine once per session: the ``ExportReport``
+    (``.path`` is the graph)."""
     pytest.importorskip("torch")
     from icvp_infer.export import GraphOptions, export_onnx, load_checkpoint
 
     path = tmp_path_factory.mktemp("confidence_onnx") / "paper_confidence.onnx"
     model = load_checkpoint(FIXTURES / "paper_small.pt", max_disp=REFERENCE_MAX_DISP,
                             options=GraphOptions(regression_window=4, confidence=True))
-    export_onnx(model, path, verify=False)
-    return path
+    return export_onnx(model, path)
 
 
 @pytest.fixture(scope="session")

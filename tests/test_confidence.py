@@ -18,7 +18,7 @@ from icvp_infer.runtime import check_match_options
 from .conftest import FIXTURES, LEFT, REFERENCE_MAX_DISP, RIGHT, invoke_infer, write_rgb
 
 torch = pytest.importorskip("torch")
-from icvp_infer.export import GraphOptions, export_onnx, load_checkpoint  # noqa: E402
+from icvp_infer.export import GraphOptions, load_checkpoint  # noqa: E402
 
 WINDOW = 4
 
@@ -33,28 +33,22 @@ def torch_outputs(model, left_rgb: np.ndarray, right_rgb: np.ndarray) -> tuple[n
 
 @pytest.fixture(scope="module")
 def torch_model():
+    """The network of conftest's ``confidence_export``, in PyTorch."""
     return load_checkpoint(FIXTURES / "paper_small.pt", max_disp=REFERENCE_MAX_DISP,
                            options=GraphOptions(regression_window=WINDOW, confidence=True))
 
 
 @pytest.fixture(scope="module")
-def exported(torch_model, tmp_path_factory):
-    """The reference checkpoint with the confidence output, validated on every engine."""
-    path = tmp_path_factory.mktemp("confidence") / "paper_confidence.onnx"
-    report = export_onnx(torch_model, path)
-    return path, report
+def matcher(confidence_export):
+    return StereoMatcher(confidence_export.path, providers=["cpu"], confidence=True)
 
 
-@pytest.fixture(scope="module")
-def matcher(exported):
-    return StereoMatcher(exported[0], providers=["cpu"], confidence=True)
-
-
-def test_export_checks_and_records_the_confidence(exported):
+def test_export_checks_and_records_the_confidence(confidence_export):
     import onnx
     import onnxruntime as ort
 
-    path, report = exported
+    report = confidence_export
+    path = report.path
     labels = [c.engine for c in report.checks]
     assert "onnxruntime fp32 confidence" in labels and "onnxruntime fp32" in labels
     assert all(c.max_diff < 1e-3 for c in report.checks if c.engine.endswith("confidence"))
@@ -108,17 +102,18 @@ def test_a_graph_without_confidence_says_so(reference_onnx, reference_pair):
 
 
 @pytest.mark.parametrize("provider", ["openvino", "cpu"])
-def test_the_confidence_is_computed_only_when_asked_for(exported, reference_pair, provider):
+def test_the_confidence_is_computed_only_when_asked_for(confidence_export, reference_pair, provider):
     """Without confidence=True OpenVINO compiles the graph without the confidence output (it
     needs about a third more memory there); asked for, both engines give the same values."""
     pytest.importorskip("openvino") if provider == "openvino" else None
-    plain = StereoMatcher(exported[0], providers=[provider])
+    plain = StereoMatcher(confidence_export.path, providers=[provider])
     assert plain._engine.fetched == ["disparity"] and plain.match(*reference_pair).confidence is None
     with pytest.raises(UsageError, match=r"min_confidence needs the confidence: StereoMatcher\(..., confidence=True\)"):
         plain.match(*reference_pair, min_confidence=0.5)
-    asked = StereoMatcher(exported[0], providers=[provider], confidence=True)
+    asked = StereoMatcher(confidence_export.path, providers=[provider], confidence=True)
     assert asked._engine.fetched == ["disparity", "confidence"]
-    reference = StereoMatcher(exported[0], providers=["cpu"], confidence=True).match(*reference_pair).confidence
+    reference = StereoMatcher(confidence_export.path, providers=["cpu"], confidence=True)
+    reference = reference.match(*reference_pair).confidence
     assert np.abs(asked.match(*reference_pair).confidence - reference).max() < 1e-4
     if provider == "openvino":
         from icvp_infer.memory import CONFIDENCE_MB_PER_MPX_DISP
@@ -155,8 +150,8 @@ def test_confidence_files_read_back(tmp_path, suffix):
         sio.write_confidence(tmp_path / "c.tif", values)
 
 
-def test_cli_writes_the_confidence_and_thresholds(exported, tmp_path):
-    model = exported[0]
+def test_cli_writes_the_confidence_and_thresholds(confidence_export, tmp_path):
+    model = confidence_export.path
     r = invoke_infer(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, "--confidence", tmp_path / "c.pfm",
                      "--min-confidence", "0.9", "--mask", tmp_path / "m.png")
     assert r.exit_code == 0, r.output
@@ -167,12 +162,12 @@ def test_cli_writes_the_confidence_and_thresholds(exported, tmp_path):
     assert np.array_equal(np.isfinite(disparity), mask)
 
 
-def test_cli_batch_writes_one_confidence_per_pair(exported, tmp_path, reference_pair):
+def test_cli_batch_writes_one_confidence_per_pair(confidence_export, tmp_path, reference_pair):
     for side, img in zip(("left", "right"), reference_pair):
         (tmp_path / side).mkdir()
         for name in ("a", "b"):
             write_rgb(tmp_path / side / f"{name}.png", img)
-    r = invoke_infer(tmp_path / "left", tmp_path / "right", "-o", tmp_path / "out", "--model", exported[0],
+    r = invoke_infer(tmp_path / "left", tmp_path / "right", "-o", tmp_path / "out", "--model", confidence_export.path,
                      "--confidence", tmp_path / "conf")
     assert r.exit_code == 0, r.output
     assert sorted(p.name for p in (tmp_path / "conf").iterdir()) == ["a.pfm", "b.pfm"]

@@ -66,11 +66,11 @@ def test_ray_writes_what_local_writes(tmp_path, model, reference_pair, local_ray
     assert {p.name: p.stat().st_mtime_ns for p in (tmp_path / "ray").iterdir()} == before
 
 
-def test_ray_writes_the_confidence(tmp_path, confidence_onnx, reference_pair, local_ray):
+def test_ray_writes_the_confidence(tmp_path, confidence_export, reference_pair, local_ray):
     """The workers compute the confidence when the jobs need it (run_batch_ray asks for it), and
     threshold it as the local engine does."""
     left_dir, right_dir = pair_folders(tmp_path, reference_pair)
-    common = [str(left_dir), str(right_dir), "--model", str(confidence_onnx), "--provider", "cpu",
+    common = [str(left_dir), str(right_dir), "--model", str(confidence_export.path), "--provider", "cpu",
               "--min-confidence", "0.9"]
     local = runner.invoke(app, [*common, "-o", str(tmp_path / "local"), "--confidence", str(tmp_path / "lc")])
     on_ray = runner.invoke(app, [*common, "-o", str(tmp_path / "ray"), "--confidence", str(tmp_path / "rc"),

@@ -97,6 +97,12 @@ def main(
     cy: Annotated[float | None, typer.Option(metavar="PX",
         help="Plain calibration: principal point y (px, default centre).")]
     = None,
+    rectify: Annotated[list[Path] | None, typer.Option(
+        metavar="FILE", help="Rectify each pair first with this OpenCV stereo calibration (YAML/XML/JSON with K1, D1, K2, D2, R, T and "
+             "the image size; given twice for stereo_calib's intrinsics.yml and extrinsics.yml). Every output is then "
+             "of the rectified left view, and --depth/--ply use its calibration.")] = None,
+    rectify_unit: Annotated[str | None, typer.Option(metavar="m|cm|mm", help="Unit of --rectify's T (default m).")]
+    = None,
     depth: Annotated[Path | None, typer.Option(
         help="Write depth: .pfm/.npy metres, .png uint16 millimetres (0 = invalid); a folder for a batch.")]
     = None,
@@ -161,13 +167,16 @@ def main(
         if scale is not None and size is not None:
             raise UsageError("give --scale or --size, not both")
         budget = max_memory_option(max_memory)
+        rig = rig_from_options(rectify, rectify_unit)
         each = str(calib) if is_calibration_glob(calib) else None  # one calibration per pair
         calibration = calibration_from_options(None if each else calib, focal=focal, baseline=baseline, doffs=doffs,
                                                cx=cx, cy=cy)
         if each and calibration is not None:
             raise UsageError("give --calib or plain values, not both")
-        if (depth or ply) and calibration is None and not each:
-            raise UsageError("--depth and --ply need a calibration: --calib FILE or --focal F --baseline B")
+        if rig is not None and (each or calibration is not None):
+            raise UsageError("--rectify calibrates the rectified views: give no --calib or plain values with it")
+        if (depth or ply) and calibration is None and not each and rig is None:
+            raise UsageError("--depth and --ply need a calibration: --calib FILE, --focal F --baseline B, or --rectify")
         if not (depth or ply):  # options that would change nothing are a mistake in the command
             if calibration is not None or each:
                 raise UsageError("a calibration is for --depth and --ply: give one of them, or no calibration")
@@ -178,7 +187,7 @@ def main(
         options = PairOptions(scale=scale, size=parse_size(size) if size else None, lr_check=lr_check,
                               min_confidence=min_confidence,
                               color_range=parse_range(color_range) if color_range else None,
-                              calibration=calibration, max_depth=max_depth)
+                              calibration=calibration, max_depth=max_depth, rectification=rig)
         if engine != Engine.ray and (workers is not None or ray_address is not None):
             raise UsageError("--workers and --ray-address need --engine ray")
         if engine == Engine.ray and is_batch(left):  # before the model loads and the output folders are made
@@ -281,6 +290,18 @@ def main(
             fail(PROG, f"{one_line(exc)} (the outcome is printed above)")
     if not report.ok:
         raise typer.Exit(1)
+
+
+def rig_from_options(files: list[Path] | None, unit: str | None):
+    """``--rectify FILE...`` and ``--rectify-unit`` -> a StereoRig, or None without ``--rectify``."""
+    from icvp_infer.errors import UsageError
+    from icvp_infer.rectification import UNITS, StereoRig
+
+    if unit is not None and not files:
+        raise UsageError("--rectify-unit is the unit of --rectify's T: give --rectify too")
+    if unit is not None and unit not in UNITS:
+        raise UsageError(f"--rectify-unit must be one of {', '.join(UNITS)}, got {unit!r}")
+    return StereoRig.from_files(*files, unit=unit or "m") if files else None
 
 
 def entry() -> None:

@@ -36,6 +36,7 @@ from .pairing import (
     same_file,
     wildcard_count,
 )
+from .rectification import StereoRig
 from .runtime import StereoMatcher, check_match_options
 
 
@@ -87,7 +88,8 @@ class Job:
 class PairOptions:
     """Per-pair settings: of ``StereoMatcher.match``, of the colour view, and the calibration
     for depth and point clouds (it describes the input images; the disparity comes back in
-    their pixels whatever ``scale`` or ``size`` the network ran at)."""
+    their pixels whatever ``scale`` or ``size`` the network ran at). With ``rectification``
+    each pair is rectified first, and every output is of the rectified left view."""
 
     scale: float | None = None
     size: tuple[int, int] | None = None
@@ -96,6 +98,7 @@ class PairOptions:
     color_range: tuple[float, float] | None = None  # None: 0..the model's max disparity
     calibration: Calibration | None = None
     max_depth: float | None = None  # metres; farther points are invalid
+    rectification: StereoRig | None = None  # rectify each pair first; its calibration is then the rig's
 
     def __post_init__(self) -> None:
         """Options that would fail every pair fail here, before a batch starts."""
@@ -108,6 +111,11 @@ class PairOptions:
         if self.calibration is not None and not isinstance(self.calibration, Calibration):
             raise InputError(f"calibration must be a Calibration (e.g. Calibration.from_file(path)), got "
                              f"{self.calibration!r}")
+        if self.rectification is not None and not isinstance(self.rectification, StereoRig):
+            raise InputError(f"rectification must be a StereoRig (e.g. StereoRig.from_files(path)), got "
+                             f"{self.rectification!r}")
+        if self.rectification is not None and self.calibration is not None:
+            raise InputError("give a rectification or a calibration, not both: the rig calibrates its rectified views")
 
 
 @dataclass
@@ -402,7 +410,10 @@ def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions) -> floa
     if job.outputs.confidence is not None:
         matcher.check_confidence("a confidence file")
     left, right = decode_image(job.pair.left), decode_image(job.pair.right)  # match checks sizes, then converts
-    calibration = job.calibration or options.calibration
+    rig = options.rectification
+    if rig is not None:
+        left, right = rig.rectify(left, right)
+    calibration = rig.calibration if rig is not None else job.calibration or options.calibration
     calibration = calibration.for_image(left.shape[1], left.shape[0]) if calibration else None
     start = time.perf_counter()
     pred = matcher.match(left, right, scale=options.scale, size=options.size, lr_check=options.lr_check,

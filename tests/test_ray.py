@@ -84,6 +84,32 @@ def test_ray_writes_the_confidence(tmp_path, confidence_export, reference_pair, 
         assert np.array_equal(np.isfinite(ray_disparity), sio.read_pfm(tmp_path / "rc" / name) >= 0.9)
 
 
+def test_ray_workers_rectify_as_the_local_loop_does(tmp_path, model, local_ray):
+    """The rig travels to the workers without its remap tables and rectifies there; depth uses
+    the rectified calibration on both engines."""
+    from .test_rectification import make_rig, read_rgb, unrectify, write_rig
+
+    rig = make_rig()
+    write_rig(tmp_path / "rig.yml", rig)
+    raw = unrectify(rig, read_rgb(LEFT), read_rgb(RIGHT))
+    for side, img in zip(("L", "R"), raw):
+        (tmp_path / side).mkdir()
+        for name in ("a.png", "b.png"):
+            write_rgb(tmp_path / side / name, img[:, ::-1] if name == "b.png" else img)
+    common = [str(tmp_path / "L"), str(tmp_path / "R"), "--model", model, "--provider", "cpu", "--rectify",
+              str(tmp_path / "rig.yml")]
+    local = runner.invoke(app, [*common, "-o", str(tmp_path / "local"), "--depth", str(tmp_path / "lz")])
+    on_ray = runner.invoke(app, [*common, "-o", str(tmp_path / "ray"), "--depth", str(tmp_path / "rz"),
+                                 "--engine", "ray", "--workers", "2"])
+    for r in (local, on_ray):
+        assert r.exit_code == 0 and "2 of 2 pairs written" in r.output, r.output
+    for name in ("a.pfm", "b.pfm"):
+        # 1 thread per worker against 2 locally: the sums may round differently
+        ray_disparity = sio.read_pfm(tmp_path / "ray" / name)
+        assert np.abs(sio.read_pfm(tmp_path / "local" / name) - ray_disparity).max() < 1e-3
+        assert np.allclose(sio.read_pfm(tmp_path / "rz" / name), rig.calibration.depth(ray_disparity))
+
+
 def test_ray_plan_fills_the_cores_without_oversubscribing():
     from icvp_infer.distributed import plan_workers
 

@@ -1,0 +1,191 @@
+"""Stereo rectification of an unrectified camera pair from its calibration (torch-free).
+
+The network matches along image rows, so its input must be rectified. A rig calibrated with
+OpenCV (``cv2.stereoCalibrate``: both cameras' intrinsics and distortion, and the pose of the
+second camera relative to the first) is rectified here with ``cv2.stereoRectify`` (zero disparity
+at infinity, ``alpha`` 0: only valid pixels, no black borders), and each pair is resampled to
+the rectified views of the same size. The disparity, confidence, depth and points that follow are
+those of the **rectified left view**; ``StereoRig.calibration`` is its ``Calibration``.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .geometry import Calibration, CalibrationError
+
+#: Accepted names of each entry, as OpenCV's tools and common calibration scripts write them.
+KEYS = {
+    "K1": ("K1", "M1", "cameraMatrix1", "camera_matrix_left"),
+    "D1": ("D1", "distCoeffs1", "dist_coeffs_left"),
+    "K2": ("K2", "M2", "cameraMatrix2", "camera_matrix_right"),
+    "D2": ("D2", "distCoeffs2", "dist_coeffs_right"),
+    "R": ("R",),
+    "T": ("T",),
+}
+#: Metres per unit of ``T``.
+UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+#: A baseline this long in metres is taken as a file in another unit.
+MAX_BASELINE_M = 10.0
+
+
+@dataclass(frozen=True, eq=False)
+class StereoRig:
+    """Two calibrated cameras: intrinsics ``K1``/``K2`` (3x3, px), distortion ``D1``/``D2``
+    (OpenCV's k1, k2, p1, p2[, k3...]), the second camera's rotation ``R`` (3x3) and translation
+    ``T`` (3, metres) from the first camera's frame, and the image size (width, height) px."""
+
+    K1: np.ndarray
+    D1: np.ndarray
+    K2: np.ndarray
+    D2: np.ndarray
+    R: np.ndarray
+    T: np.ndarray
+    width: int
+    height: int
+    _maps: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        for name, shape in (("K1", (3, 3)), ("K2", (3, 3)), ("R", (3, 3)), ("T", (3,))):
+            value = getattr(self, name)
+            if value.shape != shape or not np.all(np.isfinite(value)):
+                raise CalibrationError(f"rig {name} must be {'x'.join(map(str, shape))} finite numbers, got shape "
+                                       f"{'x'.join(map(str, value.shape))}")
+        for name in ("D1", "D2"):
+            if getattr(self, name).size not in (0, 4, 5, 8, 12, 14):
+                raise CalibrationError(f"rig {name} must have 4, 5, 8, 12 or 14 coefficients, got "
+                                       f"{getattr(self, name).size}")
+        if not np.allclose(self.R @ self.R.T, np.eye(3), atol=1e-3):
+            raise CalibrationError("rig R is not a rotation matrix")
+        if self.width < 1 or self.height < 1:
+            raise CalibrationError(f"rig image size must be positive, got {self.width}x{self.height}")
+        baseline = float(np.linalg.norm(self.T))
+        if not 0 < baseline <= MAX_BASELINE_M:
+            raise CalibrationError(f"rig baseline |T| is {baseline:g}: give T in metres (for a file in mm, "
+                                   "unit='mm' / --rectify-unit mm)")
+
+    @classmethod
+    def from_files(cls, *paths: str | os.PathLike[str], unit: str = "m") -> StereoRig:
+        """A rig from OpenCV FileStorage files (YAML, XML or JSON), their entries merged: ``K1``
+        (or ``M1``, ``cameraMatrix1``), ``D1``, ``K2``, ``D2``, ``R``, ``T`` (in ``unit``: m, cm
+        or mm), and the size as ``image_width``/``image_height`` or ``image_size``/``imageSize``
+        ([width, height]). OpenCV's stereo_calib sample writes intrinsics.yml and extrinsics.yml:
+        give both."""
+        if unit not in UNITS:
+            raise CalibrationError(f"rig unit must be one of {', '.join(UNITS)}, got {unit!r}")
+        if not paths:
+            raise CalibrationError("a rig needs at least one calibration file")
+        entries: dict[str, np.ndarray] = {}
+        for path in paths:
+            entries.update(_read_filestorage(Path(path)))
+        names = ", ".join(str(p) for p in paths)
+        found = {}
+        for key, aliases in KEYS.items():
+            name = next((a for a in aliases if a in entries), None)
+            if name is not None:
+                found[key] = entries[name].astype(np.float64).reshape(-1)
+            elif key in ("D1", "D2"):
+                found[key] = np.zeros(0)  # no distortion
+            else:
+                raise CalibrationError(f"{names}: the rig calibration has no {' or '.join(aliases)}")
+        square = {k: v.reshape(3, 3) if v.size == 9 else v for k, v in found.items() if k in ("K1", "K2", "R")}
+        size = _image_size(entries, names)
+        try:
+            return cls(square["K1"], found["D1"], square["K2"], found["D2"], square["R"], found["T"] * UNITS[unit],
+                       *size)
+        except CalibrationError as exc:
+            raise CalibrationError(f"{names}: {exc}") from None
+
+    def __getstate__(self) -> dict:  # the remap tables are rebuilt where the rig is used (a Ray worker)
+        state = dict(self.__dict__)
+        state["_maps"] = {}
+        return state
+
+    def _rectify_geometry(self) -> dict:
+        if not self._maps:
+            import cv2
+
+            size = (self.width, self.height)
+            d1, d2 = (d if d.size else None for d in (self.D1, self.D2))  # none: no distortion
+            r1, r2, p1, p2, _, _, _ = cv2.stereoRectify(self.K1, d1, self.K2, d2, size, self.R, self.T.reshape(3, 1),
+                                                         flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
+            if abs(p2[1, 3]) > abs(p2[0, 3]):
+                raise CalibrationError("the rig's cameras are above one another: only side-by-side rigs are matched")
+            if p2[0, 3] >= 0:
+                raise CalibrationError("the rig's second camera is left of the first: give the left camera as "
+                                       "camera 1 (swap LEFT and RIGHT and the cameras of the calibration)")
+            self._maps.update(
+                left=cv2.initUndistortRectifyMap(self.K1, d1, r1, p1, size, cv2.CV_16SC2),
+                right=cv2.initUndistortRectifyMap(self.K2, d2, r2, p2, size, cv2.CV_16SC2),
+                calibration=Calibration(float(p1[0, 0]), float(p1[0, 2]), float(p1[1, 2]),
+                                        float(-p2[0, 3] / p2[0, 0]), float(p2[0, 2] - p1[0, 2]),
+                                        self.width, self.height))
+        return self._maps
+
+    @property
+    def calibration(self) -> Calibration:
+        """The rectified left view's calibration: focal length and principal point px, baseline m."""
+        return self._rectify_geometry()["calibration"]
+
+    def rectify(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(H, W[, C]) images of the two cameras, any dtype OpenCV remaps -> the rectified views,
+        same size and dtype (bilinear). CalibrationError if the images are not the rig's size."""
+        import cv2
+
+        for name, img in (("left", left), ("right", right)):
+            if img.shape[:2] != (self.height, self.width):
+                raise CalibrationError(f"the rig is calibrated for {self.width}x{self.height} images, the {name} image "
+                                       f"is {img.shape[1]}x{img.shape[0]}")
+        maps = self._rectify_geometry()
+        return tuple(cv2.remap(img, *maps[side], interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+                     for img, side in ((left, "left"), (right, "right")))
+
+
+def _read_filestorage(path: Path) -> dict[str, np.ndarray]:
+    """{top-level name: array} of an OpenCV FileStorage file (numbers, lists, nested lists and
+    ``!!opencv-matrix`` entries; others are left out)."""
+    import cv2
+
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CalibrationError(f"cannot read rig calibration {path}: {getattr(exc, 'strerror', None) or exc}") from None
+    if not text.strip():
+        raise CalibrationError(f"rig calibration {path} is empty")
+    try:
+        storage = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
+        root = storage.root()
+        entries = {}
+        for key in root.keys():
+            value = _node_array(root.getNode(key))
+            if value is not None:
+                entries[key] = value
+    except (cv2.error, SystemError):
+        raise CalibrationError(f"rig calibration {path} is not an OpenCV YAML, XML or JSON file") from None
+    return entries
+
+
+def _node_array(node) -> np.ndarray | None:
+    if node.isReal() or node.isInt():
+        return np.array([node.real()])
+    if node.isSeq():
+        parts = [_node_array(node.at(i)) for i in range(node.size())]
+        return None if any(p is None for p in parts) else np.concatenate(parts) if parts else np.zeros(0)
+    if node.isMap():
+        mat = node.mat()
+        return None if mat is None else np.asarray(mat, dtype=np.float64)
+    return None
+
+
+def _image_size(entries: dict[str, np.ndarray], names: str) -> tuple[int, int]:
+    for key in ("image_size", "imageSize", "size"):
+        if key in entries and entries[key].size == 2:
+            return int(entries[key][0]), int(entries[key][1])
+    if "image_width" in entries and "image_height" in entries:
+        return int(entries["image_width"][0]), int(entries["image_height"][0])
+    raise CalibrationError(f"{names}: no image size (image_width and image_height, or image_size [width, height]) "
+                           "in the rig calibration")

@@ -1,0 +1,228 @@
+"""Rectification of an unrectified pair from an OpenCV stereo calibration (``--rectify``)."""
+
+from __future__ import annotations
+
+import pickle
+
+import cv2
+import numpy as np
+import pytest
+
+from icvp_infer import StereoMatcher
+from icvp_infer import io as sio
+from icvp_infer.geometry import CalibrationError
+from icvp_infer.rectification import StereoRig
+
+from .conftest import LEFT, RIGHT, read_rgb, write_rgb
+from .conftest import invoke_infer as invoke
+
+HEIGHT, WIDTH = 96, 144  # the fixture pair's size
+
+
+def make_rig(t=(-0.12, 0.003, 0.002), width=WIDTH, height=HEIGHT) -> StereoRig:
+    """Two slightly different cameras, the second 12 cm to the right, turned by about 1 degree,
+    with radial distortion."""
+    k1 = np.array([[150.0, 0, 72], [0, 150, 48], [0, 0, 1]])
+    k2 = np.array([[152.0, 0, 70], [0, 151, 49], [0, 0, 1]])
+    rotation = cv2.Rodrigues(np.array([0.01, -0.015, 0.005]))[0]
+    return StereoRig(k1, np.array([-0.05, 0.01, 0, 0, 0]), k2, np.array([-0.03, 0.0, 0, 0, 0]), rotation,
+                     np.array(t, float), width, height)
+
+
+def unrectify(rig: StereoRig, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """What the rig's two cameras saw, given its rectified views: each raw pixel samples the
+    rectified view where undistorting and rotating it lands."""
+    r1, r2, p1, p2, *_ = cv2.stereoRectify(rig.K1, rig.D1, rig.K2, rig.D2, (rig.width, rig.height), rig.R,
+                                           rig.T.reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
+    grid = np.stack(np.meshgrid(np.arange(rig.width), np.arange(rig.height)), -1).reshape(-1, 1, 2).astype(float)
+    out = []
+    for img, k, d, r, p in ((left, rig.K1, rig.D1, r1, p1), (right, rig.K2, rig.D2, r2, p2)):
+        where = cv2.undistortPoints(grid, k, d, R=r, P=p).reshape(rig.height, rig.width, 2).astype(np.float32)
+        out.append(cv2.remap(img, where[..., 0], where[..., 1], cv2.INTER_LINEAR))
+    return out[0], out[1]
+
+
+def write_rig(path, rig: StereoRig, t_scale: float = 1.0) -> None:
+    """The rig as OpenCV FileStorage (format by suffix), T multiplied by ``t_scale``."""
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    for key in ("K1", "D1", "K2", "D2", "R"):
+        fs.write(key, getattr(rig, key))
+    fs.write("T", rig.T.reshape(3, 1) * t_scale)
+    fs.write("image_width", rig.width)
+    fs.write("image_height", rig.height)
+    fs.release()
+
+
+def inner(a: np.ndarray, margin: int = 12) -> np.ndarray:
+    return a[margin:-margin, margin:-margin]
+
+
+def test_rectify_undoes_the_cameras_rotation_and_distortion():
+    rig = make_rig()
+    left, right = read_rgb(LEFT).astype(np.float32), read_rgb(RIGHT).astype(np.float32)
+    raw_left, raw_right = unrectify(rig, left, right)
+    back_left, back_right = rig.rectify(raw_left, raw_right)
+    assert back_left.shape == left.shape and back_left.dtype == left.dtype
+    def smooth(img):  # the fixture's texture is pixel-fine, and two bilinear resamplings blur it
+        return inner(cv2.GaussianBlur(img, (0, 0), 1.0))
+
+    for back, original, raw in ((back_left, left, raw_left), (back_right, right, raw_right)):
+        error = np.abs(smooth(back) - smooth(original)).mean()
+        assert error < 0.1 * smooth(original).std()
+        assert error < 0.25 * np.abs(smooth(raw) - smooth(original)).mean()
+    calib = rig.calibration
+    assert calib.baseline == pytest.approx(np.linalg.norm(rig.T), rel=1e-6)
+    assert calib.doffs == pytest.approx(0.0, abs=1e-6)  # zero disparity at infinity
+    assert (calib.width, calib.height) == (WIDTH, HEIGHT) and calib.focal > 0
+
+
+def test_rig_files_in_every_opencv_format_and_split_files_agree(tmp_path):
+    rig = make_rig()
+    loaded = []
+    for suffix in ("yml", "xml", "json"):
+        write_rig(tmp_path / f"rig.{suffix}", rig)
+        loaded.append(StereoRig.from_files(tmp_path / f"rig.{suffix}"))
+    # OpenCV's stereo_calib sample: intrinsics (M1, D1, M2, D2) and extrinsics (R, T) apart
+    fs = cv2.FileStorage(str(tmp_path / "intrinsics.yml"), cv2.FILE_STORAGE_WRITE)
+    for key, value in (("M1", rig.K1), ("D1", rig.D1), ("M2", rig.K2), ("D2", rig.D2)):
+        fs.write(key, value)
+    fs.write("image_size", np.array([WIDTH, HEIGHT], float))
+    fs.release()
+    fs = cv2.FileStorage(str(tmp_path / "extrinsics.yml"), cv2.FILE_STORAGE_WRITE)
+    fs.write("R", rig.R)
+    fs.write("T", rig.T.reshape(3, 1))
+    fs.release()
+    loaded.append(StereoRig.from_files(tmp_path / "intrinsics.yml", tmp_path / "extrinsics.yml"))
+    (tmp_path / "plain.yaml").write_text(  # plain YAML lists, no OpenCV header
+        f"K1: {rig.K1.ravel().tolist()}\nD1: {rig.D1.tolist()}\nK2: {rig.K2.ravel().tolist()}\n"
+        f"D2: {rig.D2.tolist()}\nR: {rig.R.ravel().tolist()}\nT: {rig.T.tolist()}\nimage_size: [{WIDTH}, {HEIGHT}]\n")
+    loaded.append(StereoRig.from_files(tmp_path / "plain.yaml"))
+    for other in loaded:
+        for key in ("K1", "D1", "K2", "D2", "R", "T"):
+            assert np.allclose(getattr(other, key), getattr(rig, key), atol=1e-12), key
+        assert (other.width, other.height) == (WIDTH, HEIGHT)
+    write_rig(tmp_path / "mm.yml", rig, t_scale=1000)
+    assert np.allclose(StereoRig.from_files(tmp_path / "mm.yml", unit="mm").T, rig.T)
+    with pytest.raises(CalibrationError, match=r"mm.yml: rig baseline \|T\| is 120.*--rectify-unit mm"):
+        StereoRig.from_files(tmp_path / "mm.yml")
+
+
+def test_a_rig_without_distortion_rectifies_with_none():
+    rig = make_rig()
+    plain = StereoRig(rig.K1, np.zeros(0), rig.K2, np.zeros(0), rig.R, rig.T, WIDTH, HEIGHT)
+    left = read_rgb(LEFT)
+    out_left, _ = plain.rectify(left, left)
+    assert out_left.dtype == np.uint8 and out_left.shape == left.shape
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(t=(-120.0, 3.0, 2.0)), "give T in metres"),
+    (dict(t=(0.12, 0.0, 0.0)), "second camera is left of the first"),
+    (dict(t=(0.0, -0.12, 0.0)), "above one another"),
+])
+def test_rigs_that_cannot_be_matched_are_refused(change, message):
+    with pytest.raises(CalibrationError, match=message):
+        make_rig(**change).rectify(*[np.zeros((HEIGHT, WIDTH), np.uint8)] * 2)
+
+
+@pytest.mark.parametrize("content, message", [
+    (None, "cannot read rig calibration"),
+    ("", "is empty"),
+    ("not: [a valid\n", "not an OpenCV YAML, XML or JSON file"),
+    ("K1: [1, 0, 0, 0, 1, 0, 0, 0, 1]\nimage_size: [144, 96]\n", "has no K2 or M2"),
+    ("K1: [1, 0, 0]\nK2: [1, 0, 0, 0, 1, 0, 0, 0, 1]\nR: [1, 0, 0, 0, 1, 0, 0, 0, 1]\nT: [-0.1, 0, 0]\n"
+     "image_size: [144, 96]\n", "K1 must be 3x3"),
+    ("K1: [1, 0, 0, 0, 1, 0, 0, 0, 1]\nK2: [1, 0, 0, 0, 1, 0, 0, 0, 1]\nR: [2, 0, 0, 0, 1, 0, 0, 0, 1]\n"
+     "T: [-0.1, 0, 0]\nimage_size: [144, 96]\n", "not a rotation"),
+    ("K1: [1, 0, 0, 0, 1, 0, 0, 0, 1]\nK2: [1, 0, 0, 0, 1, 0, 0, 0, 1]\nR: [1, 0, 0, 0, 1, 0, 0, 0, 1]\n"
+     "T: [-0.1, 0, 0]\n", "no image size"),
+])
+def test_bad_rig_files_say_what_is_wrong(tmp_path, content, message):
+    path = tmp_path / "rig.yml"
+    if content is not None:
+        path.write_text(content)
+    with pytest.raises(CalibrationError, match=message):
+        StereoRig.from_files(path)
+
+
+def test_images_of_another_size_are_refused():
+    with pytest.raises(CalibrationError, match=r"calibrated for 144x96 images, the left image is 100x96"):
+        make_rig().rectify(np.zeros((96, 100, 3), np.uint8), np.zeros((96, 144, 3), np.uint8))
+
+
+def test_a_pickled_rig_carries_no_tables_and_rectifies_the_same():
+    rig = make_rig()
+    left = read_rgb(LEFT)
+    expected = rig.rectify(left, left)[0]
+    copy = pickle.loads(pickle.dumps(rig))  # as a Ray worker receives it
+    assert copy._maps == {}
+    assert np.array_equal(copy.rectify(left, left)[0], expected)
+
+
+def test_cli_rectifies_before_matching_and_uses_the_rectified_calibration(tmp_path, model):
+    rig = make_rig()
+    write_rig(tmp_path / "rig.yml", rig)
+    rectified = read_rgb(LEFT), read_rgb(RIGHT)
+    raw = unrectify(rig, *rectified)
+    raw_paths = write_rgb(tmp_path / "raw_left.png", raw[0]), write_rgb(tmp_path / "raw_right.png", raw[1])
+    r = invoke(*raw_paths, "-o", tmp_path / "d.pfm", "--model", model, "--rectify", tmp_path / "rig.yml",
+               "--depth", tmp_path / "z.npy", "--ply", tmp_path / "p.ply")
+    assert r.exit_code == 0, r.output
+    disparity = sio.read_pfm(tmp_path / "d.pfm")
+    matcher = StereoMatcher(model, providers=["openvino"])
+    # exactly the network's disparity of the rectified views
+    assert np.array_equal(disparity, matcher.predict(*rig.rectify(*(sio.decode_image(p) for p in raw_paths))))
+    # which is the disparity of the pair before it was unrectified, up to the two resamplings
+    truth = matcher.predict(*rectified)
+    assert np.median(np.abs(inner(disparity) - inner(truth))) < 0.5
+    unrectified = matcher.predict(*raw)
+    assert np.median(np.abs(inner(unrectified) - inner(truth))) > 2 * np.median(np.abs(inner(disparity) - inner(truth)))
+    assert np.allclose(np.load(tmp_path / "z.npy"), rig.calibration.depth(disparity))
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--calib", "CALIB"], "--rectify calibrates the rectified views"),
+    (["--focal", "100", "--baseline", "0.1"], "--rectify calibrates the rectified views"),
+    (["--rectify-unit", "inch"], "--rectify-unit must be one of m, cm, mm"),
+])
+def test_rectify_option_conflicts_are_usage_errors(tmp_path, model, extra, message):
+    write_rig(tmp_path / "rig.yml", make_rig())
+    (tmp_path / "calib.txt").write_text("cam0=[100 0 72; 0 100 48; 0 0 1]\nbaseline=100\n")
+    extra = [str(tmp_path / "calib.txt") if a == "CALIB" else a for a in extra]
+    r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, "--rectify", tmp_path / "rig.yml",
+               "--depth", tmp_path / "z.npy", *extra)
+    assert r.exit_code == 2, r.output
+    assert message in r.output and "Traceback" not in r.output
+    assert not (tmp_path / "d.pfm").exists()
+
+
+def test_rectify_unit_alone_and_a_rig_of_another_size_write_nothing(tmp_path, model):
+    r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, "--rectify-unit", "mm")
+    assert r.exit_code == 2 and "give --rectify too" in r.output
+    write_rig(tmp_path / "rig.yml", make_rig(width=160, height=120))
+    r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, "--rectify", tmp_path / "rig.yml")
+    assert r.exit_code == 1, r.output
+    assert "calibrated for 160x120 images, the left image is 144x96" in r.output
+    assert len(r.output.strip().splitlines()) == 1
+    assert not (tmp_path / "d.pfm").exists()
+
+
+def test_a_batch_rectifies_every_pair(tmp_path, model):
+    rig = make_rig()
+    write_rig(tmp_path / "rig.yml", rig)
+    raw = unrectify(rig, read_rgb(LEFT), read_rgb(RIGHT))
+    for side, img in zip(("L", "R"), raw):
+        (tmp_path / side).mkdir()
+        for name in ("a.png", "b.png"):
+            write_rgb(tmp_path / side / name, img)
+    write_rgb(tmp_path / "L" / "c.png", read_rgb(LEFT)[:, :100])  # another size: fails by name
+    write_rgb(tmp_path / "R" / "c.png", read_rgb(RIGHT)[:, :100])
+    r = invoke(tmp_path / "L", tmp_path / "R", "-o", tmp_path / "out", "--model", model, "--rectify",
+               tmp_path / "rig.yml")
+    assert r.exit_code == 1, r.output
+    assert "c.png: the rig is calibrated for 144x96 images" in r.output
+    a, b = sio.read_pfm(tmp_path / "out" / "a.pfm"), sio.read_pfm(tmp_path / "out" / "b.pfm")
+    matcher = StereoMatcher(model, providers=["openvino"])
+    assert np.array_equal(a, b)
+    assert np.array_equal(a, matcher.predict(*rig.rectify(*(sio.decode_image(tmp_path / s / "a.png") for s in "LR"))))
+    assert not (tmp_path / "out" / "c.pfm").exists()

@@ -98,11 +98,15 @@ def main(
         help="Plain calibration: principal point y (px, default centre).")]
     = None,
     rectify: Annotated[list[Path] | None, typer.Option(
-        metavar="FILE", help="Rectify each pair first with this OpenCV stereo calibration (YAML/XML/JSON with K1, D1, K2, D2, R, T and "
+        metavar="FILE",
+        help="Rectify each pair first with this OpenCV stereo calibration (YAML/XML/JSON with K1, D1, K2, D2, R, T and "
              "the image size; given twice for stereo_calib's intrinsics.yml and extrinsics.yml). Every output is then "
              "of the rectified left view, and --depth/--ply use its calibration.")] = None,
     rectify_unit: Annotated[str | None, typer.Option(metavar="m|cm|mm", help="Unit of --rectify's T (default m).")]
     = None,
+    rectified: Annotated[Path | None, typer.Option(
+        help="Write the rectified left view, which every output is of (.png/.tif 8 or 16-bit as the input, .jpg; "
+             "a folder for a batch).")] = None,
     depth: Annotated[Path | None, typer.Option(
         help="Write depth: .pfm/.npy metres, .png uint16 millimetres (0 = invalid); a folder for a batch.")]
     = None,
@@ -173,6 +177,8 @@ def main(
                                                cx=cx, cy=cy)
         if each and calibration is not None:
             raise UsageError("give --calib or plain values, not both")
+        if rectified is not None and rig is None:
+            raise UsageError("--rectified is the view --rectify makes: give --rectify too")
         if rig is not None and (each or calibration is not None):
             raise UsageError("--rectify calibrates the rectified views: give no --calib or plain values with it")
         if (depth or ply) and calibration is None and not each and rig is None:
@@ -209,7 +215,7 @@ def main(
                 raise UsageError("--report is for a batch (folders or globs); one pair's outcome is its exit code")
             check_output_suffix(report_path, (".json",), "report")
             check_output_file(report_path)
-        jobs, problems = plan(left, right, Outputs(output, mask, color, depth, ply, confidence), fmt,
+        jobs, problems = plan(left, right, Outputs(output, mask, color, depth, ply, confidence, rectified), fmt,
                               calibrations=each,
                               make_folders=False)  # made once the model has loaded
         if part is not None:

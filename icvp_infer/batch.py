@@ -19,11 +19,13 @@ from .geometry import DEPTH_FORMATS, Calibration, CalibrationError, write_depth,
 from .io import (
     CONFIDENCE_FORMATS,
     DISPARITY_FORMATS,
+    IMAGE_FORMATS,
     decode_image,
     to_rgb_float,
     write_color,
     write_confidence,
     write_disparity,
+    write_image,
     write_mask,
 )
 from .pairing import (
@@ -50,6 +52,7 @@ class Outputs:
     depth: Path | None = None
     ply: Path | None = None
     confidence: Path | None = None
+    rectified: Path | None = None  # the rectified left view (PairOptions.rectification)
 
     def __post_init__(self) -> None:  # str and other path-likes are taken too
         if self.disparity is None:
@@ -60,19 +63,19 @@ class Outputs:
                 object.__setattr__(self, kind, Path(value))
 
     def paths(self) -> list[Path]:
-        return [p for p in (self.disparity, self.mask, self.color, self.depth, self.ply, self.confidence)
-                if p is not None]
+        return [p for p in (getattr(self, kind) for kind in OUTPUT_KINDS) if p is not None]
 
 
 #: Extensions of each kind of output ("what" in error messages, allowed suffixes).
 OUTPUT_KINDS = {"disparity": ("output", DISPARITY_FORMATS), "mask": ("mask", (".png",)),
                 "color": ("colour view", (".png", ".jpg", ".jpeg")), "depth": ("depth", DEPTH_FORMATS),
-                "ply": ("point cloud", (".ply",)), "confidence": ("confidence", CONFIDENCE_FORMATS)}
+                "ply": ("point cloud", (".ply",)), "confidence": ("confidence", CONFIDENCE_FORMATS),
+                "rectified": ("rectified left view", IMAGE_FORMATS)}
 #: The disparity's format in an output folder without --format.
 DEFAULT_FORMAT = "pfm"
 #: The file each kind of output gets in a batch folder, by pair name ("{fmt}": --format).
 BATCH_NAMES = {"disparity": "{name}.{fmt}", "mask": "{name}.png", "color": "{name}.png", "depth": "{name}.pfm",
-               "ply": "{name}.ply", "confidence": "{name}.pfm"}
+               "ply": "{name}.ply", "confidence": "{name}.pfm", "rectified": "{name}.png"}
 
 
 @dataclass(frozen=True)
@@ -409,8 +412,10 @@ def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions) -> floa
     """Read, match and write one pair (each file atomically); returns the matching seconds."""
     if job.outputs.confidence is not None:
         matcher.check_confidence("a confidence file")
-    left, right = decode_image(job.pair.left), decode_image(job.pair.right)  # match checks sizes, then converts
     rig = options.rectification
+    if job.outputs.rectified is not None and rig is None:
+        raise UsageError("a rectified view needs a rig to rectify with (PairOptions.rectification)")
+    left, right = decode_image(job.pair.left), decode_image(job.pair.right)  # match checks sizes, then converts
     if rig is not None:
         left, right = rig.rectify(left, right)
     calibration = rig.calibration if rig is not None else job.calibration or options.calibration
@@ -432,6 +437,8 @@ def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions) -> floa
         write_ply(out.ply, *calibration.points(pred.disparity, to_rgb_float(left), options.max_depth))
     if out.confidence is not None:
         write_confidence(out.confidence, pred.confidence)
+    if out.rectified is not None:
+        write_image(out.rectified, left)
     return seconds
 
 

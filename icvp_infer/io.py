@@ -353,6 +353,27 @@ def write_color(path: str | os.PathLike[str], disp: np.ndarray, vmin: float, vma
     write_encoded(path, colorize(disp, vmin, vmax), suffix)
 
 
+#: Extensions of a written image (the rectified left view).
+IMAGE_FORMATS = (".png", ".tif", ".tiff", ".jpg", ".jpeg")
+
+
+def write_image(path: str | os.PathLike[str], image: np.ndarray) -> None:
+    """An image as ``decode_image`` gives it ((H, W) grey or (H, W, 3) RGB), atomically: uint8
+    and uint16 as they are (16-bit in PNG and TIFF, 8-bit in JPEG), other types as 8-bit of
+    ``to_rgb_float``'s 0..255."""
+    import cv2
+
+    suffix = Path(path).suffix.lower()
+    if suffix not in IMAGE_FORMATS:
+        raise ImageError(f"image must be {', '.join(IMAGE_FORMATS)}: {path}")
+    img = np.asarray(image)
+    if img.dtype not in (np.uint8, np.uint16):
+        img = np.clip(np.round(to_rgb_float(img)), 0, 255).astype(np.uint8)
+    if img.dtype == np.uint16 and suffix in (".jpg", ".jpeg"):
+        img = ((img.astype(np.uint32) + 128) // 257).astype(np.uint8)
+    write_encoded(path, cv2.cvtColor(img, cv2.COLOR_RGB2BGR) if img.ndim == 3 else img, suffix)
+
+
 def write_mask(path: str | os.PathLike[str], valid: np.ndarray) -> None:
     """8-bit PNG, 255 = valid, 0 = invalid."""
     if Path(path).suffix.lower() != ".png":

@@ -47,7 +47,7 @@ class StereoRig:
     T: np.ndarray
     width: int
     height: int
-    _maps: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         for name, shape in (("K1", (3, 3)), ("K2", (3, 3)), ("R", (3, 3)), ("T", (3,))):
@@ -67,6 +67,7 @@ class StereoRig:
         if not 0 < baseline <= MAX_BASELINE_M:
             raise CalibrationError(f"rig baseline |T| is {baseline:g}: give T in metres (for a file in mm, "
                                    "unit='mm' / --rectify-unit mm)")
+        self._rectified()  # a rig the network cannot match fails here, before any image
 
     @classmethod
     def from_files(cls, *paths: str | os.PathLike[str], unit: str = "m") -> StereoRig:
@@ -102,34 +103,47 @@ class StereoRig:
 
     def __getstate__(self) -> dict:  # the remap tables are rebuilt where the rig is used (a Ray worker)
         state = dict(self.__dict__)
-        state["_maps"] = {}
+        state["_cache"] = {k: v for k, v in self._cache.items() if k not in ("left", "right")}
         return state
 
-    def _rectify_geometry(self) -> dict:
-        if not self._maps:
+    def _rectified(self) -> dict:
+        """cv2.stereoRectify's rotations R1, R2 and projections P1, P2, and the rectified
+        left view's ``calibration``; CalibrationError for a rig this network cannot match."""
+        if "P1" not in self._cache:
             import cv2
 
-            size = (self.width, self.height)
-            d1, d2 = (d if d.size else None for d in (self.D1, self.D2))  # none: no distortion
-            r1, r2, p1, p2, _, _, _ = cv2.stereoRectify(self.K1, d1, self.K2, d2, size, self.R, self.T.reshape(3, 1),
+            r1, r2, p1, p2, _, _, _ = cv2.stereoRectify(self.K1, self._distortion(1), self.K2, self._distortion(2),
+                                                         (self.width, self.height), self.R, self.T.reshape(3, 1),
                                                          flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
             if abs(p2[1, 3]) > abs(p2[0, 3]):
                 raise CalibrationError("the rig's cameras are above one another: only side-by-side rigs are matched")
             if p2[0, 3] >= 0:
                 raise CalibrationError("the rig's second camera is left of the first: give the left camera as "
                                        "camera 1 (swap LEFT and RIGHT and the cameras of the calibration)")
-            self._maps.update(
-                left=cv2.initUndistortRectifyMap(self.K1, d1, r1, p1, size, cv2.CV_16SC2),
-                right=cv2.initUndistortRectifyMap(self.K2, d2, r2, p2, size, cv2.CV_16SC2),
-                calibration=Calibration(float(p1[0, 0]), float(p1[0, 2]), float(p1[1, 2]),
-                                        float(-p2[0, 3] / p2[0, 0]), float(p2[0, 2] - p1[0, 2]),
-                                        self.width, self.height))
-        return self._maps
+            calibration = Calibration(float(p1[0, 0]), float(p1[0, 2]), float(p1[1, 2]), float(-p2[0, 3] / p2[0, 0]),
+                                      float(p2[0, 2] - p1[0, 2]), self.width, self.height)
+            self._cache.update(R1=r1, R2=r2, P1=p1, P2=p2, calibration=calibration)
+        return self._cache
+
+    def _distortion(self, camera: int) -> np.ndarray | None:
+        d = self.D1 if camera == 1 else self.D2
+        return d if d.size else None  # OpenCV's "no distortion"
+
+    def _tables(self) -> dict:
+        """The remap tables (fixed point) of each camera, made on first use."""
+        if "left" not in self._cache:
+            import cv2
+
+            geometry, size = self._rectified(), (self.width, self.height)
+            for side, camera, k in (("left", 1, self.K1), ("right", 2, self.K2)):
+                self._cache[side] = cv2.initUndistortRectifyMap(k, self._distortion(camera), geometry[f"R{camera}"],
+                                                                geometry[f"P{camera}"], size, cv2.CV_16SC2)
+        return self._cache
 
     @property
     def calibration(self) -> Calibration:
         """The rectified left view's calibration: focal length and principal point px, baseline m."""
-        return self._rectify_geometry()["calibration"]
+        return self._rectified()["calibration"]
 
     def rectify(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(H, W[, C]) images of the two cameras, any dtype OpenCV remaps -> the rectified views,
@@ -140,7 +154,7 @@ class StereoRig:
             if img.shape[:2] != (self.height, self.width):
                 raise CalibrationError(f"the rig is calibrated for {self.width}x{self.height} images, the {name} image "
                                        f"is {img.shape[1]}x{img.shape[0]}")
-        maps = self._rectify_geometry()
+        maps = self._tables()
         return tuple(cv2.remap(img, *maps[side], interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
                      for img, side in ((left, "left"), (right, "right")))
 

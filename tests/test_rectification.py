@@ -120,9 +120,9 @@ def test_a_rig_without_distortion_rectifies_with_none():
     (dict(t=(0.12, 0.0, 0.0)), "second camera is left of the first"),
     (dict(t=(0.0, -0.12, 0.0)), "above one another"),
 ])
-def test_rigs_that_cannot_be_matched_are_refused(change, message):
+def test_rigs_that_cannot_be_matched_are_refused_before_any_image(change, message):
     with pytest.raises(CalibrationError, match=message):
-        make_rig(**change).rectify(*[np.zeros((HEIGHT, WIDTH), np.uint8)] * 2)
+        make_rig(**change)
 
 
 @pytest.mark.parametrize("content, message", [
@@ -154,8 +154,9 @@ def test_a_pickled_rig_carries_no_tables_and_rectifies_the_same():
     rig = make_rig()
     left = read_rgb(LEFT)
     expected = rig.rectify(left, left)[0]
+    assert "left" in rig._cache
     copy = pickle.loads(pickle.dumps(rig))  # as a Ray worker receives it
-    assert copy._maps == {}
+    assert "left" not in copy._cache and "right" not in copy._cache
     assert np.array_equal(copy.rectify(left, left)[0], expected)
 
 
@@ -180,6 +181,32 @@ def test_cli_rectifies_before_matching_and_uses_the_rectified_calibration(tmp_pa
     assert np.allclose(np.load(tmp_path / "z.npy"), rig.calibration.depth(disparity))
 
 
+def test_cli_writes_the_rectified_view_the_outputs_are_of(tmp_path, model):
+    rig = make_rig()
+    write_rig(tmp_path / "rig.yml", rig)
+    raw = unrectify(rig, read_rgb(LEFT), read_rgb(RIGHT))
+    raw16 = [(img.astype(np.uint16) * 257 + 100) for img in raw]  # a 16-bit camera
+    paths = []
+    for side, img in zip(("left", "right"), raw16):
+        cv2.imwrite(str(tmp_path / f"{side}.png"), img[:, :, ::-1])
+        paths.append(tmp_path / f"{side}.png")
+    r = invoke(*paths, "-o", tmp_path / "d.pfm", "--model", model, "--rectify", tmp_path / "rig.yml",
+               "--rectified", tmp_path / "view.png", "--ply", tmp_path / "p.ply")
+    assert r.exit_code == 0, r.output
+    view = sio.decode_image(tmp_path / "view.png")
+    expected = rig.rectify(*(sio.decode_image(p) for p in paths))[0]
+    assert view.dtype == np.uint16 and np.array_equal(view, expected)
+    from icvp_infer.geometry import read_ply
+
+    _, colours = read_ply(tmp_path / "p.ply")  # the points are coloured from the rectified view
+    finite = np.isfinite(sio.read_pfm(tmp_path / "d.pfm"))
+    assert len(colours) == finite.sum() and np.abs(colours - expected[finite] / 257).max() < 1
+    r = invoke(*paths, "-o", tmp_path / "d.pfm", "--model", model, "--rectify", tmp_path / "rig.yml",
+               "--rectified", tmp_path / "view.jpg")
+    assert r.exit_code == 0, r.output
+    assert cv2.imread(str(tmp_path / "view.jpg")).shape == (HEIGHT, WIDTH, 3)
+
+
 @pytest.mark.parametrize("extra, message", [
     (["--calib", "CALIB"], "--rectify calibrates the rectified views"),
     (["--focal", "100", "--baseline", "0.1"], "--rectify calibrates the rectified views"),
@@ -199,6 +226,10 @@ def test_rectify_option_conflicts_are_usage_errors(tmp_path, model, extra, messa
 def test_rectify_unit_alone_and_a_rig_of_another_size_write_nothing(tmp_path, model):
     r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, "--rectify-unit", "mm")
     assert r.exit_code == 2 and "give --rectify too" in r.output
+    r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, "--rectified", tmp_path / "v.png")
+    assert r.exit_code == 2 and "--rectified is the view --rectify makes" in r.output
+    r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, "--rectify", tmp_path / "gone.yml")
+    assert r.exit_code == 1 and "cannot read rig calibration" in r.output
     write_rig(tmp_path / "rig.yml", make_rig(width=160, height=120))
     r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, "--rectify", tmp_path / "rig.yml")
     assert r.exit_code == 1, r.output
@@ -218,7 +249,7 @@ def test_a_batch_rectifies_every_pair(tmp_path, model):
     write_rgb(tmp_path / "L" / "c.png", read_rgb(LEFT)[:, :100])  # another size: fails by name
     write_rgb(tmp_path / "R" / "c.png", read_rgb(RIGHT)[:, :100])
     r = invoke(tmp_path / "L", tmp_path / "R", "-o", tmp_path / "out", "--model", model, "--rectify",
-               tmp_path / "rig.yml")
+               tmp_path / "rig.yml", "--rectified", tmp_path / "views")
     assert r.exit_code == 1, r.output
     assert "c.png: the rig is calibrated for 144x96 images" in r.output
     a, b = sio.read_pfm(tmp_path / "out" / "a.pfm"), sio.read_pfm(tmp_path / "out" / "b.pfm")
@@ -226,3 +257,4 @@ def test_a_batch_rectifies_every_pair(tmp_path, model):
     assert np.array_equal(a, b)
     assert np.array_equal(a, matcher.predict(*rig.rectify(*(sio.decode_image(tmp_path / s / "a.png") for s in "LR"))))
     assert not (tmp_path / "out" / "c.pfm").exists()
+    assert sorted(p.name for p in (tmp_path / "views").iterdir()) == ["a.png", "b.png"]

@@ -64,7 +64,9 @@ class StereoRig:
         if self.width < 1 or self.height < 1:
             raise CalibrationError(f"rig image size must be positive, got {self.width}x{self.height}")
         baseline = float(np.linalg.norm(self.T))
-        if not 0 < baseline <= MAX_BASELINE_M:
+        if baseline == 0:
+            raise CalibrationError("rig T is 0: the two cameras are at one place")
+        if baseline > MAX_BASELINE_M:
             raise CalibrationError(f"rig baseline |T| is {baseline:g}: give T in metres (for a file in mm, "
                                    "unit='mm' / --rectify-unit mm)")
         self._rectified()  # a rig the network cannot match fails here, before any image
@@ -75,31 +77,55 @@ class StereoRig:
         (or ``M1``, ``cameraMatrix1``), ``D1``, ``K2``, ``D2``, ``R``, ``T`` (in ``unit``: m, cm
         or mm), and the size as ``image_width``/``image_height`` or ``image_size``/``imageSize``
         ([width, height]). OpenCV's stereo_calib sample writes intrinsics.yml and extrinsics.yml:
-        give both."""
+        give both. Or two ROS ``camera_info`` files, the left camera's then the right's
+        (``camera_matrix``, ``distortion_coefficients``, ``rectification_matrix``,
+        ``projection_matrix``; metres)."""
         if unit not in UNITS:
             raise CalibrationError(f"rig unit must be one of {', '.join(UNITS)}, got {unit!r}")
         if not paths:
             raise CalibrationError("a rig needs at least one calibration file")
-        entries: dict[str, np.ndarray] = {}
-        for path in paths:
-            entries.update(_read_filestorage(Path(path)))
+        files = [_read_filestorage(Path(path)) for path in paths]
         names = ", ".join(str(p) for p in paths)
-        found = {}
-        for key, aliases in KEYS.items():
-            name = next((a for a in aliases if a in entries), None)
-            if name is not None:
-                found[key] = entries[name].astype(np.float64).reshape(-1)
-            elif key in ("D1", "D2"):
-                found[key] = np.zeros(0)  # no distortion
-            else:
-                raise CalibrationError(f"{names}: the rig calibration has no {' or '.join(aliases)}")
-        square = {k: v.reshape(3, 3) if v.size == 9 else v for k, v in found.items() if k in ("K1", "K2", "R")}
-        size = _image_size(entries, names)
         try:
-            return cls(square["K1"], found["D1"], square["K2"], found["D2"], square["R"], found["T"] * UNITS[unit],
-                       *size)
+            if any("projection_matrix" in entries for entries in files):
+                if len(files) != 2 or not all("projection_matrix" in entries for entries in files):
+                    raise CalibrationError("ROS camera_info calibrations come as two files, the left camera's then "
+                                           "the right's")
+                return cls._from_camera_info(*files, unit=unit)
+            merged = {key: value for entries in files for key, value in entries.items()}
+            found = {key: _entry(merged, aliases, optional=key in ("D1", "D2")) for key, aliases in KEYS.items()}
+            return cls(_square(found["K1"], "K1"), found["D1"], _square(found["K2"], "K2"), found["D2"],
+                       _square(found["R"], "R"), found["T"] * UNITS[unit], *_image_size(merged))
         except CalibrationError as exc:
             raise CalibrationError(f"{names}: {exc}") from None
+
+    @classmethod
+    def _from_camera_info(cls, left: dict, right: dict, unit: str) -> StereoRig:
+        """ROS gives each camera's rectification (R_i, P_i) rather than the pose between them:
+        rectified camera 2 sits at (Tx / fx, 0, 0) from rectified camera 1 (P2[0, 3] = Tx), so
+        X2 = R2^T (R1 X1 + t), R = R2^T R1, T = R2^T t."""
+        cams = []
+        for entries in (left, right):
+            model = entries.get("distortion_model", "plumb_bob")
+            if model not in ("plumb_bob", "rational_polynomial"):
+                raise CalibrationError(f"distortion_model {model} is not one OpenCV's pinhole model reads "
+                                       "(plumb_bob, rational_polynomial)")
+            p = _entry(entries, ("projection_matrix",))
+            if p.size != 12:
+                raise CalibrationError(f"projection_matrix must be 3x4, got {p.size} numbers")
+            cams.append((_square(_entry(entries, ("camera_matrix",)), "camera_matrix"),
+                         _entry(entries, ("distortion_coefficients",), optional=True),
+                         _square(_entry(entries, ("rectification_matrix",)), "rectification_matrix"),
+                         p.reshape(3, 4), _image_size(entries)))
+        (k1, d1, r1, p1, size1), (k2, d2, r2, p2, size2) = cams
+        if p2[0, 3] == 0 and p1[0, 3] != 0:
+            raise CalibrationError("the first camera_info is the right camera's (its projection_matrix holds the "
+                                   "baseline): give the left camera's first")
+        if size1 != size2:
+            raise CalibrationError(f"the cameras' images differ in size: {size1[0]}x{size1[1]} and "
+                                   f"{size2[0]}x{size2[1]}")
+        t = np.array([p2[0, 3] / p2[0, 0], 0.0, 0.0])
+        return cls(k1, d1, k2, d2, r2.T @ r1, (r2.T @ t) * UNITS[unit], *size1)
 
     def __getstate__(self) -> dict:  # the remap tables are rebuilt where the rig is used (a Ray worker)
         state = dict(self.__dict__)
@@ -159,9 +185,9 @@ class StereoRig:
                      for img, side in ((left, "left"), (right, "right")))
 
 
-def _read_filestorage(path: Path) -> dict[str, np.ndarray]:
-    """{top-level name: array} of an OpenCV FileStorage file (numbers, lists, nested lists and
-    ``!!opencv-matrix`` entries; others are left out)."""
+def _read_filestorage(path: Path) -> dict[str, np.ndarray | str]:
+    """{top-level name: array or string} of an OpenCV FileStorage file: numbers, lists, nested
+    lists, ``!!opencv-matrix`` entries and ``{rows, cols, data}`` maps (ROS) as flat arrays."""
     import cv2
 
     try:
@@ -171,35 +197,54 @@ def _read_filestorage(path: Path) -> dict[str, np.ndarray]:
     if not text.strip():
         raise CalibrationError(f"rig calibration {path} is empty")
     try:
-        storage = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
+        storage = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)  # must outlive its nodes
         root = storage.root()
-        entries = {}
-        for key in root.keys():
-            value = _node_array(root.getNode(key))
-            if value is not None:
-                entries[key] = value
+        entries = {key: _node_value(root.getNode(key)) for key in root.keys()}
     except (cv2.error, SystemError):
         raise CalibrationError(f"rig calibration {path} is not an OpenCV YAML, XML or JSON file") from None
-    return entries
+    return {key: value for key, value in entries.items() if value is not None}
 
 
-def _node_array(node) -> np.ndarray | None:
+def _node_value(node) -> np.ndarray | str | None:
+    if node.isString():
+        return node.string()
     if node.isReal() or node.isInt():
         return np.array([node.real()])
     if node.isSeq():
-        parts = [_node_array(node.at(i)) for i in range(node.size())]
-        return None if any(p is None for p in parts) else np.concatenate(parts) if parts else np.zeros(0)
-    if node.isMap():
-        mat = node.mat()
-        return None if mat is None else np.asarray(mat, dtype=np.float64)
+        parts = [_node_value(node.at(i)) for i in range(node.size())]
+        if any(not isinstance(p, np.ndarray) for p in parts):
+            return None
+        return np.concatenate(parts) if parts else np.zeros(0)
+    if node.isMap() and "data" in node.keys():  # {rows, cols, data} (ROS camera_info) or !!opencv-matrix
+        return np.asarray(node.mat(), dtype=np.float64).reshape(-1) if "dt" in node.keys() \
+            else _node_value(node.getNode("data"))
     return None
 
 
-def _image_size(entries: dict[str, np.ndarray], names: str) -> tuple[int, int]:
+def _entry(entries: dict, aliases: tuple[str, ...], optional: bool = False) -> np.ndarray:
+    """The flat float64 numbers of the first of ``aliases`` in ``entries``; ``optional``: none
+    (no distortion) where absent."""
+    name = next((a for a in aliases if a in entries), None)
+    if name is None:
+        if optional:
+            return np.zeros(0)
+        raise CalibrationError(f"the rig calibration has no {' or '.join(aliases)}")
+    if not isinstance(entries[name], np.ndarray):
+        raise CalibrationError(f"rig {name} must be numbers, got {entries[name]!r}")
+    return entries[name].astype(np.float64).reshape(-1)
+
+
+def _square(values: np.ndarray, name: str) -> np.ndarray:
+    if values.size != 9:
+        raise CalibrationError(f"rig {name} must be 3x3 finite numbers, got {values.size} numbers")
+    return values.reshape(3, 3)
+
+
+def _image_size(entries: dict) -> tuple[int, int]:
     for key in ("image_size", "imageSize", "size"):
-        if key in entries and entries[key].size == 2:
+        if isinstance(entries.get(key), np.ndarray) and entries[key].size == 2:
             return int(entries[key][0]), int(entries[key][1])
-    if "image_width" in entries and "image_height" in entries:
+    if isinstance(entries.get("image_width"), np.ndarray) and isinstance(entries.get("image_height"), np.ndarray):
         return int(entries["image_width"][0]), int(entries["image_height"][0])
-    raise CalibrationError(f"{names}: no image size (image_width and image_height, or image_size [width, height]) "
-                           "in the rig calibration")
+    raise CalibrationError("no image size (image_width and image_height, or image_size [width, height]) in the rig "
+                           "calibration")

@@ -107,6 +107,38 @@ def test_rig_files_in_every_opencv_format_and_split_files_agree(tmp_path):
         StereoRig.from_files(tmp_path / "mm.yml")
 
 
+def camera_info(k, d, r, p, width=WIDTH, height=HEIGHT, model="plumb_bob") -> str:
+    """A ROS camera_info YAML (as camera_calibration writes it)."""
+    def matrix(a, rows, cols):
+        return f"\n  rows: {rows}\n  cols: {cols}\n  data: {np.asarray(a).ravel().tolist()}"
+    return (f"image_width: {width}\nimage_height: {height}\ncamera_name: cam\ncamera_matrix:{matrix(k, 3, 3)}\n"
+            f"distortion_model: {model}\ndistortion_coefficients:{matrix(d, 1, len(d))}\n"
+            f"rectification_matrix:{matrix(r, 3, 3)}\nprojection_matrix:{matrix(p, 3, 4)}\n")
+
+
+def test_ros_camera_info_pairs_give_the_same_rig(tmp_path):
+    rig = make_rig()
+    r1, r2, p1, p2, *_ = cv2.stereoRectify(rig.K1, rig.D1, rig.K2, rig.D2, (WIDTH, HEIGHT), rig.R,
+                                           rig.T.reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
+    (tmp_path / "left.yaml").write_text(camera_info(rig.K1, rig.D1, r1, p1))
+    (tmp_path / "right.yaml").write_text(camera_info(rig.K2, rig.D2, r2, p2))
+    ros = StereoRig.from_files(tmp_path / "left.yaml", tmp_path / "right.yaml")
+    assert np.allclose(ros.R, rig.R, atol=1e-6) and np.allclose(ros.T, rig.T, atol=1e-6)
+    assert np.allclose(ros.K2, rig.K2) and np.allclose(ros.D2, rig.D2)
+    left = read_rgb(LEFT)
+    assert np.abs(ros.rectify(left, left)[0].astype(int) - rig.rectify(left, left)[0]).max() <= 1
+    with pytest.raises(CalibrationError, match="come as two files"):
+        StereoRig.from_files(tmp_path / "left.yaml")
+    (tmp_path / "fisheye.yaml").write_text(camera_info(rig.K2, [0.1, 0, 0, 0], r2, p2, model="equidistant"))
+    with pytest.raises(CalibrationError, match="distortion_model equidistant"):
+        StereoRig.from_files(tmp_path / "left.yaml", tmp_path / "fisheye.yaml")
+    (tmp_path / "other.yaml").write_text(camera_info(rig.K2, rig.D2, r2, p2, width=160))
+    with pytest.raises(CalibrationError, match="differ in size: 144x96 and 160x96"):
+        StereoRig.from_files(tmp_path / "left.yaml", tmp_path / "other.yaml")
+    with pytest.raises(CalibrationError, match="first camera_info is the right camera's"):
+        StereoRig.from_files(tmp_path / "right.yaml", tmp_path / "left.yaml")
+
+
 def test_a_rig_without_distortion_rectifies_with_none():
     rig = make_rig()
     plain = StereoRig(rig.K1, np.zeros(0), rig.K2, np.zeros(0), rig.R, rig.T, WIDTH, HEIGHT)
@@ -119,6 +151,7 @@ def test_a_rig_without_distortion_rectifies_with_none():
     (dict(t=(-120.0, 3.0, 2.0)), "give T in metres"),
     (dict(t=(0.12, 0.0, 0.0)), "second camera is left of the first"),
     (dict(t=(0.0, -0.12, 0.0)), "above one another"),
+    (dict(t=(0.0, 0.0, 0.0)), "at one place"),
 ])
 def test_rigs_that_cannot_be_matched_are_refused_before_any_image(change, message):
     with pytest.raises(CalibrationError, match=message):

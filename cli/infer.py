@@ -1,8 +1,9 @@
-"""icvp-infer: disparity from a rectified stereo pair (or folders / globs of pairs).
+"""icvp-infer: disparity from a rectified stereo pair (or folders / globs of pairs; unrectified
+with --rectify).
 
-Over 100 lines only for its 25 option declarations with their help text; the pairing lives in
+Over 150 lines only for its 36 option declarations with their help text; the pairing lives in
 icvp_infer.pairing, the checks and the batch loop in icvp_infer.batch, depth and point clouds in
-icvp_infer.geometry.
+icvp_infer.geometry, rectification in icvp_infer.rectification.
 """
 
 from __future__ import annotations
@@ -10,11 +11,14 @@ from __future__ import annotations
 import enum
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from icvp_infer.runtime import SCALE_RANGE
+
+if TYPE_CHECKING:
+    from icvp_infer.rectification import StereoRig
 
 from .common import (
     MaxMemoryOption,
@@ -101,8 +105,8 @@ def main(
         metavar="FILE",
         help="Rectify each pair first with this OpenCV stereo calibration (YAML/XML/JSON with K1, D1, K2, D2, R, T and "
              "the image size; given twice for stereo_calib's intrinsics.yml and extrinsics.yml, or for ROS "
-             "camera_info files, left first). Every output is then "
-             "of the rectified left view, and --depth/--ply use its calibration.")] = None,
+             "camera_info files, left first). Every output is then of the rectified left view, and --depth/--ply "
+             "use its calibration.")] = None,
     rectify_unit: Annotated[str | None, typer.Option(metavar="m|cm|mm", help="Unit of --rectify's T (default m).")]
     = None,
     rectified: Annotated[Path | None, typer.Option(
@@ -299,7 +303,7 @@ def main(
         raise typer.Exit(1)
 
 
-def rig_from_options(files: list[Path] | None, unit: str | None):
+def rig_from_options(files: list[Path] | None, unit: str | None) -> StereoRig | None:
     """``--rectify FILE...`` and ``--rectify-unit`` -> a StereoRig, or None without ``--rectify``."""
     from icvp_infer.errors import UsageError
     from icvp_infer.rectification import UNITS, StereoRig

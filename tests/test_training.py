@@ -240,9 +240,29 @@ def test_fine_tune_records_the_training_it_started_from(monkeypatch, tmp_path, c
                                                                           if "val_epe" in e)
 
 
-def test_scene_workers_feed_the_trainer(monkeypatch, tmp_path):
-    """``--workers 1``: scenes come from a DataLoader process; the checkpoint holds CPU weights."""
-    ck = _train(monkeypatch, "--out", str(tmp_path / "w"), "--workers", "1")
+#: The trainer with the stand-in photograph, in a process of its own (arguments after the script's).
+_TRAIN_IN_A_SUBPROCESS = """
+import sys
+from tests.test_training import _photo
+from training import train
+train.load_photographs = _photo
+sys.argv = ["train", "--minutes", "0.002", "--height", "48", "--width", "96", "--max-disp", "48", "--batch", "1",
+            "--threads", "1", *sys.argv[1:]]
+train.main()
+"""
+
+
+def test_scene_workers_feed_the_trainer(tmp_path):
+    """``--workers 1``: scenes come from a DataLoader process; the checkpoint holds CPU weights.
+    In a subprocess: the DataLoader leaves a SIGCHLD handler in the process that ran it, and after
+    OpenVINO had run in this one, a later child's exit crashed it there (SIGSEGV)."""
+    torch = pytest.importorskip("torch")
+    root = Path(__file__).resolve().parents[1]
+    run = subprocess.run([sys.executable, "-c", _TRAIN_IN_A_SUBPROCESS, "--out", str(tmp_path / "w"), "--workers",
+                          "1"], capture_output=True, text=True, cwd=root, env={**os.environ, "PYTHONPATH": str(root)},
+                         timeout=300)
+    assert run.returncode == 0, run.stderr
+    ck = torch.load(tmp_path / "w" / "last.pt", weights_only=True)
     assert ck["step"] >= 1 and all(v.device.type == "cpu" for v in ck["model_state_dict"].values())
 
 

@@ -87,15 +87,10 @@ def test_ray_writes_the_confidence(tmp_path, confidence_export, reference_pair, 
 def test_ray_workers_rectify_as_the_local_loop_does(tmp_path, model, local_ray):
     """The rig travels to the workers without its remap tables and rectifies there; depth uses
     the rectified calibration on both engines."""
-    from .test_rectification import make_rig, read_rgb, unrectify, write_rig
+    from .test_rectification import make_rig, raw_pair_folders
 
     rig = make_rig()
-    write_rig(tmp_path / "rig.yml", rig)
-    raw = unrectify(rig, read_rgb(LEFT), read_rgb(RIGHT))
-    for side, img in zip(("L", "R"), raw):
-        (tmp_path / side).mkdir()
-        for name in ("a.png", "b.png"):
-            write_rgb(tmp_path / side / name, img[:, ::-1] if name == "b.png" else img)
+    raw_pair_folders(tmp_path, rig, mirror_b=True)
     common = [str(tmp_path / "L"), str(tmp_path / "R"), "--model", model, "--provider", "cpu", "--rectify",
               str(tmp_path / "rig.yml")]
     local = runner.invoke(app, [*common, "-o", str(tmp_path / "local"), "--depth", str(tmp_path / "lz")])

@@ -53,6 +53,16 @@ def write_rig(path, rig: StereoRig, t_scale: float = 1.0) -> None:
     fs.release()
 
 
+def raw_pair_folders(root, rig: StereoRig, mirror_b: bool = False) -> None:
+    """root/rig.yml, and root/L, root/R holding a.png and b.png: the test pair as the rig's
+    cameras saw it (b mirrored, a different pair of the rig's size, with ``mirror_b``)."""
+    write_rig(root / "rig.yml", rig)
+    for side, img in zip(("L", "R"), unrectify(rig, read_rgb(LEFT), read_rgb(RIGHT))):
+        (root / side).mkdir()
+        write_rgb(root / side / "a.png", img)
+        write_rgb(root / side / "b.png", img[:, ::-1] if mirror_b else img)
+
+
 def inner(a: np.ndarray, margin: int = 12) -> np.ndarray:
     return a[margin:-margin, margin:-margin]
 
@@ -273,12 +283,7 @@ def test_rectify_unit_alone_and_a_rig_of_another_size_write_nothing(tmp_path, mo
 
 def test_a_batch_rectifies_every_pair(tmp_path, model):
     rig = make_rig()
-    write_rig(tmp_path / "rig.yml", rig)
-    raw = unrectify(rig, read_rgb(LEFT), read_rgb(RIGHT))
-    for side, img in zip(("L", "R"), raw):
-        (tmp_path / side).mkdir()
-        for name in ("a.png", "b.png"):
-            write_rgb(tmp_path / side / name, img)
+    raw_pair_folders(tmp_path, rig)
     write_rgb(tmp_path / "L" / "c.png", read_rgb(LEFT)[:, :100])  # another size: fails by name
     write_rgb(tmp_path / "R" / "c.png", read_rgb(RIGHT)[:, :100])
     r = invoke(tmp_path / "L", tmp_path / "R", "-o", tmp_path / "out", "--model", model, "--rectify",

@@ -4,7 +4,8 @@ The network matches along image rows, so its input must be rectified. A rig cali
 OpenCV (``cv2.stereoCalibrate``: both cameras' intrinsics and distortion, and the pose of the
 second camera relative to the first) is rectified here with ``cv2.stereoRectify`` (zero disparity
 at infinity, ``alpha`` 0: only valid pixels, no black borders), and each pair is resampled to
-the rectified views of the same size. The disparity, confidence, depth and points that follow are
+the rectified views of the same size. A pair of ROS ``camera_info`` files (each camera's own
+rectification) gives the same pose. The disparity, confidence, depth and points that follow are
 those of the **rectified left view**; ``StereoRig.calibration`` is its ``Calibration``.
 """
 
@@ -52,9 +53,11 @@ class StereoRig:
     def __post_init__(self) -> None:
         for name, shape in (("K1", (3, 3)), ("K2", (3, 3)), ("R", (3, 3)), ("T", (3,))):
             value = getattr(self, name)
-            if value.shape != shape or not np.all(np.isfinite(value)):
-                raise CalibrationError(f"rig {name} must be {'x'.join(map(str, shape))} finite numbers, got shape "
+            if value.shape != shape:
+                raise CalibrationError(f"rig {name} must be {'x'.join(map(str, shape))}, got shape "
                                        f"{'x'.join(map(str, value.shape))}")
+            if not np.all(np.isfinite(value)):
+                raise CalibrationError(f"rig {name} has values that are not finite numbers")
         for name in ("D1", "D2"):
             if getattr(self, name).size not in (0, 4, 5, 8, 12, 14):
                 raise CalibrationError(f"rig {name} must have 4, 5, 8, 12 or 14 coefficients, got "

@@ -188,6 +188,12 @@ def test_bad_rig_files_say_what_is_wrong(tmp_path, content, message):
         StereoRig.from_files(path)
 
 
+def test_a_rig_with_values_that_are_not_numbers_is_refused():
+    rig = make_rig()
+    with pytest.raises(CalibrationError, match="rig K2 has values that are not finite numbers"):
+        StereoRig(rig.K1, rig.D1, rig.K2 * np.nan, rig.D2, rig.R, rig.T, WIDTH, HEIGHT)
+
+
 def test_images_of_another_size_are_refused():
     with pytest.raises(CalibrationError, match=r"calibrated for 144x96 images, the left image is 100x96"):
         make_rig().rectify(np.zeros((96, 100, 3), np.uint8), np.zeros((96, 144, 3), np.uint8))

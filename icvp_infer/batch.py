@@ -415,6 +415,9 @@ def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions) -> floa
     rig = options.rectification
     if job.outputs.rectified is not None and rig is None:
         raise UsageError("a rectified view needs a rig to rectify with (PairOptions.rectification)")
+    if rig is not None and job.calibration is not None:
+        raise UsageError(f"{job.pair.left} has a calibration of its own, and the rig calibrates its rectified views: "
+                         "give one of them")
     left, right = decode_image(job.pair.left), decode_image(job.pair.right)  # match checks sizes, then converts
     if rig is not None:
         left, right = rig.rectify(left, right)

@@ -287,6 +287,26 @@ def test_rectify_unit_alone_and_a_rig_of_another_size_write_nothing(tmp_path, mo
     assert not (tmp_path / "d.pfm").exists()
 
 
+def test_the_library_refuses_a_rig_beside_a_calibration_or_a_view_without_a_rig(tmp_path, model):
+    from dataclasses import replace
+
+    from icvp_infer.batch import Outputs, PairOptions, plan, process_pair
+    from icvp_infer.errors import InputError, UsageError
+    from icvp_infer.geometry import Calibration
+
+    rig = make_rig()
+    calibration = Calibration(100.0, None, None, 0.1)
+    with pytest.raises(InputError, match="give a rectification or a calibration, not both"):
+        PairOptions(rectification=rig, calibration=calibration)
+    (job,), _ = plan(LEFT, RIGHT, Outputs(tmp_path / "d.pfm", rectified=tmp_path / "v.png"))
+    matcher = StereoMatcher(model, providers=["openvino"])
+    with pytest.raises(UsageError, match="a rectified view needs a rig"):
+        process_pair(matcher, job, PairOptions())
+    with pytest.raises(UsageError, match="has a calibration of its own"):
+        process_pair(matcher, replace(job, calibration=calibration), PairOptions(rectification=rig))
+    assert not (tmp_path / "d.pfm").exists() and not (tmp_path / "v.png").exists()
+
+
 def test_a_batch_rectifies_every_pair(tmp_path, model):
     rig = make_rig()
     raw_pair_folders(tmp_path, rig)

@@ -19,12 +19,13 @@ import numpy as np
 
 from .geometry import Calibration, CalibrationError
 
-#: Accepted names of each entry, as OpenCV's tools and common calibration scripts write them.
+#: Accepted names of each entry: cv2.stereoCalibrate's outputs, its argument names, and the
+#: names OpenCV's stereo_calib sample writes (M1, M2).
 KEYS = {
-    "K1": ("K1", "M1", "cameraMatrix1", "camera_matrix_left"),
-    "D1": ("D1", "distCoeffs1", "dist_coeffs_left"),
-    "K2": ("K2", "M2", "cameraMatrix2", "camera_matrix_right"),
-    "D2": ("D2", "distCoeffs2", "dist_coeffs_right"),
+    "K1": ("K1", "M1", "cameraMatrix1"),
+    "D1": ("D1", "distCoeffs1"),
+    "K2": ("K2", "M2", "cameraMatrix2"),
+    "D2": ("D2", "distCoeffs2"),
     "R": ("R",),
     "T": ("T",),
 }

@@ -77,23 +77,23 @@ class Calibration:
         missing = [k for k in ("cam0", "baseline") if k not in entries]
         if missing:
             raise CalibrationError(f"Middlebury calibration lacks {', '.join(missing)}")
-        k = _numbers(entries["cam0"], 9, "cam0")
-        size = {d: int(_numbers(entries[d], 1, d)[0]) for d in ("width", "height") if d in entries}
-        return cls(k[0], k[2], k[5], _numbers(entries["baseline"], 1, "baseline")[0] / 1000.0,
-                   _numbers(entries["doffs"], 1, "doffs")[0] if "doffs" in entries else 0.0,
+        k = parse_numbers(entries["cam0"], 9, "cam0")
+        size = {d: int(parse_numbers(entries[d], 1, d)[0]) for d in ("width", "height") if d in entries}
+        return cls(k[0], k[2], k[5], parse_numbers(entries["baseline"], 1, "baseline")[0] / 1000.0,
+                   parse_numbers(entries["doffs"], 1, "doffs")[0] if "doffs" in entries else 0.0,
                    size.get("width"), size.get("height"))
 
     @classmethod
     def _kitti(cls, entries: dict[str, str]) -> Calibration:
         left, right = ("P2", "P3") if "P2" in entries else ("P_rect_02", "P_rect_03")
-        p2 = _numbers(entries[left], 12, left).reshape(3, 4)
-        p3 = _numbers(entries[right], 12, right).reshape(3, 4)
+        p2 = parse_numbers(entries[left], 12, left).reshape(3, 4)
+        p3 = parse_numbers(entries[right], 12, right).reshape(3, 4)
         focal = p2[0, 0]
         if focal <= 0:
             raise CalibrationError(f"{left} has focal length {focal}")
         size = None
         if "S_rect_02" in entries:
-            size = _numbers(entries["S_rect_02"], 2, "S_rect_02").astype(int)
+            size = parse_numbers(entries["S_rect_02"], 2, "S_rect_02").astype(int)
         # P = K [I | t] with t_x = -B_x * f: the colour cameras 2 and 3 sit at t_x / f from camera 0.
         return cls(focal, p2[0, 2], p2[1, 2], (p2[0, 3] - p3[0, 3]) / focal, p3[0, 2] - p2[0, 2],
                    int(size[0]) if size is not None else None, int(size[1]) if size is not None else None)
@@ -177,7 +177,9 @@ def calibration_from_options(path: str | os.PathLike[str] | None = None, *, foca
         raise UsageError(str(exc)) from None
 
 
-def _numbers(text: str, count: int, key: str) -> np.ndarray:
+def parse_numbers(text: str, count: int, key: str) -> np.ndarray:
+    """``count`` float64 numbers of a calibration entry's text (separated by spaces, commas,
+    semicolons or brackets); CalibrationError naming ``key`` otherwise."""
     values = [v for v in re.split(r"[\s,;\[\]]+", text) if v]
     try:
         numbers = np.array([float(v) for v in values], dtype=np.float64)

@@ -5,19 +5,21 @@ OpenCV (``cv2.stereoCalibrate``: both cameras' intrinsics and distortion, and th
 second camera relative to the first) is rectified here with ``cv2.stereoRectify`` (zero disparity
 at infinity, ``alpha`` 0: only valid pixels, no black borders), and each pair is resampled to
 the rectified views of the same size. A pair of ROS ``camera_info`` files (each camera's own
-rectification) gives the same pose. The disparity, confidence, depth and points that follow are
+rectification), a Kalibr camchain (cam0, cam1) or a KITTI raw ``calib_cam_to_cam.txt`` (colour
+cameras 02, 03) gives the same description. The disparity, confidence, depth and points that follow are
 those of the **rectified left view**; ``StereoRig.calibration`` is its ``Calibration``.
 """
 
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .geometry import Calibration, CalibrationError
+from .geometry import Calibration, CalibrationError, calibration_entries, parse_numbers
 
 #: Accepted names of each entry: cv2.stereoCalibrate's outputs, its argument names, and the
 #: names OpenCV's stereo_calib sample writes (M1, M2).
@@ -33,6 +35,11 @@ KEYS = {
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 #: A baseline this long in metres is taken as a file in another unit.
 MAX_BASELINE_M = 10.0
+#: The cameras of a Kalibr camchain taken as the pair (left, right).
+KALIBR_CAMERAS = ("cam0", "cam1")
+#: The cameras of a KITTI raw calib_cam_to_cam.txt taken as the pair: the colour stereo pair,
+#: the one whose P_rect_02/P_rect_03 ``Calibration.from_file`` reads.
+KITTI_CAMERAS = ("02", "03")
 
 
 @dataclass(frozen=True, eq=False)
@@ -83,12 +90,15 @@ class StereoRig:
         ([width, height]). OpenCV's stereo_calib sample writes intrinsics.yml and extrinsics.yml:
         give both. Or two ROS ``camera_info`` files, the left camera's then the right's
         (``camera_matrix``, ``distortion_coefficients``, ``rectification_matrix``,
-        ``projection_matrix``; metres)."""
+        ``projection_matrix``; metres). Or a Kalibr camchain YAML (``cam0`` left, ``cam1`` right:
+        pinhole ``intrinsics``, ``radtan`` or ``none`` distortion, ``resolution``, cam1's
+        ``T_cn_cnm1``), or a KITTI raw ``calib_cam_to_cam.txt`` (cameras 02 left and 03 right:
+        ``S_0i``, ``K_0i``, ``D_0i``, and ``R_0i``/``T_0i`` from camera 00)."""
         if unit not in UNITS:
             raise CalibrationError(f"rig unit must be one of {', '.join(UNITS)}, got {unit!r}")
         if not paths:
             raise CalibrationError("a rig needs at least one calibration file")
-        files = [_read_filestorage(Path(path)) for path in paths]
+        files = [_read_rig_file(Path(path)) for path in paths]
         names = ", ".join(str(p) for p in paths)
         try:
             if any("projection_matrix" in entries for entries in files):
@@ -189,17 +199,104 @@ class StereoRig:
                      for img, side in ((left, "left"), (right, "right")))
 
 
-def _read_filestorage(path: Path) -> dict[str, np.ndarray | str]:
-    """{top-level name: array or string} of an OpenCV FileStorage file: numbers, lists, nested
-    lists, ``!!opencv-matrix`` entries and ``{rows, cols, data}`` maps (ROS) as flat arrays."""
-    import cv2
-
+def _read_rig_file(path: Path) -> dict[str, np.ndarray | str]:
+    """{entry name: flat float64 array or string} of one rig file: a KITTI raw or Kalibr file
+    as the entries of ``KEYS`` and ``image_size``, any other as OpenCV FileStorage."""
     try:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as exc:
         raise CalibrationError(f"cannot read rig calibration {path}: {getattr(exc, 'strerror', None) or exc}") from None
     if not text.strip():
         raise CalibrationError(f"rig calibration {path} is empty")
+    try:
+        if re.search(r"^K_0\d\s*:", text, re.MULTILINE):
+            return _kitti_raw_entries(text)
+        if re.search(rf"^{KALIBR_CAMERAS[0]}\s*:\s*$", text, re.MULTILINE):
+            return _kalibr_entries(text)
+    except CalibrationError as exc:
+        raise CalibrationError(f"{path}: {exc}") from None
+    return _read_filestorage(path, text)
+
+
+def _kitti_raw_entries(text: str) -> dict[str, np.ndarray]:
+    """KITTI raw's R_0i, T_0i take camera 00's frame to camera i's: X_i = R_i X_0 + T_i, so from
+    the left camera l to the right camera r, R = R_r R_l^T and T = T_r - R T_l."""
+    entries = calibration_entries(text)
+    cams = []
+    for cam in KITTI_CAMERAS:
+        missing = [f"{key}_{cam}" for key in ("S", "K", "R", "T") if f"{key}_{cam}" not in entries]
+        if missing:
+            raise CalibrationError(f"KITTI calib_cam_to_cam lacks {', '.join(missing)} (the colour cameras "
+                                   f"{' and '.join(KITTI_CAMERAS)} are the pair)")
+        number = {key: parse_numbers(entries[f"{key}_{cam}"], count, f"{key}_{cam}")
+                  for key, count in (("S", 2), ("K", 9), ("R", 9), ("T", 3))}
+        number["D"] = parse_numbers(entries[f"D_{cam}"], 5, f"D_{cam}") if f"D_{cam}" in entries else np.zeros(0)
+        cams.append(number)
+    (left, right) = cams
+    if not np.array_equal(left["S"], right["S"]):
+        raise CalibrationError(f"the cameras' images differ in size: S_{KITTI_CAMERAS[0]} {left['S']} and "
+                               f"S_{KITTI_CAMERAS[1]} {right['S']}")
+    r_left, r_right = _square(left["R"], f"R_{KITTI_CAMERAS[0]}"), _square(right["R"], f"R_{KITTI_CAMERAS[1]}")
+    rotation = r_right @ r_left.T
+    return {"K1": left["K"], "D1": left["D"], "K2": right["K"], "D2": right["D"], "R": rotation.reshape(-1),
+            "T": right["T"] - rotation @ left["T"], "image_size": left["S"]}
+
+
+def _kalibr_entries(text: str) -> dict[str, np.ndarray]:
+    """A Kalibr camchain's two first cameras; cam1's ``T_cn_cnm1`` takes cam0's frame to cam1's
+    (4x4), so it holds R and T as cv2.stereoCalibrate gives them."""
+    import yaml
+
+    try:
+        chain = yaml.safe_load(text)
+    except yaml.YAMLError:
+        raise CalibrationError("cannot be parsed as YAML (it looks like a Kalibr camchain)") from None
+    for name in KALIBR_CAMERAS:
+        if not isinstance(chain, dict) or not isinstance(chain.get(name), dict):
+            raise CalibrationError(f"a Kalibr camchain needs {' and '.join(KALIBR_CAMERAS)}, has no {name}")
+    cams = []
+    for name in KALIBR_CAMERAS:
+        cam = chain[name]
+        model, distortion = cam.get("camera_model", "pinhole"), cam.get("distortion_model", "none")
+        if model != "pinhole":
+            raise CalibrationError(f"{name} camera_model is {model}: only pinhole cameras are rectified")
+        if distortion not in ("radtan", "none"):
+            raise CalibrationError(f"{name} distortion_model is {distortion}: only radtan and none are OpenCV's "
+                                   "pinhole model (fisheye lenses are not rectified)")
+        fu, fv, pu, pv = _yaml_numbers(cam, "intrinsics", 4, name)
+        coefficients = _yaml_numbers(cam, "distortion_coeffs", 4, name) if distortion == "radtan" else np.zeros(0)
+        cams.append((np.array([fu, 0, pu, 0, fv, pv, 0, 0, 1.0]), coefficients,
+                     _yaml_numbers(cam, "resolution", 2, name)))
+    (k1, d1, size1), (k2, d2, size2) = cams
+    if not np.array_equal(size1, size2):
+        raise CalibrationError(f"the cameras' images differ in size: {size1.astype(int).tolist()} and "
+                               f"{size2.astype(int).tolist()}")
+    pose = _yaml_numbers(chain[KALIBR_CAMERAS[1]], "T_cn_cnm1", 16, KALIBR_CAMERAS[1]).reshape(4, 4)
+    return {"K1": k1, "D1": d1, "K2": k2, "D2": d2, "R": pose[:3, :3].reshape(-1), "T": pose[:3, 3].copy(),
+            "image_size": size1}
+
+
+def _yaml_numbers(mapping: dict, key: str, count: int, camera: str) -> np.ndarray:
+    """``count`` float64 numbers of ``mapping[key]`` (a list, or a list of lists), flat."""
+    if key not in mapping:
+        raise CalibrationError(f"{camera} has no {key}")
+    try:
+        numbers = np.asarray(mapping[key], dtype=np.float64).reshape(-1)  # None becomes NaN
+        if not np.all(np.isfinite(numbers)):
+            raise ValueError
+    except (TypeError, ValueError):
+        raise CalibrationError(f"{camera} {key} must be finite numbers, got {mapping[key]!r}") from None
+    if numbers.size != count:
+        raise CalibrationError(f"{camera} {key} needs {count} numbers, has {numbers.size}")
+    return numbers
+
+
+def _read_filestorage(path: Path, text: str) -> dict[str, np.ndarray | str]:
+    """{top-level name: array or string} of an OpenCV FileStorage file's ``text``: numbers,
+    lists, nested lists, ``!!opencv-matrix`` entries and ``{rows, cols, data}`` maps (ROS) as
+    flat arrays."""
+    import cv2
+
     try:
         storage = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)  # must outlive its nodes
         root = storage.root()

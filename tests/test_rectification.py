@@ -149,6 +149,90 @@ def test_ros_camera_info_pairs_give_the_same_rig(tmp_path):
         StereoRig.from_files(tmp_path / "right.yaml", tmp_path / "left.yaml")
 
 
+def kalibr_camchain(rig: StereoRig, cam1: dict | None = None) -> str:
+    """The rig as a Kalibr camchain (PyYAML's block style, as kalibr_calibrate_cameras writes it;
+    OpenCV's YAML reader fails on it), cam1's entries replaced by ``cam1``."""
+    import yaml
+
+    def camera(k, d):
+        return {"camera_model": "pinhole", "intrinsics": [float(v) for v in (k[0, 0], k[1, 1], k[0, 2], k[1, 2])],
+                "distortion_model": "radtan", "distortion_coeffs": d[:4].tolist(), "resolution": [WIDTH, HEIGHT],
+                "rostopic": "/cam/image_raw"}
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = rig.R, rig.T
+    chain = {"cam0": camera(rig.K1, rig.D1), "cam1": {"T_cn_cnm1": pose.tolist(), **camera(rig.K2, rig.D2)}}
+    chain["cam1"].update(cam1 or {})
+    return yaml.safe_dump(chain, default_flow_style=None)
+
+
+def kitti_raw_calibration(rig: StereoRig, skip: str = "") -> str:
+    """The rig as cameras 02 and 03 of a KITTI raw calib_cam_to_cam.txt, each posed from a
+    camera 00 that neither is (``skip``: an entry left out)."""
+    to_left = cv2.Rodrigues(np.array([0.004, 0.003, -0.005]))[0], np.array([0.06, 0.0003, 0.0026])
+    to_right = rig.R @ to_left[0], rig.R @ to_left[1] + rig.T  # X_3 = R X_2 + T, X_2 = R_02 X_0 + T_02
+    lines = ["calib_time: 09-Jan-2012 13:57:47", "corner_dist: 9.950000e-02"]
+    for cam, k, d, (r, t) in (("02", rig.K1, rig.D1, to_left), ("03", rig.K2, rig.D2, to_right)):
+        for key, values in (("S", [WIDTH, HEIGHT]), ("K", k), ("D", d), ("R", r), ("T", t)):
+            if f"{key}_{cam}" != skip:
+                lines.append(f"{key}_{cam}: " + " ".join(f"{v:.12e}" for v in np.ravel(values)))
+        lines.append(f"P_rect_{cam}: " + " ".join(["7.2e+02"] + ["0"] * 11))
+    return "\n".join(lines) + "\n"
+
+
+def test_kalibr_camchains_and_kitti_raw_calibrations_give_the_same_rig(tmp_path):
+    rig = make_rig()
+    (tmp_path / "camchain.yaml").write_text(kalibr_camchain(rig))
+    (tmp_path / "calib_cam_to_cam.txt").write_text(kitti_raw_calibration(rig))
+    for path in ("camchain.yaml", "calib_cam_to_cam.txt"):
+        other = StereoRig.from_files(tmp_path / path)
+        for key in ("K1", "K2", "R", "T"):
+            assert np.allclose(getattr(other, key), getattr(rig, key), atol=1e-9), (path, key)
+        size = 4 if path == "camchain.yaml" else 5  # radtan: k1, k2, p1, p2
+        assert np.allclose(other.D1, rig.D1[:size]) and np.allclose(other.D2, rig.D2[:size])
+        assert (other.width, other.height) == (WIDTH, HEIGHT)
+        assert other.calibration.baseline == pytest.approx(rig.calibration.baseline)
+    (tmp_path / "plain.yaml").write_text(kalibr_camchain(rig, {"distortion_model": "none", "distortion_coeffs": []}))
+    assert StereoRig.from_files(tmp_path / "plain.yaml").D2.size == 0
+
+
+@pytest.mark.parametrize("cam1, message", [
+    ({"camera_model": "omni"}, "cam1 camera_model is omni: only pinhole"),
+    ({"distortion_model": "equidistant"}, "cam1 distortion_model is equidistant: .*fisheye"),
+    ({"resolution": [160, 96]}, r"the cameras. images differ in size: \[144, 96\] and \[160, 96\]"),
+    ({"intrinsics": [150, 150, 72]}, "cam1 intrinsics needs 4 numbers, has 3"),
+    ({"intrinsics": ["f", 150, 72, 48]}, "cam1 intrinsics must be finite numbers"),
+    ({"T_cn_cnm1": None}, "cam1 T_cn_cnm1 must be finite numbers"),
+])
+def test_bad_kalibr_camchains_say_what_is_wrong(tmp_path, cam1, message):
+    path = tmp_path / "camchain.yaml"
+    path.write_text(kalibr_camchain(make_rig(), cam1))
+    with pytest.raises(CalibrationError, match=f"camchain.yaml: {message}"):
+        StereoRig.from_files(path)
+
+
+@pytest.mark.parametrize("content, message", [
+    ("cam0:\n  camera_model: pinhole\n", "a Kalibr camchain needs cam0 and cam1, has no cam1"),
+    ("cam0:\n  intrinsics: [1, 2\n", "cannot be parsed as YAML"),
+])
+def test_kalibr_files_without_two_cameras_or_not_yaml_are_refused(tmp_path, content, message):
+    path = tmp_path / "camchain.yaml"
+    path.write_text(content)
+    with pytest.raises(CalibrationError, match=f"camchain.yaml: {message}"):
+        StereoRig.from_files(path)
+
+
+def test_bad_kitti_raw_calibrations_say_what_is_wrong(tmp_path):
+    path = tmp_path / "calib_cam_to_cam.txt"
+    path.write_text(kitti_raw_calibration(make_rig(), skip="T_03"))
+    with pytest.raises(CalibrationError, match="calib_cam_to_cam.txt: KITTI calib_cam_to_cam lacks T_03"):
+        StereoRig.from_files(path)
+    path.write_text(kitti_raw_calibration(make_rig()).replace("S_03: 1.44", "S_03: 1.60"))
+    with pytest.raises(CalibrationError, match="differ in size"):
+        StereoRig.from_files(path)
+    path.write_text(kitti_raw_calibration(make_rig(), skip="D_02"))  # no D: no distortion
+    assert StereoRig.from_files(path).D1.size == 0
+
+
 def test_a_rig_without_distortion_rectifies_with_none():
     rig = make_rig()
     plain = StereoRig(rig.K1, np.zeros(0), rig.K2, np.zeros(0), rig.R, rig.T, WIDTH, HEIGHT)

@@ -104,10 +104,10 @@ def main(
     rectify: Annotated[list[Path] | None, typer.Option(
         metavar="FILE",
         help="Rectify each pair first with this OpenCV stereo calibration (YAML/XML/JSON with K1, D1, K2, D2, R, T and "
-             "the image size; given twice for stereo_calib's intrinsics.yml and extrinsics.yml, or for ROS "
-             "camera_info files, left first; or a Kalibr camchain, cam0 left and cam1 right; or a KITTI raw "
-             "calib_cam_to_cam.txt, cameras 02 and 03). Every output is then of the rectified left view, and "
-             "--depth/--ply use its calibration.")] = None,
+             "the image size, and distortion_model: fisheye for cv2.fisheye; given twice for stereo_calib's "
+             "intrinsics.yml and extrinsics.yml, or for ROS camera_info files, left first; or a Kalibr camchain, "
+             "cam0 left and cam1 right; or a KITTI raw calib_cam_to_cam.txt, cameras 02 and 03). Every output is "
+             "then of the rectified left view, and --depth/--ply use its calibration.")] = None,
     rectify_unit: Annotated[str | None, typer.Option(metavar="m|cm|mm", help="Unit of --rectify's T (default m).")]
     = None,
     rectified: Annotated[Path | None, typer.Option(

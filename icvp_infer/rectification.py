@@ -4,7 +4,9 @@ The network matches along image rows, so its input must be rectified. A rig cali
 OpenCV (``cv2.stereoCalibrate``: both cameras' intrinsics and distortion, and the pose of the
 second camera relative to the first) is rectified here with ``cv2.stereoRectify`` (zero disparity
 at infinity, ``alpha`` 0: only valid pixels, no black borders), and each pair is resampled to
-the rectified views of the same size. A pair of ROS ``camera_info`` files (each camera's own
+the rectified views of the same size. Fisheye lenses (OpenCV's ``cv2.fisheye`` model, which ROS
+and Kalibr call equidistant) are rectified with ``cv2.fisheye.stereoRectify`` (``balance`` 0, the
+same choice). A pair of ROS ``camera_info`` files (each camera's own
 rectification), a Kalibr camchain (cam0, cam1) or a KITTI raw ``calib_cam_to_cam.txt`` (colour
 cameras 02, 03) gives the same description. The disparity, confidence, depth and points that follow are
 those of the **rectified left view**; ``StereoRig.calibration`` is its ``Calibration``.
@@ -31,6 +33,11 @@ KEYS = {
     "R": ("R",),
     "T": ("T",),
 }
+#: ``distortion_model`` names of the fisheye lens model (Kannala-Brandt, OpenCV's cv2.fisheye:
+#: coefficients k1, k2, k3, k4) and of OpenCV's pinhole model (k1, k2, p1, p2[, k3...]): "fisheye"
+#: in an OpenCV file, "equidistant" in ROS camera_info and Kalibr files.
+FISHEYE_MODELS = ("fisheye", "equidistant")
+PINHOLE_MODELS = ("plumb_bob", "rational_polynomial", "radtan", "none", "pinhole")
 #: Metres per unit of ``T``.
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 #: A baseline this long in metres is taken as a file in another unit.
@@ -45,8 +52,9 @@ KITTI_CAMERAS = ("02", "03")
 @dataclass(frozen=True, eq=False)
 class StereoRig:
     """Two calibrated cameras: intrinsics ``K1``/``K2`` (3x3, px), distortion ``D1``/``D2``
-    (OpenCV's k1, k2, p1, p2[, k3...]), the second camera's rotation ``R`` (3x3) and translation
-    ``T`` (3, metres) from the first camera's frame, and the image size (width, height) px."""
+    (OpenCV's k1, k2, p1, p2[, k3...]; with ``fisheye``, cv2.fisheye's k1, k2, k3, k4), the second
+    camera's rotation ``R`` (3x3) and translation ``T`` (3, metres) from the first camera's frame,
+    and the image size (width, height) px."""
 
     K1: np.ndarray
     D1: np.ndarray
@@ -56,6 +64,7 @@ class StereoRig:
     T: np.ndarray
     width: int
     height: int
+    fisheye: bool = False
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -67,9 +76,11 @@ class StereoRig:
             if not np.all(np.isfinite(value)):
                 raise CalibrationError(f"rig {name} has values that are not finite numbers")
         for name in ("D1", "D2"):
-            if getattr(self, name).size not in (0, 4, 5, 8, 12, 14):
-                raise CalibrationError(f"rig {name} must have 4, 5, 8, 12 or 14 coefficients, got "
-                                       f"{getattr(self, name).size}")
+            size = getattr(self, name).size
+            if self.fisheye and size not in (0, 4):
+                raise CalibrationError(f"rig {name} of a fisheye lens must have 4 coefficients (k1..k4), got {size}")
+            if size not in (0, 4, 5, 8, 12, 14):
+                raise CalibrationError(f"rig {name} must have 4, 5, 8, 12 or 14 coefficients, got {size}")
         if not np.allclose(self.R @ self.R.T, np.eye(3), atol=1e-3):
             raise CalibrationError("rig R is not a rotation matrix")
         if self.width < 1 or self.height < 1:
@@ -93,7 +104,8 @@ class StereoRig:
         ``projection_matrix``; metres). Or a Kalibr camchain YAML (``cam0`` left, ``cam1`` right:
         pinhole ``intrinsics``, ``radtan`` or ``none`` distortion, ``resolution``, cam1's
         ``T_cn_cnm1``), or a KITTI raw ``calib_cam_to_cam.txt`` (cameras 02 left and 03 right:
-        ``S_0i``, ``K_0i``, ``D_0i``, and ``R_0i``/``T_0i`` from camera 00)."""
+        ``S_0i``, ``K_0i``, ``D_0i``, and ``R_0i``/``T_0i`` from camera 00). A fisheye rig says
+        so: ``distortion_model: fisheye`` in an OpenCV file, ``equidistant`` in ROS and Kalibr."""
         if unit not in UNITS:
             raise CalibrationError(f"rig unit must be one of {', '.join(UNITS)}, got {unit!r}")
         if not paths:
@@ -109,7 +121,8 @@ class StereoRig:
             merged = {key: value for entries in files for key, value in entries.items()}
             found = {key: _entry(merged, aliases, optional=key in ("D1", "D2")) for key, aliases in KEYS.items()}
             return cls(_square(found["K1"], "K1"), found["D1"], _square(found["K2"], "K2"), found["D2"],
-                       _square(found["R"], "R"), found["T"] * UNITS[unit], *_image_size(merged))
+                       _square(found["R"], "R"), found["T"] * UNITS[unit], *_image_size(merged),
+                       fisheye=_is_fisheye(merged.get("distortion_model", "none"), "distortion_model"))
         except CalibrationError as exc:
             raise CalibrationError(f"{names}: {exc}") from None
 
@@ -118,12 +131,9 @@ class StereoRig:
         """ROS gives each camera's rectification (R_i, P_i) rather than the pose between them:
         rectified camera 2 sits at (Tx / fx, 0, 0) from rectified camera 1 (P2[0, 3] = Tx), so
         X2 = R2^T (R1 X1 + t), R = R2^T R1, T = R2^T t."""
-        cams = []
+        cams, models = [], []
         for entries in (left, right):
-            model = entries.get("distortion_model", "plumb_bob")
-            if model not in ("plumb_bob", "rational_polynomial"):
-                raise CalibrationError(f"distortion_model {model} is not one OpenCV's pinhole model reads "
-                                       "(plumb_bob, rational_polynomial)")
+            models.append(_is_fisheye(entries.get("distortion_model", "plumb_bob"), "distortion_model"))
             p = _entry(entries, ("projection_matrix",))
             if p.size != 12:
                 raise CalibrationError(f"projection_matrix must be 3x4, got {p.size} numbers")
@@ -138,8 +148,10 @@ class StereoRig:
         if size1 != size2:
             raise CalibrationError(f"the cameras' images differ in size: {size1[0]}x{size1[1]} and "
                                    f"{size2[0]}x{size2[1]}")
+        if models[0] != models[1]:
+            raise CalibrationError("one camera_info is of a fisheye lens (equidistant) and the other is not")
         t = np.array([p2[0, 3] / p2[0, 0], 0.0, 0.0])
-        return cls(k1, d1, k2, d2, r2.T @ r1, (r2.T @ t) * UNITS[unit], *size1)
+        return cls(k1, d1, k2, d2, r2.T @ r1, (r2.T @ t) * UNITS[unit], *size1, fisheye=models[0])
 
     def __getstate__(self) -> dict:  # the remap tables are rebuilt where the rig is used (a Ray worker)
         state = dict(self.__dict__)
@@ -152,9 +164,15 @@ class StereoRig:
         if "P1" not in self._cache:
             import cv2
 
-            r1, r2, p1, p2, _, _, _ = cv2.stereoRectify(self.K1, self._distortion(1), self.K2, self._distortion(2),
-                                                         (self.width, self.height), self.R, self.T.reshape(3, 1),
-                                                         flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
+            size, t = (self.width, self.height), self.T.reshape(3, 1)
+            if self.fisheye:
+                r1, r2, p1, p2, _ = cv2.fisheye.stereoRectify(self.K1, self._distortion(1), self.K2,
+                                                              self._distortion(2), size, self.R, t,
+                                                              cv2.fisheye.CALIB_ZERO_DISPARITY, newImageSize=size,
+                                                              balance=0.0)
+            else:
+                r1, r2, p1, p2, _, _, _ = cv2.stereoRectify(self.K1, self._distortion(1), self.K2, self._distortion(2),
+                                                             size, self.R, t, flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
             if abs(p2[1, 3]) > abs(p2[0, 3]):
                 raise CalibrationError("the rig's cameras are above one another: only side-by-side rigs are matched")
             if p2[0, 3] >= 0:
@@ -167,6 +185,8 @@ class StereoRig:
 
     def _distortion(self, camera: int) -> np.ndarray | None:
         d = self.D1 if camera == 1 else self.D2
+        if self.fisheye:
+            return d if d.size else np.zeros(4)  # cv2.fisheye needs its 4 coefficients
         return d if d.size else None  # OpenCV's "no distortion"
 
     def _tables(self) -> dict:
@@ -175,9 +195,10 @@ class StereoRig:
             import cv2
 
             geometry, size = self._rectified(), (self.width, self.height)
+            tables = cv2.fisheye.initUndistortRectifyMap if self.fisheye else cv2.initUndistortRectifyMap
             for side, camera, k in (("left", 1, self.K1), ("right", 2, self.K2)):
-                self._cache[side] = cv2.initUndistortRectifyMap(k, self._distortion(camera), geometry[f"R{camera}"],
-                                                                geometry[f"P{camera}"], size, cv2.CV_16SC2)
+                self._cache[side] = tables(k, self._distortion(camera), geometry[f"R{camera}"], geometry[f"P{camera}"],
+                                           size, cv2.CV_16SC2)
         return self._cache
 
     @property
@@ -260,20 +281,33 @@ def _kalibr_entries(text: str) -> dict[str, np.ndarray]:
         model, distortion = cam.get("camera_model", "pinhole"), cam.get("distortion_model", "none")
         if model != "pinhole":
             raise CalibrationError(f"{name} camera_model is {model}: only pinhole cameras are rectified")
-        if distortion not in ("radtan", "none"):
-            raise CalibrationError(f"{name} distortion_model is {distortion}: only radtan and none are OpenCV's "
-                                   "pinhole model (fisheye lenses are not rectified)")
+        if distortion not in ("radtan", "equidistant", "none"):
+            raise CalibrationError(f"{name} distortion_model is {distortion}: radtan, equidistant (fisheye) and none "
+                                   "are rectified")
         fu, fv, pu, pv = _yaml_numbers(cam, "intrinsics", 4, name)
-        coefficients = _yaml_numbers(cam, "distortion_coeffs", 4, name) if distortion == "radtan" else np.zeros(0)
+        coefficients = _yaml_numbers(cam, "distortion_coeffs", 4, name) if distortion != "none" else np.zeros(0)
         cams.append((np.array([fu, 0, pu, 0, fv, pv, 0, 0, 1.0]), coefficients,
-                     _yaml_numbers(cam, "resolution", 2, name)))
-    (k1, d1, size1), (k2, d2, size2) = cams
+                     _yaml_numbers(cam, "resolution", 2, name), distortion == "equidistant"))
+    (k1, d1, size1, fisheye1), (k2, d2, size2, fisheye2) = cams
     if not np.array_equal(size1, size2):
         raise CalibrationError(f"the cameras' images differ in size: {size1.astype(int).tolist()} and "
                                f"{size2.astype(int).tolist()}")
+    if fisheye1 != fisheye2:
+        raise CalibrationError("one camera is a fisheye lens (equidistant) and the other is not")
     pose = _yaml_numbers(chain[KALIBR_CAMERAS[1]], "T_cn_cnm1", 16, KALIBR_CAMERAS[1]).reshape(4, 4)
     return {"K1": k1, "D1": d1, "K2": k2, "D2": d2, "R": pose[:3, :3].reshape(-1), "T": pose[:3, 3].copy(),
-            "image_size": size1}
+            "image_size": size1, "distortion_model": "fisheye" if fisheye1 else "none"}
+
+
+def _is_fisheye(model: object, name: str) -> bool:
+    """Whether a ``distortion_model`` entry names the fisheye model; CalibrationError for a model
+    that is neither it nor OpenCV's pinhole model."""
+    if model in FISHEYE_MODELS:
+        return True
+    if model in PINHOLE_MODELS:
+        return False
+    raise CalibrationError(f"{name} {model} is not a lens model rectified here (pinhole: "
+                           f"{', '.join(PINHOLE_MODELS)}; fisheye: {', '.join(FISHEYE_MODELS)})")
 
 
 def _yaml_numbers(mapping: dict, key: str, count: int, camera: str) -> np.ndarray:

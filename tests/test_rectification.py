@@ -19,25 +19,36 @@ from .conftest import invoke_infer as invoke
 HEIGHT, WIDTH = 96, 144  # the fixture pair's size
 
 
-def make_rig(t=(-0.12, 0.003, 0.002), width=WIDTH, height=HEIGHT) -> StereoRig:
+def make_rig(t=(-0.12, 0.003, 0.002), width=WIDTH, height=HEIGHT, fisheye=False) -> StereoRig:
     """Two slightly different cameras, the second 12 cm to the right, turned by about 1 degree,
-    with radial distortion."""
-    k1 = np.array([[150.0, 0, 72], [0, 150, 48], [0, 0, 1]])
-    k2 = np.array([[152.0, 0, 70], [0, 151, 49], [0, 0, 1]])
+    with radial distortion (``fisheye``: cv2.fisheye lenses, 80 degrees across)."""
+    focal = 86.0 if fisheye else 150.0
+    k1 = np.array([[focal, 0, 72], [0, focal, 48], [0, 0, 1]])
+    k2 = np.array([[focal + 2, 0, 70], [0, focal + 1, 49], [0, 0, 1]])
     rotation = cv2.Rodrigues(np.array([0.01, -0.015, 0.005]))[0]
-    return StereoRig(k1, np.array([-0.05, 0.01, 0, 0, 0]), k2, np.array([-0.03, 0.0, 0, 0, 0]), rotation,
-                     np.array(t, float), width, height)
+    d1, d2 = ([0.02, -0.01, 0, 0], [0.01, 0.0, 0, 0]) if fisheye else ([-0.05, 0.01, 0, 0, 0], [-0.03, 0.0, 0, 0, 0])
+    return StereoRig(k1, np.array(d1), k2, np.array(d2), rotation, np.array(t, float), width, height, fisheye=fisheye)
+
+
+def rectification(rig: StereoRig) -> tuple[np.ndarray, ...]:
+    """OpenCV's rectifying rotations R1, R2 and projections P1, P2 of the rig, made here."""
+    size, t = (rig.width, rig.height), rig.T.reshape(3, 1)
+    if rig.fisheye:
+        return cv2.fisheye.stereoRectify(rig.K1, rig.D1, rig.K2, rig.D2, size, rig.R, t,
+                                         cv2.fisheye.CALIB_ZERO_DISPARITY, newImageSize=size, balance=0.0)[:4]
+    return cv2.stereoRectify(rig.K1, rig.D1, rig.K2, rig.D2, size, rig.R, t, flags=cv2.CALIB_ZERO_DISPARITY,
+                             alpha=0)[:4]
 
 
 def unrectify(rig: StereoRig, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """What the rig's two cameras saw, given its rectified views: each raw pixel samples the
     rectified view where undistorting and rotating it lands."""
-    r1, r2, p1, p2, *_ = cv2.stereoRectify(rig.K1, rig.D1, rig.K2, rig.D2, (rig.width, rig.height), rig.R,
-                                           rig.T.reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
+    r1, r2, p1, p2 = rectification(rig)
+    undistort = cv2.fisheye.undistortPoints if rig.fisheye else cv2.undistortPoints
     grid = np.stack(np.meshgrid(np.arange(rig.width), np.arange(rig.height)), -1).reshape(-1, 1, 2).astype(float)
     out = []
     for img, k, d, r, p in ((left, rig.K1, rig.D1, r1, p1), (right, rig.K2, rig.D2, r2, p2)):
-        where = cv2.undistortPoints(grid, k, d, R=r, P=p).reshape(rig.height, rig.width, 2).astype(np.float32)
+        where = undistort(grid, k, d, R=r, P=p).reshape(rig.height, rig.width, 2).astype(np.float32)
         out.append(cv2.remap(img, where[..., 0], where[..., 1], cv2.INTER_LINEAR))
     return out[0], out[1]
 
@@ -50,6 +61,8 @@ def write_rig(path, rig: StereoRig, t_scale: float = 1.0) -> None:
     fs.write("T", rig.T.reshape(3, 1) * t_scale)
     fs.write("image_width", rig.width)
     fs.write("image_height", rig.height)
+    if rig.fisheye:
+        fs.write("distortion_model", "fisheye")
     fs.release()
 
 
@@ -84,6 +97,42 @@ def test_rectify_undoes_the_cameras_rotation_and_distortion():
     assert calib.baseline == pytest.approx(np.linalg.norm(rig.T), rel=1e-6)
     assert calib.doffs == pytest.approx(0.0, abs=1e-6)  # zero disparity at infinity
     assert (calib.width, calib.height) == (WIDTH, HEIGHT) and calib.focal > 0
+
+
+@pytest.mark.parametrize("fisheye", [False, True], ids=["pinhole", "fisheye"])
+def test_a_point_lands_on_one_row_of_the_rectified_views_at_the_disparity_of_its_depth(fisheye):
+    """Black-box geometry: a dot the raw cameras see (through their lenses, as OpenCV projects)
+    is found on the same row of both rectified views, at disparity f B / Z of the rectified
+    calibration. Matching a pinhole rectification to fisheye lenses misses by pixels."""
+    rig = make_rig(fisheye=fisheye)
+    project = cv2.fisheye.projectPoints if fisheye else cv2.projectPoints
+    rows = np.arange(HEIGHT)[:, None, None]
+    cols = np.arange(WIDTH)[None, :, None]
+
+    def dot_at(where):  # one Gaussian dot per image, float32
+        u, v = where.reshape(2)
+        return np.exp(-((cols - u) ** 2 + (rows - v) ** 2) / (2 * 2.0 ** 2)).repeat(3, 2).astype(np.float32)
+
+    def centre(img):
+        w = np.where(img[..., 0] > 0.05, img[..., 0], 0)
+        return (w * cols[..., 0]).sum() / w.sum(), (w * rows[..., 0]).sum() / w.sum()
+
+    calib, errors, to_rectified = rig.calibration, [], rectification(rig)[0]
+    for x, y, z in ((-0.4, -0.2, 1.5), (0.3, 0.15, 2.0), (0.0, 0.0, 3.0), (0.5, -0.25, 1.2), (-0.6, 0.3, 2.5)):
+        point = np.array([[[x, y, z]]])
+        raw_left = dot_at(project(point, np.zeros(3), np.zeros(3), rig.K1, rig.D1)[0])
+        raw_right = dot_at(project(point, cv2.Rodrigues(rig.R)[0], rig.T, rig.K2, rig.D2)[0])
+        (u1, v1), (u2, v2) = (centre(view) for view in rig.rectify(raw_left, raw_right))
+        depth = (to_rectified @ point.reshape(3))[2]  # Z in the rectified left camera's frame
+        errors.append((abs(v1 - v2), abs((u1 - u2) - calib.focal * calib.baseline / depth)))
+    assert np.max(errors, axis=0).tolist() == pytest.approx([0, 0], abs=0.1), errors
+    if fisheye:  # the lens model matters: the same numbers as a pinhole rig put the dots rows apart
+        pinhole = StereoRig(rig.K1, rig.D1, rig.K2, rig.D2, rig.R, rig.T, WIDTH, HEIGHT)
+        point = np.array([[[0.5, -0.25, 1.2]]])
+        raw_left = dot_at(project(point, np.zeros(3), np.zeros(3), rig.K1, rig.D1)[0])
+        raw_right = dot_at(project(point, cv2.Rodrigues(rig.R)[0], rig.T, rig.K2, rig.D2)[0])
+        (u1, v1), (u2, v2) = (centre(view) for view in pinhole.rectify(raw_left, raw_right))
+        assert abs((u1 - u2) - pinhole.calibration.focal * pinhole.calibration.baseline / 1.2) > 1
 
 
 def test_rig_files_in_every_opencv_format_and_split_files_agree(tmp_path):
@@ -140,8 +189,11 @@ def test_ros_camera_info_pairs_give_the_same_rig(tmp_path):
     with pytest.raises(CalibrationError, match="come as two files"):
         StereoRig.from_files(tmp_path / "left.yaml")
     (tmp_path / "fisheye.yaml").write_text(camera_info(rig.K2, [0.1, 0, 0, 0], r2, p2, model="equidistant"))
-    with pytest.raises(CalibrationError, match="distortion_model equidistant"):
+    with pytest.raises(CalibrationError, match="one camera_info is of a fisheye lens"):
         StereoRig.from_files(tmp_path / "left.yaml", tmp_path / "fisheye.yaml")
+    (tmp_path / "kb.yaml").write_text(camera_info(rig.K2, [0.1, 0, 0, 0], r2, p2, model="kannala_brandt"))
+    with pytest.raises(CalibrationError, match="distortion_model kannala_brandt is not a lens model rectified here"):
+        StereoRig.from_files(tmp_path / "left.yaml", tmp_path / "kb.yaml")
     (tmp_path / "other.yaml").write_text(camera_info(rig.K2, rig.D2, r2, p2, width=160))
     with pytest.raises(CalibrationError, match="differ in size: 144x96 and 160x96"):
         StereoRig.from_files(tmp_path / "left.yaml", tmp_path / "other.yaml")
@@ -156,8 +208,8 @@ def kalibr_camchain(rig: StereoRig, cam1: dict | None = None) -> str:
 
     def camera(k, d):
         return {"camera_model": "pinhole", "intrinsics": [float(v) for v in (k[0, 0], k[1, 1], k[0, 2], k[1, 2])],
-                "distortion_model": "radtan", "distortion_coeffs": d[:4].tolist(), "resolution": [WIDTH, HEIGHT],
-                "rostopic": "/cam/image_raw"}
+                "distortion_model": "equidistant" if rig.fisheye else "radtan", "distortion_coeffs": d[:4].tolist(),
+                "resolution": [WIDTH, HEIGHT], "rostopic": "/cam/image_raw"}
     pose = np.eye(4)
     pose[:3, :3], pose[:3, 3] = rig.R, rig.T
     chain = {"cam0": camera(rig.K1, rig.D1), "cam1": {"T_cn_cnm1": pose.tolist(), **camera(rig.K2, rig.D2)}}
@@ -197,7 +249,8 @@ def test_kalibr_camchains_and_kitti_raw_calibrations_give_the_same_rig(tmp_path)
 
 @pytest.mark.parametrize("cam1, message", [
     ({"camera_model": "omni"}, "cam1 camera_model is omni: only pinhole"),
-    ({"distortion_model": "equidistant"}, "cam1 distortion_model is equidistant: .*fisheye"),
+    ({"distortion_model": "fov"}, "cam1 distortion_model is fov: radtan, equidistant .fisheye. and none"),
+    ({"distortion_model": "equidistant"}, "one camera is a fisheye lens"),
     ({"resolution": [160, 96]}, r"the cameras. images differ in size: \[144, 96\] and \[160, 96\]"),
     ({"intrinsics": [150, 150, 72]}, "cam1 intrinsics needs 4 numbers, has 3"),
     ({"intrinsics": ["f", 150, 72, 48]}, "cam1 intrinsics must be finite numbers"),
@@ -231,6 +284,29 @@ def test_bad_kitti_raw_calibrations_say_what_is_wrong(tmp_path):
         StereoRig.from_files(path)
     path.write_text(kitti_raw_calibration(make_rig(), skip="D_02"))  # no D: no distortion
     assert StereoRig.from_files(path).D1.size == 0
+
+
+def test_fisheye_rigs_from_opencv_ros_and_kalibr_files_agree(tmp_path):
+    rig = make_rig(fisheye=True)
+    write_rig(tmp_path / "rig.yml", rig)
+    r1, r2, p1, p2 = rectification(rig)
+    (tmp_path / "left.yaml").write_text(camera_info(rig.K1, rig.D1, r1, p1, model="equidistant"))
+    (tmp_path / "right.yaml").write_text(camera_info(rig.K2, rig.D2, r2, p2, model="equidistant"))
+    (tmp_path / "camchain.yaml").write_text(kalibr_camchain(rig))
+    left = read_rgb(LEFT)
+    expected = rig.rectify(left, left)[0]
+    for paths in (["rig.yml"], ["left.yaml", "right.yaml"], ["camchain.yaml"]):
+        other = StereoRig.from_files(*(tmp_path / path for path in paths))
+        assert other.fisheye, paths
+        for key in ("K1", "D1", "K2", "D2"):
+            assert np.allclose(getattr(other, key), getattr(rig, key)), (paths, key)
+        assert np.allclose(other.R, rig.R, atol=1e-6) and np.allclose(other.T, rig.T, atol=1e-6), paths
+        assert np.abs(other.rectify(left, left)[0].astype(int) - expected).max() <= 1, paths
+    with pytest.raises(CalibrationError, match="D1 of a fisheye lens must have 4 coefficients .k1..k4., got 5"):
+        StereoRig(rig.K1, np.zeros(5), rig.K2, rig.D2, rig.R, rig.T, WIDTH, HEIGHT, fisheye=True)
+    (tmp_path / "odd.yml").write_text((tmp_path / "rig.yml").read_text().replace("fisheye", "omnidir"))
+    with pytest.raises(CalibrationError, match="distortion_model omnidir is not a lens model rectified here"):
+        StereoRig.from_files(tmp_path / "odd.yml")
 
 
 def test_a_rig_without_distortion_rectifies_with_none():

@@ -63,14 +63,15 @@ class Calibration:
     def from_entries(cls, entries: dict[str, str], path: str | os.PathLike[str] = "calibration") -> Calibration:
         """The calibration in a file's ``calibration_entries`` (``path`` names it in errors)."""
         try:
-            if "cam0" in entries:
+            if entries.get("cam0"):  # "cam0:" alone opens a Kalibr camera, not Middlebury's matrix
                 return cls._middlebury(entries)
             if ("P2" in entries and "P3" in entries) or ("P_rect_02" in entries and "P_rect_03" in entries):
                 return cls._kitti(entries)
         except CalibrationError as exc:
             raise CalibrationError(f"{path}: {exc}") from None
         raise CalibrationError(f"{path} is neither a Middlebury calib.txt (cam0=, baseline=) nor a KITTI "
-                               "calibration (P2:/P3: or P_rect_02:/P_rect_03:)")
+                               "calibration (P2:/P3: or P_rect_02:/P_rect_03:); an unrectified rig's (OpenCV, ROS, "
+                               "Kalibr) goes to --rectify")
 
     @classmethod
     def _middlebury(cls, entries: dict[str, str]) -> Calibration:

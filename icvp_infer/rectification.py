@@ -336,7 +336,12 @@ def _read_filestorage(path: Path, text: str) -> dict[str, np.ndarray | str]:
         root = storage.root()
         entries = {key: _node_value(root.getNode(key)) for key in root.keys()}
     except (cv2.error, SystemError):
-        raise CalibrationError(f"rig calibration {path} is not an OpenCV YAML, XML or JSON file") from None
+        try:
+            Calibration.from_entries(calibration_entries(text))
+        except CalibrationError:
+            raise CalibrationError(f"rig calibration {path} is not an OpenCV YAML, XML or JSON file") from None
+        raise CalibrationError(f"{path} is the calibration of rectified images (Middlebury or KITTI): give it as "
+                               "--calib, without --rectify") from None
     return {key: value for key, value in entries.items() if value is not None}
 
 

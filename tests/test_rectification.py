@@ -332,6 +332,7 @@ def test_rigs_that_cannot_be_matched_are_refused_before_any_image(change, messag
     (None, "cannot read rig calibration"),
     ("", "is empty"),
     ("not: [a valid\n", "not an OpenCV YAML, XML or JSON file"),
+    ("cam0=[300 0 71.5; 0 300 47.5; 0 0 1]\nbaseline=100\n", "calibration of rectified images .*--calib, without"),
     ("K1: [1, 0, 0, 0, 1, 0, 0, 0, 1]\nimage_size: [144, 96]\n", "has no K2 or M2"),
     ("K1: [1, 0, 0]\nK2: [1, 0, 0, 0, 1, 0, 0, 0, 1]\nR: [1, 0, 0, 0, 1, 0, 0, 0, 1]\nT: [-0.1, 0, 0]\n"
      "image_size: [144, 96]\n", "K1 must be 3x3"),

@@ -6,10 +6,10 @@ second camera relative to the first) is rectified here with ``cv2.stereoRectify`
 at infinity, ``alpha`` 0: only valid pixels, no black borders), and each pair is resampled to
 the rectified views of the same size. Fisheye lenses (OpenCV's ``cv2.fisheye`` model, which ROS
 and Kalibr call equidistant) are rectified with ``cv2.fisheye.stereoRectify`` (``balance`` 0, the
-same choice). A pair of ROS ``camera_info`` files (each camera's own
-rectification), a Kalibr camchain (cam0, cam1) or a KITTI raw ``calib_cam_to_cam.txt`` (colour
-cameras 02, 03) gives the same description. The disparity, confidence, depth and points that follow are
-those of the **rectified left view**; ``StereoRig.calibration`` is its ``Calibration``.
+same choice). A pair of ROS ``camera_info`` files (each camera's own rectification), a Kalibr
+camchain (cam0, cam1) or a KITTI raw ``calib_cam_to_cam.txt`` (colour cameras 02, 03) describes
+a rig as well. The disparity, confidence, depth and points that follow are those of the
+**rectified left view**; ``StereoRig.calibration`` is its ``Calibration``.
 """
 
 from __future__ import annotations
@@ -102,7 +102,7 @@ class StereoRig:
         give both. Or two ROS ``camera_info`` files, the left camera's then the right's
         (``camera_matrix``, ``distortion_coefficients``, ``rectification_matrix``,
         ``projection_matrix``; metres). Or a Kalibr camchain YAML (``cam0`` left, ``cam1`` right:
-        pinhole ``intrinsics``, ``radtan`` or ``none`` distortion, ``resolution``, cam1's
+        pinhole ``intrinsics``, ``radtan``, ``equidistant`` or ``none`` distortion, ``resolution``, cam1's
         ``T_cn_cnm1``), or a KITTI raw ``calib_cam_to_cam.txt`` (cameras 02 left and 03 right:
         ``S_0i``, ``K_0i``, ``D_0i``, and ``R_0i``/``T_0i`` from camera 00). A fisheye rig says
         so: ``distortion_model: fisheye`` in an OpenCV file, ``equidistant`` in ROS and Kalibr."""

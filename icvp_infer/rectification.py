@@ -206,6 +206,14 @@ class StereoRig:
         """The rectified left view's calibration: focal length and principal point px, baseline m."""
         return self._rectified()["calibration"]
 
+    @property
+    def rectified_rotation(self) -> np.ndarray:
+        """R1 (3x3): the rotation from the first camera's frame to the rectified left view's,
+        X_rect = R1 X_cam. The points of ``calibration`` are in the rectified frame (as ROS's
+        stereo pipeline gives them); ``points @ rig.rectified_rotation`` puts (N, 3) points in the
+        first camera's own frame, the one its other extrinsics (IMU, LiDAR) refer to."""
+        return self._rectified()["R1"].copy()
+
     def rectify(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(H, W[, C]) images of the two cameras, any dtype OpenCV remaps -> the rectified views,
         same size and dtype (bilinear). CalibrationError if the images are not the rig's size."""

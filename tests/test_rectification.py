@@ -125,6 +125,13 @@ def test_a_point_lands_on_one_row_of_the_rectified_views_at_the_disparity_of_its
         (u1, v1), (u2, v2) = (centre(view) for view in rig.rectify(raw_left, raw_right))
         depth = (to_rectified @ point.reshape(3))[2]  # Z in the rectified left camera's frame
         errors.append((abs(v1 - v2), abs((u1 - u2) - calib.focal * calib.baseline / depth)))
+        z = float(calib.depth(np.full((1, 1), u1 - u2, np.float32))[0, 0])  # the dot back in 3D, rectified frame
+        found = np.array([[(u1 - calib.cx) * z / calib.focal, (v1 - calib.cy) * z / calib.focal, z]])
+        def angle(a, b):
+            return np.arccos(np.clip(a.ravel() @ b.ravel() / np.linalg.norm(a) / np.linalg.norm(b), -1, 1))
+        assert angle(found @ rig.rectified_rotation, point) < 0.003 < 0.01 < angle(found, point)  # camera frame
+        assert np.linalg.norm(found) == pytest.approx(np.linalg.norm(point), rel=0.03)
+    assert np.allclose(rig.rectified_rotation, to_rectified)
     assert np.max(errors, axis=0).tolist() == pytest.approx([0, 0], abs=0.1), errors
     if fisheye:  # the lens model matters: the same numbers as a pinhole rig put the dots rows apart
         pinhole = StereoRig(rig.K1, rig.D1, rig.K2, rig.D2, rig.R, rig.T, WIDTH, HEIGHT)

@@ -1,7 +1,7 @@
 """icvp-infer: disparity from a rectified stereo pair (or folders / globs of pairs; unrectified
 with --rectify).
 
-Over 150 lines only for its 36 option declarations with their help text; the pairing lives in
+Over 150 lines only for its 37 option declarations with their help text; the pairing lives in
 icvp_infer.pairing, the checks and the batch loop in icvp_infer.batch, depth and point clouds in
 icvp_infer.geometry, rectification in icvp_infer.rectification.
 """
@@ -49,11 +49,16 @@ class Engine(str, enum.Enum):
 @app.command()
 def main(
     left: Annotated[str, typer.Argument(
-        metavar="LEFT", help="Left image, folder of left images, or a glob (quote it).")],
-    right: Annotated[str, typer.Argument(metavar="RIGHT", help="Right image, folder, or glob matching LEFT.")],
+        metavar="LEFT", help="Left image, folder of left images, or a glob (quote it); with --side-by-side, "
+                             "images that hold both views.")],
     output: Annotated[Path, typer.Option("-o", "--output",
                                          help="Disparity file (.pfm, .png 16-bit KITTI, .npy), or a folder "
                                               "(files named after the left images).")],
+    right: Annotated[str | None, typer.Argument(
+        metavar="RIGHT", help="Right image, folder, or glob matching LEFT (none with --side-by-side).")] = None,
+    side_by_side: Annotated[bool, typer.Option(
+        "--side-by-side", help="Each LEFT image holds both views side by side at full resolution (left view in "
+                               "the left half), as stereo cameras such as ZED deliver them; no RIGHT.")] = False,
     model: Annotated[Path | None, typer.Option(
         help="ICVP .onnx graph. Default: $ICVP_MODEL, else the bundled default model (trained on synthetic "
              "scenes; demonstration grade).")] = None,
@@ -172,6 +177,11 @@ def main(
 
     warnings_as_lines(PROG)
     try:  # every input and output is checked before the model is loaded
+        if side_by_side and right is not None:
+            raise UsageError(f"--side-by-side reads both views from {left}: give no RIGHT (got {right})")
+        if not side_by_side and right is None:
+            raise UsageError("RIGHT is missing: give the right image, folder or glob (or --side-by-side for images "
+                             "that hold both views)")
         model_path, source = resolve_model(model)
         check_providers(provider or None, precision.value)
         if scale is not None and size is not None:
@@ -229,7 +239,8 @@ def main(
         if dry_run:
             for job in jobs:
                 there = " (all there: left alone)" if skip_existing and done(job) else ""
-                typer.echo(f"{job.pair.left} + {job.pair.right} -> {', '.join(map(str, job.outputs.paths()))}{there}")
+                views = f"{job.pair.left} + {job.pair.right}" if job.pair.right else f"{job.pair.left} (side by side)"
+                typer.echo(f"{views} -> {', '.join(map(str, job.outputs.paths()))}{there}")
             for problem in problems:
                 typer.echo(f"{PROG}: would fail: {problem}", err=True)
             typer.echo(f"{len(jobs)} pair{'s' if len(jobs) != 1 else ''} planned" + (f" ({part})" if part else "")

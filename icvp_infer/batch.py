@@ -14,6 +14,8 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import numpy as np
+
 from .errors import ImageError, InputError, OutputStorageError, UsageError, one_line
 from .geometry import DEPTH_FORMATS, Calibration, CalibrationError, write_depth, write_ply
 from .io import (
@@ -21,6 +23,7 @@ from .io import (
     DISPARITY_FORMATS,
     IMAGE_FORMATS,
     decode_image,
+    split_side_by_side,
     to_rgb_float,
     write_color,
     write_confidence,
@@ -32,6 +35,7 @@ from .pairing import (
     Pair,
     check_same_kind,
     find_pairs,
+    find_side_by_side,
     glob_matches,
     is_batch,
     is_glob,
@@ -218,11 +222,11 @@ def plan_batch(pairs: Iterable[Pair], folders: Outputs, fmt: str | None = None) 
 
 
 def _check_plan(jobs: list[Job]) -> None:
-    resolved = {p: p.resolve() for job in jobs for p in (job.pair.left, job.pair.right)}  # one lookup per file
-    inputs = set(resolved.values())
+    resolved = {p: p.resolve() for job in jobs for p in (job.pair.left, job.pair.right) if p is not None}
+    inputs = set(resolved.values())  # one lookup per file
     owner: dict[Path, Path] = {}
     for job in jobs:
-        if same_file(job.pair.left, job.pair.right):
+        if job.pair.right is not None and same_file(job.pair.left, job.pair.right):
             raise UsageError(f"{job.pair.left} is given as both the left and the right image")
         for kind, (what, suffixes) in OUTPUT_KINDS.items():
             if getattr(job.outputs, kind) is not None:
@@ -238,10 +242,11 @@ def _check_plan(jobs: list[Job]) -> None:
             owner[key] = job.pair.left
 
 
-def plan(left: str, right: str, outputs: Outputs, fmt: str | None = None, calibrations: str | None = None,
+def plan(left: str, right: str | None, outputs: Outputs, fmt: str | None = None, calibrations: str | None = None,
          make_folders: bool = True) -> tuple[list[Job], list[str]]:
     """All jobs of one run and the pairing problems. ``outputs``: files (or existing folders,
     see ``plan_single``) for a single pair, or folders for a batch of folders / globs.
+    ``right`` None: ``left`` (an image, folder or glob) holds side-by-side images, each a pair.
     ``calibrations``: a glob giving each pair of a glob batch its own calibration
     (``_calibrate_each``; a pair without one is a problem). Every
     input is found and every output folder made (``make_folders``; else only checked that it
@@ -250,11 +255,13 @@ def plan(left: str, right: str, outputs: Outputs, fmt: str | None = None, calibr
     if calibrations is not None:
         check_calibration_glob(left, calibrations)
     if not is_batch(left):
-        check_same_kind(left, right)
+        if right is not None:
+            check_same_kind(left, right)
         for image in (left, right):
-            if not Path(image).is_file():
+            if image is not None and not Path(image).is_file():
                 raise ImageError(f"image not found: {image}")
-        jobs = [plan_single(Pair(Path(left), Path(right), Path(left).stem), outputs, fmt)]
+        pair = Pair(Path(left), Path(right) if right is not None else None, Path(left).stem)
+        jobs = [plan_single(pair, outputs, fmt)]
         for path in jobs[0].outputs.paths():
             check_output_file(path)
         return jobs, []
@@ -263,9 +270,10 @@ def plan(left: str, right: str, outputs: Outputs, fmt: str | None = None, calibr
         if path is not None and path.suffix.lower() in suffixes and not path.is_dir():
             raise UsageError(f"{path} names a {what} file, but a batch writes one per pair into a folder: give a "
                              f"folder, e.g. {path.with_suffix('')}")
-    pairs, problems = find_pairs(left, right)
+    pairs, problems = find_pairs(left, right) if right is not None else find_side_by_side(left)
     if not pairs:
-        raise InputError(f"no image pairs found for {left} and {right}" + (f" ({problems[0]})" if problems else ""))
+        found_for = f"{left} and {right}" if right is not None else f"{left} (side by side)"
+        raise InputError(f"no image pairs found for {found_for}" + (f" ({problems[0]})" if problems else ""))
     jobs = plan_batch(pairs, outputs, fmt)
     if calibrations is not None:
         jobs, missing = _calibrate_each(jobs, calibrations)
@@ -418,7 +426,7 @@ def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions) -> floa
     if rig is not None and job.calibration is not None:
         raise UsageError(f"{job.pair.left} has a calibration of its own, and the rig calibrates its rectified views: "
                          "give one of them")
-    left, right = decode_image(job.pair.left), decode_image(job.pair.right)  # match checks sizes, then converts
+    left, right = read_pair(job.pair)  # match checks sizes, then converts
     if rig is not None:
         left, right = rig.rectify(left, right)
     calibration = rig.calibration if rig is not None else job.calibration or options.calibration
@@ -443,6 +451,14 @@ def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions) -> floa
     if out.rectified is not None:
         write_image(out.rectified, left)
     return seconds
+
+
+def read_pair(pair: Pair) -> tuple[np.ndarray, np.ndarray]:
+    """The pair's two views as stored (``decode_image``): two files, or the halves of one
+    side-by-side image (``Pair.right`` None)."""
+    if pair.right is None:
+        return split_side_by_side(decode_image(pair.left), pair.left)
+    return decode_image(pair.left), decode_image(pair.right)
 
 
 def needs_confidence(jobs: Iterable[Job], options: PairOptions) -> bool:

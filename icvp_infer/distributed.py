@@ -16,9 +16,8 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from types import ModuleType
 
-from .batch import BatchReport, Job, PairOptions, done, needs_confidence, process_pair
+from .batch import BatchReport, Job, PairOptions, done, needs_confidence, process_pair, read_pair
 from .errors import InputError, OutputStorageError, UsageError, one_line
-from .io import decode_image
 from .runtime import StereoMatcher
 
 #: Intra-op threads per CPU worker by default: conv networks scale sub-linearly with threads, so
@@ -54,7 +53,7 @@ def worker_memory_mb(matcher: StereoMatcher, jobs: list[Job], options: PairOptio
     peaks = []
     for job in sample:
         try:
-            height, width = decode_image(job.pair.left).shape[:2]
+            height, width = read_pair(job.pair)[0].shape[:2]
         except (OSError, ValueError, MemoryError):  # its worker reports it
             continue
         peaks.append(matcher.pair_memory_mb(height, width, scale=options.scale, size=options.size,

@@ -57,6 +57,17 @@ def decode_image(path: str | os.PathLike[str]) -> np.ndarray:
     return img
 
 
+def split_side_by_side(img: np.ndarray, name: str | os.PathLike[str] = "the image") -> tuple[np.ndarray, np.ndarray]:
+    """(H, 2W[, C]) image holding two views side by side, each at its full resolution (as
+    stereo cameras deliver them) -> the left half and the right half, (H, W[, C]) views of it.
+    ImageError for an odd width (``name`` names the image)."""
+    width = img.shape[1] if img.ndim >= 2 else 0
+    if width < 2 or width % 2:
+        raise ImageError(f"{name} is {width} px wide: a side-by-side image holds two views of equal width, so its "
+                         "width is even")
+    return img[:, : width // 2], img[:, width // 2:]
+
+
 def rgb_layout(img: np.ndarray) -> np.ndarray:
     """An in-memory image (H, W), (H, W, 1), (H, W, 3) RGB or (H, W, 4) RGBA -> (H, W, 3) in
     its own type (alpha dropped, grey repeated); ImageError for another layout or an empty

@@ -1,6 +1,7 @@
 """Pairing left and right images for a batch: two folders by exact file name, two globs by
 what their wildcards stand for (``f??_left.png`` with ``f??_right.png``; ``mb/*/im0.png`` with
-``mb/*/im1.png``), and the output name of each pair. ``batch`` plans and runs the pairs.
+``mb/*/im1.png``), or side-by-side images that hold both views, and the output name of each
+pair. ``batch`` plans and runs the pairs.
 """
 
 from __future__ import annotations
@@ -19,10 +20,11 @@ GLOB_CHARS = "*?["
 
 @dataclass(frozen=True)
 class Pair:
-    """A left and a right image file to match, and the name its outputs get."""
+    """A left and a right image file to match, and the name its outputs get. ``right`` None: the
+    ``left`` file holds both views side by side, the left view in its left half."""
 
     left: Path
-    right: Path
+    right: Path | None
     name: str  # output stem, mirrors the left input; "SCENE/im0" for a glob over folders
     key: tuple[str, ...] = ()  # what a glob's wildcards stand for in the left path (pairs them)
 
@@ -81,17 +83,12 @@ def find_pairs(left: str, right: str) -> tuple[list[Pair], list[str]]:
     check_same_kind(left, right)
     if Path(left).is_dir() and same_file(Path(left), Path(right)):
         raise UsageError(f"{left} and {right} are the same folder: each image would be matched with itself")
-    if Path(left).is_dir():
-        lefts = {p.name: p for p in sorted(Path(left).iterdir()) if _is_image_file(p)}
-        rights = {p.name: p for p in sorted(Path(right).iterdir()) if _is_image_file(p)}
-        where = (f"named {{name}} in {right}", f"named {{name}} in {left}")
-    else:
-        if wildcard_count(left) != wildcard_count(right):
-            raise UsageError(f"{left} and {right} have different wildcards: pairs match by what they stand for")
-        lefts = {key: path for key, path in glob_matches(left) if _is_image_file(path)}
-        rights = {key: path for key, path in glob_matches(right) if _is_image_file(path)}
-        where = (f"for {right}", f"for {left}")  # no {name}: the patterns say which
-    root = None if Path(left).is_dir() else _literal_root(left)
+    if not Path(left).is_dir() and wildcard_count(left) != wildcard_count(right):
+        raise UsageError(f"{left} and {right} have different wildcards: pairs match by what they stand for")
+    lefts, rights = _images(left), _images(right)
+    where = ((f"named {{name}} in {right}", f"named {{name}} in {left}") if Path(left).is_dir()
+             else (f"for {right}", f"for {left}"))  # no {name}: the patterns say which
+    root = _root(left)
     pairs = [Pair(path, rights[key], _output_stem(path, root), key if root else ()) for key, path in lefts.items()
              if key in rights]
     problems = [f"{path}: no right image " + where[0].format(name=path.name) for key, path in lefts.items()
@@ -102,6 +99,30 @@ def find_pairs(left: str, right: str) -> tuple[list[Pair], list[str]]:
         problems[0] += _near_miss(left, right, list(lefts.values()), list(rights.values()))
     notes = [_no_images(pattern) for pattern, images in ((left, lefts), (right, rights)) if not images]
     return pairs, [note for note in notes if note] + problems
+
+
+def find_side_by_side(images: str) -> tuple[list[Pair], list[str]]:
+    """One pair per image file of a folder or a glob, each holding both views side by side
+    (``Pair.right`` None), named as ``find_pairs`` names a left image. Returns (pairs,
+    problems); the one problem is a folder or glob with entries but no image file."""
+    found = _images(images)
+    root = _root(images)
+    pairs = [Pair(path, None, _output_stem(path, root), key if root else ()) for key, path in found.items()]
+    note = "" if found else _no_images(images)
+    return pairs, [note] if note else []
+
+
+def _images(pattern: str) -> dict:
+    """{pairing key: image file} of a folder (key: the file name) or a glob (key: what its
+    wildcards stand for), sorted."""
+    if Path(pattern).is_dir():
+        return {p.name: p for p in sorted(Path(pattern).iterdir()) if _is_image_file(p)}
+    return {key: path for key, path in glob_matches(pattern) if _is_image_file(path)}
+
+
+def _root(pattern: str) -> str | None:
+    """None for a folder (outputs are named by file stem), a glob's literal root otherwise."""
+    return None if Path(pattern).is_dir() else _literal_root(pattern)
 
 
 def _split_glob(pattern: str) -> tuple[Path, str]:

@@ -105,6 +105,20 @@ def test_ray_workers_rectify_as_the_local_loop_does(tmp_path, model, local_ray):
         assert np.allclose(sio.read_pfm(tmp_path / "rz" / name), rig.calibration.depth(ray_disparity))
 
 
+def test_ray_workers_split_side_by_side_images(tmp_path, model, local_ray, reference_pair):
+    left, right = reference_pair
+    (tmp_path / "in").mkdir()
+    write_rgb(tmp_path / "in" / "a.png", np.concatenate([left, right], axis=1))
+    write_rgb(tmp_path / "in" / "b.png", np.concatenate([left[:, ::-1], right[:, ::-1]], axis=1))
+    common = [str(tmp_path / "in"), "--side-by-side", "--model", model, "--provider", "cpu"]
+    local = runner.invoke(app, [*common, "-o", str(tmp_path / "local")])
+    on_ray = runner.invoke(app, [*common, "-o", str(tmp_path / "ray"), "--engine", "ray", "--workers", "2"])
+    for r in (local, on_ray):
+        assert r.exit_code == 0 and "2 of 2 pairs written" in r.output, r.output
+    for name in ("a.pfm", "b.pfm"):
+        assert np.abs(sio.read_pfm(tmp_path / "local" / name) - sio.read_pfm(tmp_path / "ray" / name)).max() < 1e-3
+
+
 def test_ray_plan_fills_the_cores_without_oversubscribing():
     from icvp_infer.distributed import plan_workers
 

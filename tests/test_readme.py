@@ -33,6 +33,7 @@ def test_python_api_example_runs(tmp_path, monkeypatch):
         for name in ("a", "b"):
             shutil.copy(image, tmp_path / f"{side}_dir" / f"{name}.png")
     left_rgb, right_rgb = sio.read_image(LEFT), sio.read_image(RIGHT)
+    sio.write_image(tmp_path / "frame.png", np.concatenate([sio.decode_image(LEFT), sio.decode_image(RIGHT)], 1))
     tensors = [torch.from_numpy(img).permute(2, 0, 1)[None].float() for img in (left_rgb, right_rgb)]
     monkeypatch.chdir(tmp_path)
     monkeypatch.delenv("ICVP_MODEL", raising=False)

@@ -276,6 +276,11 @@ def main(
         typer.echo(f"model {model_path} ({source}): variant {info.variant}, max disparity {info.max_disp}, "
                    f"{info.precision}{'' if info.trained else ', UNTRAINED'}, {info.regression}; "
                    f"running on {matcher.describe()}", err=True)
+        if rig is not None:
+            c = rig.calibration
+            typer.echo(f"rectifying {rig.width}x{rig.height} {'fisheye ' if rig.fisheye else ''}pairs; the rectified "
+                       f"views: focal {c.focal:.3f} px, principal point ({c.cx:.3f}, {c.cy:.3f}) px, baseline "
+                       f"{c.baseline:.6f} m", err=True)
 
     if not is_batch(left):
         if skip_existing and done(jobs[0]):

@@ -384,8 +384,11 @@ def test_cli_rectifies_before_matching_and_uses_the_rectified_calibration(tmp_pa
     raw = unrectify(rig, *rectified)
     raw_paths = write_rgb(tmp_path / "raw_left.png", raw[0]), write_rgb(tmp_path / "raw_right.png", raw[1])
     r = invoke(*raw_paths, "-o", tmp_path / "d.pfm", "--model", model, "--rectify", tmp_path / "rig.yml",
-               "--depth", tmp_path / "z.npy", "--ply", tmp_path / "p.ply")
+               "--depth", tmp_path / "z.npy", "--ply", tmp_path / "p.ply", "-v")
     assert r.exit_code == 0, r.output
+    c = rig.calibration
+    assert (f"rectifying 144x96 pairs; the rectified views: focal {c.focal:.3f} px, principal point ({c.cx:.3f}, "
+            f"{c.cy:.3f}) px, baseline {c.baseline:.6f} m") in r.output
     disparity = sio.read_pfm(tmp_path / "d.pfm")
     matcher = StereoMatcher(model, providers=["openvino"])
     # exactly the network's disparity of the rectified views

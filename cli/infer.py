@@ -166,6 +166,7 @@ def main(
         parse_shard,
         parse_size,
         plan,
+        prepare_pair,
         process_pair,
         run_batch,
     )
@@ -249,6 +250,8 @@ def main(
             raise typer.Exit(1 if problems else 0)
         if engine == Engine.ray and not is_batch(left):
             typer.echo(f"{PROG}: warning: --engine ray runs batches; a single pair runs in this process", err=True)
+        if not is_batch(left) and not (skip_existing and done(jobs[0])):
+            prepare_pair(jobs[0], options)  # its images, sizes and calibration before the model (decoded again there)
     except (InputError, ImageError, ModelError, OSError) as exc:  # OSError: a name too long, a folder not searchable
         fail(PROG, one_line(exc), 2 if isinstance(exc, UsageError) else 1)
     wants_confidence = needs_confidence(jobs, options)

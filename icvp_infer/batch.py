@@ -43,7 +43,7 @@ from .pairing import (
     wildcard_count,
 )
 from .rectification import StereoRig
-from .runtime import StereoMatcher, check_match_options
+from .runtime import StereoMatcher, check_match_options, check_same_size
 
 
 @dataclass(frozen=True)
@@ -416,21 +416,31 @@ def parse_range(text: str) -> tuple[float, float]:
     return float(m.group(1)), float(m.group(2))
 
 
-def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions) -> float:
-    """Read, match and write one pair (each file atomically); returns the matching seconds."""
-    if job.outputs.confidence is not None:
-        matcher.check_confidence("a confidence file")
+def prepare_pair(job: Job, options: PairOptions) -> tuple[np.ndarray, np.ndarray, Calibration | None]:
+    """The pair's two views as the network gets them, in their stored type (decoded, split
+    where side by side, rectified with ``options.rectification``), and the calibration of the
+    left view for its depth and points (None without one). Everything about a pair that needs
+    no model is checked here: decoding, equal sizes, the rig's and the calibration's image size
+    (a single pair runs it before the model loads)."""
     rig = options.rectification
     if job.outputs.rectified is not None and rig is None:
         raise UsageError("a rectified view needs a rig to rectify with (PairOptions.rectification)")
     if rig is not None and job.calibration is not None:
         raise UsageError(f"{job.pair.left} has a calibration of its own, and the rig calibrates its rectified views: "
                          "give one of them")
-    left, right = read_pair(job.pair)  # match checks sizes, then converts
+    left, right = read_pair(job.pair)
+    check_same_size(left, right)
     if rig is not None:
         left, right = rig.rectify(left, right)
     calibration = rig.calibration if rig is not None else job.calibration or options.calibration
-    calibration = calibration.for_image(left.shape[1], left.shape[0]) if calibration else None
+    return left, right, calibration.for_image(left.shape[1], left.shape[0]) if calibration else None
+
+
+def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions) -> float:
+    """Read, match and write one pair (each file atomically); returns the matching seconds."""
+    if job.outputs.confidence is not None:
+        matcher.check_confidence("a confidence file")
+    left, right, calibration = prepare_pair(job, options)  # match checks the rest, then converts
     start = time.perf_counter()
     pred = matcher.match(left, right, scale=options.scale, size=options.size, lr_check=options.lr_check,
                          min_confidence=options.min_confidence)

@@ -270,9 +270,7 @@ class StereoMatcher:
         if min_confidence is not None:
             self.check_confidence("min_confidence")
         left, right = rgb_layout(left), rgb_layout(right)  # their own type until the size checks pass
-        if left.shape != right.shape:
-            raise InputError(f"left and right differ in size: {left.shape[1]}x{left.shape[0]} "
-                             f"vs {right.shape[1]}x{right.shape[0]}")
+        check_same_size(left, right)
         h, w = left.shape[:2]
         target = self._target_size(h, w, scale, size)
         resized = f" resized to {target[1]}x{target[0]}" if target != (h, w) else ""
@@ -314,6 +312,13 @@ class StereoMatcher:
         if scale is not None:
             return max(1, round(h * scale)), max(1, round(w * scale))
         return h, w
+
+
+def check_same_size(left: np.ndarray, right: np.ndarray) -> None:
+    """InputError unless the (H, W[, C]) views have one height and width."""
+    if left.shape[:2] != right.shape[:2]:
+        raise InputError(f"left and right differ in size: {left.shape[1]}x{left.shape[0]} "
+                         f"vs {right.shape[1]}x{right.shape[0]}")
 
 
 def check_match_options(scale: float | None = None, size: tuple[int, int] | None = None,

@@ -231,6 +231,43 @@ def test_folders_with_names_differing_in_extension_or_case_say_so(tmp_path, mode
         assert f"{tmp_path / 'R'} has A.png: file names pair exactly, case included" in r.output
 
 
+@pytest.mark.parametrize("case, message", [
+    ("corrupt", "cannot decode image"),
+    ("size", "left and right differ in size: 144x96 vs 100x96"),
+    ("calibration", "calibration is for 640x480 images, the pair is 144x96"),
+    ("rig", "the rig is calibrated for 160x120 images, the left image is 144x96"),
+    ("side_by_side", "is 287 px wide: a side-by-side image holds two views"),
+])
+def test_a_single_pairs_images_and_calibration_fail_before_the_model_loads(tmp_path, model, reference_pair,
+                                                                            monkeypatch, case, message):
+    import icvp_infer
+
+    def no_model(*args, **kwargs):
+        raise AssertionError("the model was loaded")
+    monkeypatch.setattr(icvp_infer, "StereoMatcher", no_model)
+    args = [LEFT, RIGHT]
+    if case == "corrupt":
+        (tmp_path / "bad.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")
+        args = [LEFT, tmp_path / "bad.png"]
+    elif case == "size":
+        args = [LEFT, write_rgb(tmp_path / "small.png", reference_pair[1][:, :100])]
+    elif case == "calibration":
+        (tmp_path / "calib.txt").write_text("cam0=[300 0 71.5; 0 300 47.5; 0 0 1]\nbaseline=100\nwidth=640\n"
+                                            "height=480\n")
+        args += ["--calib", tmp_path / "calib.txt", "--depth", tmp_path / "z.npy"]
+    elif case == "rig":
+        from .test_rectification import make_rig, write_rig
+
+        write_rig(tmp_path / "rig.yml", make_rig(width=160, height=120))
+        args += ["--rectify", tmp_path / "rig.yml"]
+    else:
+        args = [write_rgb(tmp_path / "sbs.png", np.concatenate([reference_pair[0], reference_pair[1][:, 1:]], 1)),
+                "--side-by-side"]
+    r = invoke(*args, "-o", tmp_path / "d.pfm", "--model", model)
+    assert r.exit_code == 1 and message in r.output and "model was loaded" not in r.output, r.output
+    assert not (tmp_path / "d.pfm").exists() and not (tmp_path / "z.npy").exists()
+
+
 @pytest.mark.parametrize(
     "case, message, code",
     [

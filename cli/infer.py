@@ -1,7 +1,7 @@
 """icvp-infer: disparity from a rectified stereo pair (or folders / globs of pairs; unrectified
 with --rectify).
 
-Over 150 lines only for its 37 option declarations with their help text; the pairing lives in
+Over 150 lines only for its 38 option declarations with their help text; the pairing lives in
 icvp_infer.pairing, the checks and the batch loop in icvp_infer.batch, depth and point clouds in
 icvp_infer.geometry, rectification in icvp_infer.rectification.
 """
@@ -115,6 +115,10 @@ def main(
              "then of the rectified left view, and --depth/--ply use its calibration.")] = None,
     rectify_unit: Annotated[str | None, typer.Option(metavar="m|cm|mm", help="Unit of --rectify's T (default m).")]
     = None,
+    rectify_cameras: Annotated[str | None, typer.Option(
+        metavar="L,R", help="The cameras of a Kalibr camchain or KITTI calib_cam_to_cam.txt to pair, by number, left "
+                            "first (default 0,1 for Kalibr; 2,3 for KITTI, its colour pair; 0,1 is KITTI's grey).")]
+    = None,
     rectified: Annotated[Path | None, typer.Option(
         help="Write the rectified left view, which every output is of (.png/.tif 8 or 16-bit as the input, .jpg; "
              "a folder for a batch).")] = None,
@@ -188,7 +192,7 @@ def main(
         if scale is not None and size is not None:
             raise UsageError("give --scale or --size, not both")
         budget = max_memory_option(max_memory)
-        rig = rig_from_options(rectify, rectify_unit)
+        rig = rig_from_options(rectify, rectify_unit, rectify_cameras)
         each = str(calib) if is_calibration_glob(calib) else None  # one calibration per pair
         calibration = calibration_from_options(None if each else calib, focal=focal, baseline=baseline, doffs=doffs,
                                                cx=cx, cy=cy)
@@ -323,16 +327,26 @@ def main(
         raise typer.Exit(1)
 
 
-def rig_from_options(files: list[Path] | None, unit: str | None) -> StereoRig | None:
-    """``--rectify FILE...`` and ``--rectify-unit`` -> a StereoRig, or None without ``--rectify``."""
+def rig_from_options(files: list[Path] | None, unit: str | None, cameras: str | None = None) -> StereoRig | None:
+    """``--rectify FILE...``, ``--rectify-unit`` and ``--rectify-cameras`` -> a StereoRig, or
+    None without ``--rectify``."""
+    import re
+
     from icvp_infer.errors import UsageError
     from icvp_infer.rectification import UNITS, StereoRig
 
-    if unit is not None and not files:
-        raise UsageError("--rectify-unit is the unit of --rectify's T: give --rectify too")
+    for option, value in (("--rectify-unit", unit), ("--rectify-cameras", cameras)):
+        if value is not None and not files:
+            raise UsageError(f"{option} is for --rectify's calibration: give --rectify too")
     if unit is not None and unit not in UNITS:
         raise UsageError(f"--rectify-unit must be one of {', '.join(UNITS)}, got {unit!r}")
-    return StereoRig.from_files(*files, unit=unit or "m") if files else None
+    pair = None
+    if cameras is not None:
+        m = re.fullmatch(r"\s*(\d{1,2})\s*,\s*(\d{1,2})\s*", cameras)
+        pair = (int(m.group(1)), int(m.group(2))) if m else None
+        if pair is None or pair[0] == pair[1]:
+            raise UsageError(f"--rectify-cameras must be two different camera numbers L,R (e.g. 0,1), got {cameras!r}")
+    return StereoRig.from_files(*files, unit=unit or "m", cameras=pair) if files else None
 
 
 def entry() -> None:

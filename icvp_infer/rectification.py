@@ -42,11 +42,11 @@ PINHOLE_MODELS = ("plumb_bob", "rational_polynomial", "radtan", "none", "pinhole
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 #: A baseline this long in metres is taken as a file in another unit.
 MAX_BASELINE_M = 10.0
-#: The cameras of a Kalibr camchain taken as the pair (left, right).
-KALIBR_CAMERAS = ("cam0", "cam1")
-#: The cameras of a KITTI raw calib_cam_to_cam.txt taken as the pair: the colour stereo pair,
-#: the one whose P_rect_02/P_rect_03 ``Calibration.from_file`` reads.
-KITTI_CAMERAS = ("02", "03")
+#: The cameras of a Kalibr camchain taken as the pair (left, right) unless chosen: cam0, cam1.
+KALIBR_CAMERAS = (0, 1)
+#: The cameras of a KITTI raw calib_cam_to_cam.txt taken as the pair unless chosen: the colour
+#: stereo pair 02, 03, whose P_rect_02/P_rect_03 ``Calibration.from_file`` reads (00, 01: grey).
+KITTI_CAMERAS = (2, 3)
 
 
 @dataclass(frozen=True, eq=False)
@@ -94,7 +94,8 @@ class StereoRig:
         self._rectified()  # a rig the network cannot match fails here, before any image
 
     @classmethod
-    def from_files(cls, *paths: str | os.PathLike[str], unit: str = "m") -> StereoRig:
+    def from_files(cls, *paths: str | os.PathLike[str], unit: str = "m",
+                   cameras: tuple[int, int] | None = None) -> StereoRig:
         """A rig from OpenCV FileStorage files (YAML, XML or JSON), their entries merged: ``K1``
         (or ``M1``, ``cameraMatrix1``), ``D1``, ``K2``, ``D2``, ``R``, ``T`` (in ``unit``: m, cm
         or mm), and the size as ``image_width``/``image_height`` or ``image_size``/``imageSize``
@@ -104,13 +105,18 @@ class StereoRig:
         ``projection_matrix``; metres). Or a Kalibr camchain YAML (``cam0`` left, ``cam1`` right:
         pinhole ``intrinsics``, ``radtan``, ``equidistant`` or ``none`` distortion, ``resolution``, cam1's
         ``T_cn_cnm1``), or a KITTI raw ``calib_cam_to_cam.txt`` (cameras 02 left and 03 right:
-        ``S_0i``, ``K_0i``, ``D_0i``, and ``R_0i``/``T_0i`` from camera 00). A fisheye rig says
-        so: ``distortion_model: fisheye`` in an OpenCV file, ``equidistant`` in ROS and Kalibr."""
+        ``S_0i``, ``K_0i``, ``D_0i``, and ``R_0i``/``T_0i`` from camera 00). ``cameras`` (left,
+        right) picks another pair of a Kalibr or KITTI file's cameras by number: (1, 2) for cam1
+        and cam2, (0, 1) for KITTI's grey pair. A fisheye rig says so: ``distortion_model:
+        fisheye`` in an OpenCV file, ``equidistant`` in ROS and Kalibr."""
         if unit not in UNITS:
             raise CalibrationError(f"rig unit must be one of {', '.join(UNITS)}, got {unit!r}")
+        if cameras is not None and (len(cameras) != 2 or cameras[0] == cameras[1]
+                                    or not all(isinstance(c, int) and 0 <= c < 100 for c in cameras)):
+            raise CalibrationError(f"rig cameras must be two different camera numbers (left, right), got {cameras!r}")
         if not paths:
             raise CalibrationError("a rig needs at least one calibration file")
-        files = [_read_rig_file(Path(path)) for path in paths]
+        files = [_read_rig_file(Path(path), cameras) for path in paths]
         names = ", ".join(str(p) for p in paths)
         try:
             if any("projection_matrix" in entries for entries in files):
@@ -177,7 +183,8 @@ class StereoRig:
                 raise CalibrationError("the rig's cameras are above one another: only side-by-side rigs are matched")
             if p2[0, 3] >= 0:
                 raise CalibrationError("the rig's second camera is left of the first: give the left camera as "
-                                       "camera 1 (swap LEFT and RIGHT and the cameras of the calibration)")
+                                       "camera 1 (swap LEFT and RIGHT and the cameras of the calibration, or for "
+                                       "a Kalibr or KITTI file, --rectify-cameras RIGHT,LEFT)")
             calibration = Calibration(float(p1[0, 0]), float(p1[0, 2]), float(p1[1, 2]), float(-p2[0, 3] / p2[0, 0]),
                                       float(p2[0, 2] - p1[0, 2]), self.width, self.height)
             self._cache.update(R1=r1, R2=r2, P1=p1, P2=p2, calibration=calibration)
@@ -228,9 +235,10 @@ class StereoRig:
                      for img, side in ((left, "left"), (right, "right")))
 
 
-def _read_rig_file(path: Path) -> dict[str, np.ndarray | str]:
+def _read_rig_file(path: Path, cameras: tuple[int, int] | None) -> dict[str, np.ndarray | str]:
     """{entry name: flat float64 array or string} of one rig file: a KITTI raw or Kalibr file
-    as the entries of ``KEYS`` and ``image_size``, any other as OpenCV FileStorage."""
+    as the entries of ``KEYS`` and ``image_size`` for ``cameras`` (None: the format's default
+    pair), any other as OpenCV FileStorage (which describes one pair: no ``cameras``)."""
     try:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as exc:
@@ -239,52 +247,62 @@ def _read_rig_file(path: Path) -> dict[str, np.ndarray | str]:
         raise CalibrationError(f"rig calibration {path} is empty")
     try:
         if re.search(r"^K_0\d\s*:", text, re.MULTILINE):
-            return _kitti_raw_entries(text)
-        if re.search(rf"^{KALIBR_CAMERAS[0]}\s*:\s*$", text, re.MULTILINE):
-            return _kalibr_entries(text)
+            return _kitti_raw_entries(text, cameras or KITTI_CAMERAS)
+        if re.search(r"^cam0\s*:\s*$", text, re.MULTILINE):
+            return _kalibr_entries(text, cameras or KALIBR_CAMERAS)
     except CalibrationError as exc:
         raise CalibrationError(f"{path}: {exc}") from None
+    if cameras is not None:
+        raise CalibrationError(f"{path} describes one pair of cameras: choosing cameras is for a Kalibr camchain or "
+                               "a KITTI calib_cam_to_cam.txt")
     return _read_filestorage(path, text)
 
 
-def _kitti_raw_entries(text: str) -> dict[str, np.ndarray]:
+def _kitti_raw_entries(text: str, cameras: tuple[int, int]) -> dict[str, np.ndarray]:
     """KITTI raw's R_0i, T_0i take camera 00's frame to camera i's: X_i = R_i X_0 + T_i, so from
     the left camera l to the right camera r, R = R_r R_l^T and T = T_r - R T_l."""
     entries = calibration_entries(text)
     cams = []
-    for cam in KITTI_CAMERAS:
+    for cam in (f"{c:02d}" for c in cameras):
         missing = [f"{key}_{cam}" for key in ("S", "K", "R", "T") if f"{key}_{cam}" not in entries]
         if missing:
-            raise CalibrationError(f"KITTI calib_cam_to_cam lacks {', '.join(missing)} (the colour cameras "
-                                   f"{' and '.join(KITTI_CAMERAS)} are the pair)")
+            raise CalibrationError(f"KITTI calib_cam_to_cam lacks {', '.join(missing)} (cameras "
+                                   f"{cameras[0]:02d} and {cameras[1]:02d} are the pair)")
         number = {key: parse_numbers(entries[f"{key}_{cam}"], count, f"{key}_{cam}")
                   for key, count in (("S", 2), ("K", 9), ("R", 9), ("T", 3))}
         number["D"] = parse_numbers(entries[f"D_{cam}"], 5, f"D_{cam}") if f"D_{cam}" in entries else np.zeros(0)
+        number["R"] = _square(number["R"], f"R_{cam}")
         cams.append(number)
-    (left, right) = cams
+    left, right = cams
     if not np.array_equal(left["S"], right["S"]):
-        raise CalibrationError(f"the cameras' images differ in size: S_{KITTI_CAMERAS[0]} {left['S']} and "
-                               f"S_{KITTI_CAMERAS[1]} {right['S']}")
-    r_left, r_right = _square(left["R"], f"R_{KITTI_CAMERAS[0]}"), _square(right["R"], f"R_{KITTI_CAMERAS[1]}")
-    rotation = r_right @ r_left.T
+        raise CalibrationError(f"the cameras' images differ in size: S_{cameras[0]:02d} {left['S']} and "
+                               f"S_{cameras[1]:02d} {right['S']}")
+    rotation = right["R"] @ left["R"].T
     return {"K1": left["K"], "D1": left["D"], "K2": right["K"], "D2": right["D"], "R": rotation.reshape(-1),
             "T": right["T"] - rotation @ left["T"], "image_size": left["S"]}
 
 
-def _kalibr_entries(text: str) -> dict[str, np.ndarray]:
-    """A Kalibr camchain's two first cameras; cam1's ``T_cn_cnm1`` takes cam0's frame to cam1's
-    (4x4), so it holds R and T as cv2.stereoCalibrate gives them."""
+def _kalibr_entries(text: str, cameras: tuple[int, int]) -> dict[str, np.ndarray]:
+    """Two cameras of a Kalibr camchain. Each camera n after cam0 has ``T_cn_cnm1`` (4x4), which
+    takes camera n-1's frame to its own, so camera k's pose from cam0 is the product down the
+    chain, and from camera l to camera r it is pose_r pose_l^-1: R and T as cv2.stereoCalibrate
+    gives them."""
     import yaml
 
     try:
         chain = yaml.safe_load(text)
     except yaml.YAMLError:
         raise CalibrationError("cannot be parsed as YAML (it looks like a Kalibr camchain)") from None
-    for name in KALIBR_CAMERAS:
+    names = [f"cam{n}" for n in range(max(cameras) + 1)]
+    for name in names:
         if not isinstance(chain, dict) or not isinstance(chain.get(name), dict):
-            raise CalibrationError(f"a Kalibr camchain needs {' and '.join(KALIBR_CAMERAS)}, has no {name}")
+            raise CalibrationError(f"a Kalibr camchain needs {', '.join(names)} for cameras {cameras[0]} and "
+                                   f"{cameras[1]}, has no {name}")
+    poses = [np.eye(4)]
+    for name in names[1:]:
+        poses.append(_yaml_numbers(chain[name], "T_cn_cnm1", 16, name).reshape(4, 4) @ poses[-1])
     cams = []
-    for name in KALIBR_CAMERAS:
+    for name in (names[cameras[0]], names[cameras[1]]):
         cam = chain[name]
         model, distortion = cam.get("camera_model", "pinhole"), cam.get("distortion_model", "none")
         if model != "pinhole":
@@ -302,7 +320,7 @@ def _kalibr_entries(text: str) -> dict[str, np.ndarray]:
                                f"{size2.astype(int).tolist()}")
     if fisheye1 != fisheye2:
         raise CalibrationError("one camera is a fisheye lens (equidistant) and the other is not")
-    pose = _yaml_numbers(chain[KALIBR_CAMERAS[1]], "T_cn_cnm1", 16, KALIBR_CAMERAS[1]).reshape(4, 4)
+    pose = poses[cameras[1]] @ np.linalg.inv(poses[cameras[0]])
     return {"K1": k1, "D1": d1, "K2": k2, "D2": d2, "R": pose[:3, :3].reshape(-1), "T": pose[:3, 3].copy(),
             "image_size": size1, "distortion_model": "fisheye" if fisheye1 else "none"}
 

@@ -224,13 +224,13 @@ def kalibr_camchain(rig: StereoRig, cam1: dict | None = None) -> str:
     return yaml.safe_dump(chain, default_flow_style=None)
 
 
-def kitti_raw_calibration(rig: StereoRig, skip: str = "") -> str:
-    """The rig as cameras 02 and 03 of a KITTI raw calib_cam_to_cam.txt, each posed from a
+def kitti_raw_calibration(rig: StereoRig, skip: str = "", cams: tuple[str, str] = ("02", "03")) -> str:
+    """The rig as cameras ``cams`` of a KITTI raw calib_cam_to_cam.txt, each posed from a
     camera 00 that neither is (``skip``: an entry left out)."""
     to_left = cv2.Rodrigues(np.array([0.004, 0.003, -0.005]))[0], np.array([0.06, 0.0003, 0.0026])
     to_right = rig.R @ to_left[0], rig.R @ to_left[1] + rig.T  # X_3 = R X_2 + T, X_2 = R_02 X_0 + T_02
     lines = ["calib_time: 09-Jan-2012 13:57:47", "corner_dist: 9.950000e-02"]
-    for cam, k, d, (r, t) in (("02", rig.K1, rig.D1, to_left), ("03", rig.K2, rig.D2, to_right)):
+    for cam, k, d, (r, t) in ((cams[0], rig.K1, rig.D1, to_left), (cams[1], rig.K2, rig.D2, to_right)):
         for key, values in (("S", [WIDTH, HEIGHT]), ("K", k), ("D", d), ("R", r), ("T", t)):
             if f"{key}_{cam}" != skip:
                 lines.append(f"{key}_{cam}: " + " ".join(f"{v:.12e}" for v in np.ravel(values)))
@@ -254,6 +254,47 @@ def test_kalibr_camchains_and_kitti_raw_calibrations_give_the_same_rig(tmp_path)
     assert StereoRig.from_files(tmp_path / "plain.yaml").D2.size == 0
 
 
+def test_other_cameras_of_kalibr_and_kitti_files_are_chosen_by_number(tmp_path, model):
+    import yaml
+
+    rig = make_rig()
+    first = kalibr_camchain(rig)
+    chain = yaml.safe_load(first)
+    to_cam1 = np.eye(4)  # a third camera in front of the rig: cam0, then the rig as cam1 and cam2
+    to_cam1[:3, :3], to_cam1[:3, 3] = cv2.Rodrigues(np.array([0.02, 0.01, -0.01]))[0], [-0.05, 0.01, 0.0]
+    chain = {"cam0": chain["cam0"], "cam1": {**chain["cam0"], "T_cn_cnm1": to_cam1.tolist()}, "cam2": chain["cam1"]}
+    (tmp_path / "chain.yaml").write_text(yaml.safe_dump(chain, default_flow_style=None))
+    pair = StereoRig.from_files(tmp_path / "chain.yaml", cameras=(1, 2))
+    assert np.allclose(pair.R, rig.R) and np.allclose(pair.T, rig.T) and np.allclose(pair.K2, rig.K2)
+    rig_pose = np.eye(4)
+    rig_pose[:3, :3], rig_pose[:3, 3] = rig.R, rig.T
+    wide = StereoRig.from_files(tmp_path / "chain.yaml", cameras=(0, 2))  # down the chain: cam2 from cam1 from cam0
+    assert np.allclose(wide.R, (rig_pose @ to_cam1)[:3, :3]) and np.allclose(wide.T, (rig_pose @ to_cam1)[:3, 3])
+    with pytest.raises(CalibrationError, match=r"second camera is left of the first.*--rectify-cameras RIGHT,LEFT"):
+        StereoRig.from_files(tmp_path / "chain.yaml", cameras=(2, 1))
+    with pytest.raises(CalibrationError, match="needs cam0, cam1, cam2, cam3 for cameras 0 and 3, has no cam3"):
+        StereoRig.from_files(tmp_path / "chain.yaml", cameras=(0, 3))
+    (tmp_path / "grey.txt").write_text(kitti_raw_calibration(rig, cams=("00", "01")))
+    grey = StereoRig.from_files(tmp_path / "grey.txt", cameras=(0, 1))
+    assert np.allclose(grey.R, rig.R) and np.allclose(grey.T, rig.T) and np.allclose(grey.K1, rig.K1)
+    with pytest.raises(CalibrationError, match=r"lacks S_02, K_02, R_02, T_02 \(cameras 02 and 03 are the pair\)"):
+        StereoRig.from_files(tmp_path / "grey.txt")
+    write_rig(tmp_path / "rig.yml", rig)
+    with pytest.raises(CalibrationError, match="rig.yml describes one pair of cameras"):
+        StereoRig.from_files(tmp_path / "rig.yml", cameras=(0, 1))
+    with pytest.raises(CalibrationError, match="two different camera numbers"):
+        StereoRig.from_files(tmp_path / "chain.yaml", cameras=(1, 1))
+    raw = unrectify(rig, read_rgb(LEFT), read_rgb(RIGHT))
+    paths = write_rgb(tmp_path / "l.png", raw[0]), write_rgb(tmp_path / "r.png", raw[1])
+    for extra, code, message in (([], 0, ""), (["--rectify-cameras", "1,1"], 2, "two different camera numbers"),
+                                 (["--rectify-cameras", "one,two"], 2, "must be two different camera numbers L,R")):
+        r = invoke(*paths, "-o", tmp_path / "d.pfm", "--model", model, "--rectify", tmp_path / "chain.yaml",
+                   *(extra or ["--rectify-cameras", "1,2"]))
+        assert r.exit_code == code and message in r.output, r.output
+    r = invoke(*paths, "-o", tmp_path / "e.pfm", "--model", model, "--rectify-cameras", "1,2")
+    assert r.exit_code == 2 and "--rectify-cameras is for --rectify's calibration: give --rectify too" in r.output
+
+
 @pytest.mark.parametrize("cam1, message", [
     ({"camera_model": "omni"}, "cam1 camera_model is omni: only pinhole"),
     ({"distortion_model": "fov"}, "cam1 distortion_model is fov: radtan, equidistant .fisheye. and none"),
@@ -271,7 +312,7 @@ def test_bad_kalibr_camchains_say_what_is_wrong(tmp_path, cam1, message):
 
 
 @pytest.mark.parametrize("content, message", [
-    ("cam0:\n  camera_model: pinhole\n", "a Kalibr camchain needs cam0 and cam1, has no cam1"),
+    ("cam0:\n  camera_model: pinhole\n", "a Kalibr camchain needs cam0, cam1 for cameras 0 and 1, has no cam1"),
     ("cam0:\n  intrinsics: [1, 2\n", "cannot be parsed as YAML"),
 ])
 def test_kalibr_files_without_two_cameras_or_not_yaml_are_refused(tmp_path, content, message):
@@ -445,7 +486,7 @@ def test_rectify_option_conflicts_are_usage_errors(tmp_path, model, extra, messa
 
 def test_rectify_unit_alone_and_a_rig_of_another_size_write_nothing(tmp_path, model):
     r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, "--rectify-unit", "mm")
-    assert r.exit_code == 2 and "give --rectify too" in r.output
+    assert r.exit_code == 2 and "--rectify-unit is for --rectify's calibration: give --rectify too" in r.output
     r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, "--rectified", tmp_path / "v.png")
     assert r.exit_code == 2 and "--rectified is the view --rectify makes" in r.output
     r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, "--rectify", tmp_path / "gone.yml")

@@ -7,6 +7,7 @@ import re
 import shutil
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -33,7 +34,12 @@ def test_python_api_example_runs(tmp_path, monkeypatch):
         for name in ("a", "b"):
             shutil.copy(image, tmp_path / f"{side}_dir" / f"{name}.png")
     left_rgb, right_rgb = sio.read_image(LEFT), sio.read_image(RIGHT)
-    sio.write_image(tmp_path / "frame.png", np.concatenate([sio.decode_image(LEFT), sio.decode_image(RIGHT)], 1))
+    frame = np.concatenate([sio.decode_image(LEFT), sio.decode_image(RIGHT)], 1)
+    sio.write_image(tmp_path / "frame.png", frame)
+    video = cv2.VideoWriter(str(tmp_path / "stereo.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 10, frame.shape[1::-1])
+    for _ in range(2):
+        video.write(np.ascontiguousarray(frame[:, :, ::-1]))
+    video.release()
     tensors = [torch.from_numpy(img).permute(2, 0, 1)[None].float() for img in (left_rgb, right_rgb)]
     monkeypatch.chdir(tmp_path)
     monkeypatch.delenv("ICVP_MODEL", raising=False)
@@ -42,6 +48,7 @@ def test_python_api_example_runs(tmp_path, monkeypatch):
 
     assert names["disp"].shape == (1, 1, *left_rgb.shape[:2])  # the last `disp` is the torch model's
     assert names["default"].model_path == bundled_model()
+    assert names["video"].get(cv2.CAP_PROP_POS_FRAMES) == 2  # both frames of the video were matched
     assert names["pred"].disparity.shape == left_rgb.shape[:2] and names["pred"].valid.any()
     report = names["report"]
     assert names["problems"] == [] and [Path(p).name for p in names["batch"].written] == ["a.png", "b.png"]

@@ -234,6 +234,22 @@ class StereoRig:
         return tuple(cv2.remap(img, *maps[side], interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
                      for img, side in ((left, "left"), (right, "right")))
 
+    def unrectify(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The inverse of ``rectify``, for simulation and tests: (H, W[, C]) rectified views ->
+        what the rig's two cameras would have recorded (each camera pixel samples the rectified
+        view where undistorting and rotating it lands; black where that is outside), same size
+        and dtype. ``rectify`` of the result gives the views back, resampled twice."""
+        import cv2
+
+        geometry = self._rectified()
+        undistort = cv2.fisheye.undistortPoints if self.fisheye else cv2.undistortPoints
+        grid = np.stack(np.meshgrid(np.arange(self.width), np.arange(self.height)), -1).reshape(-1, 1, 2)
+        out = []
+        for img, camera, k in ((left, 1, self.K1), (right, 2, self.K2)):
+            where = undistort(grid.astype(np.float64), k, self._distortion(camera), R=geometry[f"R{camera}"],
+                              P=geometry[f"P{camera}"]).reshape(self.height, self.width, 2).astype(np.float32)
+            out.append(cv2.remap(img, where[..., 0], where[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
+        return out[0], out[1]
 
 def _read_rig_file(path: Path, cameras: tuple[int, int] | None) -> dict[str, np.ndarray | str]:
     """{entry name: flat float64 array or string} of one rig file: a KITTI raw or Kalibr file

@@ -40,19 +40,6 @@ def rectification(rig: StereoRig) -> tuple[np.ndarray, ...]:
                              alpha=0)[:4]
 
 
-def unrectify(rig: StereoRig, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """What the rig's two cameras saw, given its rectified views: each raw pixel samples the
-    rectified view where undistorting and rotating it lands."""
-    r1, r2, p1, p2 = rectification(rig)
-    undistort = cv2.fisheye.undistortPoints if rig.fisheye else cv2.undistortPoints
-    grid = np.stack(np.meshgrid(np.arange(rig.width), np.arange(rig.height)), -1).reshape(-1, 1, 2).astype(float)
-    out = []
-    for img, k, d, r, p in ((left, rig.K1, rig.D1, r1, p1), (right, rig.K2, rig.D2, r2, p2)):
-        where = undistort(grid, k, d, R=r, P=p).reshape(rig.height, rig.width, 2).astype(np.float32)
-        out.append(cv2.remap(img, where[..., 0], where[..., 1], cv2.INTER_LINEAR))
-    return out[0], out[1]
-
-
 def write_rig(path, rig: StereoRig, t_scale: float = 1.0) -> None:
     """The rig as OpenCV FileStorage (format by suffix), T multiplied by ``t_scale``."""
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
@@ -70,7 +57,7 @@ def raw_pair_folders(root, rig: StereoRig, mirror_b: bool = False) -> None:
     """root/rig.yml, and root/L, root/R holding a.png and b.png: the test pair as the rig's
     cameras saw it (b mirrored, a different pair of the rig's size, with ``mirror_b``)."""
     write_rig(root / "rig.yml", rig)
-    for side, img in zip(("L", "R"), unrectify(rig, read_rgb(LEFT), read_rgb(RIGHT))):
+    for side, img in zip(("L", "R"), rig.unrectify(read_rgb(LEFT), read_rgb(RIGHT))):
         (root / side).mkdir()
         write_rgb(root / side / "a.png", img)
         write_rgb(root / side / "b.png", img[:, ::-1] if mirror_b else img)
@@ -80,10 +67,11 @@ def inner(a: np.ndarray, margin: int = 12) -> np.ndarray:
     return a[margin:-margin, margin:-margin]
 
 
-def test_rectify_undoes_the_cameras_rotation_and_distortion():
-    rig = make_rig()
+@pytest.mark.parametrize("fisheye", [False, True], ids=["pinhole", "fisheye"])
+def test_rectify_undoes_what_unrectify_made_of_the_views(fisheye):
+    rig = make_rig(fisheye=fisheye)
     left, right = read_rgb(LEFT).astype(np.float32), read_rgb(RIGHT).astype(np.float32)
-    raw_left, raw_right = unrectify(rig, left, right)
+    raw_left, raw_right = rig.unrectify(left, right)
     back_left, back_right = rig.rectify(raw_left, raw_right)
     assert back_left.shape == left.shape and back_left.dtype == left.dtype
     def smooth(img):  # the fixture's texture is pixel-fine, and two bilinear resamplings blur it
@@ -284,7 +272,7 @@ def test_other_cameras_of_kalibr_and_kitti_files_are_chosen_by_number(tmp_path, 
         StereoRig.from_files(tmp_path / "rig.yml", cameras=(0, 1))
     with pytest.raises(CalibrationError, match="two different camera numbers"):
         StereoRig.from_files(tmp_path / "chain.yaml", cameras=(1, 1))
-    raw = unrectify(rig, read_rgb(LEFT), read_rgb(RIGHT))
+    raw = rig.unrectify(read_rgb(LEFT), read_rgb(RIGHT))
     paths = write_rgb(tmp_path / "l.png", raw[0]), write_rgb(tmp_path / "r.png", raw[1])
     for extra, code, message in (([], 0, ""), (["--rectify-cameras", "1,1"], 2, "two different camera numbers"),
                                  (["--rectify-cameras", "one,two"], 2, "must be two different camera numbers L,R")):
@@ -422,7 +410,7 @@ def test_cli_rectifies_before_matching_and_uses_the_rectified_calibration(tmp_pa
     rig = make_rig()
     write_rig(tmp_path / "rig.yml", rig)
     rectified = read_rgb(LEFT), read_rgb(RIGHT)
-    raw = unrectify(rig, *rectified)
+    raw = rig.unrectify(*rectified)
     raw_paths = write_rgb(tmp_path / "raw_left.png", raw[0]), write_rgb(tmp_path / "raw_right.png", raw[1])
     r = invoke(*raw_paths, "-o", tmp_path / "d.pfm", "--model", model, "--rectify", tmp_path / "rig.yml",
                "--depth", tmp_path / "z.npy", "--ply", tmp_path / "p.ply", "-v")
@@ -445,7 +433,7 @@ def test_cli_rectifies_before_matching_and_uses_the_rectified_calibration(tmp_pa
 def test_cli_writes_the_rectified_view_the_outputs_are_of(tmp_path, model):
     rig = make_rig()
     write_rig(tmp_path / "rig.yml", rig)
-    raw = unrectify(rig, read_rgb(LEFT), read_rgb(RIGHT))
+    raw = rig.unrectify(read_rgb(LEFT), read_rgb(RIGHT))
     raw16 = [(img.astype(np.uint16) * 257 + 100) for img in raw]  # a 16-bit camera
     paths = []
     for side, img in zip(("left", "right"), raw16):

@@ -36,11 +36,11 @@ def test_a_side_by_side_image_gives_the_disparity_of_its_two_halves(tmp_path, mo
 
 
 def test_a_side_by_side_rig_is_rectified_after_the_split(tmp_path, model):
-    from .test_rectification import make_rig, unrectify, write_rig
+    from .test_rectification import make_rig, write_rig
 
     rig = make_rig()
     write_rig(tmp_path / "rig.yml", rig)
-    raw = unrectify(rig, read_rgb(LEFT), read_rgb(RIGHT))
+    raw = rig.unrectify(read_rgb(LEFT), read_rgb(RIGHT))
     left, right = write_rgb(tmp_path / "l.png", raw[0]), write_rgb(tmp_path / "r.png", raw[1])
     sbs = write_rgb(tmp_path / "sbs.png", side_by_side(*raw))
     for args, out in (([left, right], "two.pfm"), ([sbs, "--side-by-side"], "sbs.pfm")):

@@ -112,7 +112,7 @@ def find_side_by_side(images: str) -> tuple[list[Pair], list[str]]:
     return pairs, [note] if note else []
 
 
-def _images(pattern: str) -> dict:
+def _images(pattern: str) -> dict[str | tuple[str, ...], Path]:
     """{pairing key: image file} of a folder (key: the file name) or a glob (key: what its
     wildcards stand for), sorted."""
     if Path(pattern).is_dir():

@@ -1,7 +1,7 @@
 """icvp-infer: disparity from a rectified stereo pair (or folders / globs of pairs; unrectified
 with --rectify).
 
-Over 150 lines only for its 38 option declarations with their help text; the pairing lives in
+Over 150 lines only for its 39 option declarations with their help text; the pairing lives in
 icvp_infer.pairing, the checks and the batch loop in icvp_infer.batch, depth and point clouds in
 icvp_infer.geometry, rectification in icvp_infer.rectification.
 """
@@ -119,6 +119,10 @@ def main(
         metavar="L,R", help="The cameras of a Kalibr camchain or KITTI calib_cam_to_cam.txt to pair, by number, left "
                             "first (default 0,1 for Kalibr; 2,3 for KITTI, its colour pair; 0,1 is KITTI's grey).")]
     = None,
+    rectify_alpha: Annotated[float | None, typer.Option(
+        parser=number(0.0, 1.0), metavar="A",
+        help="How much of the cameras' view --rectify keeps, 0 to 1: 0 (default) only pixels both saw, no black "
+             "borders; 1 every pixel, with black borders that are invalid in every output.")] = None,
     rectified: Annotated[Path | None, typer.Option(
         help="Write the rectified left view, which every output is of (.png/.tif 8 or 16-bit as the input, .jpg; "
              "a folder for a batch).")] = None,
@@ -192,7 +196,7 @@ def main(
         if scale is not None and size is not None:
             raise UsageError("give --scale or --size, not both")
         budget = max_memory_option(max_memory)
-        rig = rig_from_options(rectify, rectify_unit, rectify_cameras)
+        rig = rig_from_options(rectify, rectify_unit, rectify_cameras, rectify_alpha)
         each = str(calib) if is_calibration_glob(calib) else None  # one calibration per pair
         calibration = calibration_from_options(None if each else calib, focal=focal, baseline=baseline, doffs=doffs,
                                                cx=cx, cy=cy)
@@ -327,15 +331,16 @@ def main(
         raise typer.Exit(1)
 
 
-def rig_from_options(files: list[Path] | None, unit: str | None, cameras: str | None = None) -> StereoRig | None:
-    """``--rectify FILE...``, ``--rectify-unit`` and ``--rectify-cameras`` -> a StereoRig, or
-    None without ``--rectify``."""
+def rig_from_options(files: list[Path] | None, unit: str | None, cameras: str | None = None,
+                     alpha: float | None = None) -> StereoRig | None:
+    """``--rectify FILE...``, ``--rectify-unit``, ``--rectify-cameras`` and ``--rectify-alpha``
+    -> a StereoRig, or None without ``--rectify``."""
     import re
 
     from icvp_infer.errors import UsageError
     from icvp_infer.rectification import UNITS, StereoRig
 
-    for option, value in (("--rectify-unit", unit), ("--rectify-cameras", cameras)):
+    for option, value in (("--rectify-unit", unit), ("--rectify-cameras", cameras), ("--rectify-alpha", alpha)):
         if value is not None and not files:
             raise UsageError(f"{option} is for --rectify's calibration: give --rectify too")
     if unit is not None and unit not in UNITS:
@@ -346,7 +351,7 @@ def rig_from_options(files: list[Path] | None, unit: str | None, cameras: str | 
         pair = (int(m.group(1)), int(m.group(2))) if m else None
         if pair is None or pair[0] == pair[1]:
             raise UsageError(f"--rectify-cameras must be two different camera numbers L,R (e.g. 0,1), got {cameras!r}")
-    return StereoRig.from_files(*files, unit=unit or "m", cameras=pair) if files else None
+    return StereoRig.from_files(*files, unit=unit or "m", cameras=pair, alpha=alpha or 0.0) if files else None
 
 
 def entry() -> None:

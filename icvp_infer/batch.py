@@ -445,6 +445,9 @@ def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions) -> floa
     pred = matcher.match(left, right, scale=options.scale, size=options.size, lr_check=options.lr_check,
                          min_confidence=options.min_confidence)
     seconds = time.perf_counter() - start
+    if options.rectification is not None:  # the black borders a rig's alpha keeps match nothing
+        region = options.rectification.valid_region
+        pred = replace(pred, disparity=np.where(region, pred.disparity, np.float32(np.inf)), valid=pred.valid & region)
     out = job.outputs
     write_disparity(out.disparity, pred.disparity)
     if out.mask is not None:

@@ -54,7 +54,9 @@ class StereoRig:
     """Two calibrated cameras: intrinsics ``K1``/``K2`` (3x3, px), distortion ``D1``/``D2``
     (OpenCV's k1, k2, p1, p2[, k3...]; with ``fisheye``, cv2.fisheye's k1, k2, k3, k4), the second
     camera's rotation ``R`` (3x3) and translation ``T`` (3, metres) from the first camera's frame,
-    and the image size (width, height) px."""
+    and the image size (width, height) px. ``alpha`` (0..1, fisheye: ``balance``): 0 keeps only
+    pixels both cameras saw fully (no black borders, some field of view cropped), 1 keeps every
+    pixel of the cameras (black borders, outside ``valid_region``)."""
 
     K1: np.ndarray
     D1: np.ndarray
@@ -65,6 +67,7 @@ class StereoRig:
     width: int
     height: int
     fisheye: bool = False
+    alpha: float = 0.0
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -83,6 +86,8 @@ class StereoRig:
                 raise CalibrationError(f"rig {name} must have 4, 5, 8, 12 or 14 coefficients, got {size}")
         if not np.allclose(self.R @ self.R.T, np.eye(3), atol=1e-3):
             raise CalibrationError("rig R is not a rotation matrix")
+        if not 0.0 <= self.alpha <= 1.0:  # NaN too
+            raise CalibrationError(f"rig alpha must be from 0 to 1, got {self.alpha}")
         if self.width < 1 or self.height < 1:
             raise CalibrationError(f"rig image size must be positive, got {self.width}x{self.height}")
         baseline = float(np.linalg.norm(self.T))
@@ -94,8 +99,8 @@ class StereoRig:
         self._rectified()  # a rig the network cannot match fails here, before any image
 
     @classmethod
-    def from_files(cls, *paths: str | os.PathLike[str], unit: str = "m",
-                   cameras: tuple[int, int] | None = None) -> StereoRig:
+    def from_files(cls, *paths: str | os.PathLike[str], unit: str = "m", cameras: tuple[int, int] | None = None,
+                   alpha: float = 0.0) -> StereoRig:
         """A rig from OpenCV FileStorage files (YAML, XML or JSON), their entries merged: ``K1``
         (or ``M1``, ``cameraMatrix1``), ``D1``, ``K2``, ``D2``, ``R``, ``T`` (in ``unit``: m, cm
         or mm), and the size as ``image_width``/``image_height`` or ``image_size``/``imageSize``
@@ -108,12 +113,14 @@ class StereoRig:
         ``S_0i``, ``K_0i``, ``D_0i``, and ``R_0i``/``T_0i`` from camera 00). ``cameras`` (left,
         right) picks another pair of a Kalibr or KITTI file's cameras by number: (1, 2) for cam1
         and cam2, (0, 1) for KITTI's grey pair. A fisheye rig says so: ``distortion_model:
-        fisheye`` in an OpenCV file, ``equidistant`` in ROS and Kalibr."""
+        fisheye`` in an OpenCV file, ``equidistant`` in ROS and Kalibr. ``alpha``: see the class."""
         if unit not in UNITS:
             raise CalibrationError(f"rig unit must be one of {', '.join(UNITS)}, got {unit!r}")
         if cameras is not None and (len(cameras) != 2 or cameras[0] == cameras[1]
                                     or not all(isinstance(c, int) and 0 <= c < 100 for c in cameras)):
             raise CalibrationError(f"rig cameras must be two different camera numbers (left, right), got {cameras!r}")
+        if not 0.0 <= alpha <= 1.0:
+            raise CalibrationError(f"rig alpha must be from 0 to 1, got {alpha}")
         if not paths:
             raise CalibrationError("a rig needs at least one calibration file")
         files = [_read_rig_file(Path(path), cameras) for path in paths]
@@ -123,17 +130,17 @@ class StereoRig:
                 if len(files) != 2 or not all("projection_matrix" in entries for entries in files):
                     raise CalibrationError("ROS camera_info calibrations come as two files, the left camera's then "
                                            "the right's")
-                return cls._from_camera_info(*files, unit=unit)
+                return cls._from_camera_info(*files, unit=unit, alpha=alpha)
             merged = {key: value for entries in files for key, value in entries.items()}
             found = {key: _entry(merged, aliases, optional=key in ("D1", "D2")) for key, aliases in KEYS.items()}
             return cls(_square(found["K1"], "K1"), found["D1"], _square(found["K2"], "K2"), found["D2"],
                        _square(found["R"], "R"), found["T"] * UNITS[unit], *_image_size(merged),
-                       fisheye=_is_fisheye(merged.get("distortion_model", "none"), "distortion_model"))
+                       fisheye=_is_fisheye(merged.get("distortion_model", "none"), "distortion_model"), alpha=alpha)
         except CalibrationError as exc:
             raise CalibrationError(f"{names}: {exc}") from None
 
     @classmethod
-    def _from_camera_info(cls, left: dict, right: dict, unit: str) -> StereoRig:
+    def _from_camera_info(cls, left: dict, right: dict, unit: str, alpha: float) -> StereoRig:
         """ROS gives each camera's rectification (R_i, P_i) rather than the pose between them:
         rectified camera 2 sits at (Tx / fx, 0, 0) from rectified camera 1 (P2[0, 3] = Tx), so
         X2 = R2^T (R1 X1 + t), R = R2^T R1, T = R2^T t."""
@@ -157,11 +164,11 @@ class StereoRig:
         if models[0] != models[1]:
             raise CalibrationError("one camera_info is of a fisheye lens (equidistant) and the other is not")
         t = np.array([p2[0, 3] / p2[0, 0], 0.0, 0.0])
-        return cls(k1, d1, k2, d2, r2.T @ r1, (r2.T @ t) * UNITS[unit], *size1, fisheye=models[0])
+        return cls(k1, d1, k2, d2, r2.T @ r1, (r2.T @ t) * UNITS[unit], *size1, fisheye=models[0], alpha=alpha)
 
     def __getstate__(self) -> dict:  # the remap tables are rebuilt where the rig is used (a Ray worker)
         state = dict(self.__dict__)
-        state["_cache"] = {k: v for k, v in self._cache.items() if k not in ("left", "right")}
+        state["_cache"] = {k: v for k, v in self._cache.items() if k not in ("left", "right", "valid")}
         return state
 
     def _rectified(self) -> dict:
@@ -175,10 +182,11 @@ class StereoRig:
                 r1, r2, p1, p2, _ = cv2.fisheye.stereoRectify(self.K1, self._distortion(1), self.K2,
                                                               self._distortion(2), size, self.R, t,
                                                               cv2.fisheye.CALIB_ZERO_DISPARITY, newImageSize=size,
-                                                              balance=0.0)
+                                                              balance=self.alpha)
             else:
                 r1, r2, p1, p2, _, _, _ = cv2.stereoRectify(self.K1, self._distortion(1), self.K2, self._distortion(2),
-                                                             size, self.R, t, flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
+                                                             size, self.R, t, flags=cv2.CALIB_ZERO_DISPARITY,
+                                                             alpha=self.alpha)
             if abs(p2[1, 3]) > abs(p2[0, 3]):
                 raise CalibrationError("the rig's cameras are above one another: only side-by-side rigs are matched")
             if p2[0, 3] >= 0:
@@ -220,6 +228,18 @@ class StereoRig:
         stereo pipeline gives them); ``points @ rig.rectified_rotation`` puts (N, 3) points in the
         first camera's own frame, the one its other extrinsics (IMU, LiDAR) refer to."""
         return self._rectified()["R1"].copy()
+
+    @property
+    def valid_region(self) -> np.ndarray:
+        """(H, W) bool: the rectified left view's pixels that come from inside the left camera's
+        image (all but a few corner pixels with ``alpha`` 0; the black borders are False)."""
+        if "valid" not in self._cache:
+            import cv2
+
+            inside = np.full((self.height, self.width), 255, np.uint8)
+            self._cache["valid"] = cv2.remap(inside, *self._tables()["left"], interpolation=cv2.INTER_LINEAR,
+                                             borderMode=cv2.BORDER_CONSTANT) == 255
+        return self._cache["valid"]
 
     def rectify(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(H, W[, C]) images of the two cameras, any dtype OpenCV remaps -> the rectified views,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pickle
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -128,6 +129,22 @@ def test_a_point_lands_on_one_row_of_the_rectified_views_at_the_disparity_of_its
         raw_right = dot_at(project(point, cv2.Rodrigues(rig.R)[0], rig.T, rig.K2, rig.D2)[0])
         (u1, v1), (u2, v2) = (centre(view) for view in pinhole.rectify(raw_left, raw_right))
         assert abs((u1 - u2) - pinhole.calibration.focal * pinhole.calibration.baseline / 1.2) > 1
+
+
+@pytest.mark.parametrize("fisheye", [False, True], ids=["pinhole", "fisheye"])
+def test_alpha_keeps_more_of_the_view_and_its_black_borders_are_outside_the_valid_region(tmp_path, fisheye):
+    cropped, full = make_rig(fisheye=fisheye), replace(make_rig(fisheye=fisheye), alpha=1.0)
+    white = np.full((HEIGHT, WIDTH, 3), 255, np.uint8)
+    assert cropped.valid_region.mean() > 0.99
+    view = full.rectify(white, white)[0]
+    assert 0.03 < 1 - full.valid_region.mean() < 0.5  # black borders, where the camera saw nothing
+    assert (view[~full.valid_region] < 255).all() and (view[full.valid_region] == 255).all()
+    assert full.calibration.focal < cropped.calibration.focal  # the same pixels hold more of the view
+    write_rig(tmp_path / "rig.yml", cropped)
+    assert StereoRig.from_files(tmp_path / "rig.yml", alpha=1.0).calibration == full.calibration
+    for alpha in (-0.1, 1.5, float("nan")):
+        with pytest.raises(CalibrationError, match="alpha must be from 0 to 1"):
+            replace(cropped, alpha=alpha)
 
 
 def test_rig_files_in_every_opencv_format_and_split_files_agree(tmp_path):
@@ -456,6 +473,22 @@ def test_cli_writes_the_rectified_view_the_outputs_are_of(tmp_path, model):
     assert cv2.imread(str(tmp_path / "view.jpg")).shape == (HEIGHT, WIDTH, 3)
 
 
+def test_cli_with_rectify_alpha_marks_the_black_borders_invalid_in_every_output(tmp_path, model):
+    rig = make_rig()
+    write_rig(tmp_path / "rig.yml", rig)
+    raw = rig.unrectify(read_rgb(LEFT), read_rgb(RIGHT))
+    paths = write_rgb(tmp_path / "l.png", raw[0]), write_rgb(tmp_path / "r.png", raw[1])
+    r = invoke(*paths, "-o", tmp_path / "d.pfm", "--model", model, "--rectify", tmp_path / "rig.yml",
+               "--rectify-alpha", "1", "--mask", tmp_path / "m.png", "--depth", tmp_path / "z.npy",
+               "--rectified", tmp_path / "view.png")
+    assert r.exit_code == 0, r.output
+    region = replace(rig, alpha=1.0).valid_region
+    disparity, mask = sio.read_pfm(tmp_path / "d.pfm"), sio.decode_image(tmp_path / "m.png") > 0
+    assert not region.all() and np.array_equal(mask, region) and np.array_equal(np.isfinite(disparity), region)
+    assert np.isinf(np.load(tmp_path / "z.npy")[~region]).all()
+    assert (sio.decode_image(tmp_path / "view.png")[~region] < 255).all()  # black, or nearly, at the borders
+
+
 @pytest.mark.parametrize("extra, message", [
     (["--calib", "CALIB"], "--rectify calibrates the rectified views"),
     (["--focal", "100", "--baseline", "0.1"], "--rectify calibrates the rectified views"),
@@ -488,8 +521,6 @@ def test_rectify_unit_alone_and_a_rig_of_another_size_write_nothing(tmp_path, mo
 
 
 def test_the_library_refuses_a_rig_beside_a_calibration_or_a_view_without_a_rig(tmp_path, model):
-    from dataclasses import replace
-
     from icvp_infer.batch import Outputs, PairOptions, plan, process_pair
     from icvp_infer.errors import InputError, UsageError
     from icvp_infer.geometry import Calibration

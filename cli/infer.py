@@ -260,7 +260,8 @@ def main(
             typer.echo(f"{PROG}: warning: --engine ray runs batches; a single pair runs in this process", err=True)
         if not is_batch(left) and not (skip_existing and done(jobs[0])):
             prepare_pair(jobs[0], options)  # its images, sizes and calibration before the model (decoded again there)
-    except (InputError, ImageError, ModelError, OSError) as exc:  # OSError: a name too long, a folder not searchable
+    except (InputError, ImageError, ModelError, OSError, MemoryError) as exc:  # OSError: a name too long, a folder not
+        # searchable; MemoryError: a single pair too large to decode
         fail(PROG, one_line(exc), 2 if isinstance(exc, UsageError) else 1)
     wants_confidence = needs_confidence(jobs, options)
     try:

@@ -259,9 +259,11 @@ def main(
         if engine == Engine.ray and not is_batch(left):
             typer.echo(f"{PROG}: warning: --engine ray runs batches; a single pair runs in this process", err=True)
         if not is_batch(left) and not (skip_existing and done(jobs[0])):
-            prepare_pair(jobs[0], options)  # its images, sizes and calibration before the model (decoded again there)
-    except (InputError, ImageError, ModelError, OSError, MemoryError) as exc:  # OSError: a name too long, a folder not
-        # searchable; MemoryError: a single pair too large to decode
+            try:  # its images, sizes and calibration before the model (decoded again there)
+                prepare_pair(jobs[0], options)
+            except MemoryError:
+                raise ImageError(f"not enough memory to decode {left} and its right image") from None
+    except (InputError, ImageError, ModelError, OSError) as exc:  # OSError: a name too long, a folder not searchable
         fail(PROG, one_line(exc), 2 if isinstance(exc, UsageError) else 1)
     wants_confidence = needs_confidence(jobs, options)
     try:

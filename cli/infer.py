@@ -262,7 +262,7 @@ def main(
             try:  # its images, sizes and calibration before the model (decoded again there)
                 prepare_pair(jobs[0], options)
             except MemoryError:
-                raise ImageError(f"not enough memory to decode {left} and its right image") from None
+                raise ImageError(f"not enough memory to decode the pair of {left}") from None
     except (InputError, ImageError, ModelError, OSError) as exc:  # OSError: a name too long, a folder not searchable
         fail(PROG, one_line(exc), 2 if isinstance(exc, UsageError) else 1)
     wants_confidence = needs_confidence(jobs, options)

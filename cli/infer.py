@@ -1,7 +1,7 @@
 """icvp-infer: disparity from a rectified stereo pair (or folders / globs of pairs; unrectified
 with --rectify).
 
-Over 150 lines only for its 39 option declarations with their help text; the pairing lives in
+Over 150 lines only for its 40 option declarations with their help text; the pairing lives in
 icvp_infer.pairing, the checks and the batch loop in icvp_infer.batch, depth and point clouds in
 icvp_infer.geometry, rectification in icvp_infer.rectification.
 """
@@ -126,6 +126,10 @@ def main(
     rectified: Annotated[Path | None, typer.Option(
         help="Write the rectified left view, which every output is of (.png/.tif 8 or 16-bit as the input, .jpg; "
              "a folder for a batch).")] = None,
+    rectified_pair: Annotated[Path | None, typer.Option(
+        help="Write both rectified views side by side with a green line every 32 rows, to check the calibration: "
+             "where it is right, each point lies on one row in both (.png/.tif/.jpg; a folder for a batch).")]
+    = None,
     depth: Annotated[Path | None, typer.Option(
         help="Write depth: .pfm/.npy metres, .png uint16 millimetres (0 = invalid); a folder for a batch.")]
     = None,
@@ -202,8 +206,9 @@ def main(
                                                cx=cx, cy=cy)
         if each and calibration is not None:
             raise UsageError("give --calib or plain values, not both")
-        if rectified is not None and rig is None:
-            raise UsageError("--rectified is the view --rectify makes: give --rectify too")
+        for flag, value in (("--rectified", rectified), ("--rectified-pair", rectified_pair)):
+            if value is not None and rig is None:
+                raise UsageError(f"{flag} is of the views --rectify makes: give --rectify too")
         if rig is not None and (each or calibration is not None):
             raise UsageError("--rectify calibrates the rectified views: give no --calib or plain values with it")
         if (depth or ply) and calibration is None and not each and rig is None:
@@ -240,8 +245,8 @@ def main(
                 raise UsageError("--report is for a batch (folders or globs); one pair's outcome is its exit code")
             check_output_suffix(report_path, (".json",), "report")
             check_output_file(report_path)
-        jobs, problems = plan(left, right, Outputs(output, mask, color, depth, ply, confidence, rectified), fmt,
-                              calibrations=each,
+        outputs = Outputs(output, mask, color, depth, ply, confidence, rectified, rectified_pair)
+        jobs, problems = plan(left, right, outputs, fmt, calibrations=each,
                               make_folders=False)  # made once the model has loaded
         if part is not None:
             jobs, problems = part.take(jobs, problems)

@@ -42,7 +42,7 @@ from .pairing import (
     same_file,
     wildcard_count,
 )
-from .rectification import StereoRig
+from .rectification import StereoRig, epipolar_check
 from .runtime import StereoMatcher, check_match_options, check_same_size
 
 
@@ -57,6 +57,7 @@ class Outputs:
     ply: Path | None = None
     confidence: Path | None = None
     rectified: Path | None = None  # the rectified left view (PairOptions.rectification)
+    rectified_pair: Path | None = None  # both rectified views with lines along their rows
 
     def __post_init__(self) -> None:  # str and other path-likes are taken too
         if self.disparity is None:
@@ -74,12 +75,14 @@ class Outputs:
 OUTPUT_KINDS = {"disparity": ("output", DISPARITY_FORMATS), "mask": ("mask", (".png",)),
                 "color": ("colour view", (".png", ".jpg", ".jpeg")), "depth": ("depth", DEPTH_FORMATS),
                 "ply": ("point cloud", (".ply",)), "confidence": ("confidence", CONFIDENCE_FORMATS),
-                "rectified": ("rectified left view", IMAGE_FORMATS)}
+                "rectified": ("rectified left view", IMAGE_FORMATS),
+                "rectified_pair": ("rectified pair", IMAGE_FORMATS)}
 #: The disparity's format in an output folder without --format.
 DEFAULT_FORMAT = "pfm"
 #: The file each kind of output gets in a batch folder, by pair name ("{fmt}": --format).
 BATCH_NAMES = {"disparity": "{name}.{fmt}", "mask": "{name}.png", "color": "{name}.png", "depth": "{name}.pfm",
-               "ply": "{name}.ply", "confidence": "{name}.pfm", "rectified": "{name}.png"}
+               "ply": "{name}.ply", "confidence": "{name}.pfm", "rectified": "{name}.png",
+               "rectified_pair": "{name}.png"}
 
 
 @dataclass(frozen=True)
@@ -423,7 +426,7 @@ def prepare_pair(job: Job, options: PairOptions) -> tuple[np.ndarray, np.ndarray
     no model is checked here: decoding, equal sizes, the rig's and the calibration's image size
     (a single pair runs it before the model loads)."""
     rig = options.rectification
-    if job.outputs.rectified is not None and rig is None:
+    if (job.outputs.rectified is not None or job.outputs.rectified_pair is not None) and rig is None:
         raise UsageError("a rectified view needs a rig to rectify with (PairOptions.rectification)")
     if rig is not None and job.calibration is not None:
         raise UsageError(f"{job.pair.left} has a calibration of its own, and the rig calibrates its rectified views: "
@@ -463,6 +466,8 @@ def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions) -> floa
         write_confidence(out.confidence, pred.confidence)
     if out.rectified is not None:
         write_image(out.rectified, left)
+    if out.rectified_pair is not None:
+        write_image(out.rectified_pair, epipolar_check(left, right))
     return seconds
 
 

@@ -271,6 +271,17 @@ class StereoRig:
             out.append(cv2.remap(img, where[..., 0], where[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
         return out[0], out[1]
 
+def epipolar_check(left: np.ndarray, right: np.ndarray, every: int = 32) -> np.ndarray:
+    """Two rectified (H, W[, C]) views -> (H, 2W, 3) the two side by side, same dtype, with a
+    green line across both every ``every`` rows: where the calibration is right, every point
+    lies on the same row in both views (the classic check of a stereo calibration)."""
+    views = [np.repeat(v[:, :, None], 3, 2) if v.ndim == 2 else v[:, :, :3] for v in (left, right)]
+    image = np.concatenate(views, axis=1)
+    top = np.iinfo(image.dtype).max if np.issubdtype(image.dtype, np.integer) else 255
+    image[::every] = np.array([0, top, 0], image.dtype)
+    return image
+
+
 def _read_rig_file(path: Path, cameras: tuple[int, int] | None) -> dict[str, np.ndarray | str]:
     """{entry name: flat float64 array or string} of one rig file: a KITTI raw or Kalibr file
     as the entries of ``KEYS`` and ``image_size`` for ``cameras`` (None: the format's default

@@ -457,11 +457,18 @@ def test_cli_writes_the_rectified_view_the_outputs_are_of(tmp_path, model):
         cv2.imwrite(str(tmp_path / f"{side}.png"), img[:, :, ::-1])
         paths.append(tmp_path / f"{side}.png")
     r = invoke(*paths, "-o", tmp_path / "d.pfm", "--model", model, "--rectify", tmp_path / "rig.yml",
-               "--rectified", tmp_path / "view.png", "--ply", tmp_path / "p.ply")
+               "--rectified", tmp_path / "view.png", "--ply", tmp_path / "p.ply", "--rectified-pair",
+               tmp_path / "check.png")
     assert r.exit_code == 0, r.output
     view = sio.decode_image(tmp_path / "view.png")
-    expected = rig.rectify(*(sio.decode_image(p) for p in paths))[0]
+    expected, expected_right = rig.rectify(*(sio.decode_image(p) for p in paths))
     assert view.dtype == np.uint16 and np.array_equal(view, expected)
+    check = sio.decode_image(tmp_path / "check.png")  # both views, a green line every 32 rows
+    assert check.shape == (HEIGHT, 2 * WIDTH, 3) and check.dtype == np.uint16
+    rows = np.arange(HEIGHT) % 32 != 0
+    assert np.array_equal(check[rows, :WIDTH], expected[rows]) and np.array_equal(check[rows, WIDTH:],
+                                                                                  expected_right[rows])
+    assert (check[::32] == [0, 65535, 0]).all()
     from icvp_infer.geometry import read_ply
 
     _, colours = read_ply(tmp_path / "p.ply")  # the points are coloured from the rectified view
@@ -471,6 +478,16 @@ def test_cli_writes_the_rectified_view_the_outputs_are_of(tmp_path, model):
                "--rectified", tmp_path / "view.jpg")
     assert r.exit_code == 0, r.output
     assert cv2.imread(str(tmp_path / "view.jpg")).shape == (HEIGHT, WIDTH, 3)
+
+
+def test_the_epipolar_check_of_grey_views_is_colour():
+    from icvp_infer.rectification import epipolar_check
+
+    grey = np.full((70, 10), 7, np.uint8)
+    check = epipolar_check(grey, grey + 1, every=32)
+    assert check.shape == (70, 20, 3) and (check[[0, 32, 64]] == [0, 255, 0]).all()
+    assert (check[1, :10] == 7).all() and (check[1, 10:] == 8).all()
+    assert (epipolar_check(np.zeros((4, 4, 3), np.float32), np.zeros((4, 4, 3), np.float32))[0] == [0, 255, 0]).all()
 
 
 def test_cli_with_rectify_alpha_marks_the_black_borders_invalid_in_every_output(tmp_path, model):
@@ -509,7 +526,7 @@ def test_rectify_unit_alone_and_a_rig_of_another_size_write_nothing(tmp_path, mo
     r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, "--rectify-unit", "mm")
     assert r.exit_code == 2 and "--rectify-unit is for --rectify's calibration: give --rectify too" in r.output
     r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, "--rectified", tmp_path / "v.png")
-    assert r.exit_code == 2 and "--rectified is the view --rectify makes" in r.output
+    assert r.exit_code == 2 and "--rectified is of the views --rectify makes: give --rectify too" in r.output
     r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, "--rectify", tmp_path / "gone.yml")
     assert r.exit_code == 1 and "cannot read rig calibration" in r.output
     write_rig(tmp_path / "rig.yml", make_rig(width=160, height=120))
@@ -544,9 +561,10 @@ def test_a_batch_rectifies_every_pair(tmp_path, model):
     write_rgb(tmp_path / "L" / "c.png", read_rgb(LEFT)[:, :100])  # another size: fails by name
     write_rgb(tmp_path / "R" / "c.png", read_rgb(RIGHT)[:, :100])
     r = invoke(tmp_path / "L", tmp_path / "R", "-o", tmp_path / "out", "--model", model, "--rectify",
-               tmp_path / "rig.yml", "--rectified", tmp_path / "views")
+               tmp_path / "rig.yml", "--rectified", tmp_path / "views", "--rectified-pair", tmp_path / "checks")
     assert r.exit_code == 1, r.output
     assert "c.png: the rig is calibrated for 144x96 images" in r.output
+    assert sorted(p.name for p in (tmp_path / "checks").iterdir()) == ["a.png", "b.png"]
     a, b = sio.read_pfm(tmp_path / "out" / "a.pfm"), sio.read_pfm(tmp_path / "out" / "b.pfm")
     matcher = StereoMatcher(model, providers=["openvino"])
     assert np.array_equal(a, b)

@@ -49,13 +49,14 @@ class Engine(str, enum.Enum):
 @app.command()
 def main(
     left: Annotated[str, typer.Argument(
-        metavar="LEFT", help="Left image, folder of left images, or a glob (quote it); with --side-by-side, "
-                             "images that hold both views.")],
+        metavar="LEFT", help="Left image, folder of left images, a glob (quote it), or the left camera's video (one "
+                             "pair per frame); with --side-by-side, images or a video that hold both views.")],
     output: Annotated[Path, typer.Option("-o", "--output",
                                          help="Disparity file (.pfm, .png 16-bit KITTI, .npy), or a folder "
                                               "(files named after the left images).")],
     right: Annotated[str | None, typer.Argument(
-        metavar="RIGHT", help="Right image, folder, or glob matching LEFT (none with --side-by-side).")] = None,
+        metavar="RIGHT", help="Right image, folder, glob or video matching LEFT (none with --side-by-side).")]
+    = None,
     side_by_side: Annotated[bool, typer.Option(
         "--side-by-side", help="Each LEFT image holds both views side by side at full resolution (left view in "
                                "the left half), as stereo cameras such as ZED deliver them; no RIGHT.")] = False,
@@ -187,6 +188,7 @@ def main(
     from icvp_infer.io import atomic_write
     from icvp_infer.models import resolve_model
     from icvp_infer.pairing import is_batch
+    from icvp_infer.video import is_video
 
     warnings_as_lines(PROG)
     try:  # every input and output is checked before the model is loaded
@@ -237,6 +239,9 @@ def main(
 
             import_ray()
             check_address(ray_address)
+        if is_video(left) and (engine == Engine.ray or shard is not None):
+            raise UsageError("--engine ray and --shard split a video's frames among processes, each of which would "
+                             "seek through it: extract the frames (ffmpeg -i VIDEO frames/%06d.png), give the folder")
         part = parse_shard(shard) if shard is not None else None
         if part is not None and not is_batch(left):
             raise UsageError("--shard splits a batch (folders or globs); a single pair is not split")
@@ -253,7 +258,8 @@ def main(
         if dry_run:
             for job in jobs:
                 there = " (all there: left alone)" if skip_existing and done(job) else ""
-                views = f"{job.pair.left} + {job.pair.right}" if job.pair.right else f"{job.pair.left} (side by side)"
+                views = (f"{job.pair.label} + {job.pair.right}" if job.pair.right else f"{job.pair.label} (side by "
+                         "side)")
                 typer.echo(f"{views} -> {', '.join(map(str, job.outputs.paths()))}{there}")
             for problem in problems:
                 typer.echo(f"{PROG}: would fail: {problem}", err=True)

@@ -34,6 +34,7 @@ from .io import (
 from .pairing import (
     Pair,
     check_same_kind,
+    find_frames,
     find_pairs,
     find_side_by_side,
     glob_matches,
@@ -44,6 +45,7 @@ from .pairing import (
 )
 from .rectification import StereoRig, epipolar_check
 from .runtime import StereoMatcher, check_match_options, check_same_size
+from .video import is_video, read_frame
 
 
 @dataclass(frozen=True)
@@ -227,10 +229,10 @@ def plan_batch(pairs: Iterable[Pair], folders: Outputs, fmt: str | None = None) 
 def _check_plan(jobs: list[Job]) -> None:
     resolved = {p: p.resolve() for job in jobs for p in (job.pair.left, job.pair.right) if p is not None}
     inputs = set(resolved.values())  # one lookup per file
-    owner: dict[Path, Path] = {}
+    owner: dict[Path, str] = {}
     for job in jobs:
         if job.pair.right is not None and same_file(job.pair.left, job.pair.right):
-            raise UsageError(f"{job.pair.left} is given as both the left and the right image")
+            raise UsageError(f"{job.pair.label} is given as both the left and the right image")
         for kind, (what, suffixes) in OUTPUT_KINDS.items():
             if getattr(job.outputs, kind) is not None:
                 check_output_suffix(getattr(job.outputs, kind), suffixes, what, folder_too=True)
@@ -240,16 +242,17 @@ def _check_plan(jobs: list[Job]) -> None:
                 raise UsageError(f"output {out} is an input image: refusing to overwrite it")
             if key in owner:
                 first = owner[key]
-                raise UsageError(f"{first} and {job.pair.left} would both write {out}" if first != job.pair.left
-                                 else f"{out} is given for two outputs of {job.pair.left}")
-            owner[key] = job.pair.left
+                raise UsageError(f"{first} and {job.pair.label} would both write {out}" if first != job.pair.label
+                                 else f"{out} is given for two outputs of {job.pair.label}")
+            owner[key] = job.pair.label
 
 
 def plan(left: str, right: str | None, outputs: Outputs, fmt: str | None = None, calibrations: str | None = None,
          make_folders: bool = True) -> tuple[list[Job], list[str]]:
     """All jobs of one run and the pairing problems. ``outputs``: files (or existing folders,
     see ``plan_single``) for a single pair, or folders for a batch of folders / globs.
-    ``right`` None: ``left`` (an image, folder or glob) holds side-by-side images, each a pair.
+    ``right`` None: ``left`` (an image, folder, glob or video) holds side-by-side images, each
+    a pair. A video ``left`` (with a video ``right``, or None) gives one pair per frame.
     ``calibrations``: a glob giving each pair of a glob batch its own calibration
     (``_calibrate_each``; a pair without one is a problem). Every
     input is found and every output folder made (``make_folders``; else only checked that it
@@ -260,6 +263,8 @@ def plan(left: str, right: str | None, outputs: Outputs, fmt: str | None = None,
     if not is_batch(left):
         if right is not None:
             check_same_kind(left, right)
+            if is_video(right):
+                raise UsageError(f"{right} is a video and {left} is not: give two videos, or two images")
         for image in (left, right):
             if image is not None and not Path(image).is_file():
                 raise ImageError(f"image not found: {image}")
@@ -273,7 +278,10 @@ def plan(left: str, right: str | None, outputs: Outputs, fmt: str | None = None,
         if path is not None and path.suffix.lower() in suffixes and not path.is_dir():
             raise UsageError(f"{path} names a {what} file, but a batch writes one per pair into a folder: give a "
                              f"folder, e.g. {path.with_suffix('')}")
-    pairs, problems = find_pairs(left, right) if right is not None else find_side_by_side(left)
+    if is_video(left):
+        pairs, problems = find_frames(left, right)
+    else:
+        pairs, problems = find_pairs(left, right) if right is not None else find_side_by_side(left)
     if not pairs:
         found_for = f"{left} and {right}" if right is not None else f"{left} (side by side)"
         raise InputError(f"no image pairs found for {found_for}" + (f" ({problems[0]})" if problems else ""))
@@ -429,7 +437,7 @@ def prepare_pair(job: Job, options: PairOptions) -> tuple[np.ndarray, np.ndarray
     if (job.outputs.rectified is not None or job.outputs.rectified_pair is not None) and rig is None:
         raise UsageError("a rectified view needs a rig to rectify with (PairOptions.rectification)")
     if rig is not None and job.calibration is not None:
-        raise UsageError(f"{job.pair.left} has a calibration of its own, and the rig calibrates its rectified views: "
+        raise UsageError(f"{job.pair.label} has a calibration of its own, and the rig calibrates its rectified views: "
                          "give one of them")
     left, right = read_pair(job.pair)
     check_same_size(left, right)
@@ -472,11 +480,14 @@ def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions) -> floa
 
 
 def read_pair(pair: Pair) -> tuple[np.ndarray, np.ndarray]:
-    """The pair's two views as stored (``decode_image``): two files, or the halves of one
-    side-by-side image (``Pair.right`` None)."""
+    """The pair's two views as stored (``decode_image``; a video's frames as RGB uint8): two
+    files or frames, or the halves of one side-by-side image or frame (``Pair.right`` None)."""
+    def read(path: Path) -> np.ndarray:
+        return decode_image(path) if pair.frame is None else read_frame(path, pair.frame)
+
     if pair.right is None:
-        return split_side_by_side(decode_image(pair.left), pair.left)
-    return decode_image(pair.left), decode_image(pair.right)
+        return split_side_by_side(read(pair.left), pair.label)
+    return read(pair.left), read(pair.right)
 
 
 def needs_confidence(jobs: Iterable[Job], options: PairOptions) -> bool:
@@ -507,16 +518,16 @@ def run_batch(matcher: StereoMatcher, jobs: list[Job], options: PairOptions, *, 
     report = BatchReport(failures=list(problems))
     for job in progress(jobs):
         if skip_existing and done(job):
-            report.skipped.append(str(job.pair.left))
+            report.skipped.append(job.pair.label)
             continue
         if report.stopped:
-            report.not_run.append(str(job.pair.left))
+            report.not_run.append(job.pair.label)
             continue
         try:
             report.seconds.append(process_pair(matcher, job, options))
-            report.written.append(str(job.pair.left))
+            report.written.append(job.pair.label)
         except (OSError, ValueError, MemoryError, RuntimeError) as exc:
-            report.failures.append(f"{job.pair.left}: {one_line(exc)}")
+            report.failures.append(f"{job.pair.label}: {one_line(exc)}")
             if isinstance(exc, OutputStorageError):
                 report.stop(one_line(exc))
     return report

@@ -194,7 +194,7 @@ def _run(ray, model_path, jobs, options, ray_options, skip_existing, problems, p
     todo = []
     for job in jobs:
         if skip_existing and done(job):
-            report.skipped.append(str(job.pair.left))
+            report.skipped.append(job.pair.label)
         else:
             todo.append(job)
     if not todo:
@@ -221,14 +221,14 @@ def _run(ray, model_path, jobs, options, ray_options, skip_existing, problems, p
     try:
         for job, node, seconds, error, stop in progress(_counted(_pairs_done(ray, pool, todo), len(todo))):
             if error == NOT_RUN:
-                report.not_run.append(str(job.pair.left))
+                report.not_run.append(job.pair.label)
             elif seconds is None:
-                report.failures.append(f"{job.pair.left}: {error}")
+                report.failures.append(f"{job.pair.label}: {error}")
                 if stop:
                     report.stop(error)
             else:
                 report.seconds.append(seconds)
-                report.written.append(str(job.pair.left))
+                report.written.append(job.pair.label)
                 report.nodes[node] = report.nodes.get(node, 0) + 1
     finally:
         for worker in pool:  # those still waiting for resources, too

@@ -1,7 +1,7 @@
 """Pairing left and right images for a batch: two folders by exact file name, two globs by
 what their wildcards stand for (``f??_left.png`` with ``f??_right.png``; ``mb/*/im0.png`` with
-``mb/*/im1.png``), or side-by-side images that hold both views, and the output name of each
-pair. ``batch`` plans and runs the pairs.
+``mb/*/im1.png``), side-by-side images that hold both views, or the frames of videos, and the
+output name of each pair. ``batch`` plans and runs the pairs.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from pathlib import Path
 
 from .errors import UsageError
 from .io import IMAGE_EXTENSIONS
+from .video import frame_count, is_video
 
 GLOB_CHARS = "*?["
 
@@ -21,12 +22,19 @@ GLOB_CHARS = "*?["
 @dataclass(frozen=True)
 class Pair:
     """A left and a right image file to match, and the name its outputs get. ``right`` None: the
-    ``left`` file holds both views side by side, the left view in its left half."""
+    ``left`` file holds both views side by side, the left view in its left half. ``frame``: the
+    pair is that frame (from 0) of the ``left`` and ``right`` videos."""
 
     left: Path
     right: Path | None
     name: str  # output stem, mirrors the left input; "SCENE/im0" for a glob over folders
     key: tuple[str, ...] = ()  # what a glob's wildcards stand for in the left path (pairs them)
+    frame: int | None = None
+
+    @property
+    def label(self) -> str:
+        """The pair in messages and reports: the left file, and the frame of a video."""
+        return str(self.left) if self.frame is None else f"{self.left} frame {self.frame}"
 
 
 def is_glob(text: str | os.PathLike[str]) -> bool:
@@ -36,8 +44,8 @@ def is_glob(text: str | os.PathLike[str]) -> bool:
 
 
 def is_batch(left: str) -> bool:
-    """A folder or a glob rather than one image file."""
-    return Path(left).is_dir() or is_glob(left)
+    """A folder, a glob or a video (one pair per frame) rather than one image file."""
+    return Path(left).is_dir() or is_glob(left) or is_video(left)
 
 
 def same_file(a: Path, b: Path) -> bool:
@@ -110,6 +118,25 @@ def find_side_by_side(images: str) -> tuple[list[Pair], list[str]]:
     pairs = [Pair(path, None, _output_stem(path, root), key if root else ()) for key, path in found.items()]
     note = "" if found else _no_images(images)
     return pairs, [note] if note else []
+
+
+def find_frames(left: str, right: str | None) -> tuple[list[Pair], list[str]]:
+    """One pair per frame of the ``left`` and ``right`` videos (``right`` None: of side-by-side
+    frames), named by frame number (``000012``). Returns (pairs, problems); a problem names the
+    frames of the longer video that the shorter lacks."""
+    if right is not None and not is_video(right):
+        raise UsageError(f"{left} is a video and {right} is not: give two videos, or one with --side-by-side")
+    if right is not None and same_file(Path(left), Path(right)):
+        raise UsageError(f"{left} is given as both the left and the right video")
+    counts = [frame_count(path) for path in (left, right) if path is not None]
+    n = min(counts)
+    pairs = [Pair(Path(left), Path(right) if right else None, f"{k:06d}", frame=k) for k in range(n)]
+    problems = []
+    if max(counts) > n:
+        longer, last = (left if counts[0] > n else right), max(counts) - 1
+        extra = f"frame {n} has" if last == n else f"frames {n} to {last} have"
+        problems.append(f"{longer}: {extra} no frame of the other video")
+    return pairs, problems
 
 
 def _images(pattern: str) -> dict[str | tuple[str, ...], Path]:

@@ -228,6 +228,9 @@ def main(
                               calibration=calibration, max_depth=max_depth, rectification=rig)
         if engine != Engine.ray and (workers is not None or ray_address is not None):
             raise UsageError("--workers and --ray-address need --engine ray")
+        if is_video(left) and (engine == Engine.ray or shard is not None):
+            raise UsageError("--engine ray and --shard split a video's frames among processes, each of which would "
+                             "seek through it: extract the frames (ffmpeg -i VIDEO frames/%06d.png), give the folder")
         if engine == Engine.ray and is_batch(left):  # before the model loads and the output folders are made
             from icvp_infer.distributed import (
                 RayOptions,
@@ -239,9 +242,6 @@ def main(
 
             import_ray()
             check_address(ray_address)
-        if is_video(left) and (engine == Engine.ray or shard is not None):
-            raise UsageError("--engine ray and --shard split a video's frames among processes, each of which would "
-                             "seek through it: extract the frames (ffmpeg -i VIDEO frames/%06d.png), give the folder")
         part = parse_shard(shard) if shard is not None else None
         if part is not None and not is_batch(left):
             raise UsageError("--shard splits a batch (folders or globs); a single pair is not split")

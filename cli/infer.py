@@ -53,7 +53,7 @@ def main(
                              "pair per frame); with --side-by-side, images or a video that hold both views.")],
     output: Annotated[Path, typer.Option("-o", "--output",
                                          help="Disparity file (.pfm, .png 16-bit KITTI, .npy), or a folder "
-                                              "(files named after the left images).")],
+                                              "(files named after the left images, or by frame number for a video).")],
     right: Annotated[str | None, typer.Argument(
         metavar="RIGHT", help="Right image, folder, glob or video matching LEFT (none with --side-by-side).")]
     = None,
@@ -247,7 +247,8 @@ def main(
             raise UsageError("--shard splits a batch (folders or globs); a single pair is not split")
         if report_path is not None:
             if not is_batch(left):
-                raise UsageError("--report is for a batch (folders or globs); one pair's outcome is its exit code")
+                raise UsageError("--report is for a batch (folders, globs or a video); one pair's outcome is its exit "
+                                 "code")
             check_output_suffix(report_path, (".json",), "report")
             check_output_file(report_path)
         outputs = Outputs(output, mask, color, depth, ply, confidence, rectified, rectified_pair)

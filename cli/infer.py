@@ -304,9 +304,9 @@ def main(
                    f"running on {matcher.describe()}", err=True)
         if rig is not None:
             c = rig.calibration
-            typer.echo(f"rectifying {rig.width}x{rig.height} {'fisheye ' if rig.fisheye else ''}pairs; the rectified "
-                       f"views: focal {c.focal:.3f} px, principal point ({c.cx:.3f}, {c.cy:.3f}) px, baseline "
-                       f"{c.baseline:.6f} m", err=True)
+            typer.echo(f"rectifying {rig.width}x{rig.height} {'fisheye ' if rig.fisheye else ''}pairs with "
+                       f"{rig.source}; the rectified views: focal {c.focal:.3f} px, principal point ({c.cx:.3f}, "
+                       f"{c.cy:.3f}) px, baseline {c.baseline:.6f} m", err=True)
 
     if not is_batch(left):
         if skip_existing and done(jobs[0]):

@@ -68,6 +68,7 @@ class StereoRig:
     height: int
     fisheye: bool = False
     alpha: float = 0.0
+    source: str = ""  # where the rig came from, for messages: its files and, of several cameras, which
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -130,17 +131,18 @@ class StereoRig:
                 if len(files) != 2 or not all("projection_matrix" in entries for entries in files):
                     raise CalibrationError("ROS camera_info calibrations come as two files, the left camera's then "
                                            "the right's")
-                return cls._from_camera_info(*files, unit=unit, alpha=alpha)
+                return cls._from_camera_info(*files, unit=unit, alpha=alpha, source=names)
             merged = {key: value for entries in files for key, value in entries.items()}
             found = {key: _entry(merged, aliases, optional=key in ("D1", "D2")) for key, aliases in KEYS.items()}
             return cls(_square(found["K1"], "K1"), found["D1"], _square(found["K2"], "K2"), found["D2"],
                        _square(found["R"], "R"), found["T"] * UNITS[unit], *_image_size(merged),
-                       fisheye=_is_fisheye(merged.get("distortion_model", "none"), "distortion_model"), alpha=alpha)
+                       fisheye=_is_fisheye(merged.get("distortion_model", "none"), "distortion_model"), alpha=alpha,
+                       source=f"{names} ({merged['_cameras']})" if "_cameras" in merged else names)
         except CalibrationError as exc:
             raise CalibrationError(f"{names}: {exc}") from None
 
     @classmethod
-    def _from_camera_info(cls, left: dict, right: dict, unit: str, alpha: float) -> StereoRig:
+    def _from_camera_info(cls, left: dict, right: dict, unit: str, alpha: float, source: str) -> StereoRig:
         """ROS gives each camera's rectification (R_i, P_i) rather than the pose between them:
         rectified camera 2 sits at (Tx / fx, 0, 0) from rectified camera 1 (P2[0, 3] = Tx), so
         X2 = R2^T (R1 X1 + t), R = R2^T R1, T = R2^T t."""
@@ -164,7 +166,8 @@ class StereoRig:
         if models[0] != models[1]:
             raise CalibrationError("one camera_info is of a fisheye lens (equidistant) and the other is not")
         t = np.array([p2[0, 3] / p2[0, 0], 0.0, 0.0])
-        return cls(k1, d1, k2, d2, r2.T @ r1, (r2.T @ t) * UNITS[unit], *size1, fisheye=models[0], alpha=alpha)
+        return cls(k1, d1, k2, d2, r2.T @ r1, (r2.T @ t) * UNITS[unit], *size1, fisheye=models[0], alpha=alpha,
+                   source=source)
 
     def __getstate__(self) -> dict:  # the remap tables are rebuilt where the rig is used (a Ray worker)
         state = dict(self.__dict__)
@@ -326,7 +329,8 @@ def _kitti_raw_entries(text: str, cameras: tuple[int, int]) -> dict[str, np.ndar
                                f"S_{cameras[1]:02d} {right['S']}")
     rotation = right["R"] @ left["R"].T
     return {"K1": left["K"], "D1": left["D"], "K2": right["K"], "D2": right["D"], "R": rotation.reshape(-1),
-            "T": right["T"] - rotation @ left["T"], "image_size": left["S"]}
+            "T": right["T"] - rotation @ left["T"], "image_size": left["S"],
+            "_cameras": f"KITTI cameras {cameras[0]:02d} and {cameras[1]:02d}"}
 
 
 def _kalibr_entries(text: str, cameras: tuple[int, int]) -> dict[str, np.ndarray]:
@@ -369,7 +373,8 @@ def _kalibr_entries(text: str, cameras: tuple[int, int]) -> dict[str, np.ndarray
         raise CalibrationError("one camera is a fisheye lens (equidistant) and the other is not")
     pose = poses[cameras[1]] @ np.linalg.inv(poses[cameras[0]])
     return {"K1": k1, "D1": d1, "K2": k2, "D2": d2, "R": pose[:3, :3].reshape(-1), "T": pose[:3, 3].copy(),
-            "image_size": size1, "distortion_model": "fisheye" if fisheye1 else "none"}
+            "image_size": size1, "distortion_model": "fisheye" if fisheye1 else "none",
+            "_cameras": f"Kalibr cam{cameras[0]} and cam{cameras[1]}"}
 
 
 def _is_fisheye(model: object, name: str) -> bool:

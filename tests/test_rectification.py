@@ -282,6 +282,8 @@ def test_other_cameras_of_kalibr_and_kitti_files_are_chosen_by_number(tmp_path, 
     (tmp_path / "grey.txt").write_text(kitti_raw_calibration(rig, cams=("00", "01")))
     grey = StereoRig.from_files(tmp_path / "grey.txt", cameras=(0, 1))
     assert np.allclose(grey.R, rig.R) and np.allclose(grey.T, rig.T) and np.allclose(grey.K1, rig.K1)
+    assert grey.source == f"{tmp_path / 'grey.txt'} (KITTI cameras 00 and 01)"
+    assert pair.source == f"{tmp_path / 'chain.yaml'} (Kalibr cam1 and cam2)"
     with pytest.raises(CalibrationError, match=r"lacks S_02, K_02, R_02, T_02 \(cameras 02 and 03 are the pair\)"):
         StereoRig.from_files(tmp_path / "grey.txt")
     write_rig(tmp_path / "rig.yml", rig)
@@ -433,8 +435,8 @@ def test_cli_rectifies_before_matching_and_uses_the_rectified_calibration(tmp_pa
                "--depth", tmp_path / "z.npy", "--ply", tmp_path / "p.ply", "-v")
     assert r.exit_code == 0, r.output
     c = rig.calibration
-    assert (f"rectifying 144x96 pairs; the rectified views: focal {c.focal:.3f} px, principal point ({c.cx:.3f}, "
-            f"{c.cy:.3f}) px, baseline {c.baseline:.6f} m") in r.output
+    assert (f"rectifying 144x96 pairs with {tmp_path / 'rig.yml'}; the rectified views: focal {c.focal:.3f} px, "
+            f"principal point ({c.cx:.3f}, {c.cy:.3f}) px, baseline {c.baseline:.6f} m") in r.output
     disparity = sio.read_pfm(tmp_path / "d.pfm")
     matcher = StereoMatcher(model, providers=["openvino"])
     # exactly the network's disparity of the rectified views

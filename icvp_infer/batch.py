@@ -230,9 +230,10 @@ def _check_plan(jobs: list[Job]) -> None:
     resolved = {p: p.resolve() for job in jobs for p in (job.pair.left, job.pair.right) if p is not None}
     inputs = set(resolved.values())  # one lookup per file
     owner: dict[Path, str] = {}
+    for pair in {(job.pair.left, job.pair.right): job.pair for job in jobs}.values():  # a video's frames: once
+        if pair.right is not None and same_file(pair.left, pair.right):
+            raise UsageError(f"{pair.label} is given as both the left and the right image")
     for job in jobs:
-        if job.pair.right is not None and same_file(job.pair.left, job.pair.right):
-            raise UsageError(f"{job.pair.label} is given as both the left and the right image")
         for kind, (what, suffixes) in OUTPUT_KINDS.items():
             if getattr(job.outputs, kind) is not None:
                 check_output_suffix(getattr(job.outputs, kind), suffixes, what, folder_too=True)
@@ -456,8 +457,8 @@ def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions) -> floa
     pred = matcher.match(left, right, scale=options.scale, size=options.size, lr_check=options.lr_check,
                          min_confidence=options.min_confidence)
     seconds = time.perf_counter() - start
-    if options.rectification is not None:  # the black borders a rig's alpha keeps match nothing
-        region = options.rectification.valid_region
+    region = options.rectification.valid_region if options.rectification is not None else None
+    if region is not None and not region.all():  # the black borders a rig's alpha keeps match nothing
         pred = replace(pred, disparity=np.where(region, pred.disparity, np.float32(np.inf)), valid=pred.valid & region)
     out = job.outputs
     write_disparity(out.disparity, pred.disparity)

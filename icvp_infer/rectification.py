@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from .geometry import Calibration, CalibrationError, calibration_entries, parse_numbers
+from .io import rgb_layout
 
 #: Accepted names of each entry: cv2.stereoCalibrate's outputs, its argument names, and the
 #: names OpenCV's stereo_calib sample writes (M1, M2).
@@ -120,8 +121,6 @@ class StereoRig:
         if cameras is not None and (len(cameras) != 2 or cameras[0] == cameras[1]
                                     or not all(isinstance(c, int) and 0 <= c < 100 for c in cameras)):
             raise CalibrationError(f"rig cameras must be two different camera numbers (left, right), got {cameras!r}")
-        if not 0.0 <= alpha <= 1.0:
-            raise CalibrationError(f"rig alpha must be from 0 to 1, got {alpha}")
         if not paths:
             raise CalibrationError("a rig needs at least one calibration file")
         files = [_read_rig_file(Path(path), cameras) for path in paths]
@@ -278,8 +277,7 @@ def epipolar_check(left: np.ndarray, right: np.ndarray, every: int = 32) -> np.n
     """Two rectified (H, W[, C]) views -> (H, 2W, 3) the two side by side, same dtype, with a
     green line across both every ``every`` rows: where the calibration is right, every point
     lies on the same row in both views (the classic check of a stereo calibration)."""
-    views = [np.repeat(v[:, :, None], 3, 2) if v.ndim == 2 else v[:, :, :3] for v in (left, right)]
-    image = np.concatenate(views, axis=1)
+    image = np.concatenate([rgb_layout(left), rgb_layout(right)], axis=1)  # grey repeated, alpha dropped
     top = np.iinfo(image.dtype).max if np.issubdtype(image.dtype, np.integer) else 255
     image[::every] = np.array([0, top, 0], image.dtype)
     return image

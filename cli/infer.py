@@ -114,8 +114,9 @@ def main(
              "intrinsics.yml and extrinsics.yml, or for ROS camera_info files, left first; or a Kalibr camchain, "
              "cam0 left and cam1 right; or a KITTI raw calib_cam_to_cam.txt, cameras 02 and 03). Every output is "
              "then of the rectified left view, and --depth/--ply use its calibration.")] = None,
-    rectify_unit: Annotated[str | None, typer.Option(metavar="m|cm|mm", help="Unit of --rectify's T (default m).")]
-    = None,
+    rectify_unit: Annotated[str | None, typer.Option(
+        metavar="m|cm|mm", help="Unit of an OpenCV --rectify file's T (default m; ROS, Kalibr and KITTI files are "
+                                "in metres).")] = None,
     rectify_cameras: Annotated[str | None, typer.Option(
         metavar="L,R", help="The cameras of a Kalibr camchain or KITTI calib_cam_to_cam.txt to pair, by number, left "
                             "first (default 0,1 for Kalibr; 2,3 for KITTI, its colour pair; 0,1 is KITTI's grey).")]

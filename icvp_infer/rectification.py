@@ -70,6 +70,7 @@ class StereoRig:
     fisheye: bool = False
     alpha: float = 0.0
     source: str = ""  # where the rig came from, for messages: its files and, of several cameras, which
+    colour: bool = False  # its file names colour cameras (KITTI 02, 03): grey images are refused
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -115,7 +116,8 @@ class StereoRig:
         ``S_0i``, ``K_0i``, ``D_0i``, and ``R_0i``/``T_0i`` from camera 00). ``cameras`` (left,
         right) picks another pair of a Kalibr or KITTI file's cameras by number: (1, 2) for cam1
         and cam2, (0, 1) for KITTI's grey pair. A fisheye rig says so: ``distortion_model:
-        fisheye`` in an OpenCV file, ``equidistant`` in ROS and Kalibr. ``alpha``: see the class."""
+        fisheye`` in an OpenCV file, ``equidistant`` in ROS and Kalibr. ROS, Kalibr and KITTI files
+        are in metres, and another ``unit`` is refused for them. ``alpha``: see the class."""
         if unit not in UNITS:
             raise CalibrationError(f"rig unit must be one of {', '.join(UNITS)}, got {unit!r}")
         if cameras is not None and (len(cameras) != 2 or cameras[0] == cameras[1]
@@ -130,18 +132,25 @@ class StereoRig:
                 if len(files) != 2 or not all("projection_matrix" in entries for entries in files):
                     raise CalibrationError("ROS camera_info calibrations come as two files, the left camera's then "
                                            "the right's")
-                return cls._from_camera_info(*files, unit=unit, alpha=alpha, source=names)
+                if unit != "m":
+                    raise CalibrationError("ROS camera_info gives the baseline in metres: the unit (--rectify-unit) "
+                                           "is for OpenCV files, whose T is in the calibration target's unit")
+                return cls._from_camera_info(*files, alpha=alpha, source=names)
             merged = {key: value for entries in files for key, value in entries.items()}
+            if unit != "m" and "_format" in merged:
+                raise CalibrationError(f"{merged['_format']} gives T in metres: the unit (--rectify-unit) is for "
+                                       "OpenCV files, whose T is in the calibration target's unit")
             found = {key: _entry(merged, aliases, optional=key in ("D1", "D2")) for key, aliases in KEYS.items()}
             return cls(_square(found["K1"], "K1"), found["D1"], _square(found["K2"], "K2"), found["D2"],
                        _square(found["R"], "R"), found["T"] * UNITS[unit], *_image_size(merged),
                        fisheye=_is_fisheye(merged.get("distortion_model", "none"), "distortion_model"), alpha=alpha,
-                       source=f"{names} ({merged['_cameras']})" if "_cameras" in merged else names)
+                       source=f"{names} ({merged['_cameras']})" if "_cameras" in merged else names,
+                       colour="_colour" in merged)
         except CalibrationError as exc:
             raise CalibrationError(f"{names}: {exc}") from None
 
     @classmethod
-    def _from_camera_info(cls, left: dict, right: dict, unit: str, alpha: float, source: str) -> StereoRig:
+    def _from_camera_info(cls, left: dict, right: dict, alpha: float, source: str) -> StereoRig:
         """ROS gives each camera's rectification (R_i, P_i) rather than the pose between them:
         rectified camera 2 sits at (Tx / fx, 0, 0) from rectified camera 1 (P2[0, 3] = Tx), so
         X2 = R2^T (R1 X1 + t), R = R2^T R1, T = R2^T t."""
@@ -165,7 +174,7 @@ class StereoRig:
         if models[0] != models[1]:
             raise CalibrationError("one camera_info is of a fisheye lens (equidistant) and the other is not")
         t = np.array([p2[0, 3] / p2[0, 0], 0.0, 0.0])
-        return cls(k1, d1, k2, d2, r2.T @ r1, (r2.T @ t) * UNITS[unit], *size1, fisheye=models[0], alpha=alpha,
+        return cls(k1, d1, k2, d2, r2.T @ r1, r2.T @ t, *size1, fisheye=models[0], alpha=alpha,
                    source=source)
 
     def __getstate__(self) -> dict:  # the remap tables are rebuilt where the rig is used (a Ray worker)
@@ -252,6 +261,9 @@ class StereoRig:
             if img.shape[:2] != (self.height, self.width):
                 raise CalibrationError(f"the rig is calibrated for {self.width}x{self.height} images, the {name} image "
                                        f"is {img.shape[1]}x{img.shape[0]}")
+            if self.colour and (img.ndim == 2 or img.shape[2] == 1):
+                raise CalibrationError(f"the {name} image is grey, and the rig ({self.source}) is of colour cameras: "
+                                       "KITTI's grey images are cameras 00 and 01 (--rectify-cameras 0,1)")
         maps = self._tables()
         return tuple(cv2.remap(img, *maps[side], interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
                      for img, side in ((left, "left"), (right, "right")))
@@ -326,9 +338,13 @@ def _kitti_raw_entries(text: str, cameras: tuple[int, int]) -> dict[str, np.ndar
         raise CalibrationError(f"the cameras' images differ in size: S_{cameras[0]:02d} {left['S']} and "
                                f"S_{cameras[1]:02d} {right['S']}")
     rotation = right["R"] @ left["R"].T
-    return {"K1": left["K"], "D1": left["D"], "K2": right["K"], "D2": right["D"], "R": rotation.reshape(-1),
-            "T": right["T"] - rotation @ left["T"], "image_size": left["S"],
-            "_cameras": f"KITTI cameras {cameras[0]:02d} and {cameras[1]:02d}"}
+    entries = {"K1": left["K"], "D1": left["D"], "K2": right["K"], "D2": right["D"], "R": rotation.reshape(-1),
+               "T": right["T"] - rotation @ left["T"], "image_size": left["S"],
+               "_cameras": f"KITTI cameras {cameras[0]:02d} and {cameras[1]:02d}",
+               "_format": "a KITTI calib_cam_to_cam.txt"}
+    if set(cameras) <= set(KITTI_CAMERAS):  # both colour
+        entries["_colour"] = "yes"
+    return entries
 
 
 def _kalibr_entries(text: str, cameras: tuple[int, int]) -> dict[str, np.ndarray]:
@@ -372,7 +388,7 @@ def _kalibr_entries(text: str, cameras: tuple[int, int]) -> dict[str, np.ndarray
     pose = poses[cameras[1]] @ np.linalg.inv(poses[cameras[0]])
     return {"K1": k1, "D1": d1, "K2": k2, "D2": d2, "R": pose[:3, :3].reshape(-1), "T": pose[:3, 3].copy(),
             "image_size": size1, "distortion_model": "fisheye" if fisheye1 else "none",
-            "_cameras": f"Kalibr cam{cameras[0]} and cam{cameras[1]}"}
+            "_cameras": f"Kalibr cam{cameras[0]} and cam{cameras[1]}", "_format": "a Kalibr camchain"}
 
 
 def _is_fisheye(model: object, name: str) -> bool:

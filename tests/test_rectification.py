@@ -329,6 +329,50 @@ def test_kalibr_files_without_two_cameras_or_not_yaml_are_refused(tmp_path, cont
         StereoRig.from_files(path)
 
 
+def test_a_unit_is_refused_for_files_whose_baseline_is_in_metres(tmp_path, model):
+    rig = make_rig()
+    r1, r2, p1, p2 = rectification(rig)
+    (tmp_path / "left.yaml").write_text(camera_info(rig.K1, rig.D1, r1, p1))
+    (tmp_path / "right.yaml").write_text(camera_info(rig.K2, rig.D2, r2, p2))
+    (tmp_path / "camchain.yaml").write_text(kalibr_camchain(rig))
+    (tmp_path / "calib_cam_to_cam.txt").write_text(kitti_raw_calibration(rig))
+    for files, name in (((tmp_path / "camchain.yaml",), "a Kalibr camchain"),
+                        ((tmp_path / "calib_cam_to_cam.txt",), "a KITTI calib_cam_to_cam.txt"),
+                        ((tmp_path / "left.yaml", tmp_path / "right.yaml"), "ROS camera_info")):
+        assert np.allclose(StereoRig.from_files(*files, unit="m").T, rig.T, atol=1e-6)
+        with pytest.raises(CalibrationError, match=f"{name} gives (T|the baseline) in metres: the unit"):
+            StereoRig.from_files(*files, unit="mm")
+    r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, "--rectify", tmp_path / "camchain.yaml",
+               "--rectify-unit", "mm")
+    assert r.exit_code == 1 and "a Kalibr camchain gives T in metres" in r.output and "Traceback" not in r.output
+    assert not (tmp_path / "d.pfm").exists()
+
+
+def test_grey_images_are_refused_by_kittis_colour_cameras(tmp_path, model):
+    rig = make_rig()
+    (tmp_path / "colour.txt").write_text(kitti_raw_calibration(rig))
+    (tmp_path / "grey.txt").write_text(kitti_raw_calibration(rig, cams=("00", "01")))
+    colour, grey = StereoRig.from_files(tmp_path / "colour.txt"), StereoRig.from_files(tmp_path / "grey.txt",
+                                                                                       cameras=(0, 1))
+    raw = rig.unrectify(read_rgb(LEFT), read_rgb(RIGHT))
+    grey_raw = [cv2.cvtColor(v, cv2.COLOR_RGB2GRAY) for v in raw]
+    assert colour.colour and not grey.colour
+    assert np.array_equal(colour.rectify(*raw)[0], grey.rectify(*raw)[0])  # the same rig, either way
+    assert grey.rectify(*grey_raw)[0].ndim == 2
+    with pytest.raises(CalibrationError, match=r"the left image is grey, and the rig \(.*colour.txt \(KITTI cameras "
+                                               r"02 and 03\)\) is of colour cameras: .*--rectify-cameras 0,1"):
+        colour.rectify(*grey_raw)
+    paths = [tmp_path / "l.png", tmp_path / "r.png"]
+    for path, view in zip(paths, grey_raw):
+        cv2.imwrite(str(path), view)  # one channel, as KITTI stores its grey images
+    r = invoke(*paths, "-o", tmp_path / "d.pfm", "--model", model, "--rectify", tmp_path / "colour.txt")
+    assert r.exit_code == 1 and "is of colour cameras" in r.output and not (tmp_path / "d.pfm").exists()
+    r = invoke(*paths, "-o", tmp_path / "d.pfm", "--model", model, "--rectify", tmp_path / "grey.txt",
+               "--rectify-cameras", "0,1")
+    assert r.exit_code == 0, r.output
+    assert sio.read_disparity(tmp_path / "d.pfm").shape == (HEIGHT, WIDTH)
+
+
 def test_bad_kitti_raw_calibrations_say_what_is_wrong(tmp_path):
     path = tmp_path / "calib_cam_to_cam.txt"
     path.write_text(kitti_raw_calibration(make_rig(), skip="T_03"))

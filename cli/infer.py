@@ -189,7 +189,7 @@ def main(
     from icvp_infer.io import atomic_write
     from icvp_infer.models import resolve_model
     from icvp_infer.pairing import is_batch
-    from icvp_infer.video import is_video
+    from icvp_infer.video import NOT_SHARED_OUT, is_video
 
     warnings_as_lines(PROG)
     try:  # every input and output is checked before the model is loaded
@@ -230,8 +230,7 @@ def main(
         if engine != Engine.ray and (workers is not None or ray_address is not None):
             raise UsageError("--workers and --ray-address need --engine ray")
         if is_video(left) and (engine == Engine.ray or shard is not None):
-            raise UsageError("--engine ray and --shard split a video's frames among processes, each of which would "
-                             "seek through it: extract the frames (ffmpeg -i VIDEO frames/%06d.png), give the folder")
+            raise UsageError(f"--engine ray and --shard share a video's frames out among processes: {NOT_SHARED_OUT}")
         if engine == Engine.ray and is_batch(left):  # before the model loads and the output folders are made
             from icvp_infer.distributed import (
                 RayOptions,

@@ -19,6 +19,7 @@ from types import ModuleType
 from .batch import BatchReport, Job, PairOptions, done, needs_confidence, process_pair, read_pair
 from .errors import InputError, OutputStorageError, UsageError, one_line
 from .runtime import StereoMatcher
+from .video import NOT_SHARED_OUT
 
 #: Intra-op threads per CPU worker by default: conv networks scale sub-linearly with threads, so
 #: several 4-thread workers outrun one worker with all cores.
@@ -172,7 +173,10 @@ def run_batch_ray(model_path: str, jobs: list[Job], options: PairOptions, ray_op
                   progress: Callable[[Iterable], Iterator] = iter) -> BatchReport:
     """``batch.run_batch`` on a Ray actor pool; ``report.nodes`` counts the pairs each node ran.
     A pair that fails, or whose worker dies, is reported by name and the others go on.
-    UsageError when no node can hold one worker; RuntimeError when Ray cannot start or join."""
+    UsageError when no node can hold one worker or a job is a video's frame (``video.NOT_SHARED_OUT``);
+    RuntimeError when Ray cannot start or join."""
+    if any(job.pair.frame is not None for job in jobs):
+        raise UsageError(f"video frames are not matched on Ray: {NOT_SHARED_OUT}")
     ray = import_ray()
     started = not ray.is_initialized()
     if started:

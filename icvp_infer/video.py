@@ -15,6 +15,10 @@ from .errors import ImageError
 #: Files taken as videos (OpenCV's FFmpeg backend reads them).
 VIDEO_EXTENSIONS = (".mp4", ".m4v", ".mov", ".avi", ".mkv", ".webm")
 
+#: Why a video's frames are not shared out among processes (Ray workers, shards), and what to do.
+NOT_SHARED_OUT = ("each process would seek through the video, decoding up to a keyframe interval per frame: extract "
+                  "the frames (ffmpeg -i VIDEO frames/%06d.png), give the folder")
+
 #: Videos kept open at once (a batch reads one or two; more are closed, oldest first).
 MAX_OPEN = 4
 _open: dict[Path, list] = {}  # video -> [cv2.VideoCapture, index of the frame its next read gives]

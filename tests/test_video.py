@@ -79,8 +79,8 @@ def test_frames_read_out_of_order_are_the_frames_read_in_order(tmp_path, views):
     ("image_right", "is a video and", 2),
     ("video_right", "is a video and", 2),
     ("same", "is given as both the left and the right video", 2),
-    ("ray", "--engine ray and --shard split a video's frames", 2),
-    ("shard", "--engine ray and --shard split a video's frames", 2),
+    ("ray", "--engine ray and --shard share a video's frames out among processes: each process would seek", 2),
+    ("shard", "--engine ray and --shard share a video's frames out among processes", 2),
     ("not_a_video", "cannot open video", 1),
 ])
 def test_video_misuse_is_one_line(tmp_path, model, views, case, message, code):
@@ -93,3 +93,17 @@ def test_video_misuse_is_one_line(tmp_path, model, views, case, message, code):
     r = invoke(*args, "-o", tmp_path / "out", "--model", model)
     assert r.exit_code == code and message in r.output and "Traceback" not in r.output, r.output
     assert not (tmp_path / "out").exists()
+
+
+
+def test_the_library_refuses_video_frames_on_ray_before_ray_starts(tmp_path, views, monkeypatch):
+    from icvp_infer import distributed
+    from icvp_infer.batch import Outputs, PairOptions, plan
+    from icvp_infer.errors import UsageError
+
+    video = write_video(tmp_path / "v.avi", [np.concatenate([views[0][0], views[1][0]], axis=1)] * 2)  # side by side
+    jobs, _ = plan(video, None, Outputs(disparity=tmp_path / "out"), make_folders=False)
+    assert [job.pair.frame for job in jobs] == [0, 1]
+    monkeypatch.setattr(distributed, "import_ray", lambda: pytest.fail("Ray was imported"))
+    with pytest.raises(UsageError, match="video frames are not matched on Ray: each process would seek"):
+        distributed.run_batch_ray("model.onnx", jobs, PairOptions(), distributed.RayOptions())

@@ -33,9 +33,11 @@ def read_image(path: str | os.PathLike[str]) -> np.ndarray:
 
 
 def decode_image(path: str | os.PathLike[str]) -> np.ndarray:
-    """Decode an image file as stored: (H, W) grey or (H, W, 3) RGB, alpha dropped, in the
-    file's type (uint8, uint16, float32). ``to_rgb_float`` makes it the model's input; until
-    then it takes a quarter of the float32 memory (uint8), so a pair's size can be checked first.
+    """Decode an image file as it is shown: (H, W) grey or (H, W, 3) RGB, alpha dropped, in
+    the file's type (uint8, uint16, float32), turned upright by its EXIF orientation (a phone's
+    portrait photo; as image viewers and ``cv2.imread`` show it). ``to_rgb_float`` makes it the
+    model's input; until then it takes a quarter of the float32 memory (uint8), so a pair's size
+    can be checked first.
 
     OpenCV decodes to BGR; the channels are reordered here, once.
     """
@@ -47,11 +49,11 @@ def decode_image(path: str | os.PathLike[str]) -> np.ndarray:
     data = np.fromfile(str(path), dtype=np.uint8)
     if not data.size:  # left by a crashed or unfinished copy
         raise ImageError(f"cannot decode image: {path} is empty (0 bytes)")
-    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    # the file's depth and grey or colour kept, alpha dropped, EXIF orientation applied (which
+    # IMREAD_UNCHANGED would ignore)
+    img = cv2.imdecode(data, cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR)
     if img is None:
         raise ImageError(f"cannot decode image: {path}")
-    if img.ndim == 3 and img.shape[2] == 4:
-        return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
     if img.ndim == 3 and img.shape[2] == 3:
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     return img

@@ -342,6 +342,44 @@ def test_png16_clipping_warns_with_a_count(tmp_path):
     assert sio.read_png16(tmp_path / "d.png")[0, 0] == pytest.approx(255.996, abs=1e-3)
 
 
+def jpeg_with_orientation(path: Path, rgb: np.ndarray, orientation: int) -> Path:
+    """``rgb`` stored as a JPEG (quality 100) whose EXIF says how to turn it upright: 1 as
+    stored, 3 by 180 degrees, 6 by 90 degrees clockwise, 8 counter-clockwise."""
+    import struct
+
+    import cv2
+
+    ok, jpeg = cv2.imencode(".jpg", np.ascontiguousarray(rgb[:, :, ::-1]), [cv2.IMWRITE_JPEG_QUALITY, 100])
+    tiff = (b"II*\x00" + struct.pack("<IH", 8, 1) + struct.pack("<HHIHH", 0x0112, 3, 1, orientation, 0)
+            + struct.pack("<I", 0))  # one IFD entry: Orientation, a SHORT
+    app1 = b"Exif\x00\x00" + tiff
+    data = jpeg.tobytes()
+    path.write_bytes(data[:2] + b"\xff\xe1" + struct.pack(">H", len(app1) + 2) + app1 + data[2:])
+    return path
+
+
+def test_an_images_exif_orientation_turns_it_upright(tmp_path, model):
+    left, right = (sio.decode_image(p) for p in (LEFT, RIGHT))
+    stored = np.rot90(left)  # a portrait photo's pixels as a phone stores them: upright is 90 degrees clockwise
+    as_stored = sio.decode_image(jpeg_with_orientation(tmp_path / "o1.jpg", stored, 1))
+    assert as_stored.shape == stored.shape
+    assert np.array_equal(sio.decode_image(jpeg_with_orientation(tmp_path / "o6.jpg", stored, 6)),
+                          np.rot90(as_stored, -1))
+    assert np.array_equal(sio.decode_image(jpeg_with_orientation(tmp_path / "o8.jpg", stored, 8)),
+                          np.rot90(as_stored, 1))
+    assert np.array_equal(sio.decode_image(jpeg_with_orientation(tmp_path / "o3.jpg", stored, 3)),
+                          as_stored[::-1, ::-1])
+    paths = [jpeg_with_orientation(tmp_path / f"{side}.jpg", np.rot90(img), 6)
+             for side, img in (("l", left), ("r", right))]
+    r = invoke(*paths, "-o", tmp_path / "d.pfm", "--model", model)
+    assert r.exit_code == 0, r.output
+    disparity = sio.read_disparity(tmp_path / "d.pfm")
+    assert disparity.shape == left.shape[:2]  # matched upright, along the rows the picture shows
+    upright = [np.rot90(sio.decode_image(jpeg_with_orientation(tmp_path / f"{side}1.jpg", np.rot90(img), 1)), -1)
+               for side, img in (("l", left), ("r", right))]
+    assert np.array_equal(disparity, StereoMatcher(model).match(*upright).disparity)
+
+
 def test_float_image_in_unit_range_is_scaled(tmp_path):
     rgb = np.random.default_rng(0).random((6, 7, 3)).astype(np.float32)
     with pytest.warns(RuntimeWarning, match=r"\[0, 1\]: scaled by 255"):

@@ -307,6 +307,10 @@ def main(
             typer.echo(f"rectifying {rig.width}x{rig.height} {'fisheye ' if rig.fisheye else ''}pairs with "
                        f"{rig.source}; the rectified views: focal {c.focal:.3f} px, principal point ({c.cx:.3f}, "
                        f"{c.cy:.3f}) px, baseline {c.baseline:.6f} m", err=True)
+    if rig is not None and rig.turn:  # every output comes out turned: say so without -v too
+        typer.echo(f"{PROG}: the second camera is {'below' if rig.turn > 0 else 'above'} the first: the rectified "
+                   f"views are turned {abs(rig.turn)} degrees {'counter-clockwise' if rig.turn > 0 else 'clockwise'}"
+                   f", so that it is on the right, and every output is of the turned left view", err=True)
 
     if not is_batch(left):
         if skip_existing and done(jobs[0]):

@@ -9,7 +9,9 @@ and Kalibr call equidistant) are rectified with ``cv2.fisheye.stereoRectify`` (`
 same choice). A pair of ROS ``camera_info`` files (each camera's own rectification), a Kalibr
 camchain (cam0, cam1) or a KITTI raw ``calib_cam_to_cam.txt`` (colour cameras 02, 03) describes
 a rig as well. The disparity, confidence, depth and points that follow are those of the
-**rectified left view**; ``StereoRig.calibration`` is its ``Calibration``.
+**rectified left view**; ``StereoRig.calibration`` is its ``Calibration``. A vertical rig's
+views are turned by 90 degrees (``StereoRig.turn``) so that the second camera is on the right,
+as the network matches.
 """
 
 from __future__ import annotations
@@ -183,31 +185,63 @@ class StereoRig:
         return state
 
     def _rectified(self) -> dict:
-        """cv2.stereoRectify's rotations R1, R2 and projections P1, P2, and the rectified
-        left view's ``calibration``; CalibrationError for a rig this network cannot match."""
+        """cv2.stereoRectify's rotations R1, R2 and projections P1, P2, turned for a vertical
+        rig (``turn``), the rectified views' size and the left view's ``calibration``;
+        CalibrationError for a rig this network cannot match."""
         if "P1" not in self._cache:
             import cv2
 
             size, t = (self.width, self.height), self.T.reshape(3, 1)
             if self.fisheye:
-                r1, r2, p1, p2, _ = cv2.fisheye.stereoRectify(self.K1, self._distortion(1), self.K2,
-                                                              self._distortion(2), size, self.R, t,
-                                                              cv2.fisheye.CALIB_ZERO_DISPARITY, newImageSize=size,
-                                                              balance=self.alpha)
+                r1, r2, p1, p2 = self._fisheye_rectified()
             else:
                 r1, r2, p1, p2, _, _, _ = cv2.stereoRectify(self.K1, self._distortion(1), self.K2, self._distortion(2),
                                                              size, self.R, t, flags=cv2.CALIB_ZERO_DISPARITY,
                                                              alpha=self.alpha)
-            if abs(p2[1, 3]) > abs(p2[0, 3]):
-                raise CalibrationError("the rig's cameras are above one another: only side-by-side rigs are matched")
+                if abs(p2[1, 3]) > abs(p2[0, 3]):  # one camera above the other: turn the views
+                    r1, r2, p1, p2 = _turned(r1, r2, p1, p2, 90 if p2[1, 3] < 0 else -90, size)
+            turn = int(round(np.degrees(np.arctan2(r1[0, 1], r1[0, 0])) / 90)) * 90  # of the camera about its axis
+            view = (self.height, self.width) if turn else size
             if p2[0, 3] >= 0:
                 raise CalibrationError("the rig's second camera is left of the first: give the left camera as "
                                        "camera 1 (swap LEFT and RIGHT and the cameras of the calibration, or for "
                                        "a Kalibr or KITTI file, --rectify-cameras RIGHT,LEFT)")
             calibration = Calibration(float(p1[0, 0]), float(p1[0, 2]), float(p1[1, 2]), float(-p2[0, 3] / p2[0, 0]),
-                                      float(p2[0, 2] - p1[0, 2]), self.width, self.height)
-            self._cache.update(R1=r1, R2=r2, P1=p1, P2=p2, calibration=calibration)
+                                      float(p2[0, 2] - p1[0, 2]), *view)
+            self._cache.update(R1=r1, R2=r2, P1=p1, P2=p2, calibration=calibration, turn=turn, view=view)
         return self._cache
+
+    def _fisheye_rectified(self) -> tuple[np.ndarray, ...]:
+        """cv2.fisheye.stereoRectify's R1, R2, P1, P2. It always lays the baseline along the rows,
+        turning a vertical rig's views by about 90 degrees either way within the cameras' image
+        size. So a vertical rig is given to it as two cameras turned by ``turn`` about their
+        optical axes, whose images are the cameras' turned: the same lenses (the fisheye model
+        is symmetric about the axis) with K' = A K Rz^T (``_turned``), R' = Rz R Rz^T, T' = Rz T.
+        The rotations it returns are from the turned cameras' frames, so R_i = R_i' Rz."""
+        import cv2
+
+        size, centre = (self.width, self.height), -self.R.T @ self.T  # the second camera's, in the first's frame
+        k1, k2, r, t, rz = self.K1, self.K2, self.R, self.T, np.eye(3)
+        if abs(centre[1]) > abs(centre[0]):  # one camera above the other
+            if abs(self.K1[0, 1]) > 1e-9 or abs(self.K2[0, 1]) > 1e-9:
+                raise CalibrationError("a fisheye rig with skewed cameras (K[0, 1] not 0) one above the other is not "
+                                       "rectified here")
+            rz, a = _turn_matrices(90 if centre[1] > 0 else -90, size)
+            k1, k2, r, t = a @ k1 @ rz.T, a @ k2 @ rz.T, rz @ r @ rz.T, rz @ t
+            size = (self.height, self.width)
+        r1, r2, p1, p2, _ = cv2.fisheye.stereoRectify(k1, self._distortion(1), k2, self._distortion(2), size, r,
+                                                      t.reshape(3, 1), cv2.fisheye.CALIB_ZERO_DISPARITY,
+                                                      newImageSize=size, balance=self.alpha)
+        return r1 @ rz, r2 @ rz, p1, p2
+
+    @property
+    def turn(self) -> int:
+        """Degrees counter-clockwise by which the rectified views are turned from the cameras'
+        upright: 0, or for a vertical rig 90 (the second camera below the first) or -90 (above),
+        so that the second camera is on the right, as the network matches. A turned view is
+        (width, height) px of the cameras' (height, width); its pixels, disparity (along its
+        rows), depth and points are those of a pinhole camera turned by the same angle."""
+        return self._rectified()["turn"]
 
     def _distortion(self, camera: int) -> np.ndarray | None:
         d = self.D1 if camera == 1 else self.D2
@@ -220,7 +254,8 @@ class StereoRig:
         if "left" not in self._cache:
             import cv2
 
-            geometry, size = self._rectified(), (self.width, self.height)
+            geometry = self._rectified()
+            size = geometry["view"]
             tables = cv2.fisheye.initUndistortRectifyMap if self.fisheye else cv2.initUndistortRectifyMap
             for side, camera, k in (("left", 1, self.K1), ("right", 2, self.K2)):
                 self._cache[side] = tables(k, self._distortion(camera), geometry[f"R{camera}"], geometry[f"P{camera}"],
@@ -247,14 +282,15 @@ class StereoRig:
         if "valid" not in self._cache:
             import cv2
 
-            inside = np.full((self.height, self.width), 255, np.uint8)
+            inside = np.full((self.height, self.width), 255, np.uint8)  # the left camera's image
             self._cache["valid"] = cv2.remap(inside, *self._tables()["left"], interpolation=cv2.INTER_LINEAR,
                                              borderMode=cv2.BORDER_CONSTANT) == 255
         return self._cache["valid"]
 
     def rectify(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(H, W[, C]) images of the two cameras, any dtype OpenCV remaps -> the rectified views,
-        same size and dtype (bilinear). CalibrationError if the images are not the rig's size."""
+        same dtype (bilinear), same size (a vertical rig's: (W, H[, C]), turned, see ``turn``).
+        CalibrationError if the images are not the rig's size."""
         import cv2
 
         for name, img in (("left", left), ("right", right)):
@@ -269,10 +305,10 @@ class StereoRig:
                      for img, side in ((left, "left"), (right, "right")))
 
     def unrectify(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The inverse of ``rectify``, for simulation and tests: (H, W[, C]) rectified views ->
+        """The inverse of ``rectify``, for simulation and tests: rectified views ->
         what the rig's two cameras would have recorded (each camera pixel samples the rectified
-        view where undistorting and rotating it lands; black where that is outside), same size
-        and dtype. ``rectify`` of the result gives the views back, resampled twice."""
+        view where undistorting and rotating it lands; black where that is outside), the
+        cameras' size, same dtype. ``rectify`` of the result gives the views back, resampled twice."""
         import cv2
 
         geometry = self._rectified()
@@ -284,6 +320,28 @@ class StereoRig:
                               P=geometry[f"P{camera}"]).reshape(self.height, self.width, 2).astype(np.float32)
             out.append(cv2.remap(img, where[..., 0], where[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
         return out[0], out[1]
+
+def _turn_matrices(degrees: int, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """For views of ``size`` (width, height) turned counter-clockwise by ``degrees`` (90 or
+    -90): Rz, the rotation of a camera about its optical axis that turns its image so, and A,
+    the turned pixel as A times the upright one (pixel centres at integers)."""
+    w, h = size
+    sin = 1 if degrees == 90 else -1
+    rz = np.array([[0, sin, 0], [-sin, 0, 0], [0, 0, 1.0]])
+    a = np.array([[0, sin, 0 if sin > 0 else h - 1], [-sin, 0, w - 1 if sin > 0 else 0], [0, 0, 1.0]])
+    return rz, a
+
+
+def _turned(r1: np.ndarray, r2: np.ndarray, p1: np.ndarray, p2: np.ndarray, degrees: int,
+            size: tuple[int, int]) -> tuple[np.ndarray, ...]:
+    """Rectification (R1, R2, P1, P2) for views of ``size`` turned by ``degrees``
+    (``_turn_matrices``) about each rectified camera's optical axis: P becomes A P diag(Rz^T, 1),
+    a pinhole projection K' [I | Rz t] with K' = A K Rz^T, and R becomes Rz R."""
+    rz, a = _turn_matrices(degrees, size)
+    back = np.eye(4)
+    back[:3, :3] = rz.T
+    return rz @ r1, rz @ r2, a @ p1 @ back, a @ p2 @ back
+
 
 def epipolar_check(left: np.ndarray, right: np.ndarray, every: int = 32) -> np.ndarray:
     """Two rectified (H, W[, C]) views -> (H, 2W, 3) the two side by side, same dtype, with a

@@ -31,6 +31,12 @@ def make_rig(t=(-0.12, 0.003, 0.002), width=WIDTH, height=HEIGHT, fisheye=False)
     return StereoRig(k1, np.array(d1), k2, np.array(d2), rotation, np.array(t, float), width, height, fisheye=fisheye)
 
 
+#: The second camera's place from the first (T is the first camera's centre in the second's
+#: frame): to the right, below, above; and the turn of the rectified views each gets.
+LAYOUTS = {"right": ((-0.12, 0.003, 0.002), 0), "below": ((0.003, -0.12, 0.002), 90),
+           "above": ((-0.003, 0.12, 0.002), -90)}
+
+
 def rectification(rig: StereoRig) -> tuple[np.ndarray, ...]:
     """OpenCV's rectifying rotations R1, R2 and projections P1, P2 of the rig, made here."""
     size, t = (rig.width, rig.height), rig.T.reshape(3, 1)
@@ -68,10 +74,13 @@ def inner(a: np.ndarray, margin: int = 12) -> np.ndarray:
     return a[margin:-margin, margin:-margin]
 
 
+@pytest.mark.parametrize("layout", ["right", "below"])
 @pytest.mark.parametrize("fisheye", [False, True], ids=["pinhole", "fisheye"])
-def test_rectify_undoes_what_unrectify_made_of_the_views(fisheye):
-    rig = make_rig(fisheye=fisheye)
+def test_rectify_undoes_what_unrectify_made_of_the_views(fisheye, layout):
+    rig = make_rig(t=LAYOUTS[layout][0], fisheye=fisheye)
     left, right = read_rgb(LEFT).astype(np.float32), read_rgb(RIGHT).astype(np.float32)
+    if rig.turn:  # a vertical rig's views are turned: (W, H)
+        left, right = np.ascontiguousarray(np.rot90(left)), np.ascontiguousarray(np.rot90(right))
     raw_left, raw_right = rig.unrectify(left, right)
     back_left, back_right = rig.rectify(raw_left, raw_right)
     assert back_left.shape == left.shape and back_left.dtype == left.dtype
@@ -81,19 +90,24 @@ def test_rectify_undoes_what_unrectify_made_of_the_views(fisheye):
     for back, original, raw in ((back_left, left, raw_left), (back_right, right, raw_right)):
         error = np.abs(smooth(back) - smooth(original)).mean()
         assert error < 0.1 * smooth(original).std()
-        assert error < 0.25 * np.abs(smooth(raw) - smooth(original)).mean()
+        upright = np.ascontiguousarray(np.rot90(original, -rig.turn // 90))  # as the cameras hold it
+        assert error < 0.25 * np.abs(smooth(raw) - smooth(upright)).mean()
     calib = rig.calibration
     assert calib.baseline == pytest.approx(np.linalg.norm(rig.T), rel=1e-6)
     assert calib.doffs == pytest.approx(0.0, abs=1e-6)  # zero disparity at infinity
-    assert (calib.width, calib.height) == (WIDTH, HEIGHT) and calib.focal > 0
+    assert (calib.width, calib.height) == left.shape[1::-1] and calib.focal > 0
 
 
+@pytest.mark.parametrize("layout", list(LAYOUTS))
 @pytest.mark.parametrize("fisheye", [False, True], ids=["pinhole", "fisheye"])
-def test_a_point_lands_on_one_row_of_the_rectified_views_at_the_disparity_of_its_depth(fisheye):
+def test_a_point_lands_on_one_row_of_the_rectified_views_at_the_disparity_of_its_depth(fisheye, layout):
     """Black-box geometry: a dot the raw cameras see (through their lenses, as OpenCV projects)
     is found on the same row of both rectified views, at disparity f B / Z of the rectified
-    calibration. Matching a pinhole rectification to fisheye lenses misses by pixels."""
-    rig = make_rig(fisheye=fisheye)
+    calibration, the second view's dot to the left (a vertical rig's views turned so). Matching
+    a pinhole rectification to fisheye lenses misses by pixels."""
+    t, turn = LAYOUTS[layout]
+    rig = make_rig(t=t, fisheye=fisheye)
+    assert rig.turn == turn
     project = cv2.fisheye.projectPoints if fisheye else cv2.projectPoints
     rows = np.arange(HEIGHT)[:, None, None]
     cols = np.arange(WIDTH)[None, :, None]
@@ -104,15 +118,17 @@ def test_a_point_lands_on_one_row_of_the_rectified_views_at_the_disparity_of_its
 
     def centre(img):
         w = np.where(img[..., 0] > 0.05, img[..., 0], 0)
-        return (w * cols[..., 0]).sum() / w.sum(), (w * rows[..., 0]).sum() / w.sum()
+        y, x = np.mgrid[: img.shape[0], : img.shape[1]]
+        return (w * x).sum() / w.sum(), (w * y).sum() / w.sum()
 
-    calib, errors, to_rectified = rig.calibration, [], rectification(rig)[0]
-    for x, y, z in ((-0.4, -0.2, 1.5), (0.3, 0.15, 2.0), (0.0, 0.0, 3.0), (0.5, -0.25, 1.2), (-0.6, 0.3, 2.5)):
+    calib, errors, to_rectified = rig.calibration, [], rig.rectified_rotation
+    for x, y, z in ((-0.4, -0.2, 1.5), (0.3, 0.15, 2.0), (0.0, 0.0, 3.0), (0.5, -0.12, 1.2), (-0.6, 0.3, 2.5)):
         point = np.array([[[x, y, z]]])
         raw_left = dot_at(project(point, np.zeros(3), np.zeros(3), rig.K1, rig.D1)[0])
         raw_right = dot_at(project(point, cv2.Rodrigues(rig.R)[0], rig.T, rig.K2, rig.D2)[0])
         (u1, v1), (u2, v2) = (centre(view) for view in rig.rectify(raw_left, raw_right))
         depth = (to_rectified @ point.reshape(3))[2]  # Z in the rectified left camera's frame
+        assert u1 - u2 > 0
         errors.append((abs(v1 - v2), abs((u1 - u2) - calib.focal * calib.baseline / depth)))
         z = float(calib.depth(np.full((1, 1), u1 - u2, np.float32))[0, 0])  # the dot back in 3D, rectified frame
         found = np.array([[(u1 - calib.cx) * z / calib.focal, (v1 - calib.cy) * z / calib.focal, z]])
@@ -120,9 +136,12 @@ def test_a_point_lands_on_one_row_of_the_rectified_views_at_the_disparity_of_its
             return np.arccos(np.clip(a.ravel() @ b.ravel() / np.linalg.norm(a) / np.linalg.norm(b), -1, 1))
         assert angle(found @ rig.rectified_rotation, point) < 0.003 < 0.01 < angle(found, point)  # camera frame
         assert np.linalg.norm(found) == pytest.approx(np.linalg.norm(point), rel=0.03)
-    assert np.allclose(rig.rectified_rotation, to_rectified)
+    if turn == 0:
+        assert np.allclose(rig.rectified_rotation, rectification(rig)[0])  # OpenCV's own
+    else:  # turned about the optical axis: the views' rows run along the cameras' columns
+        assert abs(rig.rectified_rotation[0, 1]) > 0.99 and (calib.width, calib.height) == (HEIGHT, WIDTH)
     assert np.max(errors, axis=0).tolist() == pytest.approx([0, 0], abs=0.1), errors
-    if fisheye:  # the lens model matters: the same numbers as a pinhole rig put the dots rows apart
+    if fisheye and turn == 0:  # the lens model matters: the same numbers as a pinhole rig put the dots rows apart
         pinhole = StereoRig(rig.K1, rig.D1, rig.K2, rig.D2, rig.R, rig.T, WIDTH, HEIGHT)
         point = np.array([[[0.5, -0.25, 1.2]]])
         raw_left = dot_at(project(point, np.zeros(3), np.zeros(3), rig.K1, rig.D1)[0])
@@ -419,7 +438,7 @@ def test_a_rig_without_distortion_rectifies_with_none():
 @pytest.mark.parametrize("change, message", [
     (dict(t=(-120.0, 3.0, 2.0)), "give T in metres"),
     (dict(t=(0.12, 0.0, 0.0)), "second camera is left of the first"),
-    (dict(t=(0.0, -0.12, 0.0)), "above one another"),
+    (dict(t=(0.12, 0.0, 0.0), fisheye=True), "second camera is left of the first"),
     (dict(t=(0.0, 0.0, 0.0)), "at one place"),
 ])
 def test_rigs_that_cannot_be_matched_are_refused_before_any_image(change, message):
@@ -490,6 +509,39 @@ def test_cli_rectifies_before_matching_and_uses_the_rectified_calibration(tmp_pa
     assert np.median(np.abs(inner(disparity) - inner(truth))) < 0.5
     unrectified = matcher.predict(*raw)
     assert np.median(np.abs(inner(unrectified) - inner(truth))) > 2 * np.median(np.abs(inner(disparity) - inner(truth)))
+    assert np.allclose(np.load(tmp_path / "z.npy"), rig.calibration.depth(disparity))
+
+
+@pytest.mark.parametrize("layout", ["below", "above"])
+def test_a_vertical_rigs_views_are_turned_and_matched_along_the_cameras_columns(tmp_path, model, layout):
+    """Portrait cameras one above the other: the rectified views, turned so that the second
+    camera is on the right, are the fixture pair, and every output is of the turned view."""
+    t, turn = LAYOUTS[layout]
+    k1, k2 = np.array([[150.0, 0, 48], [0, 150, 72], [0, 0, 1]]), np.array([[152.0, 0, 49], [0, 151, 70], [0, 0, 1]])
+    rig = replace(make_rig(t=t), K1=k1, K2=k2, width=HEIGHT, height=WIDTH)
+    assert rig.turn == turn and (rig.calibration.width, rig.calibration.height) == (WIDTH, HEIGHT)
+    write_rig(tmp_path / "rig.yml", rig)
+    rectified = read_rgb(LEFT), read_rgb(RIGHT)
+    raw = rig.unrectify(*rectified)
+    assert raw[0].shape == (WIDTH, HEIGHT, 3)  # portrait
+    raw_paths = write_rgb(tmp_path / "top.png", raw[0]), write_rgb(tmp_path / "bottom.png", raw[1])
+    r = invoke(*raw_paths, "-o", tmp_path / "d.pfm", "--model", model, "--rectify", tmp_path / "rig.yml",
+               "--depth", tmp_path / "z.npy", "--rectified", tmp_path / "view.png", "-v")
+    assert r.exit_code == 0, r.output
+    side = "below" if turn > 0 else "above"
+    assert (f"the second camera is {side} the first: the rectified views are turned {abs(turn)} degrees "
+            f"{'counter-clockwise' if turn > 0 else 'clockwise'}") in r.output
+    disparity = sio.read_pfm(tmp_path / "d.pfm")
+    assert disparity.shape == (HEIGHT, WIDTH)
+    matcher = StereoMatcher(model, providers=["openvino"])
+    views = rig.rectify(*(sio.decode_image(p) for p in raw_paths))
+    assert np.array_equal(sio.decode_image(tmp_path / "view.png"), views[0])
+    assert np.array_equal(disparity, matcher.predict(*views))
+    truth = matcher.predict(*rectified)
+    error = np.median(np.abs(inner(disparity) - inner(truth)))  # two resamplings: 0.5 to 0.6 px
+    upright = [np.ascontiguousarray(np.rot90(v, -turn // 90)) for v in views]  # not turned: the baseline on columns
+    unturned = np.rot90(matcher.predict(*upright), turn // 90)
+    assert error < 1.0 and np.median(np.abs(inner(unturned) - inner(truth))) > 10 * error
     assert np.allclose(np.load(tmp_path / "z.npy"), rig.calibration.depth(disparity))
 
 

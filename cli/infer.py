@@ -119,8 +119,8 @@ def main(
                                 "in metres).")] = None,
     rectify_cameras: Annotated[str | None, typer.Option(
         metavar="L,R", help="The cameras of a Kalibr camchain or KITTI calib_cam_to_cam.txt to pair, by number, left "
-                            "first (default 0,1 for Kalibr; 2,3 for KITTI, its colour pair; 0,1 is KITTI's grey).")]
-    = None,
+                            "first (default 0,1 for Kalibr; 2,3 for KITTI, its colour pair; 0,1 is KITTI's grey); "
+                            "2,1 for an OpenCV file whose camera 2 is the left.")] = None,
     rectify_alpha: Annotated[float | None, typer.Option(
         parser=number(0.0, 1.0), metavar="A",
         help="How much of the cameras' view --rectify keeps, 0 to 1: 0 (default) only pixels both saw, no black "

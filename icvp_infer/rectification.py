@@ -117,7 +117,8 @@ class StereoRig:
         ``T_cn_cnm1``), or a KITTI raw ``calib_cam_to_cam.txt`` (cameras 02 left and 03 right:
         ``S_0i``, ``K_0i``, ``D_0i``, and ``R_0i``/``T_0i`` from camera 00). ``cameras`` (left,
         right) picks another pair of a Kalibr or KITTI file's cameras by number: (1, 2) for cam1
-        and cam2, (0, 1) for KITTI's grey pair. A fisheye rig says so: ``distortion_model:
+        and cam2, (0, 1) for KITTI's grey pair; of an OpenCV file, (2, 1) takes camera 2 as the left
+        (a rig whose second camera is left of the first). A fisheye rig says so: ``distortion_model:
         fisheye`` in an OpenCV file, ``equidistant`` in ROS and Kalibr. ROS, Kalibr and KITTI files
         are in metres, and another ``unit`` is refused for them. ``alpha``: see the class."""
         if unit not in UNITS:
@@ -137,17 +138,24 @@ class StereoRig:
                 if unit != "m":
                     raise CalibrationError("ROS camera_info gives the baseline in metres: the unit (--rectify-unit) "
                                            "is for OpenCV files, whose T is in the calibration target's unit")
+                if cameras is not None:
+                    raise CalibrationError("ROS camera_info files are chosen by their order, the left camera's "
+                                           "first: give no cameras")
                 return cls._from_camera_info(*files, alpha=alpha, source=names)
             merged = {key: value for entries in files for key, value in entries.items()}
             if unit != "m" and "_format" in merged:
                 raise CalibrationError(f"{merged['_format']} gives T in metres: the unit (--rectify-unit) is for "
                                        "OpenCV files, whose T is in the calibration target's unit")
             found = {key: _entry(merged, aliases, optional=key in ("D1", "D2")) for key, aliases in KEYS.items()}
-            return cls(_square(found["K1"], "K1"), found["D1"], _square(found["K2"], "K2"), found["D2"],
-                       _square(found["R"], "R"), found["T"] * UNITS[unit], *_image_size(merged),
+            k1, d1, k2, d2 = _square(found["K1"], "K1"), found["D1"], _square(found["K2"], "K2"), found["D2"]
+            r, t, source = _square(found["R"], "R"), found["T"] * UNITS[unit], names
+            if "_cameras" in merged:
+                source = f"{names} ({merged['_cameras']})"
+            elif cameras == (2, 1):  # camera 2 as the left: X1 = R^T X2 - R^T T
+                k1, d1, k2, d2, r, t, source = k2, d2, k1, d1, r.T, -r.T @ t, f"{names} (camera 2 as the left)"
+            return cls(k1, d1, k2, d2, r, t, *_image_size(merged),
                        fisheye=_is_fisheye(merged.get("distortion_model", "none"), "distortion_model"), alpha=alpha,
-                       source=f"{names} ({merged['_cameras']})" if "_cameras" in merged else names,
-                       colour="_colour" in merged)
+                       source=source, colour="_colour" in merged)
         except CalibrationError as exc:
             raise CalibrationError(f"{names}: {exc}") from None
 
@@ -203,9 +211,9 @@ class StereoRig:
             turn = int(round(np.degrees(np.arctan2(r1[0, 1], r1[0, 0])) / 90)) * 90  # of the camera about its axis
             view = (self.height, self.width) if turn else size
             if p2[0, 3] >= 0:
-                raise CalibrationError("the rig's second camera is left of the first: give the left camera as "
-                                       "camera 1 (swap LEFT and RIGHT and the cameras of the calibration, or for "
-                                       "a Kalibr or KITTI file, --rectify-cameras RIGHT,LEFT)")
+                raise CalibrationError("the rig's second camera is left of the first: swap LEFT and RIGHT and the "
+                                       "cameras (--rectify-cameras 2,1 for an OpenCV file; for a Kalibr or KITTI "
+                                       "file, its two numbers reversed)")
             calibration = Calibration(float(p1[0, 0]), float(p1[0, 2]), float(p1[1, 2]), float(-p2[0, 3] / p2[0, 0]),
                                       float(p2[0, 2] - p1[0, 2]), *view)
             self._cache.update(R1=r1, R2=r2, P1=p1, P2=p2, calibration=calibration, turn=turn, view=view)
@@ -370,9 +378,9 @@ def _read_rig_file(path: Path, cameras: tuple[int, int] | None) -> dict[str, np.
             return _kalibr_entries(text, cameras or KALIBR_CAMERAS)
     except CalibrationError as exc:
         raise CalibrationError(f"{path}: {exc}") from None
-    if cameras is not None:
-        raise CalibrationError(f"{path} describes one pair of cameras: choosing cameras is for a Kalibr camchain or "
-                               "a KITTI calib_cam_to_cam.txt")
+    if cameras not in (None, (1, 2), (2, 1)):
+        raise CalibrationError(f"{path} describes one pair of cameras, 1 and 2 (2,1 takes camera 2 as the left): "
+                               "other camera numbers are for a Kalibr camchain or a KITTI calib_cam_to_cam.txt")
     return _read_filestorage(path, text)
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pickle
 from dataclasses import replace
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -294,7 +295,8 @@ def test_other_cameras_of_kalibr_and_kitti_files_are_chosen_by_number(tmp_path, 
     rig_pose[:3, :3], rig_pose[:3, 3] = rig.R, rig.T
     wide = StereoRig.from_files(tmp_path / "chain.yaml", cameras=(0, 2))  # down the chain: cam2 from cam1 from cam0
     assert np.allclose(wide.R, (rig_pose @ to_cam1)[:3, :3]) and np.allclose(wide.T, (rig_pose @ to_cam1)[:3, 3])
-    with pytest.raises(CalibrationError, match=r"second camera is left of the first.*--rectify-cameras RIGHT,LEFT"):
+    with pytest.raises(CalibrationError, match=r"second camera is left of the first.*Kalibr or KITTI file, its two "
+                                               "numbers reversed"):
         StereoRig.from_files(tmp_path / "chain.yaml", cameras=(2, 1))
     with pytest.raises(CalibrationError, match="needs cam0, cam1, cam2, cam3 for cameras 0 and 3, has no cam3"):
         StereoRig.from_files(tmp_path / "chain.yaml", cameras=(0, 3))
@@ -306,7 +308,7 @@ def test_other_cameras_of_kalibr_and_kitti_files_are_chosen_by_number(tmp_path, 
     with pytest.raises(CalibrationError, match=r"lacks S_02, K_02, R_02, T_02 \(cameras 02 and 03 are the pair\)"):
         StereoRig.from_files(tmp_path / "grey.txt")
     write_rig(tmp_path / "rig.yml", rig)
-    with pytest.raises(CalibrationError, match="rig.yml describes one pair of cameras"):
+    with pytest.raises(CalibrationError, match=r"rig.yml describes one pair of cameras, 1 and 2 \(2,1 takes"):
         StereoRig.from_files(tmp_path / "rig.yml", cameras=(0, 1))
     with pytest.raises(CalibrationError, match="two different camera numbers"):
         StereoRig.from_files(tmp_path / "chain.yaml", cameras=(1, 1))
@@ -319,6 +321,30 @@ def test_other_cameras_of_kalibr_and_kitti_files_are_chosen_by_number(tmp_path, 
         assert r.exit_code == code and message in r.output, r.output
     r = invoke(*paths, "-o", tmp_path / "e.pfm", "--model", model, "--rectify-cameras", "1,2")
     assert r.exit_code == 2 and "--rectify-cameras is for --rectify's calibration: give --rectify too" in r.output
+
+
+def test_an_opencv_rig_whose_second_camera_is_the_left_is_taken_with_cameras_2_1(tmp_path, model):
+    rig = make_rig()
+    swapped = SimpleNamespace(K1=rig.K2, D1=rig.D2, K2=rig.K1, D2=rig.D1, R=rig.R.T, T=-rig.R.T @ rig.T, width=WIDTH,
+                              height=HEIGHT, fisheye=False)
+    write_rig(tmp_path / "rig.yml", swapped)  # calibrated with the right camera as camera 1
+    with pytest.raises(CalibrationError, match=r"second camera is left of the first: swap LEFT and RIGHT and the "
+                                               r"cameras \(--rectify-cameras 2,1 for an OpenCV file"):
+        StereoRig.from_files(tmp_path / "rig.yml")
+    again = StereoRig.from_files(tmp_path / "rig.yml", cameras=(2, 1))
+    for key in ("K1", "D1", "K2", "D2", "R", "T"):
+        assert np.allclose(getattr(again, key), getattr(rig, key)), key
+    assert again.source == f"{tmp_path / 'rig.yml'} (camera 2 as the left)"
+    assert StereoRig.from_files(tmp_path / "rig.yml", cameras=(2, 1)).calibration == rig.calibration
+    raw = rig.unrectify(read_rgb(LEFT), read_rgb(RIGHT))
+    paths = write_rgb(tmp_path / "l.png", raw[0]), write_rgb(tmp_path / "r.png", raw[1])
+    r = invoke(*paths, "-o", tmp_path / "d.pfm", "--model", model, "--rectify", tmp_path / "rig.yml",
+               "--rectify-cameras", "2,1")
+    assert r.exit_code == 0, r.output
+    matcher = StereoMatcher(model, providers=["openvino"])
+    assert np.array_equal(sio.read_pfm(tmp_path / "d.pfm"), matcher.predict(*rig.rectify(*raw)))
+    r = invoke(*paths, "-o", tmp_path / "e.pfm", "--model", model, "--rectify", tmp_path / "rig.yml")
+    assert r.exit_code == 1 and "--rectify-cameras 2,1" in r.output and not (tmp_path / "e.pfm").exists()
 
 
 @pytest.mark.parametrize("cam1, message", [

@@ -155,10 +155,13 @@ STORAGE_ERRNOS = frozenset({errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)
 
 def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], None]) -> None:
     """Call ``write(tmp)`` on a temporary file next to ``path``, flush it to disk, then rename
-    it into place: a failure (or a crash) never leaves a half-written file. An OS error is an
-    ImageError naming ``path``; OutputStorageError when the filesystem is full, over quota or
-    read-only."""
+    it into place: a failure (or a crash) never leaves a half-written file. A symlink ``path``
+    is written through (its target replaced, the link kept, as ``open`` and ``cp`` do). An OS
+    error is an ImageError naming ``path``; OutputStorageError when the filesystem is full, over
+    quota or read-only."""
     path = Path(path)
+    if path.is_symlink():
+        path = Path(os.path.realpath(path))
     folder = path.parent  # Path("d.pfm").parent is Path(".")
     if not folder.is_dir():
         raise ImageError(f"cannot write {path}: folder {folder} does not exist")

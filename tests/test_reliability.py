@@ -334,6 +334,24 @@ def test_a_single_pairs_output_into_an_existing_folder_is_named_after_the_left_i
 
 # --- Formats ---
 
+def test_an_output_that_is_a_symlink_is_written_through(tmp_path, model):
+    (tmp_path / "runs").mkdir()
+    target = tmp_path / "runs" / "d.pfm"
+    sio.write_pfm(target, np.zeros((2, 2), np.float32))
+    (tmp_path / "latest.pfm").symlink_to(target)
+    (tmp_path / "new.pfm").symlink_to(tmp_path / "runs" / "new.pfm")  # dangling: the target is made
+    for link in ("latest.pfm", "new.pfm"):
+        r = invoke(LEFT, RIGHT, "-o", tmp_path / link, "--model", model)
+        assert r.exit_code == 0, r.output
+        assert (tmp_path / link).is_symlink()
+    assert np.array_equal(sio.read_pfm(target), sio.read_pfm(tmp_path / "runs" / "new.pfm"))
+    assert sio.read_pfm(target).shape == sio.decode_image(LEFT).shape[:2]
+    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == ["d.pfm", "new.pfm"]  # no temporary left
+    (tmp_path / "input.png").symlink_to(LEFT)
+    r = invoke(LEFT, RIGHT, "-o", tmp_path / "input.png", "--model", model)  # a link to an input: refused
+    assert r.exit_code == 2 and "is an input image: refusing to overwrite it" in r.output
+
+
 def test_png16_clipping_warns_with_a_count(tmp_path):
     disp = np.full((4, 5), 10.0, np.float32)
     disp[0, :3] = 300.0

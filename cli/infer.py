@@ -149,6 +149,9 @@ def main(
     report_path: Annotated[Path | None, typer.Option(
         "--report", help="Write a batch's outcome as JSON (.json): pairs written, already there, failed with "
                          "the reason, not run; seconds per pair.")] = None,
+    frames: Annotated[str | None, typer.Option(
+        metavar="START:STOP[:STEP]", help="The frames of a video to match, by number from 0, STOP not included, as "
+                                          "a Python slice: 0:300, ::10 (every 10th), 1200:.")] = None,
     shard: Annotated[str | None, typer.Option(
         metavar="K/N", help="Run part K (from 0) of N of a batch, for N independent jobs (a Slurm array: "
                             "--shard $SLURM_ARRAY_TASK_ID/N); every pair goes to exactly one part.")] = None,
@@ -189,7 +192,7 @@ def main(
     from icvp_infer.io import atomic_write
     from icvp_infer.models import resolve_model
     from icvp_infer.pairing import is_batch
-    from icvp_infer.video import NOT_SHARED_OUT, is_video
+    from icvp_infer.video import NOT_SHARED_OUT, is_video, parse_frames
 
     warnings_as_lines(PROG)
     try:  # every input and output is checked before the model is loaded
@@ -252,8 +255,8 @@ def main(
             check_output_suffix(report_path, (".json",), "report")
             check_output_file(report_path)
         outputs = Outputs(output, mask, color, depth, ply, confidence, rectified, rectified_pair)
-        jobs, problems = plan(left, right, outputs, fmt, calibrations=each,
-                              make_folders=False)  # made once the model has loaded
+        jobs, problems = plan(left, right, outputs, fmt, calibrations=each, make_folders=False,  # made once the
+                              frames=parse_frames(frames) if frames is not None else None)  # model has loaded
         if part is not None:
             jobs, problems = part.take(jobs, problems)
         if dry_run:

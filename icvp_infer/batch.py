@@ -45,7 +45,7 @@ from .pairing import (
 )
 from .rectification import StereoRig, epipolar_check
 from .runtime import StereoMatcher, check_match_options, check_same_size
-from .video import is_video, read_frame
+from .video import frame_count, is_video, read_frame
 
 
 @dataclass(frozen=True)
@@ -249,18 +249,21 @@ def _check_plan(jobs: list[Job]) -> None:
 
 
 def plan(left: str, right: str | None, outputs: Outputs, fmt: str | None = None, calibrations: str | None = None,
-         make_folders: bool = True) -> tuple[list[Job], list[str]]:
+         make_folders: bool = True, frames: slice | None = None) -> tuple[list[Job], list[str]]:
     """All jobs of one run and the pairing problems. ``outputs``: files (or existing folders,
     see ``plan_single``) for a single pair, or folders for a batch of folders / globs.
     ``right`` None: ``left`` (an image, folder, glob or video) holds side-by-side images, each
     a pair. A video ``left`` (with a video ``right``, or None) gives one pair per frame.
-    ``calibrations``: a glob giving each pair of a glob batch its own calibration
+    ``frames``: the frames of a video to match (``video.parse_frames``; UsageError for another
+    input). ``calibrations``: a glob giving each pair of a glob batch its own calibration
     (``_calibrate_each``; a pair without one is a problem). Every
     input is found and every output folder made (``make_folders``; else only checked that it
     can be) and checked writable first. InputError (or ImageError for a missing image) when the
     run cannot start."""
     if calibrations is not None:
         check_calibration_glob(left, calibrations)
+    if frames is not None and not is_video(left):
+        raise UsageError(f"--frames picks frames of a video, and {left} is not one")
     if not is_batch(left):
         if right is not None:
             check_same_kind(left, right)
@@ -280,11 +283,13 @@ def plan(left: str, right: str | None, outputs: Outputs, fmt: str | None = None,
             raise UsageError(f"{path} names a {what} file, but a batch writes one per pair into a folder: give a "
                              f"folder, e.g. {path.with_suffix('')}")
     if is_video(left):
-        pairs, problems = find_frames(left, right)
+        pairs, problems = find_frames(left, right, frames or slice(None))
     else:
         pairs, problems = find_pairs(left, right) if right is not None else find_side_by_side(left)
     if not pairs:
         found_for = f"{left} and {right}" if right is not None else f"{left} (side by side)"
+        if frames is not None and not problems:
+            raise InputError(f"--frames selects none of the {frame_count(left)} frames of {left}")
         raise InputError(f"no image pairs found for {found_for}" + (f" ({problems[0]})" if problems else ""))
     jobs = plan_batch(pairs, outputs, fmt)
     if calibrations is not None:

@@ -120,21 +120,29 @@ def find_side_by_side(images: str) -> tuple[list[Pair], list[str]]:
     return pairs, [note] if note else []
 
 
-def find_frames(left: str, right: str | None) -> tuple[list[Pair], list[str]]:
+def find_frames(left: str, right: str | None, frames: slice = slice(None)) -> tuple[list[Pair], list[str]]:
     """One pair per frame of the ``left`` and ``right`` videos (``right`` None: of side-by-side
-    frames), named by frame number (``000012``). Returns (pairs, problems); a problem names the
-    frames of the longer video that the shorter lacks."""
+    frames) that ``frames`` selects by number (``video.parse_frames``), named by frame number
+    (``000012``). Returns (pairs, problems); a problem names the selected frames of the longer
+    video that the shorter lacks."""
     if right is not None and not is_video(right):
         raise UsageError(f"{left} is a video and {right} is not: give two videos, or one with --side-by-side")
     if right is not None and same_file(Path(left), Path(right)):
         raise UsageError(f"{left} is given as both the left and the right video")
     counts = [frame_count(path) for path in (left, right) if path is not None]
     n = min(counts)
-    pairs = [Pair(Path(left), Path(right) if right else None, f"{k:06d}", frame=k) for k in range(n)]
+    selected = range(max(counts))[frames]
+    pairs = [Pair(Path(left), Path(right) if right else None, f"{k:06d}", frame=k) for k in selected if k < n]
     problems = []
-    if max(counts) > n:
-        longer, last = (left if counts[0] > n else right), max(counts) - 1
-        extra = f"frame {n} has" if last == n else f"frames {n} to {last} have"
+    lacking = [k for k in selected if k >= n]
+    if lacking:
+        longer = left if counts[0] > n else right
+        if len(lacking) == 1:
+            extra = f"frame {lacking[0]} has"
+        elif selected.step == 1:
+            extra = f"frames {lacking[0]} to {lacking[-1]} have"
+        else:
+            extra = f"{len(lacking)} frames from {lacking[0]} to {lacking[-1]} have"
         problems.append(f"{longer}: {extra} no frame of the other video")
     return pairs, problems
 

@@ -6,11 +6,12 @@ video and process, so a batch reads each video once.
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 import numpy as np
 
-from .errors import ImageError
+from .errors import ImageError, UsageError
 
 #: Files taken as videos (OpenCV's FFmpeg backend reads them).
 VIDEO_EXTENSIONS = (".mp4", ".m4v", ".mov", ".avi", ".mkv", ".webm")
@@ -22,6 +23,19 @@ NOT_SHARED_OUT = ("each process would seek through the video, decoding up to a k
 #: Videos kept open at once (a batch reads one or two; more are closed, oldest first).
 MAX_OPEN = 4
 _open: dict[Path, list] = {}  # video -> [cv2.VideoCapture, index of the frame its next read gives]
+
+
+def parse_frames(text: str) -> slice:
+    """``START:STOP[:STEP]`` (frame numbers from 0, STOP not included, each part optional, as a
+    Python slice: ``100:200``, ``::10``, ``300:``) -> the slice; UsageError for anything else."""
+    m = re.fullmatch(r"\s*(\d*)\s*:\s*(\d*)\s*(?::\s*(\d*)\s*)?", text)
+    start, stop, step = (int(g) if g else None for g in m.groups()) if m else (None, None, None)
+    if not m or step == 0:
+        raise UsageError(f"--frames must be START:STOP[:STEP] (frame numbers from 0, STOP not included, STEP "
+                         f"at least 1; e.g. 0:100 or ::10), got {text!r}")
+    if start is not None and stop is not None and stop <= start:
+        raise UsageError(f"--frames {text.strip()} selects no frame: STOP must be above START")
+    return slice(start, stop, step)
 
 
 def is_video(path: str | os.PathLike[str]) -> bool:

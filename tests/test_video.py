@@ -66,6 +66,42 @@ def test_a_side_by_side_video_gives_the_disparity_of_its_halves(tmp_path, model,
     assert np.array_equal(sio.read_pfm(tmp_path / "out" / "000001.pfm"), expected)
 
 
+def test_frames_picks_a_videos_frames_by_number(tmp_path, model, views):
+    from icvp_infer.errors import UsageError
+    from icvp_infer.pairing import find_frames
+    from icvp_infer.video import parse_frames
+
+    frames = [np.concatenate([left, right], axis=1) for left, right in zip(views[0] * 2, views[1] * 3)]  # 6
+    video = write_video(tmp_path / "stereo.avi", frames)
+    numbers = {text: [p.frame for p in find_frames(video, None, parse_frames(text))[0]]
+               for text in ("1:4", "::2", "4:", ":2", "1:100:3", " 2 : 5 ")}
+    assert numbers == {"1:4": [1, 2, 3], "::2": [0, 2, 4], "4:": [4, 5], ":2": [0, 1], "1:100:3": [1, 4],
+                       " 2 : 5 ": [2, 3, 4]}
+    for bad, message in (("3", "must be START:STOP"), ("::0", "STEP at least 1"), ("5:2", "STOP must be above"),
+                         ("-1:", "must be START:STOP"), ("a:b", "must be START:STOP")):
+        with pytest.raises(UsageError, match=message):
+            parse_frames(bad)
+    r = invoke(video, "--side-by-side", "-o", tmp_path / "out", "--model", model, "--frames", "1::2")
+    assert r.exit_code == 0 and "3 of 3 pairs written" in r.output, r.output
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["000001.pfm", "000003.pfm", "000005.pfm"]
+    matcher = StereoMatcher(model, providers=["openvino"])
+    frame = read_frame(video, 3)
+    expected = matcher.predict(frame[:, : frame.shape[1] // 2], frame[:, frame.shape[1] // 2:])
+    assert np.array_equal(sio.read_pfm(tmp_path / "out" / "000003.pfm"), expected)
+    short = write_video(tmp_path / "short.avi", views[1])  # 2 frames beside the 3 of views[0]
+    left = write_video(tmp_path / "left.avi", views[0] * 2)  # 6 frames
+    pairs, problems = find_frames(left, short, parse_frames("::2"))
+    assert [p.frame for p in pairs] == [0] and problems == [f"{left}: 2 frames from 2 to 4 have no frame of the "
+                                                            "other video"]
+    for args, code, message in (([LEFT, RIGHT, "--frames", "0:2"], 2, "--frames picks frames of a video, and"),
+                                ([video, "--side-by-side", "--frames", "10:"], 1, "--frames selects none of the 6 "
+                                                                                  "frames of"),
+                                ([video, "--side-by-side", "--frames", "2"], 2, "--frames must be START:STOP")):
+        r = invoke(*args, "-o", tmp_path / "other", "--model", model)
+        assert r.exit_code == code and message in r.output and "Traceback" not in r.output, r.output
+        assert not (tmp_path / "other").exists()
+
+
 def test_frames_read_out_of_order_are_the_frames_read_in_order(tmp_path, views):
     video = write_video(tmp_path / "v.avi", views[0])
     in_order = [read_frame(video, k) for k in range(3)]

@@ -311,9 +311,10 @@ def main(
                        f"{rig.source}; the rectified views: focal {c.focal:.3f} px, principal point ({c.cx:.3f}, "
                        f"{c.cy:.3f}) px, baseline {c.baseline:.6f} m", err=True)
     if rig is not None and rig.turn:  # every output comes out turned: say so without -v too
-        typer.echo(f"{PROG}: the second camera is {'below' if rig.turn > 0 else 'above'} the first: the rectified "
-                   f"views are turned {abs(rig.turn)} degrees {'counter-clockwise' if rig.turn > 0 else 'clockwise'}"
-                   f", so that it is on the right, and every output is of the turned left view", err=True)
+        where, way = ("below", "counter-clockwise") if rig.turn > 0 else ("above", "clockwise")
+        typer.echo(f"{PROG}: note: the second camera is {where} the first: the rectified views are turned "
+                   f"{abs(rig.turn)} degrees {way}, so that it is on the right, and every output is of the turned "
+                   "left view", err=True)
 
     if not is_batch(left):
         if skip_existing and done(jobs[0]):

@@ -246,9 +246,10 @@ class StereoRig:
     def turn(self) -> int:
         """Degrees counter-clockwise by which the rectified views are turned from the cameras'
         upright: 0, or for a vertical rig 90 (the second camera below the first) or -90 (above),
-        so that the second camera is on the right, as the network matches. A turned view is
-        (width, height) px of the cameras' (height, width); its pixels, disparity (along its
-        rows), depth and points are those of a pinhole camera turned by the same angle."""
+        so that the second camera is on the right, as the network matches. A turned view is as
+        wide as the cameras' images are tall and as tall as they are wide; its pixels, disparity
+        (along its rows), depth and points are those of a rectified camera turned by that angle
+        about its optical axis (``rectified_rotation`` includes the turn)."""
         return self._rectified()["turn"]
 
     def _distortion(self, camera: int) -> np.ndarray | None:

@@ -46,6 +46,11 @@ class Engine(str, enum.Enum):
     ray = "ray"
 
 
+class PointsFrame(str, enum.Enum):
+    rectified = "rectified"
+    camera = "camera"
+
+
 @app.command()
 def main(
     left: Annotated[str, typer.Argument(
@@ -136,8 +141,12 @@ def main(
         help="Write depth: .pfm/.npy metres, .png uint16 millimetres (0 = invalid); a folder for a batch.")]
     = None,
     ply: Annotated[Path | None, typer.Option(
-        help="Write a coloured point cloud (.ply, binary, metres, left camera frame); a folder for a batch.")]
+        help="Write a coloured point cloud (.ply, binary, metres, left camera frame; see --ply-frame); a folder for "
+             "a batch.")]
     = None,
+    ply_frame: Annotated[PointsFrame | None, typer.Option(
+        help="With --rectify, the frame of --ply's points: rectified (default; the rectified left view's, as ROS "
+             "gives them) or camera (the first camera's own, to fuse with extrinsics calibrated to it).")] = None,
     max_depth: Annotated[float | None, typer.Option(
         parser=number(0.0, above=True), metavar="M", help="Depth and points beyond this (m) are invalid.")] = None,
     skip_existing: Annotated[bool, typer.Option(
@@ -224,12 +233,16 @@ def main(
                 raise UsageError("a calibration is for --depth and --ply: give one of them, or no calibration")
             if max_depth is not None:
                 raise UsageError("--max-depth limits --depth and --ply: give one of them")
+        if ply_frame is not None and (ply is None or rig is None):
+            raise UsageError("--ply-frame is the frame of --ply's points, which differs from the camera's only with "
+                             "--rectify: give --ply and --rectify")
         if color_range is not None and color is None:
             raise UsageError("--color-range is the range of --color: give --color too")
         options = PairOptions(scale=scale, size=parse_size(size) if size else None, lr_check=lr_check,
                               min_confidence=min_confidence,
                               color_range=parse_range(color_range) if color_range else None,
-                              calibration=calibration, max_depth=max_depth, rectification=rig)
+                              calibration=calibration, max_depth=max_depth, rectification=rig,
+                              points_frame=(ply_frame or PointsFrame.rectified).value)
         if engine != Engine.ray and (workers is not None or ray_address is not None):
             raise UsageError("--workers and --ray-address need --engine ray")
         if is_video(left) and (engine == Engine.ray or shard is not None):

@@ -96,6 +96,10 @@ class Job:
     calibration: Calibration | None = None  # the pair's own (a calibration glob); else PairOptions'
 
 
+#: The frames a point cloud can be in (``PairOptions.points_frame``).
+POINTS_FRAMES = ("rectified", "camera")
+
+
 @dataclass(frozen=True)
 class PairOptions:
     """Per-pair settings: of ``StereoMatcher.match``, of the colour view, and the calibration
@@ -111,6 +115,8 @@ class PairOptions:
     calibration: Calibration | None = None
     max_depth: float | None = None  # metres; farther points are invalid
     rectification: StereoRig | None = None  # rectify each pair first; its calibration is then the rig's
+    points_frame: str = "rectified"  # of the point cloud: "rectified" (the rectified left view's) or, with a rig,
+    # "camera" (the first camera's own, ``points @ rig.rectified_rotation``, for extrinsics calibrated to it)
 
     def __post_init__(self) -> None:
         """Options that would fail every pair fail here, before a batch starts."""
@@ -128,6 +134,11 @@ class PairOptions:
                              f"{self.rectification!r}")
         if self.rectification is not None and self.calibration is not None:
             raise InputError("give a rectification or a calibration, not both: the rig calibrates its rectified views")
+        if self.points_frame not in POINTS_FRAMES:
+            raise InputError(f"points_frame must be one of {', '.join(POINTS_FRAMES)}, got {self.points_frame!r}")
+        if self.points_frame == "camera" and self.rectification is None:
+            raise InputError("points in the camera's frame need a rig (rectification): without one, the images are "
+                             "rectified already, and their frame is the camera's")
 
 
 @dataclass
@@ -475,7 +486,10 @@ def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions) -> floa
     if out.depth is not None:
         write_depth(out.depth, calibration.depth(pred.disparity, options.max_depth))
     if out.ply is not None:
-        write_ply(out.ply, *calibration.points(pred.disparity, to_rgb_float(left), options.max_depth))
+        points, colours = calibration.points(pred.disparity, to_rgb_float(left), options.max_depth)
+        if options.points_frame == "camera":
+            points = points @ options.rectification.rectified_rotation.astype(points.dtype)
+        write_ply(out.ply, points, colours)
     if out.confidence is not None:
         write_confidence(out.confidence, pred.confidence)
     if out.rectified is not None:

@@ -552,7 +552,7 @@ def test_a_vertical_rigs_views_are_turned_and_matched_along_the_cameras_columns(
     assert raw[0].shape == (WIDTH, HEIGHT, 3)  # portrait
     raw_paths = write_rgb(tmp_path / "top.png", raw[0]), write_rgb(tmp_path / "bottom.png", raw[1])
     r = invoke(*raw_paths, "-o", tmp_path / "d.pfm", "--model", model, "--rectify", tmp_path / "rig.yml",
-               "--depth", tmp_path / "z.npy", "--rectified", tmp_path / "view.png", "-v")
+               "--depth", tmp_path / "z.npy", "--rectified", tmp_path / "view.png", "-v", "--ply", tmp_path / "r.ply")
     assert r.exit_code == 0, r.output
     side = "below" if turn > 0 else "above"
     assert (f"the second camera is {side} the first: the rectified views are turned {abs(turn)} degrees "
@@ -569,6 +569,16 @@ def test_a_vertical_rigs_views_are_turned_and_matched_along_the_cameras_columns(
     unturned = np.rot90(matcher.predict(*upright), turn // 90)
     assert error < 1.0 and np.median(np.abs(inner(unturned) - inner(truth))) > 10 * error
     assert np.allclose(np.load(tmp_path / "z.npy"), rig.calibration.depth(disparity))
+    from icvp_infer.geometry import read_ply
+
+    r = invoke(*raw_paths, "-o", tmp_path / "d2.pfm", "--model", model, "--rectify", tmp_path / "rig.yml",
+               "--ply", tmp_path / "c.ply", "--ply-frame", "camera")
+    assert r.exit_code == 0, r.output
+    (rectified_points, colours), (camera_points, same) = read_ply(tmp_path / "r.ply"), read_ply(tmp_path / "c.ply")
+    assert np.array_equal(colours, same)
+    assert np.allclose(camera_points, rectified_points @ rig.rectified_rotation, atol=1e-5)
+    assert abs(rig.rectified_rotation[0, 1]) > 0.99  # the turned view's x is the camera's y (or -y)
+    assert not np.allclose(camera_points, rectified_points, atol=0.1)
 
 
 def test_cli_writes_the_rectified_view_the_outputs_are_of(tmp_path, model):
@@ -631,6 +641,7 @@ def test_cli_with_rectify_alpha_marks_the_black_borders_invalid_in_every_output(
 
 
 @pytest.mark.parametrize("extra, message", [
+    (["--ply-frame", "camera"], "--ply-frame is the frame of --ply's points"),
     (["--calib", "CALIB"], "--rectify calibrates the rectified views"),
     (["--focal", "100", "--baseline", "0.1"], "--rectify calibrates the rectified views"),
     (["--rectify-unit", "inch"], "--rectify-unit must be one of m, cm, mm"),
@@ -670,6 +681,10 @@ def test_the_library_refuses_a_rig_beside_a_calibration_or_a_view_without_a_rig(
     calibration = Calibration(100.0, None, None, 0.1)
     with pytest.raises(InputError, match="give a rectification or a calibration, not both"):
         PairOptions(rectification=rig, calibration=calibration)
+    with pytest.raises(InputError, match="points in the camera's frame need a rig"):
+        PairOptions(calibration=calibration, points_frame="camera")
+    with pytest.raises(InputError, match="points_frame must be one of rectified, camera, got 'world'"):
+        PairOptions(rectification=rig, points_frame="world")
     (job,), _ = plan(LEFT, RIGHT, Outputs(tmp_path / "d.pfm", rectified=tmp_path / "v.png"))
     matcher = StereoMatcher(model, providers=["openvino"])
     with pytest.raises(UsageError, match="a rectified view needs a rig"):

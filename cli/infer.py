@@ -118,7 +118,8 @@ def main(
              "the image size, and distortion_model: fisheye for cv2.fisheye; given twice for stereo_calib's "
              "intrinsics.yml and extrinsics.yml, or for ROS camera_info files, left first; or a Kalibr camchain, "
              "cam0 left and cam1 right; or a KITTI raw calib_cam_to_cam.txt, cameras 02 and 03). Every output is "
-             "then of the rectified left view, and --depth/--ply use its calibration.")] = None,
+             "then of the rectified left view (a vertical rig's turned by 90 degrees), and --depth/--ply use its "
+             "calibration.")] = None,
     rectify_unit: Annotated[str | None, typer.Option(
         metavar="m|cm|mm", help="Unit of an OpenCV --rectify file's T (default m; ROS, Kalibr and KITTI files are "
                                 "in metres).")] = None,

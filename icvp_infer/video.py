@@ -22,7 +22,7 @@ NOT_SHARED_OUT = ("each process would seek through the video, decoding up to a k
 
 #: Videos kept open at once (a batch reads one or two; more are closed, oldest first).
 MAX_OPEN = 4
-_open: dict[Path, list] = {}  # video -> [cv2.VideoCapture, index of the frame its next read gives]
+_open: dict[Path, list] = {}  # video -> [cv2.VideoCapture, index of the frame its next read gives, file signature]
 
 
 def parse_frames(text: str) -> slice:
@@ -66,17 +66,25 @@ def frame_count(path: str | os.PathLike[str]) -> int:
 
 def read_frame(path: str | os.PathLike[str], index: int) -> np.ndarray:
     """Frame ``index`` (from 0) of the video: (H, W, 3) uint8 RGB. Reading the next frame of the
-    last read is a plain read; any other frame seeks. ImageError where the frame cannot be read."""
+    last read is a plain read; any other frame seeks. A video replaced or rewritten since it was
+    opened is opened again. ImageError where the frame cannot be read."""
     import cv2
 
     path = Path(path)
+    try:
+        stat = path.stat()
+    except OSError as exc:
+        raise ImageError(f"cannot open video: {path}: {exc.strerror}") from None
+    signature = (stat.st_ino, stat.st_size, stat.st_mtime_ns)
+    if path in _open and _open[path][2] != signature:
+        _open.pop(path)[0].release()
     if path not in _open:
         while len(_open) >= MAX_OPEN:
             _open.pop(next(iter(_open)))[0].release()
         capture = cv2.VideoCapture(str(path))
         if not capture.isOpened():
             raise ImageError(f"cannot open video: {path}")
-        _open[path] = [capture, 0]
+        _open[path] = [capture, 0, signature]
     state = _open[path]
     if state[1] != index:
         state[0].set(cv2.CAP_PROP_POS_FRAMES, index)

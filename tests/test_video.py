@@ -102,6 +102,18 @@ def test_frames_picks_a_videos_frames_by_number(tmp_path, model, views):
         assert not (tmp_path / "other").exists()
 
 
+def test_a_video_replaced_under_its_name_is_read_anew(tmp_path, views):
+    video = write_video(tmp_path / "v.avi", views[0])
+    first = read_frame(video, 0)
+    expected = cv2.cvtColor(cv2.VideoCapture(write_video(tmp_path / "new.avi", views[1])).read()[1], cv2.COLOR_BGR2RGB)
+    (tmp_path / "new.avi").replace(video)  # another recording under the same name, while the first is open
+    again = read_frame(video, 0)
+    assert np.array_equal(again, expected) and not np.array_equal(again, first)
+    (tmp_path / "v.avi").unlink()
+    with pytest.raises(sio.ImageError, match="cannot open video: .*v.avi"):
+        read_frame(video, 0)
+
+
 def test_frames_read_out_of_order_are_the_frames_read_in_order(tmp_path, views):
     video = write_video(tmp_path / "v.avi", views[0])
     in_order = [read_frame(video, k) for k in range(3)]

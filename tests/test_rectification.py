@@ -122,7 +122,7 @@ def test_a_point_lands_on_one_row_of_the_rectified_views_at_the_disparity_of_its
         y, x = np.mgrid[: img.shape[0], : img.shape[1]]
         return (w * x).sum() / w.sum(), (w * y).sum() / w.sum()
 
-    calib, errors, to_rectified = rig.calibration, [], rig.rectified_rotation
+    calib, errors, unturned, to_rectified = rig.calibration, [], [], rig.rectified_rotation
     for x, y, z in ((-0.4, -0.2, 1.5), (0.3, 0.15, 2.0), (0.0, 0.0, 3.0), (0.5, -0.12, 1.2), (-0.6, 0.3, 2.5)):
         point = np.array([[[x, y, z]]])
         raw_left = dot_at(project(point, np.zeros(3), np.zeros(3), rig.K1, rig.D1)[0])
@@ -135,8 +135,10 @@ def test_a_point_lands_on_one_row_of_the_rectified_views_at_the_disparity_of_its
         found = np.array([[(u1 - calib.cx) * z / calib.focal, (v1 - calib.cy) * z / calib.focal, z]])
         def angle(a, b):
             return np.arccos(np.clip(a.ravel() @ b.ravel() / np.linalg.norm(a) / np.linalg.norm(b), -1, 1))
-        assert angle(found @ rig.rectified_rotation, point) < 0.003 < 0.01 < angle(found, point)  # camera frame
+        assert angle(found @ rig.rectified_rotation, point) < 0.003  # turned back into the camera's frame
+        unturned.append(angle(found, point))  # (a vertical rig's turn leaves the dot on the optical axis alone)
         assert np.linalg.norm(found) == pytest.approx(np.linalg.norm(point), rel=0.03)
+    assert min(unturned) > 0.009 and max(unturned) > 0.02  # the rectified frame is not the camera's
     if turn == 0:
         assert np.allclose(rig.rectified_rotation, rectification(rig)[0])  # OpenCV's own
     else:  # turned about the optical axis: the views' rows run along the cameras' columns

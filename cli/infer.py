@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from icvp_infer.geometry import POINTS_FRAMES
 from icvp_infer.runtime import SCALE_RANGE
 
 if TYPE_CHECKING:
@@ -46,9 +47,7 @@ class Engine(str, enum.Enum):
     ray = "ray"
 
 
-class PointsFrame(str, enum.Enum):
-    rectified = "rectified"
-    camera = "camera"
+PointsFrame = enum.Enum("PointsFrame", {f: f for f in POINTS_FRAMES}, type=str)
 
 
 @app.command()
@@ -243,7 +242,7 @@ def main(
                               min_confidence=min_confidence,
                               color_range=parse_range(color_range) if color_range else None,
                               calibration=calibration, max_depth=max_depth, rectification=rig,
-                              points_frame=(ply_frame or PointsFrame.rectified).value)
+                              points_frame=ply_frame.value if ply_frame else PairOptions.points_frame)
         if engine != Engine.ray and (workers is not None or ray_address is not None):
             raise UsageError("--workers and --ray-address need --engine ray")
         if is_video(left) and (engine == Engine.ray or shard is not None):

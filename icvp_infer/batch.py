@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ImageError, InputError, OutputStorageError, UsageError, one_line
-from .geometry import DEPTH_FORMATS, Calibration, CalibrationError, write_depth, write_ply
+from .geometry import DEPTH_FORMATS, POINTS_FRAMES, Calibration, CalibrationError, write_depth, write_ply
 from .io import (
     CONFIDENCE_FORMATS,
     DISPARITY_FORMATS,
@@ -94,10 +94,6 @@ class Job:
     pair: Pair
     outputs: Outputs
     calibration: Calibration | None = None  # the pair's own (a calibration glob); else PairOptions'
-
-
-#: The frames a point cloud can be in (``PairOptions.points_frame``).
-POINTS_FRAMES = ("rectified", "camera")
 
 
 @dataclass(frozen=True)

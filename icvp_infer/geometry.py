@@ -230,6 +230,9 @@ def read_ply(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
 
 
 DEPTH_FORMATS = (".pfm", ".npy", ".png")
+#: The frames a point cloud can be in (``batch.PairOptions.points_frame``): the rectified left
+#: view's, or with a rig, the first camera's own.
+POINTS_FRAMES = ("rectified", "camera")
 
 
 def write_depth(path: str | os.PathLike[str], depth: np.ndarray) -> None:

@@ -130,22 +130,21 @@ class StereoRig:
             raise CalibrationError("a rig needs at least one calibration file")
         files = [_read_rig_file(Path(path), cameras) for path in paths]
         names = ", ".join(str(p) for p in paths)
+        merged = {key: value for entries in files for key, value in entries.items()}
+        ros = any("projection_matrix" in entries for entries in files)
         try:
-            if any("projection_matrix" in entries for entries in files):
+            metric = "ROS camera_info" if ros else merged.get("_format")  # formats in metres by definition
+            if unit != "m" and metric:
+                raise CalibrationError(f"{metric} gives T in metres: the unit (--rectify-unit) is for OpenCV files, "
+                                       "whose T is in the calibration target's unit")
+            if ros:
                 if len(files) != 2 or not all("projection_matrix" in entries for entries in files):
                     raise CalibrationError("ROS camera_info calibrations come as two files, the left camera's then "
                                            "the right's")
-                if unit != "m":
-                    raise CalibrationError("ROS camera_info gives the baseline in metres: the unit (--rectify-unit) "
-                                           "is for OpenCV files, whose T is in the calibration target's unit")
                 if cameras is not None:
                     raise CalibrationError("ROS camera_info files are chosen by their order, the left camera's "
                                            "first: give no cameras")
                 return cls._from_camera_info(*files, alpha=alpha, source=names)
-            merged = {key: value for entries in files for key, value in entries.items()}
-            if unit != "m" and "_format" in merged:
-                raise CalibrationError(f"{merged['_format']} gives T in metres: the unit (--rectify-unit) is for "
-                                       "OpenCV files, whose T is in the calibration target's unit")
             found = {key: _entry(merged, aliases, optional=key in ("D1", "D2")) for key, aliases in KEYS.items()}
             k1, d1, k2, d2 = _square(found["K1"], "K1"), found["D1"], _square(found["K2"], "K2"), found["D2"]
             r, t, source = _square(found["R"], "R"), found["T"] * UNITS[unit], names
@@ -216,7 +215,7 @@ class StereoRig:
                                        "file, its two numbers reversed)")
             calibration = Calibration(float(p1[0, 0]), float(p1[0, 2]), float(p1[1, 2]), float(-p2[0, 3] / p2[0, 0]),
                                       float(p2[0, 2] - p1[0, 2]), *view)
-            self._cache.update(R1=r1, R2=r2, P1=p1, P2=p2, calibration=calibration, turn=turn, view=view)
+            self._cache.update(R1=r1, R2=r2, P1=p1, P2=p2, calibration=calibration, turn=turn)
         return self._cache
 
     def _fisheye_rectified(self) -> tuple[np.ndarray, ...]:
@@ -264,7 +263,7 @@ class StereoRig:
             import cv2
 
             geometry = self._rectified()
-            size = geometry["view"]
+            size = (geometry["calibration"].width, geometry["calibration"].height)  # the rectified views'
             tables = cv2.fisheye.initUndistortRectifyMap if self.fisheye else cv2.initUndistortRectifyMap
             for side, camera, k in (("left", 1, self.K1), ("right", 2, self.K2)):
                 self._cache[side] = tables(k, self._distortion(camera), geometry[f"R{camera}"], geometry[f"P{camera}"],

@@ -92,7 +92,8 @@ def main(
     mask: Annotated[Path | None, typer.Option(help="Write the validity mask (.png; a folder for a batch).")]
     = None,
     color: Annotated[Path | None, typer.Option(
-        help="Write a colourised view (.png/.jpg; a folder for a batch).")] = None,
+        help="Write a colourised view (.png/.jpg; a folder for a batch; for a video's frames, a video of them all: "
+             ".mp4, .mov, .m4v, .avi or .mkv).")] = None,
     color_range: Annotated[str | None, typer.Option(
         metavar="MIN:MAX", help="Colour range MIN:MAX in px (default 0:max disparity of the model).")] = None,
     fmt: Annotated[str | None, typer.Option("--format", metavar="pfm|png|npy",
@@ -182,6 +183,7 @@ def main(
     from icvp_infer.batch import (
         Outputs,
         PairOptions,
+        check_color_video,
         check_output_file,
         check_output_suffix,
         done,
@@ -195,13 +197,14 @@ def main(
         prepare_pair,
         process_pair,
         run_batch,
+        write_color_video,
     )
     from icvp_infer.errors import ImageError, InputError, UsageError
     from icvp_infer.geometry import calibration_from_options
     from icvp_infer.io import atomic_write
     from icvp_infer.models import resolve_model
     from icvp_infer.pairing import is_batch
-    from icvp_infer.video import NOT_SHARED_OUT, is_video, parse_frames
+    from icvp_infer.video import NOT_SHARED_OUT, VIDEO_EXTENSIONS, frame_rate, is_video, parse_frames
 
     warnings_as_lines(PROG)
     try:  # every input and output is checked before the model is loaded
@@ -267,17 +270,24 @@ def main(
                                  "code")
             check_output_suffix(report_path, (".json",), "report")
             check_output_file(report_path)
-        outputs = Outputs(output, mask, color, depth, ply, confidence, rectified, rectified_pair)
+        color_video = color if color is not None and color.suffix.lower() in VIDEO_EXTENSIONS else None
+        outputs = Outputs(output, mask, None if color_video else color, depth, ply, confidence, rectified,
+                          rectified_pair)
+        selection = parse_frames(frames) if frames is not None else None
         jobs, problems = plan(left, right, outputs, fmt, calibrations=each, make_folders=False,  # made once the
-                              frames=parse_frames(frames) if frames is not None else None)  # model has loaded
+                              frames=selection)  # model has loaded
         if part is not None:
             jobs, problems = part.take(jobs, problems)
+        if color_video is not None:
+            check_color_video(color_video, left, jobs)
         if dry_run:
             for job in jobs:
                 there = " (all there: left alone)" if skip_existing and done(job) else ""
                 views = (f"{job.pair.label} + {job.pair.right}" if job.pair.right else f"{job.pair.label} (side by "
                          "side)")
                 typer.echo(f"{views} -> {', '.join(map(str, job.outputs.paths()))}{there}")
+            if color_video is not None:
+                typer.echo(f"every frame's colour view -> {color_video}")
             for problem in problems:
                 typer.echo(f"{PROG}: would fail: {problem}", err=True)
             typer.echo(f"{len(jobs)} pair{'s' if len(jobs) != 1 else ''} planned" + (f" ({part})" if part else "")
@@ -357,13 +367,29 @@ def main(
     for f in report.failures:
         typer.echo(f"{PROG}: failed: {f}", err=True)
     typer.echo(report.summary(output) + (f" ({part})" if part is not None else ""), err=True)
+    video_failed = False
+    kept = skip_existing and not report.written and color_video is not None and color_video.is_file()
+    if kept and color_video.stat().st_size > 0:
+        typer.echo(f"{PROG}: {color_video} exists and no frame was matched anew: left as it is (--skip-existing)",
+                   err=True)
+    elif color_video is not None:
+        fps = frame_rate(left, selection)
+        try:
+            black = write_color_video(color_video, jobs, report, fps, options.colors(matcher.max_disp),
+                                      progress(PROG, "colour video", verbose))
+        except (OSError, ValueError) as exc:
+            typer.echo(f"{PROG}: failed: {one_line(exc)}", err=True)
+            video_failed = True
+        else:
+            typer.echo(f"colour video {color_video}: {len(jobs)} frames at {fps:g} fps"
+                       + (f", {black} of them black (not matched)" if black else ""), err=True)
     if report_path is not None:
         text = json.dumps(report.to_dict(), indent=2)
         try:
             atomic_write(report_path, lambda tmp: tmp.write_text(text))
         except (OSError, ValueError) as exc:
             fail(PROG, f"{one_line(exc)} (the outcome is printed above)")
-    if not report.ok:
+    if not report.ok or video_failed:
         raise typer.Exit(1)
 
 

@@ -22,7 +22,9 @@ from .io import (
     CONFIDENCE_FORMATS,
     DISPARITY_FORMATS,
     IMAGE_FORMATS,
+    colorize,
     decode_image,
+    read_disparity,
     split_side_by_side,
     to_rgb_float,
     write_color,
@@ -45,7 +47,7 @@ from .pairing import (
 )
 from .rectification import StereoRig, epipolar_check
 from .runtime import StereoMatcher, check_match_options, check_same_size
-from .video import frame_count, is_video, read_frame
+from .video import WRITTEN_VIDEO_CODECS, check_video_writable, frame_count, is_video, read_frame, write_video
 
 
 @dataclass(frozen=True)
@@ -135,6 +137,10 @@ class PairOptions:
         if self.points_frame == "camera" and self.rectification is None:
             raise InputError("points in the camera's frame need a rig (rectification): without one, the images are "
                              "rectified already, and their frame is the camera's")
+
+    def colors(self, max_disp: int) -> tuple[float, float]:
+        """The colour views' range (px): ``color_range``, or 0 to the model's ``max_disp``."""
+        return self.color_range or (0.0, float(max_disp))
 
 
 @dataclass
@@ -477,8 +483,7 @@ def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions) -> floa
     if out.mask is not None:
         write_mask(out.mask, pred.valid)
     if out.color is not None:
-        vmin, vmax = options.color_range or (0.0, float(matcher.max_disp))
-        write_color(out.color, pred.disparity, vmin, vmax)
+        write_color(out.color, pred.disparity, *options.colors(matcher.max_disp))
     if out.depth is not None:
         write_depth(out.depth, calibration.depth(pred.disparity, options.max_depth))
     if out.ply is not None:
@@ -547,3 +552,42 @@ def run_batch(matcher: StereoMatcher, jobs: list[Job], options: PairOptions, *, 
             if isinstance(exc, OutputStorageError):
                 report.stop(one_line(exc))
     return report
+
+
+def check_color_video(path: Path, left: str, jobs: list[Job]) -> None:
+    """UsageError or InputError, before any inference, unless ``path`` can take the colour
+    video of the ``jobs`` (``write_color_video``): ``left`` is a video, and ``path`` is a video
+    file that can be written (extension, encoder, folder) and is no input or other output."""
+    if not is_video(left):
+        raise UsageError(f"a colour video ({path}) is of a video's frames, and {left} is not a video: give a folder "
+                         "for the colour views")
+    check_output_suffix(path, tuple(WRITTEN_VIDEO_CODECS), "colour video")
+    check_output_file(path)
+    key = path.resolve()
+    for job in jobs:
+        if key in {p.resolve() for p in (job.pair.left, job.pair.right) if p is not None}:
+            raise UsageError(f"the colour video {path} is an input video: refusing to overwrite it")
+        if key in {p.resolve() for p in job.outputs.paths()}:
+            raise UsageError(f"{job.pair.label} would write {path}, which is given for the colour video")
+    try:
+        check_video_writable(path)
+    except ImageError as exc:
+        raise InputError(one_line(exc)) from None
+
+
+def write_color_video(path: Path, jobs: list[Job], report: BatchReport, fps: float,
+                      color_range: tuple[float, float], progress: Callable[[Iterable[Job]], Iterator[Job]] = iter
+                      ) -> int:
+    """The colour view (``io.colorize`` over ``color_range``, px) of every job's disparity, in
+    the jobs' order, as one video at ``fps`` (``video.write_video``; atomically). Each disparity
+    is read back from its file, so that pairs ``run_batch`` left there (skip_existing) are
+    in it too; a pair that failed or was not run is a black frame, which keeps the video's
+    timing. Returns the number of black frames."""
+    have = set(report.written) | set(report.skipped)
+    vmin, vmax = color_range
+
+    def frames() -> Iterator[np.ndarray | None]:
+        for job in progress(jobs):
+            yield colorize(read_disparity(job.outputs.disparity), vmin, vmax) if job.pair.label in have else None
+
+    return write_video(path, frames(), fps)

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import os
 import re
+import tempfile
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -93,3 +95,96 @@ def read_frame(path: str | os.PathLike[str], index: int) -> np.ndarray:
     if not ok or frame is None:
         raise ImageError(f"cannot read frame {index} of {path}")
     return cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+
+
+#: Videos written (the colour views of a video's frames): extension -> codec (FourCC), the ones
+#: every OpenCV build with FFmpeg writes. H.264 needs an encoder opencv-python does not carry.
+WRITTEN_VIDEO_CODECS = {".mp4": "mp4v", ".m4v": "mp4v", ".mov": "mp4v", ".avi": "MJPG", ".mkv": "MJPG"}
+#: Frames per second of a written video where its input video states none.
+DEFAULT_FPS = 30.0
+
+
+def frame_rate(path: str | os.PathLike[str], frames: slice | None = None) -> float:
+    """Frames per second of the video (``DEFAULT_FPS`` where it states none), divided by the
+    step of the ``frames`` selection, so that a video of every tenth frame keeps the duration."""
+    import cv2
+
+    capture = cv2.VideoCapture(str(path))
+    try:
+        fps = capture.get(cv2.CAP_PROP_FPS) if capture.isOpened() else 0.0
+    finally:
+        capture.release()
+    fps = fps if np.isfinite(fps) and fps > 0 else DEFAULT_FPS
+    return fps / ((frames.step or 1) if frames is not None else 1)
+
+
+def _writer(path: Path, fps: float, width: int, height: int):
+    import cv2
+
+    codec = WRITTEN_VIDEO_CODECS[path.suffix.lower()]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*codec), fps, (width, height))
+    if not writer.isOpened():
+        raise ImageError(f"cannot write video {path}: OpenCV's {codec} encoder did not open")
+    return writer
+
+
+def check_video_writable(path: str | os.PathLike[str]) -> None:
+    """ImageError unless a video can be written at ``path`` (its extension one of
+    ``WRITTEN_VIDEO_CODECS``, its encoder present, its folder writable), tried on a frame in a
+    temporary file next to it, so that a run learns it before any inference."""
+    path = Path(path)
+    if path.suffix.lower() not in WRITTEN_VIDEO_CODECS:
+        raise ImageError(f"cannot write video {path}: use {', '.join(WRITTEN_VIDEO_CODECS)}")
+    try:
+        fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    except OSError as exc:
+        raise ImageError(f"cannot write video {path}: {exc.strerror}") from None
+    os.close(fd)
+    try:
+        _writer(Path(name), DEFAULT_FPS, 16, 16).release()
+    finally:
+        os.unlink(name)
+
+
+def write_video(path: str | os.PathLike[str], frames: Iterable[np.ndarray | None], fps: float) -> int:
+    """(H, W, 3) uint8 BGR frames, all of one size, into the video ``path`` (atomically; codec
+    by extension, ``WRITTEN_VIDEO_CODECS``). A None frame is black, so that a video keeps its
+    timing past a frame that failed. An odd width or height gets one black column or row (the
+    encoders need even sizes and would drop the last). Returns the number of black frames;
+    ImageError when every frame is None or the sizes differ."""
+    from .io import atomic_write
+
+    path = Path(path)
+    black = 0
+
+    def write(tmp: Path) -> None:
+        nonlocal black
+        writer, size, canvas, waiting = None, None, None, 0  # waiting: None frames before the first image
+        try:
+            for frame in frames:
+                if frame is None:
+                    black += 1
+                    if writer is None:
+                        waiting += 1
+                    else:
+                        writer.write(np.zeros_like(canvas))
+                    continue
+                if writer is None:
+                    size = frame.shape
+                    canvas = np.zeros((size[0] + size[0] % 2, size[1] + size[1] % 2, 3), np.uint8)
+                    writer = _writer(tmp, fps, canvas.shape[1], canvas.shape[0])
+                    for _ in range(waiting):
+                        writer.write(canvas)
+                elif frame.shape != size:
+                    raise ImageError(f"cannot write video {path}: a frame of {frame.shape[1]}x{frame.shape[0]} among "
+                                     f"frames of {size[1]}x{size[0]}")
+                canvas[:size[0], :size[1]] = frame
+                writer.write(canvas)
+        finally:
+            if writer is not None:
+                writer.release()
+        if writer is None:
+            raise ImageError(f"no frame to write into {path}: none was matched")
+
+    atomic_write(path, write)
+    return black

@@ -40,6 +40,12 @@ def test_python_api_example_runs(tmp_path, monkeypatch):
     for _ in range(2):
         video.write(np.ascontiguousarray(frame[:, :, ::-1]))
     video.release()
+    for side, image in (("left", LEFT), ("right", RIGHT)):  # two cameras' videos of two frames
+        camera = cv2.VideoWriter(str(tmp_path / f"{side}.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 10,
+                                 left_rgb.shape[1::-1])
+        for _ in range(2):
+            camera.write(cv2.imread(image))
+        camera.release()
     tensors = [torch.from_numpy(img).permute(2, 0, 1)[None].float() for img in (left_rgb, right_rgb)]
     monkeypatch.chdir(tmp_path)
     monkeypatch.delenv("ICVP_MODEL", raising=False)
@@ -55,6 +61,9 @@ def test_python_api_example_runs(tmp_path, monkeypatch):
     assert sio.read_pfm(tmp_path / "out" / "a.pfm").shape == left_rgb.shape[:2]
     assert [w["left"] for w in names["outcome"]["written"]] == names["batch"].written
     assert (tmp_path / "out_color" / "b.png").is_file()
+    assert len(names["matched"].written) == 2 and (tmp_path / "frames_out" / "000001.pfm").is_file()
+    colour = cv2.VideoCapture(str(tmp_path / "disparity.mp4"))
+    assert colour.get(cv2.CAP_PROP_FRAME_COUNT) == 2 and colour.get(cv2.CAP_PROP_FPS) == 10
     assert report.summary() and (tmp_path / "icvp.onnx").stat().st_size > 0
     assert np.isfinite(names["disp"].detach().numpy()).all()
 

@@ -130,18 +130,24 @@ def test_frames_read_out_of_order_are_the_frames_read_in_order(tmp_path, views):
     ("ray", "--engine ray and --shard share a video's frames out among processes: each process would seek", 2),
     ("shard", "--engine ray and --shard share a video's frames out among processes", 2),
     ("not_a_video", "cannot open video", 1),
+    ("webm_colour", "unknown colour video format '.webm' for", 2),
+    ("colour_video_is_input", "is an input video: refusing to overwrite it", 2),
+    ("colour_video_nowhere", "cannot write into", 1),
 ])
 def test_video_misuse_is_one_line(tmp_path, model, views, case, message, code):
-    video = write_video(tmp_path / "v.avi", views[0])
+    video, right = write_video(tmp_path / "v.avi", views[0]), write_video(tmp_path / "w.avi", views[1])
     args = {"image_right": [video, RIGHT], "video_right": [LEFT, video], "same": [video, video],
-            "ray": [video, video, "--engine", "ray"], "shard": [video, video, "--shard", "0/2"]}.get(case)
+            "ray": [video, video, "--engine", "ray"], "shard": [video, video, "--shard", "0/2"],
+            "webm_colour": [video, right, "--color", tmp_path / "c.webm"],
+            "colour_video_is_input": [video, right, "--color", right],
+            "colour_video_nowhere": [video, right, "--color", tmp_path / "no" / "c.mp4"]}.get(case)
     if case == "not_a_video":
         (tmp_path / "notes.mp4").write_text("not a video")
         args = [tmp_path / "notes.mp4", video]
     r = invoke(*args, "-o", tmp_path / "out", "--model", model)
     assert r.exit_code == code and message in r.output and "Traceback" not in r.output, r.output
     assert not (tmp_path / "out").exists()
-
+    assert {p.name for p in tmp_path.iterdir()} - {"v.avi", "w.avi", "notes.mp4"} == set()  # no colour video left
 
 
 def test_the_library_refuses_video_frames_on_ray_before_ray_starts(tmp_path, views, monkeypatch):
@@ -155,3 +161,74 @@ def test_the_library_refuses_video_frames_on_ray_before_ray_starts(tmp_path, vie
     monkeypatch.setattr(distributed, "import_ray", lambda: pytest.fail("Ray was imported"))
     with pytest.raises(UsageError, match="video frames are not matched on Ray: each process would seek"):
         distributed.run_batch_ray("model.onnx", jobs, PairOptions(), distributed.RayOptions())
+
+
+def read_video(path) -> tuple[list[np.ndarray], float]:
+    """Every frame of a video (BGR uint8) and its frames per second."""
+    capture = cv2.VideoCapture(str(path))
+    frames = []
+    while (frame := capture.read()[1]) is not None:
+        frames.append(frame.astype(np.int16))
+    return frames, capture.get(cv2.CAP_PROP_FPS)
+
+
+def test_a_colour_video_holds_every_frames_colour_view_at_the_input_rate(tmp_path, model, views):
+    left = write_video(tmp_path / "left.avi", views[0][:2])  # 10 frames per second
+    right = write_video(tmp_path / "right.avi", views[1])
+    r = invoke(left, right, "-o", tmp_path / "out", "--model", model, "--color", tmp_path / "disparity.mp4")
+    assert r.exit_code == 0 and f"colour video {tmp_path / 'disparity.mp4'}: 2 frames at 10 fps" in r.output, r.output
+    frames, fps = read_video(tmp_path / "disparity.mp4")
+    views_expected = [sio.colorize(sio.read_pfm(tmp_path / "out" / f"{k:06d}.pfm"), 0, 96) for k in (0, 1)]
+    assert fps == 10 and len(frames) == 2 and frames[0].shape == views_expected[0].shape
+    errors = [[np.abs(frame - expected).mean() for expected in views_expected] for frame in frames]
+    assert errors[0][1] > 1.5 * errors[0][0] and errors[1][0] > 1.5 * errors[1][1], errors  # each its own pair's
+    # (lossy: the reference graph's disparity is noisy; the fidelity is checked on smooth views below)
+    assert not list((tmp_path / "out").glob("*.png")), "no colour file per frame beside the video"
+    before = (tmp_path / "disparity.mp4").stat().st_mtime_ns
+    r = invoke(left, right, "-o", tmp_path / "out", "--model", model, "--color", tmp_path / "disparity.mp4",
+               "--skip-existing")
+    assert r.exit_code == 0 and "no frame was matched anew: left as it is" in r.output, r.output
+    assert (tmp_path / "disparity.mp4").stat().st_mtime_ns == before
+    (tmp_path / "out" / "000001.pfm").unlink()  # resumed: one frame matched again, the video made again of both
+    r = invoke(left, right, "-o", tmp_path / "out", "--model", model, "--color", tmp_path / "disparity.avi",
+               "--skip-existing", "--color-range", "0:48", "--frames", "::1")
+    assert r.exit_code == 0 and "1 of 2 pairs written" in r.output and "2 frames at 10 fps" in r.output, r.output
+    frames, _ = read_video(tmp_path / "disparity.avi")  # Motion JPEG, over the range asked for
+    ranges = [np.abs(frames[0] - sio.colorize(sio.read_pfm(tmp_path / "out" / "000000.pfm"), 0, top)).mean()
+              for top in (48, 96)]
+    assert len(frames) == 2 and ranges[1] > 1.5 * ranges[0], ranges
+    r = invoke(left, right, "-o", tmp_path / "every_other", "--model", model, "--color", tmp_path / "half.mkv",
+               "--frames", "::2")
+    assert r.exit_code == 0 and "1 frames at 5 fps" in r.output, r.output  # the duration kept
+    r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, "--color", tmp_path / "c.mp4")
+    assert r.exit_code == 2 and "a colour video (" in r.output and "is of a video's frames, and" in r.output
+    assert not (tmp_path / "d.pfm").exists() and not (tmp_path / "c.mp4").exists()
+
+
+def test_a_colour_video_keeps_its_timing_past_frames_that_failed(tmp_path):
+    from icvp_infer.batch import BatchReport, Job, Outputs, write_color_video
+    from icvp_infer.pairing import Pair
+
+    disparity = np.tile(np.linspace(0, 60, 101, dtype=np.float32), (67, 1))  # odd width and height
+    jobs = []
+    for k in range(4):
+        sio.write_pfm(tmp_path / f"{k}.pfm", disparity + 10 * k)
+        jobs.append(Job(Pair(tmp_path / "v.avi", None, f"{k:06d}", frame=k), Outputs(tmp_path / f"{k}.pfm")))
+    report = BatchReport(written=[jobs[1].pair.label, jobs[3].pair.label], skipped=[jobs[2].pair.label],
+                         failures=[f"{jobs[0].pair.label}: cannot read frame 0"])
+    black = write_color_video(tmp_path / "c.avi", jobs, report, 25.0, (0.0, 96.0))
+    frames, fps = read_video(tmp_path / "c.avi")
+    assert black == 1 and fps == 25 and len(frames) == 4 and frames[0].shape == (68, 102, 3)
+    assert frames[0].max() < 16  # the failed first frame, black
+    views = {k: sio.colorize(disparity + 10 * k, 0, 96) for k in (1, 2, 3)}
+    for k in (1, 2, 3):  # the rest, in order, with one black row and column padding them to even sizes
+        errors = {j: np.abs(frames[k][:67, :101] - view).mean() for j, view in views.items()}
+        assert errors[k] < 4 and min(errors[j] for j in views if j != k) > 2 * errors[k], errors
+        assert frames[k][67].mean() < frames[k][66].mean() / 3
+        assert frames[k][:, 101].mean() < frames[k][:, 100].mean() / 3
+    (tmp_path / "c.avi").write_bytes(b"an earlier video")
+    report = BatchReport(failures=[f"{job.pair.label}: out of memory" for job in jobs])
+    with pytest.raises(sio.ImageError, match="no frame to write into .*c.avi: none was matched"):
+        write_color_video(tmp_path / "c.avi", jobs, report, 25.0, (0.0, 96.0))
+    assert (tmp_path / "c.avi").read_bytes() == b"an earlier video"  # not clobbered, no temporary file left
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["0.pfm", "1.pfm", "2.pfm", "3.pfm", "c.avi"]

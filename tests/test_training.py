@@ -347,8 +347,8 @@ def test_bf16_training_keeps_the_regression_in_float32(monkeypatch, tmp_path, ca
     from icvp_infer.models import BUNDLED_DIR, DEFAULT_CHECKPOINT_NAME
     from training import train
 
-    left, right, gt = train.to_batch([SceneGenerator(SceneConfig(height=96, width=192, max_disp=96), seed=5,
-                                                     photos=_photo()).sample()])
+    left, right, gt = train.to_batch([SceneGenerator(SceneConfig(height=64, width=128, max_disp=48), seed=5,
+                                                     photos=_photo()).sample()])  # emulated bf16 is slow wider
     predictions = {}
     for wrapped in (False, True):
         model = load_checkpoint(BUNDLED_DIR / DEFAULT_CHECKPOINT_NAME, max_disp=96)  # whichever preset it is

@@ -100,8 +100,9 @@ def main(
         help="Disparity format of the files in an output folder: pfm (default), png or npy.")] = None,
     max_memory: MaxMemoryOption = None,
     calib: Annotated[Path | None, typer.Option(
-        help="Calibration for --depth / --ply: a Middlebury calib.txt or a KITTI calibration (P2/P3); for LEFT/RIGHT "
-             "globs, a glob with the same wildcards gives each pair its own (e.g. 'mb/*/calib.txt').")] = None,
+        help="Calibration for --depth / --ply: a Middlebury calib.txt or a KITTI calibration (P2/P3; P0/P1 for "
+             "grey images); for LEFT/RIGHT globs, a glob with the same wildcards gives each pair its own (e.g. "
+             "'mb/*/calib.txt').")] = None,
     focal: Annotated[float | None, typer.Option(metavar="PX", help="Plain calibration: focal length (px).")] = None,
     baseline: Annotated[float | None, typer.Option(metavar="M", help="Plain calibration: baseline (m).")] = None,
     doffs: Annotated[float | None, typer.Option(metavar="PX",

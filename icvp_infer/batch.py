@@ -24,6 +24,7 @@ from .io import (
     IMAGE_FORMATS,
     colorize,
     decode_image,
+    is_grey,
     read_disparity,
     split_side_by_side,
     to_rgb_float,
@@ -463,7 +464,7 @@ def prepare_pair(job: Job, options: PairOptions) -> tuple[np.ndarray, np.ndarray
     if rig is not None:
         left, right = rig.rectify(left, right)
     calibration = rig.calibration if rig is not None else job.calibration or options.calibration
-    return left, right, calibration.for_image(left.shape[1], left.shape[0]) if calibration else None
+    return left, right, calibration.for_image(left.shape[1], left.shape[0], is_grey(left)) if calibration else None
 
 
 def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions) -> float:

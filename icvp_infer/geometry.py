@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 import re
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -23,11 +23,20 @@ class CalibrationError(InputError):
     """A calibration that cannot be read or does not fit the images."""
 
 
+#: KITTI's rectified cameras as (left, right) projection matrices and the size entry, in the
+#: names of the object / odometry sets' files and of the raw set's calib_cam_to_cam.txt (and
+#: KITTI-360's perspective.txt): the colour pair 2, 3 and the grey pair 0, 1.
+KITTI_PAIRS = {"colour": ((("P2", "P3"), ("P_rect_02", "P_rect_03")), "S_rect_02"),
+               "grey": ((("P0", "P1"), ("P_rect_00", "P_rect_01")), "S_rect_00")}
+
+
 @dataclass(frozen=True)
 class Calibration:
     """Rectified stereo calibration of the left camera: focal length, principal point and
     disparity offset in px, baseline in metres. ``cx``/``cy`` None: the image centre (see
-    ``for_image``). ``width``/``height``: the image size it describes, None where unknown."""
+    ``for_image``). ``width``/``height``: the image size it describes, None where unknown.
+    ``grey_cameras``: the calibration of the grey pair of the same KITTI file, which
+    ``for_image`` takes for one-channel images."""
 
     focal: float
     cx: float | None
@@ -36,6 +45,7 @@ class Calibration:
     doffs: float = 0.0
     width: int | None = None
     height: int | None = None
+    grey_cameras: Calibration | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         for name in ("focal", "cx", "cy", "baseline", "doffs"):
@@ -51,7 +61,9 @@ class Calibration:
     @classmethod
     def from_file(cls, path: str | os.PathLike[str]) -> Calibration:
         """A Middlebury ``calib.txt`` or a KITTI calibration (``P2:``/``P3:`` of the object and
-        odometry sets, or ``P_rect_02``/``P_rect_03`` of ``calib_cam_to_cam.txt``)."""
+        odometry sets, ``P_rect_02``/``P_rect_03`` of ``calib_cam_to_cam.txt``; the grey pair
+        ``P0``/``P1``, ``P_rect_00``/``P_rect_01`` for grey images, or alone as in KITTI-360's
+        ``perspective.txt``)."""
         path = Path(path)
         try:
             entries = calibration_entries(path.read_text())
@@ -65,13 +77,15 @@ class Calibration:
         try:
             if entries.get("cam0"):  # "cam0:" alone opens a Kalibr camera, not Middlebury's matrix
                 return cls._middlebury(entries)
-            if ("P2" in entries and "P3" in entries) or ("P_rect_02" in entries and "P_rect_03" in entries):
-                return cls._kitti(entries)
+            pairs = {kind: cls._kitti(entries, names, size) for kind, (options, size) in KITTI_PAIRS.items()
+                     for names in options if all(name in entries for name in names)}
+            if pairs:
+                return replace(pairs["colour"], grey_cameras=pairs.get("grey")) if "colour" in pairs else pairs["grey"]
         except CalibrationError as exc:
             raise CalibrationError(f"{path}: {exc}") from None
         raise CalibrationError(f"{path} is neither a Middlebury calib.txt (cam0=, baseline=) nor a KITTI "
-                               "calibration (P2:/P3: or P_rect_02:/P_rect_03:); an unrectified rig's (OpenCV, ROS, "
-                               "Kalibr) goes to --rectify")
+                               "calibration (P2:/P3:, P_rect_02:/P_rect_03: or the grey pair's P0:/P1:, "
+                               "P_rect_00:/P_rect_01:); an unrectified rig's (OpenCV, ROS, Kalibr) goes to --rectify")
 
     @classmethod
     def _middlebury(cls, entries: dict[str, str]) -> Calibration:
@@ -85,19 +99,19 @@ class Calibration:
                    size.get("width"), size.get("height"))
 
     @classmethod
-    def _kitti(cls, entries: dict[str, str]) -> Calibration:
-        left, right = ("P2", "P3") if "P2" in entries else ("P_rect_02", "P_rect_03")
-        p2 = parse_numbers(entries[left], 12, left).reshape(3, 4)
-        p3 = parse_numbers(entries[right], 12, right).reshape(3, 4)
-        focal = p2[0, 0]
+    def _kitti(cls, entries: dict[str, str], names: tuple[str, str], size_name: str) -> Calibration:
+        """The pair of projection matrices ``names`` (left, right), and its size entry."""
+        left, right = names
+        p_left = parse_numbers(entries[left], 12, left).reshape(3, 4)
+        p_right = parse_numbers(entries[right], 12, right).reshape(3, 4)
+        focal = p_left[0, 0]
         if focal <= 0:
             raise CalibrationError(f"{left} has focal length {focal}")
-        size = None
-        if "S_rect_02" in entries:
-            size = parse_numbers(entries["S_rect_02"], 2, "S_rect_02").astype(int)
-        # P = K [I | t] with t_x = -B_x * f: the colour cameras 2 and 3 sit at t_x / f from camera 0.
-        return cls(focal, p2[0, 2], p2[1, 2], (p2[0, 3] - p3[0, 3]) / focal, p3[0, 2] - p2[0, 2],
-                   int(size[0]) if size is not None else None, int(size[1]) if size is not None else None)
+        size = parse_numbers(entries[size_name], 2, size_name).astype(int) if size_name in entries else None
+        # P = K [I | t] with t_x = -B_x * f: each camera sits at t_x / f from camera 0.
+        return cls(focal, p_left[0, 2], p_left[1, 2], (p_left[0, 3] - p_right[0, 3]) / focal,
+                   p_right[0, 2] - p_left[0, 2], int(size[0]) if size is not None else None,
+                   int(size[1]) if size is not None else None)
 
     def resized(self, width: int, height: int) -> Calibration:
         """The same cameras for images resized to (width, height): f, cx, cy and doffs scale
@@ -107,12 +121,17 @@ class Calibration:
         sx, sy = width / self.width, height / self.height
         if abs(sx - sy) > 0.01 * sx:
             raise CalibrationError(f"resizing {self.width}x{self.height} to {width}x{height} changes the aspect ratio")
+        grey = self.grey_cameras
         return replace(self, focal=self.focal * sx, cx=self.cx * sx, cy=self.cy * sy, doffs=self.doffs * sx,
-                       width=width, height=height)
+                       width=width, height=height,
+                       grey_cameras=grey.resized(width, height) if grey and grey.width is not None else None)
 
-    def for_image(self, width: int, height: int) -> Calibration:
-        """This calibration for (width, height) images: CalibrationError if it says it is for
-        another size; a missing principal point becomes the image centre."""
+    def for_image(self, width: int, height: int, grey: bool = False) -> Calibration:
+        """This calibration for (width, height) images (``grey``: one-channel ones, which take
+        ``grey_cameras`` where the file has them): CalibrationError if it says it is for another
+        size; a missing principal point becomes the image centre."""
+        if grey and self.grey_cameras is not None:
+            return self.grey_cameras.for_image(width, height)
         if self.width is not None and self.height is not None and (self.width, self.height) != (width, height):
             raise CalibrationError(f"calibration is for {self.width}x{self.height} images, the pair is "
                                    f"{width}x{height}")

@@ -70,6 +70,11 @@ def split_side_by_side(img: np.ndarray, name: str | os.PathLike[str] = "the imag
     return img[:, : width // 2], img[:, width // 2:]
 
 
+def is_grey(img: np.ndarray) -> bool:
+    """A one-channel image as stored: (H, W) or (H, W, 1)."""
+    return img.ndim == 2 or (img.ndim == 3 and img.shape[2] == 1)
+
+
 def rgb_layout(img: np.ndarray) -> np.ndarray:
     """An in-memory image (H, W), (H, W, 1), (H, W, 3) RGB or (H, W, 4) RGBA -> (H, W, 3) in
     its own type (alpha dropped, grey repeated); ImageError for another layout or an empty

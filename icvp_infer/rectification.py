@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .geometry import Calibration, CalibrationError, calibration_entries, parse_numbers
-from .io import rgb_layout
+from .io import is_grey, rgb_layout
 
 #: Accepted names of each entry: cv2.stereoCalibrate's outputs, its argument names, and the
 #: names OpenCV's stereo_calib sample writes (M1, M2).
@@ -305,7 +305,7 @@ class StereoRig:
             if img.shape[:2] != (self.height, self.width):
                 raise CalibrationError(f"the rig is calibrated for {self.width}x{self.height} images, the {name} image "
                                        f"is {img.shape[1]}x{img.shape[0]}")
-            if self.colour and (img.ndim == 2 or img.shape[2] == 1):
+            if self.colour and is_grey(img):
                 raise CalibrationError(f"the {name} image is grey, and the rig ({self.source}) is of colour cameras: "
                                        "KITTI's grey images are cameras 00 and 01 (--rectify-cameras 0,1)")
         maps = self._tables()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +40,10 @@ P3: 7.215377e+02 0.000000e+00 6.095593e+02 -3.395242e+02 0.000000e+00 7.215377e+
 R0_rect: 9.999239e-01 9.837760e-03 -7.445048e-03 -9.869795e-03 9.999421e-01 -4.278459e-03 7.402527e-03 4.351614e-03 9.999631e-01
 """
 KITTI_RAW = """calib_time: 09-Jan-2012 13:57:47
+S_rect_00: 1.242000e+03 3.750000e+02
+P_rect_00: 7.215377e+02 0.000000e+00 6.095593e+02 0.000000e+00 0.000000e+00 7.215377e+02 1.728540e+02 0.000000e+00 0.000000e+00 0.000000e+00 1.000000e+00 0.000000e+00
+S_rect_01: 1.242000e+03 3.750000e+02
+P_rect_01: 7.215377e+02 0.000000e+00 6.095593e+02 -3.875744e+02 0.000000e+00 7.215377e+02 1.728540e+02 0.000000e+00 0.000000e+00 0.000000e+00 1.000000e+00 0.000000e+00
 S_rect_02: 1.242000e+03 3.750000e+02
 P_rect_02: 7.215377e+02 0.000000e+00 6.095593e+02 4.485728e+01 0.000000e+00 7.215377e+02 1.728540e+02 2.163791e-01 0.000000e+00 0.000000e+00 1.000000e+00 2.745884e-03
 S_rect_03: 1.242000e+03 3.750000e+02
@@ -81,6 +86,34 @@ def test_kitti_depth_uses_the_colour_pair(tmp_path, text):
     assert c.baseline == pytest.approx(baseline, rel=1e-9) and 0.53 < c.baseline < 0.54
     assert c.depth(np.array([[40.0]]))[0, 0] == pytest.approx(7.215377e02 * baseline / 40.0, rel=1e-6)
     assert (c.width, c.height) == ((1242, 375) if "S_rect" in text else (None, None))
+    assert c.for_image(1242, 375) == replace(c, width=1242, height=375)  # colour images: the colour pair
+
+
+@pytest.mark.parametrize("text", [KITTI_CALIB, KITTI_RAW])
+def test_kitti_grey_images_take_the_grey_pair(tmp_path, text):
+    """KITTI's grey cameras 0 and 1 (odometry's usual sequences, raw image_00/01) have their own
+    baseline (0.537 m, against the colour pair's 0.533) in the same file."""
+    (tmp_path / "calib.txt").write_text(text)
+    grey = Calibration.from_file(tmp_path / "calib.txt").for_image(1242, 375, grey=True)
+    assert grey.baseline == pytest.approx(3.875744e02 / 7.215377e02, rel=1e-9) and grey.focal == 7.215377e02
+    assert (grey.cx, grey.cy, grey.doffs, grey.grey_cameras) == (6.095593e02, 1.728540e02, 0, None)
+    only_colour = "\n".join(line for line in text.splitlines() if not line.startswith(("P0", "P1", "P_rect_00",
+                                                                                           "P_rect_01")))
+    (tmp_path / "colour.txt").write_text(only_colour)  # no grey pair: grey images take the colour one
+    colour = Calibration.from_file(tmp_path / "colour.txt")
+    assert colour.grey_cameras is None and colour.for_image(1242, 375, grey=True).baseline == pytest.approx(0.5327, abs=1e-4)
+
+
+def test_kitti_360_perspective_calibration_has_the_grey_numbers_alone(tmp_path):
+    """KITTI-360's perspective.txt names its (colour) front pair 00 and 01, with no 02/03."""
+    (tmp_path / "perspective.txt").write_text(
+        "image_00: 1408 376\nS_rect_00: 1.408000e+03 3.760000e+02\n"
+        "P_rect_00: 5.523e+02 0 6.820e+02 0 0 5.523e+02 2.387e+02 0 0 0 1 0\n"
+        "S_rect_01: 1.408000e+03 3.760000e+02\n"
+        "P_rect_01: 5.523e+02 0 6.820e+02 -3.283e+02 0 5.523e+02 2.387e+02 0 0 0 1 0\n")
+    c = Calibration.from_file(tmp_path / "perspective.txt").for_image(1408, 376)
+    assert (c.focal, c.cx, c.cy, c.width, c.height) == (552.3, 682.0, 238.7, 1408, 376)
+    assert c.baseline == pytest.approx(328.3 / 552.3, rel=1e-9)
 
 
 def test_points_give_back_the_pixel_grid_and_colours(tmp_path):
@@ -155,6 +188,24 @@ def test_cli_ply_colours_of_a_16_bit_pair_are_8_bit(tmp_path, model):
         colours[bits] = np.stack([points["red"], points["green"], points["blue"]], axis=1)
     assert len(colours[8]) > 0 and np.array_equal(colours[8], colours[16])
     assert len(np.unique(colours[16])) > 10  # real colours, not 255 everywhere
+
+
+def test_cli_depth_of_grey_images_uses_kittis_grey_cameras(tmp_path, model):
+    import cv2
+
+    for side, path in (("l", LEFT), ("r", RIGHT)):
+        cv2.imwrite(str(tmp_path / f"{side}.png"), cv2.imread(str(path), cv2.IMREAD_GRAYSCALE))
+    (tmp_path / "calib.txt").write_text(KITTI_CALIB)  # P0..P3, no size: the 144x96 test pair
+    depths = {}
+    for kind, pair in (("grey", ["l.png", "r.png"]), ("colour", [LEFT, RIGHT])):
+        r = runner.invoke(app, [str(tmp_path / p) for p in pair] + [
+            "-o", str(tmp_path / f"{kind}.pfm"), "--model", model, "--calib", str(tmp_path / "calib.txt"),
+            "--depth", str(tmp_path / f"z_{kind}.pfm")])
+        assert r.exit_code == 0, r.output
+        disp, depths[kind] = sio.read_pfm(tmp_path / f"{kind}.pfm"), sio.read_pfm(tmp_path / f"z_{kind}.pfm")
+        valid = np.isfinite(disp) & (disp > 0)
+        baseline = 3.875744e02 / 7.215377e02 if kind == "grey" else (4.485728e01 + 3.395242e02) / 7.215377e02
+        assert valid.mean() > 0.9 and np.allclose(depths[kind][valid], 7.215377e02 * baseline / disp[valid], rtol=1e-5)
 
 
 def test_cli_resized_run_keeps_the_input_calibration(tmp_path, model):

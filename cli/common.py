@@ -86,10 +86,11 @@ def number(minimum: float | None = None, maximum: float | None = None, *,
 PROGRESS_LINE_SECONDS = 60.0
 
 
-def progress(program: str, label: str, verbose: bool = False) -> Callable[[Iterable], Iterator]:
-    """The progress of a loop over pairs, for ``run_batch``/``evaluate``: a bar on a terminal;
-    in a log (stderr not a terminal), or with ``verbose``, a line ``PROGRAM: K of N pairs
-    done, S s/pair, about T left`` every ``PROGRESS_LINE_SECONDS`` (``verbose``: every pair)."""
+def progress(program: str, label: str, verbose: bool = False, unit: str = "pair") -> Callable[[Iterable], Iterator]:
+    """The progress of a loop over pairs (or another ``unit``), for ``run_batch``/``evaluate``:
+    a bar on a terminal; in a log (stderr not a terminal), or with ``verbose``, a line
+    ``PROGRAM: K of N pairs done, S s/pair, about T left`` every ``PROGRESS_LINE_SECONDS``
+    (``verbose``: every pair)."""
 
     def bar(items: Iterable) -> Iterator:
         with typer.progressbar(items, label=label, file=sys.stderr) as shown:
@@ -102,7 +103,7 @@ def progress(program: str, label: str, verbose: bool = False) -> Callable[[Itera
             now = time.monotonic()
             if done and (verbose or now - last >= PROGRESS_LINE_SECONDS):
                 per_pair = (now - start) / done
-                typer.echo(f"{program}: {done} of {total} pairs done, {per_pair:.2f} s/pair, about "
+                typer.echo(f"{program}: {done} of {total} {unit}s done, {per_pair:.2f} s/{unit}, about "
                            f"{_duration(per_pair * (total - done))} left", err=True)
                 last = now
             yield item

@@ -377,7 +377,7 @@ def main(
         fps = frame_rate(left, selection)
         try:
             black = write_color_video(color_video, jobs, report, fps, options.colors(matcher.max_disp),
-                                      progress(PROG, "colour video", verbose))
+                                      progress(PROG, "colour video", verbose, unit="frame"))
         except (OSError, ValueError) as exc:
             typer.echo(f"{PROG}: failed: {one_line(exc)}", err=True)
             video_failed = True

@@ -5,7 +5,7 @@
 # Usage on a machine with an NVIDIA GPU, from the repository root:
 #   bash benchmarks/gpu_table.sh [OUT_DIR]
 # It installs onnxruntime-gpu in place of onnxruntime (and pynvml for device memory) when
-# CUDAExecutionProvider is missing. Results: OUT_DIR/gpu_{fp32,fp16}.{md,json}.
+# CUDAExecutionProvider is missing. Results: OUT_DIR/gpu_{fp32,fp16,bundled}.{md,json}.
 set -euo pipefail
 out="${1:-benchmarks/results}"
 mkdir -p "$out"
@@ -24,3 +24,13 @@ for precision in fp32 fp16; do
     || echo "gpu_table: some $precision rows failed (exit 1); their reasons are in the table" >&2
   cat "$out/gpu_$precision.md"
 done
+# The bundled default model as shipped (float32, windowed regression, confidence) and exported in
+# half precision (checked on CPU when this script was written: README "Numerical agreement").
+bundled_fp16="$(mktemp -d)/icvp_small_synthetic_fp16.onnx"
+icvp-export icvp_infer/models/icvp_small_synthetic.pt -o "$bundled_fp16" --variant small --max-disp 192 \
+  --regression-window 4 --confidence --fp16 --no-verify
+icvp-bench --variant icvp_infer/models/icvp_small_synthetic.onnx --variant "$bundled_fp16" \
+  --backend ort-cuda --resolution 540x960 --runs 10 --warmup 3 \
+  --json "$out/gpu_bundled.json" > "$out/gpu_bundled.md" \
+  || echo "gpu_table: some bundled-model rows failed (exit 1); their reasons are in the table" >&2
+cat "$out/gpu_bundled.md"

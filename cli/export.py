@@ -79,18 +79,12 @@ def main(
         ExportError,
         GraphOptions,
         build_model,
-        check_fp16,
         export_onnx,
         load_checkpoint,
         sha256_file,
     )
 
     options = GraphOptions(regression_window=regression_window, confidence=confidence)
-    if fp16:
-        try:
-            check_fp16(options)
-        except ExportError as exc:
-            fail(PROG, one_line(exc), 2)
     try:
         if random_init is not None:
             model = build_model(random_init.value, max_disp=max_disp, options=options)

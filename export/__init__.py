@@ -31,11 +31,10 @@ from .onnx_export import (  # noqa: E402
     ExportRuntimeError,
     ExportShapeError,
     ExportValidationError,
-    check_fp16,
     export_onnx,
     output_names,
     sha256_file,
 )
 
 __all__ += ["ExportCheck", "ExportError", "ExportReport", "ExportRuntimeError", "ExportShapeError",
-            "ExportValidationError", "check_fp16", "export_onnx", "output_names", "sha256_file"]
+            "ExportValidationError", "export_onnx", "output_names", "sha256_file"]

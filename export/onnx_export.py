@@ -240,15 +240,6 @@ def regression_name(window: int) -> str:
     return meta.SOFT_ARGMAX if window <= 0 else f"{meta.SOFT_ARGMAX} within {window} px of the argmax"
 
 
-def check_fp16(options: GraphOptions) -> None:
-    """ExportError for graph options the half-precision conversion cannot take: with a
-    regression window, onnxconverter-common mistypes the regression's Cast nodes and no engine
-    loads the result (seen with onnxconverter-common 1.16, torch 2.13)."""
-    if options.regression_window > 0:
-        raise ExportError("--fp16 cannot take a regression window yet (the float16 converter mistypes its casts; "
-                          "no engine would load the graph): export fp32, or fp16 with the authors' regression")
-
-
 def _check_writable(path: Path) -> None:
     parent = path.parent  # Path("m.onnx").parent is Path(".")
     if not parent.is_dir():
@@ -284,7 +275,43 @@ def _to_fp16(path: Path) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the converter warns about values clipped to fp16 range
         model = float16.convert_float_to_float16(model, keep_io_types=True, op_block_list=FP32_OPS)
+    _retype_casts(model)
+    _float32_outputs(model)
     onnx.save(model, str(path))
+
+
+def _retype_casts(model) -> None:
+    """Give each Cast to a float type the type the converter declared for its output. With a
+    regression window, onnxconverter-common (1.16) declares the casts of the argmax plane
+    (0..max_disp, exact in float16) and of the window's mask half precision but leaves them
+    casting to float32, and no engine loads the graph."""
+    from onnx import TensorProto
+
+    declared = {v.name: v.type.tensor_type.elem_type for v in model.graph.value_info}
+    floats = {TensorProto.FLOAT, TensorProto.FLOAT16}
+    for node in model.graph.node:
+        if node.op_type == "Cast":
+            to = next(a for a in node.attribute if a.name == "to")
+            if to.i in floats and declared.get(node.output[0], to.i) in floats:
+                to.i = declared.get(node.output[0], to.i)
+
+
+def _float32_outputs(model) -> None:
+    """A graph output the converter left half precision (the windowed regression's, whose
+    last division is float32 and then cast down) gets a Cast back to float32, so that the
+    I/O stays float32 as ``keep_io_types`` means."""
+    from onnx import TensorProto, helper
+
+    for output in model.graph.output:
+        if output.type.tensor_type.elem_type != TensorProto.FLOAT16:
+            continue
+        half = f"{output.name}_float16"
+        for node in model.graph.node:
+            node.output[:] = [half if name == output.name else name for name in node.output]
+            node.input[:] = [half if name == output.name else name for name in node.input]
+        model.graph.node.append(helper.make_node("Cast", [half], [output.name], to=TensorProto.FLOAT,
+                                                 name=f"{output.name}_to_float32"))
+        output.type.tensor_type.elem_type = TensorProto.FLOAT
 
 
 def _write_metadata(path: Path, props: dict[str, str]) -> None:
@@ -422,8 +449,6 @@ def export_onnx(model: ICVP, output: str | os.PathLike[str], *, opset: int = DEF
     ``tolerance`` defaults to a max of 5e-3 px (fp32) or a mean of 0.2 px (fp16)."""
     output = Path(output)
     _check_writable(output)
-    if fp16:
-        check_fp16(model.options)
     check_export_memory(model.cfg.name, model.max_disp, verify)
     precision = "fp16" if fp16 else "fp32"
     tolerance = tolerance if tolerance is not None else (0.2 if fp16 else 5e-3)

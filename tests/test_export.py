@@ -14,6 +14,7 @@ ort = pytest.importorskip("onnxruntime")
 
 from typer.testing import CliRunner  # noqa: E402
 
+from icvp_infer import io as sio  # noqa: E402
 from icvp_infer import metadata as meta  # noqa: E402
 from icvp_infer.cli.export import app  # noqa: E402
 from icvp_infer.export import (  # noqa: E402
@@ -26,7 +27,7 @@ from icvp_infer.export import (  # noqa: E402
 from icvp_infer.export.onnx_export import NEAR_TIE_FRACTION, ExportCheck, synthetic_pair, verify_onnx  # noqa: E402
 from icvp_infer.models import DEFAULT_MODEL_NAME  # noqa: E402
 
-from .conftest import FIXTURES, MANIFEST, REFERENCE_MAX_DISP  # noqa: E402
+from .conftest import FIXTURES, LEFT, MANIFEST, REFERENCE_MAX_DISP, RIGHT  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -161,7 +162,30 @@ def test_fp16_export(tmp_path):
     props = {p.key: p.value for p in onnx.load(str(tmp_path / "h.onnx")).metadata_props}
     assert props[meta.PRECISION] == "fp16"
     session = ort.InferenceSession(str(tmp_path / "h.onnx"), providers=["CPUExecutionProvider"])
-    assert session.get_inputs()[0].type == "tensor(float)"
+    assert [v.type for v in session.get_inputs() + session.get_outputs()] == ["tensor(float)"] * 3
+
+
+def test_fp16_export_of_a_windowed_regression_with_confidence(tmp_path):
+    """The bundled model's graph options in half precision: the converter's mistyped casts are
+    repaired and both outputs come back float32, checked on every engine like any export."""
+    from icvp_infer import StereoMatcher
+    from icvp_infer.export import GraphOptions
+
+    model = load_checkpoint(FIXTURES / "paper_small.pt", max_disp=48,
+                            options=GraphOptions(regression_window=4, confidence=True))
+    report = export_onnx(model, tmp_path / "h.onnx", fp16=True)
+    assert report.precision == "fp16" and {c.engine for c in report.checks} >= {"onnxruntime fp16",
+                                                                                "onnxruntime fp16 confidence"}
+    session = ort.InferenceSession(str(tmp_path / "h.onnx"), providers=["CPUExecutionProvider"])
+    assert [v.type for v in session.get_inputs() + session.get_outputs()] == ["tensor(float)"] * 4
+    weights = {t.data_type for t in onnx.load(str(tmp_path / "h.onnx")).graph.initializer}
+    assert onnx.TensorProto.FLOAT16 in weights  # a half-precision body
+    left, right = (sio.read_image(path) for path in (LEFT, RIGHT))
+    half = StereoMatcher(tmp_path / "h.onnx", providers=["cpu"], confidence=True).match(left, right)
+    export_onnx(model, tmp_path / "f.onnx")
+    full = StereoMatcher(tmp_path / "f.onnx", providers=["cpu"], confidence=True).match(left, right)
+    assert np.abs(half.disparity - full.disparity).mean() < 0.1
+    assert np.abs(half.confidence - full.confidence).mean() < 0.01
 
 
 runner = CliRunner()
@@ -200,7 +224,6 @@ def test_cli_random_init(tmp_path):
         (["--random-init", "tiny", "--variant", "paper"], "--variant is about a CHECKPOINT; --random-init names"),
         (["--random-init", "tiny", "--trust-checkpoint"], "--trust-checkpoint is about a CHECKPOINT"),
         (["--random-init", "tiny", "--no-verify", "--tolerance", "0.1"], "--tolerance is the validation's"),
-        (["--random-init", "tiny", "--fp16", "--regression-window", "4"], "--fp16 cannot take a regression window"),
         (["--variant", "huge"], "huge"),
     ],
 )

@@ -369,20 +369,17 @@ def main(
         typer.echo(f"{PROG}: failed: {f}", err=True)
     typer.echo(report.summary(output) + (f" ({part})" if part is not None else ""), err=True)
     video_failed = False
-    kept = skip_existing and not report.written and color_video is not None and color_video.is_file()
-    if kept and color_video.stat().st_size > 0:
-        typer.echo(f"{PROG}: {color_video} exists and no frame was matched anew: left as it is (--skip-existing)",
-                   err=True)
-    elif color_video is not None:
+    if color_video is not None:
         fps = frame_rate(left, selection)
         try:
             black = write_color_video(color_video, jobs, report, fps, options.colors(matcher.max_disp),
-                                      progress(PROG, "colour video", verbose, unit="frame"))
+                                      progress(PROG, "colour video", verbose, unit="frame"), skip_existing)
         except (OSError, ValueError) as exc:
             typer.echo(f"{PROG}: failed: {one_line(exc)}", err=True)
             video_failed = True
         else:
-            typer.echo(f"colour video {color_video}: {len(jobs)} frames at {fps:g} fps"
+            typer.echo(f"{PROG}: {color_video} exists and no frame was matched anew: left as it is (--skip-existing)"
+                       if black is None else f"colour video {color_video}: {len(jobs)} frames at {fps:g} fps"
                        + (f", {black} of them black (not matched)" if black else ""), err=True)
     if report_path is not None:
         text = json.dumps(report.to_dict(), indent=2)

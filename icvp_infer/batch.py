@@ -577,13 +577,16 @@ def check_color_video(path: Path, left: str, jobs: list[Job]) -> None:
 
 
 def write_color_video(path: Path, jobs: list[Job], report: BatchReport, fps: float,
-                      color_range: tuple[float, float], progress: Callable[[Iterable[Job]], Iterator[Job]] = iter
-                      ) -> int:
+                      color_range: tuple[float, float], progress: Callable[[Iterable[Job]], Iterator[Job]] = iter,
+                      skip_existing: bool = False) -> int | None:
     """The colour view (``io.colorize`` over ``color_range``, px) of every job's disparity, in
     the jobs' order, as one video at ``fps`` (``video.write_video``; atomically). Each disparity
     is read back from its file, so that pairs ``run_batch`` left there (skip_existing) are
     in it too; a pair that failed or was not run is a black frame, which keeps the video's
-    timing. Returns the number of black frames."""
+    timing. Returns the number of black frames; None where ``skip_existing`` left a video
+    already there alone, since the batch matched no pair anew."""
+    if skip_existing and not report.written and path.is_file() and path.stat().st_size > 0:
+        return None
     have = set(report.written) | set(report.skipped)
     vmin, vmax = color_range
 

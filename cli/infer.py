@@ -92,10 +92,14 @@ def main(
     mask: Annotated[Path | None, typer.Option(help="Write the validity mask (.png; a folder for a batch).")]
     = None,
     color: Annotated[Path | None, typer.Option(
-        help="Write a colourised view (.png/.jpg; a folder for a batch; for a video's frames, a video of them all: "
-             ".mp4, .mov, .m4v, .avi or .mkv).")] = None,
+        help="Write a colourised view (.png/.jpg; a folder for a batch; or, for a batch, one video of them all in "
+             "order: .mp4, .mov, .m4v, .avi or .mkv).")] = None,
     color_range: Annotated[str | None, typer.Option(
         metavar="MIN:MAX", help="Colour range MIN:MAX in px (default 0:max disparity of the model).")] = None,
+    color_fps: Annotated[float | None, typer.Option(
+        parser=number(0.0, above=True), metavar="FPS",
+        help="Frame rate of a --color video (default: the input video's over --frames' step; 10 for "
+             "images).")] = None,
     fmt: Annotated[str | None, typer.Option("--format", metavar="pfm|png|npy",
         help="Disparity format of the files in an output folder: pfm (default), png or npy.")] = None,
     max_memory: MaxMemoryOption = None,
@@ -242,6 +246,8 @@ def main(
                              "--rectify: give --ply and --rectify")
         if color_range is not None and color is None:
             raise UsageError("--color-range is the range of --color: give --color too")
+        if color_fps is not None and (color is None or color.suffix.lower() not in VIDEO_EXTENSIONS):
+            raise UsageError("--color-fps is the frame rate of a --color video: give --color VIDEO.mp4 too")
         options = PairOptions(scale=scale, size=parse_size(size) if size else None, lr_check=lr_check,
                               min_confidence=min_confidence,
                               color_range=parse_range(color_range) if color_range else None,
@@ -370,7 +376,7 @@ def main(
     typer.echo(report.summary(output) + (f" ({part})" if part is not None else ""), err=True)
     video_failed = False
     if color_video is not None:
-        fps = frame_rate(left, selection)
+        fps = color_fps or frame_rate(left, selection)
         try:
             black = write_color_video(color_video, jobs, report, fps, options.colors(matcher.max_disp),
                                       progress(PROG, "colour video", verbose, unit="frame"), skip_existing)

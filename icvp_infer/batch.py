@@ -557,11 +557,12 @@ def run_batch(matcher: StereoMatcher, jobs: list[Job], options: PairOptions, *, 
 
 def check_color_video(path: Path, left: str, jobs: list[Job]) -> None:
     """UsageError or InputError, before any inference, unless ``path`` can take the colour
-    video of the ``jobs`` (``write_color_video``): ``left`` is a video, and ``path`` is a video
-    file that can be written (extension, encoder, folder) and is no input or other output."""
-    if not is_video(left):
-        raise UsageError(f"a colour video ({path}) is of a video's frames, and {left} is not a video: give a folder "
-                         "for the colour views")
+    video of the ``jobs`` (``write_color_video``): ``left`` is a batch (a video's frames, or a
+    sequence of images in the planned order), and ``path`` is a video file that can be written
+    (extension, encoder, folder) and is no input or other output."""
+    if not is_batch(left):
+        raise UsageError(f"a colour video ({path}) is of a batch's pairs (a video's frames, folders or globs of "
+                         "images), and one pair is given: give a .png or .jpg for its colour view")
     check_output_suffix(path, tuple(WRITTEN_VIDEO_CODECS), "colour video")
     check_output_file(path)
     key = path.resolve()
@@ -591,7 +592,18 @@ def write_color_video(path: Path, jobs: list[Job], report: BatchReport, fps: flo
     vmin, vmax = color_range
 
     def frames() -> Iterator[np.ndarray | None]:
+        first = None
         for job in progress(jobs):
-            yield colorize(read_disparity(job.outputs.disparity), vmin, vmax) if job.pair.label in have else None
+            if job.pair.label not in have:
+                yield None
+                continue
+            disparity = read_disparity(job.outputs.disparity)
+            first = first or (job.pair.label, disparity.shape)
+            if disparity.shape != first[1]:
+                raise ImageError(f"cannot write video {path}: the disparity of {job.pair.label} is "
+                                 f"{disparity.shape[1]}x{disparity.shape[0]} and that of {first[0]} "
+                                 f"{first[1][1]}x{first[1][0]}; a video's frames have one size: give a folder "
+                                 "for the colour views")
+            yield colorize(disparity, vmin, vmax)
 
     return write_video(path, frames(), fps)

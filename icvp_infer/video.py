@@ -100,15 +100,18 @@ def read_frame(path: str | os.PathLike[str], index: int) -> np.ndarray:
 #: Videos written (the colour views of a video's frames): extension -> codec (FourCC), the ones
 #: every OpenCV build with FFmpeg writes. H.264 needs an encoder opencv-python does not carry.
 WRITTEN_VIDEO_CODECS = {".mp4": "mp4v", ".m4v": "mp4v", ".mov": "mp4v", ".avi": "MJPG", ".mkv": "MJPG"}
-#: Frames per second of a written video where its input video states none.
-DEFAULT_FPS = 30.0
+#: Frames per second of a written video of images, or of a video that states none (KITTI's 10 Hz).
+DEFAULT_FPS = 10.0
 
 
 def frame_rate(path: str | os.PathLike[str], frames: slice | None = None) -> float:
-    """Frames per second of the video (``DEFAULT_FPS`` where it states none), divided by the
-    step of the ``frames`` selection, so that a video of every tenth frame keeps the duration."""
+    """Frames per second of a video of the batch ``path``: a video's own (``DEFAULT_FPS``
+    where it states none) divided by the step of the ``frames`` selection, so that a video of
+    every tenth frame keeps the duration; ``DEFAULT_FPS`` for images."""
     import cv2
 
+    if not is_video(path):
+        return DEFAULT_FPS
     capture = cv2.VideoCapture(str(path))
     try:
         fps = capture.get(cv2.CAP_PROP_FPS) if capture.isOpened() else 0.0

@@ -201,8 +201,35 @@ def test_a_colour_video_holds_every_frames_colour_view_at_the_input_rate(tmp_pat
                "--frames", "::2")
     assert r.exit_code == 0 and "1 frames at 5 fps" in r.output, r.output  # the duration kept
     r = invoke(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model, "--color", tmp_path / "c.mp4")
-    assert r.exit_code == 2 and "a colour video (" in r.output and "is of a video's frames, and" in r.output
+    assert r.exit_code == 2 and "a colour video (" in r.output and "and one pair is given" in r.output
     assert not (tmp_path / "d.pfm").exists() and not (tmp_path / "c.mp4").exists()
+    r = invoke(left, right, "-o", tmp_path / "out", "--model", model, "--color", tmp_path / "c", "--color-fps", "5")
+    assert r.exit_code == 2 and "--color-fps is the frame rate of a --color video" in r.output, r.output
+
+
+def test_a_colour_video_of_an_image_sequence_in_name_order(tmp_path, model, views):
+    for side, frames in (("left", views[0][:2]), ("right", views[1])):
+        (tmp_path / side).mkdir()
+        for k, frame in enumerate(frames):
+            sio.write_image(tmp_path / side / f"{k:03d}.png", frame)
+    r = invoke(tmp_path / "left", tmp_path / "right", "-o", tmp_path / "out", "--model", model, "--color",
+               tmp_path / "seq.mp4")
+    assert r.exit_code == 0 and "seq.mp4: 2 frames at 10 fps" in r.output, r.output  # KITTI's rate by default
+    frames, fps = read_video(tmp_path / "seq.mp4")
+    views_expected = [sio.colorize(sio.read_pfm(tmp_path / "out" / f"{k:03d}.pfm"), 0, 96) for k in (0, 1)]
+    errors = [[np.abs(frame - expected).mean() for expected in views_expected] for frame in frames]
+    assert fps == 10 and errors[0][1] > 1.5 * errors[0][0] and errors[1][0] > 1.5 * errors[1][1], errors
+    r = invoke(tmp_path / "left", tmp_path / "right", "-o", tmp_path / "out", "--model", model, "--color",
+               tmp_path / "slow.avi", "--color-fps", "2.5", "--skip-existing")
+    assert r.exit_code == 0 and "slow.avi: 2 frames at 2.5 fps" in r.output, r.output
+    assert read_video(tmp_path / "slow.avi")[1] == 2.5
+    for side in ("left", "right"):  # a third pair of another size: its disparity is written, the video cannot be
+        sio.write_image(tmp_path / side / "002.png", sio.read_image(tmp_path / side / "000.png")[:48])
+    r = invoke(tmp_path / "left", tmp_path / "right", "-o", tmp_path / "out", "--model", model, "--color",
+               tmp_path / "mixed.mp4", "--skip-existing")
+    assert r.exit_code == 1 and "1 of 3 pairs written" in r.output, r.output
+    assert f"the disparity of {tmp_path / 'left' / '002.png'} is 144x48 and that of" in r.output, r.output
+    assert (tmp_path / "out" / "002.pfm").is_file() and not (tmp_path / "mixed.mp4").exists()
 
 
 def test_a_colour_video_keeps_its_timing_past_frames_that_failed(tmp_path):

@@ -294,7 +294,7 @@ def main(
                          "side)")
                 typer.echo(f"{views} -> {', '.join(map(str, job.outputs.paths()))}{there}")
             if color_video is not None:
-                typer.echo(f"every frame's colour view -> {color_video}")
+                typer.echo(f"the colour views of all {len(jobs)} pairs -> {color_video}")
             for problem in problems:
                 typer.echo(f"{PROG}: would fail: {problem}", err=True)
             typer.echo(f"{len(jobs)} pair{'s' if len(jobs) != 1 else ''} planned" + (f" ({part})" if part else "")

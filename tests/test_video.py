@@ -212,6 +212,9 @@ def test_a_colour_video_of_an_image_sequence_in_name_order(tmp_path, model, view
         (tmp_path / side).mkdir()
         for k, frame in enumerate(frames):
             sio.write_image(tmp_path / side / f"{k:03d}.png", frame)
+    r = invoke(tmp_path / "left", tmp_path / "right", "-o", tmp_path / "out", "--color", tmp_path / "seq.mp4",
+               "--dry-run")
+    assert r.exit_code == 0 and f"the colour views of all 2 pairs -> {tmp_path / 'seq.mp4'}" in r.output, r.output
     r = invoke(tmp_path / "left", tmp_path / "right", "-o", tmp_path / "out", "--model", model, "--color",
                tmp_path / "seq.mp4")
     assert r.exit_code == 0 and "seq.mp4: 2 frames at 10 fps" in r.output, r.output  # KITTI's rate by default

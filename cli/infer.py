@@ -286,6 +286,10 @@ def main(
         if part is not None:
             jobs, problems = part.take(jobs, problems)
         if color_video is not None:
+            if part is not None:
+                raise UsageError(f"each --shard part would write {color_video} of its own pairs over the others': "
+                                 "make the video once the parts are done, with the same command without --shard "
+                                 "and with --skip-existing (it matches nothing anew)")
             check_color_video(color_video, left, jobs)
         if dry_run:
             for job in jobs:
@@ -359,6 +363,7 @@ def main(
         return
 
     tracked = progress(PROG, "matching", verbose)
+    colors = options.colors(matcher.max_disp)  # of the colour video, which the matcher does not outlive on Ray
     if engine == Engine.ray:
         kwargs = dict(providers=provider or None, strict_providers=strict_providers, precision=precision.value,
                       max_memory=budget)  # run_batch_ray adds confidence=True where the jobs need it
@@ -378,7 +383,7 @@ def main(
     if color_video is not None:
         fps = color_fps or frame_rate(left, selection)
         try:
-            black = write_color_video(color_video, jobs, report, fps, options.colors(matcher.max_disp),
+            black = write_color_video(color_video, jobs, report, fps, colors,
                                       progress(PROG, "colour video", verbose, unit="frame"), skip_existing)
         except (OSError, ValueError) as exc:
             typer.echo(f"{PROG}: failed: {one_line(exc)}", err=True)

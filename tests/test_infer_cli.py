@@ -136,6 +136,8 @@ def test_shards_split_a_batch_exactly(tmp_path, model, reference_pair):
 @pytest.mark.parametrize("args,message", [
     (["--shard", "3/3"], "--shard K/N needs 0 <= K < N, got 3/3"),
     (["--shard", "1"], "--shard must be K/N (part K of N, counting from 0), got '1'"),
+    (["--shard", "0/2", "--color", "disparity.mp4"], "without --shard and with --skip-existing (it matches nothing "
+                                                       "anew)"),
 ])
 def test_bad_shards_are_refused(tmp_path, model, reference_pair, args, message):
     left_dir, right_dir = make_batch(tmp_path, reference_pair, corrupt=False)

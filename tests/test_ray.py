@@ -45,12 +45,15 @@ def test_ray_writes_what_local_writes(tmp_path, model, reference_pair, local_ray
     common = [str(left_dir), str(right_dir), "--model", model, "--provider", "cpu", "--lr-check", "1"]
     local = runner.invoke(app, [*common, "-o", str(tmp_path / "local"), "--mask", str(tmp_path / "lm")])
     on_ray = runner.invoke(app, [*common, "-o", str(tmp_path / "ray"), "--mask", str(tmp_path / "rm"),
-                                 "--engine", "ray", "--workers", "2"])
+                                 "--engine", "ray", "--workers", "2", "--color", str(tmp_path / "ray.avi")])
     for r in (local, on_ray):
         assert r.exit_code == 1, r.output
         assert "bad.png: cannot decode" in r.output and "lonely.png: no right image" in r.output
         assert "4 of 6 pairs written" in r.output and "Traceback" not in r.output
     assert "on 1 Ray node" in on_ray.output
+    # the colour video is made from what the workers wrote: here it fails by name, the pairs being of three sizes
+    assert (f"ray.avi: the disparity of {left_dir / 'b.png'} is 120x80 and that of {left_dir / 'a.png'} 144x96"
+            in on_ray.output and not (tmp_path / "ray.avi").exists()), on_ray.output
     names = sorted(p.name for p in (tmp_path / "local").iterdir())
     assert names == ["a.pfm", "b.pfm", "c.pfm", "d.pfm"] == sorted(p.name for p in (tmp_path / "ray").iterdir())
     for name in names:

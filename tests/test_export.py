@@ -182,7 +182,7 @@ def test_fp16_export_of_a_windowed_regression_with_confidence(tmp_path):
     assert onnx.TensorProto.FLOAT16 in weights  # a half-precision body
     left, right = (sio.read_image(path) for path in (LEFT, RIGHT))
     half = StereoMatcher(tmp_path / "h.onnx", providers=["cpu"], confidence=True).match(left, right)
-    export_onnx(model, tmp_path / "f.onnx")
+    export_onnx(model, tmp_path / "f.onnx", verify=False)  # checked by the other tests
     full = StereoMatcher(tmp_path / "f.onnx", providers=["cpu"], confidence=True).match(left, right)
     assert np.abs(half.disparity - full.disparity).mean() < 0.1
     assert np.abs(half.confidence - full.confidence).mean() < 0.01

@@ -45,6 +45,10 @@ PRECISIONS = ("auto", "f32", "bf16")
 #: compiled model holds its own activation memory, so only the latest is kept: the memory rule
 #: (``icvp_infer.memory``) then holds, and going back to an earlier size compiles again.
 OPENVINO_CACHED_SHAPES = 1
+#: Where TensorRT keeps the engines it builds for a graph and input shape, and its timing cache,
+#: so that a process after the first starts in seconds instead of rebuilding for minutes: this
+#: variable's folder, else ~/.cache/icvp-infer/tensorrt ($XDG_CACHE_HOME where set).
+TENSORRT_CACHE_ENV = "ICVP_TENSORRT_CACHE"
 
 
 def openvino_installed() -> bool:
@@ -147,6 +151,35 @@ def cpu_has_native_bf16() -> bool:
     return "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
 
 
+def tensorrt_cache() -> Path:
+    """The folder of TensorRT's engine and timing caches (``TENSORRT_CACHE_ENV``)."""
+    if os.environ.get(TENSORRT_CACHE_ENV):
+        return Path(os.environ[TENSORRT_CACHE_ENV])
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "icvp-infer" / "tensorrt"
+
+
+def provider_entries(providers: Sequence[str]) -> list[str | tuple[str, dict[str, str]]]:
+    """ONNX Runtime's providers with their options: TensorRT with its engine and timing caches
+    in ``tensorrt_cache()`` (ONNX Runtime keys each engine by the graph and the input shapes),
+    made if missing; without them, with a warning, where the folder cannot be made."""
+    entries: list[str | tuple[str, dict[str, str]]] = []
+    for name in providers:
+        if name != ORT_PROVIDERS["tensorrt"]:
+            entries.append(name)
+            continue
+        folder = tensorrt_cache()
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            warnings.warn(f"TensorRT builds its engines anew in every process: cannot make its cache {folder} "
+                          f"({exc.strerror}; set {TENSORRT_CACHE_ENV})", RuntimeWarning, stacklevel=2)
+            entries.append(name)
+            continue
+        entries.append((name, {"trt_engine_cache_enable": "True", "trt_engine_cache_path": str(folder),
+                               "trt_timing_cache_enable": "True", "trt_timing_cache_path": str(folder)}))
+    return entries
+
+
 class OrtEngine:
     """ONNX Runtime session on an ICVP graph."""
 
@@ -157,7 +190,8 @@ class OrtEngine:
         import onnxruntime as ort
 
         try:
-            self.session = ort.InferenceSession(str(path), session_options(threads), providers=list(providers))
+            self.session = ort.InferenceSession(str(path), session_options(threads),
+                                                providers=provider_entries(providers))
         except Exception as exc:
             raise ModelError(f"not a loadable ONNX model: {path} ({one_line(exc)[:200]})") from exc
         self.props = dict(self.session.get_modelmeta().custom_metadata_map)

@@ -155,3 +155,24 @@ def test_openvino_compiles_once_per_shape(reference_onnx, reference_pair, monkey
     assert len(compiled) == 2
     m.predict(left, right)  # ...and only the latest size stays compiled (memory)
     assert len(compiled) == 3
+
+
+def test_tensorrt_keeps_its_engines_in_a_cache(tmp_path, monkeypatch):
+    """TensorRT's engine and timing caches in $ICVP_TENSORRT_CACHE (else the user's cache
+    folder), made when missing; a folder that cannot be made leaves TensorRT without them."""
+    from icvp_infer.backends import TENSORRT_CACHE_ENV, provider_entries
+
+    trt, cuda, cpu = "TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"
+    monkeypatch.setenv(TENSORRT_CACHE_ENV, str(tmp_path / "trt"))
+    entries = provider_entries([trt, cuda, cpu])
+    assert entries[1:] == [cuda, cpu] and entries[0][0] == trt and (tmp_path / "trt").is_dir()
+    assert entries[0][1] == {"trt_engine_cache_enable": "True", "trt_engine_cache_path": str(tmp_path / "trt"),
+                             "trt_timing_cache_enable": "True", "trt_timing_cache_path": str(tmp_path / "trt")}
+    monkeypatch.delenv(TENSORRT_CACHE_ENV)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert provider_entries([trt])[0][1]["trt_engine_cache_path"] == str(tmp_path / "xdg" / "icvp-infer" / "tensorrt")
+    (tmp_path / "file").write_text("")
+    monkeypatch.setenv(TENSORRT_CACHE_ENV, str(tmp_path / "file" / "trt"))
+    with pytest.warns(RuntimeWarning, match="TensorRT builds its engines anew in every process: cannot make"):
+        assert provider_entries([trt, cpu]) == [trt, cpu]
+    assert provider_entries([cpu]) == [cpu]  # no folder asked for without TensorRT

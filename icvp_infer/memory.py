@@ -48,6 +48,14 @@ def with_confidence(rule: MemoryRule, engine: str) -> MemoryRule:
     return MemoryRule(rule.base_mb, rule.mb_per_mpx, rule.mb_per_mpx_disp + extra)
 
 
+#: An fp16 graph on ONNX Runtime CPU holds both widths around the casts to its float32 layers:
+#: the bundled ``small`` model's peak above the loaded model was 1.41x its float32 graph's at
+#: 288x576 and 540x960 (406 / 1266 against 288 / 899 MB; 2-core AMD EPYC, one run each), so the
+#: float32 rule's variable part is scaled by this. OpenVINO computes an fp16 graph in f32
+#: (+3 to +9 %, within its f32 rule); GPUs have no rule.
+FP16_ONNXRUNTIME_FACTOR = 1.45
+
+
 @cache
 def _rules() -> dict[str, dict]:
     return json.loads(RULES_PATH.read_text()) if RULES_PATH.is_file() else {}
@@ -57,16 +65,22 @@ def rule_for(variant: str | None, engine: str, precision: str, bound: str = "upp
     """The measured rule of a preset on an engine; for other configurations (``variant`` None
     or not a preset) the largest of the presets' rules on that engine (an upper bound for
     anything not wider than ``paper`` or ``general``), or with ``bound="lower"`` the smallest
-    (a floor: no preset peaks below it). None where nothing was measured (GPU providers)."""
+    (a floor: no preset peaks below it). None where nothing was measured (GPU providers). An
+    fp16 graph on ONNX Runtime: the float32 rule scaled (``FP16_ONNXRUNTIME_FACTOR``)."""
     key = engine_key(engine, precision)
     rules = {k.split("/")[0]: v for k, v in _rules().items() if k.endswith("/" + key)}
     if not rules:
         return None
     fields = ("base_mb", "mb_per_mpx", "mb_per_mpx_disp")
     if variant in rules:
-        return MemoryRule(*(rules[variant][f] for f in fields))
-    pick = max if bound == "upper" else min
-    return MemoryRule(*(pick(r[f] for r in rules.values()) for f in fields))
+        rule = MemoryRule(*(rules[variant][f] for f in fields))
+    else:
+        pick = max if bound == "upper" else min
+        rule = MemoryRule(*(pick(r[f] for r in rules.values()) for f in fields))
+    if engine == "onnxruntime" and precision == "fp16" and bound == "upper":
+        return MemoryRule(rule.base_mb, rule.mb_per_mpx * FP16_ONNXRUNTIME_FACTOR,
+                          rule.mb_per_mpx_disp * FP16_ONNXRUNTIME_FACTOR)
+    return rule
 
 
 def parse_max_memory(text: str | None) -> float | str | None:

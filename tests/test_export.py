@@ -187,6 +187,17 @@ def test_fp16_export_of_a_windowed_regression_with_confidence(tmp_path):
     assert np.abs(half.disparity - full.disparity).mean() < 0.1
     assert np.abs(half.confidence - full.confidence).mean() < 0.01
 
+    # Its peak in a fresh process: within its memory rule, which is float32's scaled.
+    from icvp_infer.benchmarks.bench import Model, Settings, measure
+    from icvp_infer.memory import FP16_ONNXRUNTIME_FACTOR
+
+    matchers = {graph: StereoMatcher(tmp_path / graph, providers=["cpu"], confidence=True)
+                for graph in ("h.onnx", "f.onnx")}
+    row = measure(Model("h", onnx=tmp_path / "h.onnx"), "ort-cpu", "384x768", Settings(runs=1, warmup=0), tmp_path)
+    estimate, float32 = (matchers[graph].estimate_memory_mb(384, 768) for graph in ("h.onnx", "f.onnx"))
+    assert row.status == "ok" and float32 < estimate < float32 * FP16_ONNXRUNTIME_FACTOR
+    assert row.memory_mb <= estimate, (row.memory_mb, estimate)
+
 
 runner = CliRunner()
 

@@ -181,9 +181,11 @@ def test_fp16_export_of_a_windowed_regression_with_confidence(tmp_path):
     weights = {t.data_type for t in onnx.load(str(tmp_path / "h.onnx")).graph.initializer}
     assert onnx.TensorProto.FLOAT16 in weights  # a half-precision body
     left, right = (sio.read_image(path) for path in (LEFT, RIGHT))
-    half = StereoMatcher(tmp_path / "h.onnx", providers=["cpu"], confidence=True).match(left, right)
+    with pytest.warns(RuntimeWarning, match="h.onnx is a half-precision graph, which is for GPUs: on a CPU"):
+        half_matcher = StereoMatcher(tmp_path / "h.onnx", providers=["cpu"], confidence=True)
     export_onnx(model, tmp_path / "f.onnx", verify=False)  # checked by the other tests
-    full = StereoMatcher(tmp_path / "f.onnx", providers=["cpu"], confidence=True).match(left, right)
+    full_matcher = StereoMatcher(tmp_path / "f.onnx", providers=["cpu"], confidence=True)
+    half, full = (m.match(left, right) for m in (half_matcher, full_matcher))
     assert np.abs(half.disparity - full.disparity).mean() < 0.1
     assert np.abs(half.confidence - full.confidence).mean() < 0.01
 
@@ -191,10 +193,8 @@ def test_fp16_export_of_a_windowed_regression_with_confidence(tmp_path):
     from icvp_infer.benchmarks.bench import Model, Settings, measure
     from icvp_infer.memory import FP16_ONNXRUNTIME_FACTOR
 
-    matchers = {graph: StereoMatcher(tmp_path / graph, providers=["cpu"], confidence=True)
-                for graph in ("h.onnx", "f.onnx")}
     row = measure(Model("h", onnx=tmp_path / "h.onnx"), "ort-cpu", "384x768", Settings(runs=1, warmup=0), tmp_path)
-    estimate, float32 = (matchers[graph].estimate_memory_mb(384, 768) for graph in ("h.onnx", "f.onnx"))
+    estimate, float32 = (m.estimate_memory_mb(384, 768) for m in (half_matcher, full_matcher))
     assert row.status == "ok" and float32 < estimate < float32 * FP16_ONNXRUNTIME_FACTOR
     assert row.memory_mb <= estimate, (row.memory_mb, estimate)
 

@@ -566,9 +566,10 @@ def check_color_video(path: Path, left: str, jobs: list[Job]) -> None:
     check_output_suffix(path, tuple(WRITTEN_VIDEO_CODECS), "colour video")
     check_output_file(path)
     key = path.resolve()
+    inputs = {p for job in jobs for p in (job.pair.left, job.pair.right) if p is not None}  # a video's: once
+    if key in {p.resolve() for p in inputs}:
+        raise UsageError(f"the colour video {path} is an input video: refusing to overwrite it")
     for job in jobs:
-        if key in {p.resolve() for p in (job.pair.left, job.pair.right) if p is not None}:
-            raise UsageError(f"the colour video {path} is an input video: refusing to overwrite it")
         if key in {p.resolve() for p in job.outputs.paths()}:
             raise UsageError(f"{job.pair.label} would write {path}, which is given for the colour video")
     try:

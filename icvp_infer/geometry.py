@@ -23,11 +23,13 @@ class CalibrationError(InputError):
     """A calibration that cannot be read or does not fit the images."""
 
 
-#: KITTI's rectified cameras as (left, right) projection matrices and the size entry, in the
-#: names of the object / odometry sets' files and of the raw set's calib_cam_to_cam.txt (and
-#: KITTI-360's perspective.txt): the colour pair 2, 3 and the grey pair 0, 1.
-KITTI_PAIRS = {"colour": ((("P2", "P3"), ("P_rect_02", "P_rect_03")), "S_rect_02"),
-               "grey": ((("P0", "P1"), ("P_rect_00", "P_rect_01")), "S_rect_00")}
+#: KITTI's stereo pairs by camera number (left, right): colour and grey.
+KITTI_STEREO_CAMERAS = {"colour": (2, 3), "grey": (0, 1)}
+#: Each pair's rectified projection matrices (left, right) in the names of the object / odometry
+#: sets' files and of the raw set's calib_cam_to_cam.txt (and KITTI-360's perspective.txt), and
+#: its size entry.
+KITTI_PAIRS = {kind: (((f"P{a}", f"P{b}"), (f"P_rect_{a:02d}", f"P_rect_{b:02d}")), f"S_rect_{a:02d}")
+               for kind, (a, b) in KITTI_STEREO_CAMERAS.items()}
 
 
 @dataclass(frozen=True)

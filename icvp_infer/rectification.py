@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .geometry import Calibration, CalibrationError, calibration_entries, parse_numbers
+from .geometry import KITTI_STEREO_CAMERAS, Calibration, CalibrationError, calibration_entries, parse_numbers
 from .io import is_grey, rgb_layout
 
 #: Accepted names of each entry: cv2.stereoCalibrate's outputs, its argument names, and the
@@ -48,8 +48,8 @@ MAX_BASELINE_M = 10.0
 #: The cameras of a Kalibr camchain taken as the pair (left, right) unless chosen: cam0, cam1.
 KALIBR_CAMERAS = (0, 1)
 #: The cameras of a KITTI raw calib_cam_to_cam.txt taken as the pair unless chosen: the colour
-#: stereo pair 02, 03, whose P_rect_02/P_rect_03 ``Calibration.from_file`` reads (00, 01: grey).
-KITTI_CAMERAS = (2, 3)
+#: stereo pair 02, 03 (``geometry.KITTI_STEREO_CAMERAS``; 00, 01 are grey).
+KITTI_CAMERAS = KITTI_STEREO_CAMERAS["colour"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -328,6 +328,7 @@ class StereoRig:
                               P=geometry[f"P{camera}"]).reshape(self.height, self.width, 2).astype(np.float32)
             out.append(cv2.remap(img, where[..., 0], where[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
         return out[0], out[1]
+
 
 def _turn_matrices(degrees: int, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """For views of ``size`` (width, height) turned counter-clockwise by ``degrees`` (90 or

@@ -129,7 +129,7 @@ class StereoMatcher:
         cpu = self.engine == "openvino" or self.providers[0] == "CPUExecutionProvider"
         if cpu and self.info.precision == "fp16":
             warnings.warn(f"{self.model_path.name} is a half-precision graph, which is for GPUs: on a CPU it runs no "
-                          "faster than its float32 export (ONNX Runtime: slower, with 1.4x the memory)",
+                          "faster than its float32 export (ONNX Runtime: slower, with more memory)",
                           RuntimeWarning, stacklevel=2)
         self.memory_rule = rule_for(self.info.variant, self.engine, self.precision) if cpu else None
         if self.memory_rule is not None and confidence:

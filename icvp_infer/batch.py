@@ -316,12 +316,15 @@ def plan(left: str, right: str | None, outputs: Outputs, fmt: str | None = None,
     return jobs, problems
 
 
-def make_output_folders(jobs: Iterable[Job]) -> None:
+def make_output_folders(jobs: Iterable[Job], files: Iterable[Path | None] = ()) -> None:
     """Make the folder of every output of ``jobs`` (a batch's, with the SCENE/ subfolders of a
-    glob over scene folders), each checked writable; InputError otherwise. ``plan`` calls it
-    unless told not to, so that a caller can load the model first and leave no folder behind
-    when that fails."""
-    for folder in sorted({path.parent for job in jobs for path in job.outputs.paths()}):
+    glob over scene folders), and of the batch's own ``files`` (a report, a colour video; None:
+    not written), each checked writable; InputError otherwise. ``plan`` calls it unless told
+    not to, so that a caller can load the model first and leave no folder behind when that
+    fails."""
+    folders = {path.parent for job in jobs for path in job.outputs.paths()}
+    folders |= {path.parent for path in files if path is not None}
+    for folder in sorted(folders):
         check_folder(folder, create=True)
 
 
@@ -358,6 +361,19 @@ def check_output_file(path: Path) -> None:
     if path.is_dir():
         raise InputError(f"cannot write {path}: it is a folder")
     check_folder(path.parent, create=False)
+
+
+def check_batch_file(path: Path) -> None:
+    """InputError unless ``path``, a file of a whole batch (its report, its colour video), can
+    be written: not a folder, in a writable folder or in one that can be made, as the batch's
+    output folders can (``make_output_folders(jobs, files=...)`` makes it with them), so that
+    ``-o out --report out/run.json`` needs no ``mkdir out`` first."""
+    if path.is_dir():
+        raise InputError(f"cannot write {path}: it is a folder")
+    if path.parent.is_dir():
+        check_folder(path.parent, create=False)
+    else:
+        check_creatable(path.parent)
 
 
 def is_calibration_glob(calib: str | os.PathLike[str] | None) -> bool:
@@ -559,12 +575,13 @@ def check_color_video(path: Path, left: str, jobs: list[Job]) -> None:
     """UsageError or InputError, before any inference, unless ``path`` can take the colour
     video of the ``jobs`` (``write_color_video``): ``left`` is a batch (a video's frames, or a
     sequence of images in the planned order), and ``path`` is a video file that can be written
-    (extension, encoder, folder) and is no input or other output."""
+    (extension, encoder, folder: one that exists or can be made, see ``check_batch_file``) and
+    is no input or other output."""
     if not is_batch(left):
         raise UsageError(f"a colour video ({path}) is of a batch's pairs (a video's frames, folders or globs of "
                          "images), and one pair is given: give a .png or .jpg for its colour view")
     check_output_suffix(path, tuple(WRITTEN_VIDEO_CODECS), "colour video")
-    check_output_file(path)
+    check_batch_file(path)
     key = path.resolve()
     inputs = {p for job in jobs for p in (job.pair.left, job.pair.right) if p is not None}  # a video's: once
     if key in {p.resolve() for p in inputs}:

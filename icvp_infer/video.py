@@ -134,12 +134,14 @@ def _writer(path: Path, fps: float, width: int, height: int):
 def check_video_writable(path: str | os.PathLike[str]) -> None:
     """ImageError unless a video can be written at ``path`` (its extension one of
     ``WRITTEN_VIDEO_CODECS``, its encoder present, its folder writable), tried on a frame in a
-    temporary file next to it, so that a run learns it before any inference."""
+    temporary file next to it, so that a run learns it before any inference. Where the folder
+    is yet to be made, the trial file goes to its nearest existing parent."""
     path = Path(path)
     if path.suffix.lower() not in WRITTEN_VIDEO_CODECS:
         raise ImageError(f"cannot write video {path}: use {', '.join(WRITTEN_VIDEO_CODECS)}")
+    folder = next(p for p in (path.absolute().parent, *path.absolute().parents) if p.exists())
     try:
-        fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+        fd, name = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=path.suffix)
     except OSError as exc:
         raise ImageError(f"cannot write video {path}: {exc.strerror}") from None
     os.close(fd)

@@ -163,6 +163,17 @@ def test_batch_report_is_json_of_the_outcome(tmp_path, model, reference_pair):
                            "--report is for a batch")):
         r = invoke(*args, "--model", model)
         assert r.exit_code == 2 and message in r.output and not (tmp_path / "o2").exists(), r.output
+    # The report and the colour video may go into folders the run makes, made only once the model has loaded.
+    run = ["-o", tmp_path / "o3", "--report", tmp_path / "o3" / "run.json", "--color", tmp_path / "o3" / "v" / "c.avi"]
+    r = invoke(left_dir, right_dir, *run, "--model", tmp_path / "report.json")
+    assert r.exit_code == 1 and "not a loadable ONNX model" in r.output and not (tmp_path / "o3").exists(), r.output
+    r = invoke(left_dir, right_dir, *run, "--model", model)
+    assert r.exit_code == 1 and "c.avi: 3 frames at 10 fps, 1 of them black" in r.output, r.output
+    assert json.loads((tmp_path / "o3" / "run.json").read_text())["failures"] == report["failures"]
+    assert sorted(p.name for p in (tmp_path / "o3" / "v").iterdir()) == ["c.avi"]  # the encoder's trial: gone
+    (tmp_path / "o4").write_text("a file where the report's folder would be")
+    r = invoke(left_dir, right_dir, "-o", tmp_path / "o5", "--report", tmp_path / "o4" / "run.json", "--model", model)
+    assert r.exit_code == 1 and f"{tmp_path / 'o4'} is a file, not a folder" in r.output, r.output
 
 
 def test_dry_run_prints_the_plan_and_touches_nothing(tmp_path, model, reference_pair):

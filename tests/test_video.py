@@ -132,7 +132,7 @@ def test_frames_read_out_of_order_are_the_frames_read_in_order(tmp_path, views):
     ("not_a_video", "cannot open video", 1),
     ("webm_colour", "unknown colour video format '.webm' for", 2),
     ("colour_video_is_input", "is an input video: refusing to overwrite it", 2),
-    ("colour_video_nowhere", "cannot write into", 1),
+    ("colour_video_under_a_file", "v.avi is a file, not a folder", 1),
 ])
 def test_video_misuse_is_one_line(tmp_path, model, views, case, message, code):
     video, right = write_video(tmp_path / "v.avi", views[0]), write_video(tmp_path / "w.avi", views[1])
@@ -140,7 +140,7 @@ def test_video_misuse_is_one_line(tmp_path, model, views, case, message, code):
             "ray": [video, video, "--engine", "ray"], "shard": [video, video, "--shard", "0/2"],
             "webm_colour": [video, right, "--color", tmp_path / "c.webm"],
             "colour_video_is_input": [video, right, "--color", right],
-            "colour_video_nowhere": [video, right, "--color", tmp_path / "no" / "c.mp4"]}.get(case)
+            "colour_video_under_a_file": [video, right, "--color", tmp_path / "v.avi" / "c.mp4"]}.get(case)
     if case == "not_a_video":
         (tmp_path / "notes.mp4").write_text("not a video")
         args = [tmp_path / "notes.mp4", video]

@@ -11,7 +11,7 @@ from typing import Annotated
 
 import typer
 
-from icvp_infer.batch import check_output_file, parse_size
+from icvp_infer.batch import check_result_file, make_folder_of, parse_size
 from icvp_infer.benchmarks.bench import (
     PAPER_SIZES,
     Settings,
@@ -91,7 +91,7 @@ def main(
         fail(PROG, "--plot needs matplotlib (pip install 'icvp-infer[plot]')")
     try:  # outputs and ground truth first: a failure must not come after the whole benchmark
         for path in outputs.values():
-            check_output_file(path)
+            check_result_file(path)
         if gt is not None and gt.exists() and not gt.is_dir():
             fail(PROG, f"--gt must be a dataset folder, got the file {gt}")
         if gt is not None and not any(sample.gt_path for sample in iter_dataset("folder", gt)):
@@ -116,8 +116,9 @@ def main(
                         (plot_path, lambda p: plot(rows, p))):
         if path is not None:
             try:
+                make_folder_of(path)
                 atomic_write(path, write)
-            except (OSError, ImageError) as exc:
+            except (OSError, ImageError, InputError) as exc:
                 fail(PROG, f"{one_line(exc)} (the table is printed above)")
     failed = [r for r in rows if r.status == "failed"]
     if failed:  # skipped rows (a backend this machine lacks) are not failures

@@ -85,7 +85,7 @@ def main(
     """Print per-pair and mean EPE / bad-n / D1 with runtime per pair."""
     from icvp_infer import ModelError
     from icvp_infer.backends import check_providers
-    from icvp_infer.batch import check_creatable, check_folder, check_output_file
+    from icvp_infer.batch import check_creatable, check_folder, check_result_file, make_folder_of
     from icvp_infer.datasets import iter_dataset
     from icvp_infer.errors import InputError, UsageError
     from icvp_infer.evaluation import SGBMSettings, evaluate, markdown_table, onnx_matcher, sgbm_matcher
@@ -117,7 +117,7 @@ def main(
         if not only_baseline:
             model_path, _ = resolve_model(model)
         if json_path is not None:
-            check_output_file(json_path)
+            check_result_file(json_path)
             if not only_baseline and json_path.resolve() == model_path.resolve():
                 raise UsageError(f"--json {json_path} is the model: refusing to overwrite it")
         if submission is not None:
@@ -175,6 +175,7 @@ def main(
     if json_path:
         try:
             text = json.dumps({n: r.to_dict() for n, r in results.items()}, indent=2)
+            make_folder_of(json_path)
             atomic_write(json_path, lambda tmp: tmp.write_text(text))
         except (OSError, ValueError) as exc:
             fail(PROG, f"{one_line(exc)} (the results are printed above)")

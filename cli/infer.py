@@ -188,9 +188,9 @@ def main(
     from icvp_infer.batch import (
         Outputs,
         PairOptions,
-        check_batch_file,
         check_color_video,
         check_output_suffix,
+        check_result_file,
         done,
         is_calibration_glob,
         make_output_folders,
@@ -276,7 +276,7 @@ def main(
                 raise UsageError("--report is for a batch (folders, globs or a video); one pair's outcome is its exit "
                                  "code")
             check_output_suffix(report_path, (".json",), "report")
-            check_batch_file(report_path)
+            check_result_file(report_path)
         color_video = color if color is not None and color.suffix.lower() in VIDEO_EXTENSIONS else None
         outputs = Outputs(output, mask, None if color_video else color, depth, ply, confidence, rectified,
                           rectified_pair)

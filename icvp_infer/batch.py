@@ -363,17 +363,23 @@ def check_output_file(path: Path) -> None:
     check_folder(path.parent, create=False)
 
 
-def check_batch_file(path: Path) -> None:
-    """InputError unless ``path``, a file of a whole batch (its report, its colour video), can
-    be written: not a folder, in a writable folder or in one that can be made, as the batch's
-    output folders can (``make_output_folders(jobs, files=...)`` makes it with them), so that
-    ``-o out --report out/run.json`` needs no ``mkdir out`` first."""
+def check_result_file(path: Path) -> None:
+    """InputError unless ``path``, a file a run writes once its work is done (a batch's report
+    or colour video, ``icvp-eval``'s and ``icvp-bench``'s results), can be written: not a
+    folder, in a writable folder or in one that can be made (``make_output_folders(jobs,
+    files=...)`` or ``make_folder_of`` makes it), so that ``-o out --report out/run.json``
+    needs no ``mkdir out`` first."""
     if path.is_dir():
         raise InputError(f"cannot write {path}: it is a folder")
     if path.parent.is_dir():
         check_folder(path.parent, create=False)
     else:
         check_creatable(path.parent)
+
+
+def make_folder_of(path: Path) -> None:
+    """Make the folder of the file ``path`` (``check_result_file``); InputError where it cannot be."""
+    check_folder(path.parent, create=True)
 
 
 def is_calibration_glob(calib: str | os.PathLike[str] | None) -> bool:
@@ -575,13 +581,13 @@ def check_color_video(path: Path, left: str, jobs: list[Job]) -> None:
     """UsageError or InputError, before any inference, unless ``path`` can take the colour
     video of the ``jobs`` (``write_color_video``): ``left`` is a batch (a video's frames, or a
     sequence of images in the planned order), and ``path`` is a video file that can be written
-    (extension, encoder, folder: one that exists or can be made, see ``check_batch_file``) and
+    (extension, encoder, folder: one that exists or can be made, see ``check_result_file``) and
     is no input or other output."""
     if not is_batch(left):
         raise UsageError(f"a colour video ({path}) is of a batch's pairs (a video's frames, folders or globs of "
                          "images), and one pair is given: give a .png or .jpg for its colour view")
     check_output_suffix(path, tuple(WRITTEN_VIDEO_CODECS), "colour video")
-    check_batch_file(path)
+    check_result_file(path)
     key = path.resolve()
     inputs = {p for job in jobs for p in (job.pair.left, job.pair.right) if p is not None}  # a video's: once
     if key in {p.resolve() for p in inputs}:

@@ -14,7 +14,7 @@ pytest.importorskip("torch")
 
 
 def test_tiny_bench_json(tmp_path):
-    out = tmp_path / "out.json"
+    out = tmp_path / "results" / "out.json"  # its folder made once the rows are measured
     backends = ["ort-cpu", "openvino-f32", "torch-cpu", "torch-authors", "ort-tensorrt"]
     result = CliRunner().invoke(app, ["--variant", "tiny", *[a for b in backends for a in ("--backend", b)],
                                       "--resolution", "48x96", "--resolution", "144x240", "--runs", "1", "--warmup",
@@ -107,7 +107,7 @@ def test_outputs_and_ground_truth_are_checked_before_measuring(tmp_path):
     (tmp_path / "m.onnx").write_text("a model")
     (tmp_path / "empty").mkdir()
     base = ["--variant", "tiny", "--backend", "default", "--resolution", "48x96", "--runs", "1"]
-    cases = [(["--json", str(tmp_path / "nodir" / "r.json")], "folder does not exist"),
+    cases = [(["--json", str(tmp_path / "file" / "nodir" / "r.json")], "nodir: " + str(tmp_path / "file") + " is a file"),
              (["--csv", str(tmp_path / "file" / "r.csv")], "a file, not a folder"),
              (["--gt", str(tmp_path / "missing")], "dataset root not found"),
              (["--gt", str(tmp_path / "file")], "--gt must be a dataset folder"),

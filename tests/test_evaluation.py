@@ -134,12 +134,12 @@ def test_a_bad_ground_truth_fails_its_pair_and_the_others_go_on(tmp_path):
     sio.write_pfm(tmp_path / "small/disp.pfm", _gt()[:10])
     cv2.imwrite(str(tmp_path / "eightbit/disp.png"), np.full((20, 30), 5, np.uint8))
     r = runner.invoke(app, ["--dataset", "folder", "--root", str(tmp_path), "--baseline", "sgbm", "--only-baseline",
-                            "--json", str(tmp_path / "r.json")])
+                            "--json", str(tmp_path / "results" / "r.json")])  # a folder the run makes
     assert r.exit_code == 1 and "Traceback" not in r.output
     failed = sorted(line.split(": ")[2] for line in r.output.splitlines() if "failed:" in line)
     assert failed == ["eightbit", "eightbit", "small", "small", "truncated", "truncated"]  # raw and hole-filled
     assert "ground truth is 30x10, the images 30x20" in r.output
-    scored = json.loads((tmp_path / "r.json").read_text())["SGBM raw"]["pairs"]
+    scored = json.loads((tmp_path / "results" / "r.json").read_text())["SGBM raw"]["pairs"]
     assert [p["name"] for p in scored] == ["good"]
 
 

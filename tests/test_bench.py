@@ -107,7 +107,7 @@ def test_outputs_and_ground_truth_are_checked_before_measuring(tmp_path):
     (tmp_path / "m.onnx").write_text("a model")
     (tmp_path / "empty").mkdir()
     base = ["--variant", "tiny", "--backend", "default", "--resolution", "48x96", "--runs", "1"]
-    cases = [(["--json", str(tmp_path / "file" / "nodir" / "r.json")], "nodir: " + str(tmp_path / "file") + " is a file"),
+    cases = [(["--json", str(tmp_path / "file" / "nodir" / "r.json")], f"nodir: {tmp_path / 'file'} is a file"),
              (["--csv", str(tmp_path / "file" / "r.csv")], "a file, not a folder"),
              (["--gt", str(tmp_path / "missing")], "dataset root not found"),
              (["--gt", str(tmp_path / "file")], "--gt must be a dataset folder"),

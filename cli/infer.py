@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import enum
 import json
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -26,6 +27,7 @@ from .common import (
     Precision,
     PrecisionOption,
     ProviderOption,
+    Terminated,
     ThreadsOption,
     fail,
     make_app,
@@ -186,6 +188,7 @@ def main(
     from icvp_infer import ModelError, ProviderUnavailableError, StereoMatcher
     from icvp_infer.backends import check_providers
     from icvp_infer.batch import (
+        BatchReport,
         Outputs,
         PairOptions,
         check_color_video,
@@ -364,21 +367,43 @@ def main(
 
     tracked = progress(PROG, "matching", verbose)
     colors = options.colors(matcher.max_disp)  # of the colour video, which the matcher does not outlive on Ray
-    if engine == Engine.ray:
-        kwargs = dict(providers=provider or None, strict_providers=strict_providers, precision=precision.value,
-                      max_memory=budget)  # run_batch_ray adds confidence=True where the jobs need it
-        ray_options = RayOptions(ray_address, workers, threads, kwargs, worker_memory_mb(matcher, jobs, options))
-        del matcher  # checked here; each worker loads its own
-        try:
-            report = run_batch_ray(str(model_path), jobs, options, ray_options, skip_existing=skip_existing,
-                                   problems=problems, progress=tracked)
-        except (InputError, RuntimeError) as exc:
-            fail(PROG, one_line(exc), 2 if isinstance(exc, UsageError) else 1)
-    else:
-        report = run_batch(matcher, jobs, options, skip_existing=skip_existing, problems=problems, progress=tracked)
-    for f in report.failures:
-        typer.echo(f"{PROG}: failed: {f}", err=True)
-    typer.echo(report.summary(output) + (f" ({part})" if part is not None else ""), err=True)
+    report = BatchReport()  # filled in as the batch goes: an interrupted run still tells what it did
+
+    def write_report() -> None:
+        if report_path is not None:
+            text = json.dumps(report.to_dict(), indent=2)
+            try:
+                atomic_write(report_path, lambda tmp: tmp.write_text(text))
+            except (OSError, ValueError) as exc:
+                fail(PROG, f"{one_line(exc)} (the outcome is printed above)")
+
+    def tell() -> None:
+        for f in report.failures:
+            typer.echo(f"{PROG}: failed: {f}", err=True)
+        typer.echo(report.summary(output) + (f" ({part})" if part is not None else ""), err=True)
+
+    try:
+        if engine == Engine.ray:
+            kwargs = dict(providers=provider or None, strict_providers=strict_providers, precision=precision.value,
+                          max_memory=budget)  # run_batch_ray adds confidence=True where the jobs need it
+            ray_options = RayOptions(ray_address, workers, threads, kwargs, worker_memory_mb(matcher, jobs, options))
+            del matcher  # checked here; each worker loads its own
+            try:
+                run_batch_ray(str(model_path), jobs, options, ray_options, skip_existing=skip_existing,
+                              problems=problems, progress=tracked, report=report)
+            except (InputError, RuntimeError) as exc:
+                fail(PROG, one_line(exc), 2 if isinstance(exc, UsageError) else 1)
+        else:
+            run_batch(matcher, jobs, options, skip_existing=skip_existing, problems=problems, progress=tracked,
+                      report=report)
+    except (KeyboardInterrupt, Terminated) as exc:  # the summary and the report of what was done, then the exit
+        report.interrupted(jobs, "terminated" if isinstance(exc, Terminated) else "interrupted")
+        if sys.stderr.isatty():
+            typer.echo("", err=True)  # past the progress bar's line
+        tell()
+        write_report()
+        raise
+    tell()
     video_failed = False
     if color_video is not None:
         fps = color_fps or frame_rate(left, selection)
@@ -392,12 +417,7 @@ def main(
             typer.echo(f"{PROG}: {color_video} exists and no frame was matched anew: left as it is (--skip-existing)"
                        if black is None else f"colour video {color_video}: {len(jobs)} frames at {fps:g} fps"
                        + (f", {black} of them black (not matched)" if black else ""), err=True)
-    if report_path is not None:
-        text = json.dumps(report.to_dict(), indent=2)
-        try:
-            atomic_write(report_path, lambda tmp: tmp.write_text(text))
-        except (OSError, ValueError) as exc:
-            fail(PROG, f"{one_line(exc)} (the outcome is printed above)")
+    write_report()
     if not report.ok or video_failed:
         raise typer.Exit(1)
 

@@ -164,6 +164,15 @@ class BatchReport:
         """Try no further pair: each later one would fail for the same ``reason``."""
         self.stopped = self.stopped or reason
 
+    def interrupted(self, jobs: Iterable[Job], reason: str) -> None:
+        """The batch was stopped from outside (Ctrl-C, a scheduler's SIGTERM) while it filled this
+        report in (``run_batch(report=...)``): each of ``jobs`` not yet written, skipped, failed
+        or not run, the pair it was on included, is not run, and ``reason`` is why."""
+        failed = {f[:i] for f in self.failures for i in range(len(f)) if f.startswith(": ", i)}
+        accounted = set(self.written) | set(self.skipped) | set(self.not_run) | failed
+        self.not_run += [job.pair.label for job in jobs if job.pair.label not in accounted]
+        self.stop(reason)
+
     def to_dict(self) -> dict:
         """The outcome as plain data (``icvp-infer --report``): left image paths by outcome,
         each written one with its matching seconds, failures as "PATH: reason"."""
@@ -553,13 +562,17 @@ def done(job: Job) -> bool:
 
 
 def run_batch(matcher: StereoMatcher, jobs: list[Job], options: PairOptions, *, skip_existing: bool = False,
-              problems: Iterable[str] = (), progress: Callable[[Iterable[Job]], Iterator[Job]] = iter) -> BatchReport:
+              problems: Iterable[str] = (), progress: Callable[[Iterable[Job]], Iterator[Job]] = iter,
+              report: BatchReport | None = None) -> BatchReport:
     """Every job in turn; a pair that fails (unreadable, wrong size, out of memory) is reported
     and the batch goes on. An output filesystem that is full, over quota or read-only stops
     it: the pairs after it are counted as not run. ``progress`` wraps the iteration (a
-    progress bar). ``check_matcher`` runs first."""
+    progress bar). ``check_matcher`` runs first. ``report``: filled in as the batch goes (and
+    returned), so that a caller that is interrupted (KeyboardInterrupt) still has what was
+    done (``BatchReport.interrupted``); None: a new one."""
     check_matcher(matcher, jobs, options)
-    report = BatchReport(failures=list(problems))
+    report = report if report is not None else BatchReport()
+    report.failures += problems
     for job in progress(jobs):
         if skip_existing and done(job):
             report.skipped.append(job.pair.label)

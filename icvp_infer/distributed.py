@@ -170,8 +170,8 @@ class _PairWorker:
 
 def run_batch_ray(model_path: str, jobs: list[Job], options: PairOptions, ray_options: RayOptions, *,
                   skip_existing: bool = False, problems: Iterable[str] = (),
-                  progress: Callable[[Iterable], Iterator] = iter) -> BatchReport:
-    """``batch.run_batch`` on a Ray actor pool; ``report.nodes`` counts the pairs each node ran.
+                  progress: Callable[[Iterable], Iterator] = iter, report: BatchReport | None = None) -> BatchReport:
+    """``batch.run_batch`` on a Ray actor pool (``report`` too); ``report.nodes`` counts the pairs each node ran.
     A pair that fails, or whose worker dies, is reported by name and the others go on.
     UsageError when no node can hold one worker or a job is a video's frame (``video.NOT_SHARED_OUT``);
     RuntimeError when Ray cannot start or join."""
@@ -187,14 +187,15 @@ def run_batch_ray(model_path: str, jobs: list[Job], options: PairOptions, ray_op
             raise RuntimeError(f"cannot {'join Ray at ' + address if address else 'start Ray'}: "
                                f"{one_line(exc)[:200]}") from None
     try:
-        return _run(ray, model_path, jobs, options, ray_options, skip_existing, problems, progress)
+        report = report if report is not None else BatchReport()
+        report.failures += problems
+        return _run(ray, model_path, jobs, options, ray_options, skip_existing, report, progress)
     finally:
         if started:
             ray.shutdown()
 
 
-def _run(ray, model_path, jobs, options, ray_options, skip_existing, problems, progress) -> BatchReport:
-    report = BatchReport(failures=list(problems))
+def _run(ray, model_path, jobs, options, ray_options, skip_existing, report, progress) -> BatchReport:
     todo = []
     for job in jobs:
         if skip_existing and done(job):

@@ -765,7 +765,8 @@ def _sigint_as_in_a_terminal() -> None:
 @pytest.mark.parametrize("sig,code,word", [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")])
 def test_ctrl_c_or_sigterm_says_so_and_leaves_no_temp_file(tmp_path, model, sig, code, word):
     """Ctrl-C, or SIGTERM as a scheduler sends on preemption (its default action would end the
-    process at once, leaving a half-written temporary file)."""
+    process at once, leaving a half-written temporary file). The summary and the report still
+    tell what was done."""
     img = np.random.default_rng(0).integers(0, 255, (240, 480, 3), np.uint8)
     for side in ("L", "R"):
         (tmp_path / side).mkdir()
@@ -773,7 +774,8 @@ def test_ctrl_c_or_sigterm_says_so_and_leaves_no_temp_file(tmp_path, model, sig,
             (tmp_path / side / f"{i:03d}.png").write_bytes(write_rgb(tmp_path / "one.png", img).read_bytes())
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "icvp_infer.cli.infer", str(tmp_path / "L"), str(tmp_path / "R"),
-                             "-o", str(out), "--model", model, "--provider", "cpu", "--color", str(out)],
+                             "-o", str(out), "--model", model, "--provider", "cpu", "--color", str(out),
+                             "--report", str(tmp_path / "run.json")],
                             stderr=subprocess.PIPE, text=True, preexec_fn=_sigint_as_in_a_terminal)
     while not out.is_dir() or len(list(out.iterdir())) < 4:  # a few pairs written, the batch under way
         assert proc.poll() is None
@@ -788,6 +790,11 @@ def test_ctrl_c_or_sigterm_says_so_and_leaves_no_temp_file(tmp_path, model, sig,
     for name in written:
         if name.endswith(".pfm"):
             assert sio.read_pfm(out / name).shape == (240, 480)  # whole files only
+    report = json.loads((tmp_path / "run.json").read_text())
+    done = [Path(w["left"]).stem for w in report["written"]]
+    assert done and set(done) <= {name[:-4] for name in written if name.endswith(".pfm")}
+    assert len(done) + len(report["not_run"]) == 200 and report["stopped"] == word and not report["failures"]
+    assert f"{len(done)} of 200 pairs written to {out}" in err and f"{200 - len(done)} pairs not run" in err
 
 
 def test_eval_checks_its_outputs_before_evaluating(tmp_path):
@@ -800,9 +807,11 @@ def test_eval_checks_its_outputs_before_evaluating(tmp_path):
     write_rgb(scene / "left.png", img)
     write_rgb(scene / "right.png", img)
     sio.write_pfm(scene / "disp.pfm", np.full((48, 96), 3.0, np.float32))
+    (tmp_path / "notes").write_text("")
     r = runner.invoke(eval_app, ["--dataset", "folder", "--root", str(scene), "--baseline", "sgbm",
-                                 "--only-baseline", "--json", str(tmp_path / "nodir" / "x.json")])
-    assert r.exit_code == 1 and "nodir" in r.output and "does not exist" in r.output and "SGBM" not in r.output
+                                 "--only-baseline", "--json", str(tmp_path / "notes" / "x.json")])
+    assert r.exit_code == 1 and f"{tmp_path / 'notes'} is a file, not a folder" in r.output, r.output
+    assert "SGBM" not in r.output
     r = runner.invoke(eval_app, ["--dataset", "folder", "--root", str(scene), "--baseline", "sgbm",
                                  "--only-baseline", "--json", str(scene)])
     assert r.exit_code == 1 and f"cannot write {scene}: it is a folder" in r.output and "SGBM" not in r.output
@@ -896,3 +905,17 @@ def test_an_unforeseen_failure_is_one_line_unless_the_traceback_is_asked_for(mon
     monkeypatch.setenv(TRACEBACK_ENV, "1")
     with pytest.raises(KeyError):
         run_app(app, "icvp-test")
+
+
+def test_an_interrupted_batch_counts_every_pair_it_did_not_finish(tmp_path):
+    from icvp_infer.batch import BatchReport, Job, Outputs
+    from icvp_infer.pairing import Pair
+
+    jobs = [Job(Pair(tmp_path / "v.avi", None, f"{k:06d}", frame=k), Outputs(tmp_path / f"{k}.pfm")) for k in range(5)]
+    labels = [job.pair.label for job in jobs]
+    report = BatchReport(written=[labels[0]], skipped=[labels[1]], failures=[f"{labels[2]}: cannot read frame: x: y",
+                                                                             "w.avi: 3 frames the other lacks"])
+    report.interrupted(jobs, "interrupted")
+    assert report.not_run == labels[3:] and report.stopped == "interrupted" and not report.ok
+    assert report.summary(tmp_path).endswith("stopped (interrupted), 2 pairs not run: rerun with --skip-existing to "
+                                             "resume")

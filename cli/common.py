@@ -21,19 +21,24 @@ from icvp_infer.errors import one_line
 Precision = enum.Enum("Precision", {p: p for p in PRECISIONS}, type=str)
 
 #: The engine options icvp-infer and icvp-eval share, declared once.
+#: The --help panel of the options that choose and tune the inference engine.
+ENGINE_HELP_PANEL = "Engine and memory"
 ProviderOption = Annotated[list[str] | None, typer.Option(
     "--provider", metavar="NAME", help="Provider in order of preference: openvino, cuda, tensorrt, cpu (ONNX Runtime "
                                        "CPU); repeatable. Default: CUDA if available, else OpenVINO, else ONNX Runtime "
-                                       "CPU.")]
+                                       "CPU.", rich_help_panel=ENGINE_HELP_PANEL)]
 PrecisionOption = Annotated[Precision, typer.Option(
-    "--precision", help="OpenVINO precision: auto (bf16 where the CPU has native bf16, else f32), f32 or bf16.")]
+    "--precision", help="OpenVINO precision: auto (bf16 where the CPU has native bf16, else f32), f32 or bf16.",
+    rich_help_panel=ENGINE_HELP_PANEL)]
 ThreadsOption = Annotated[int | None, typer.Option("--threads", min=1, metavar="N",
-                                                   help="CPU threads (default: one per core).")]
+                                                   help="CPU threads (default: one per core).",
+                                                   rich_help_panel=ENGINE_HELP_PANEL)]
 #: --max-memory, parsed by ``max_memory_option``.
 MaxMemoryOption = Annotated[str | None, typer.Option(
     "--max-memory", metavar="auto|MB",
     help="Default: a pair whose estimated peak memory does not fit the available memory fails with the scale to use. "
-         "auto: downscale such pairs to fit (with a warning); N or NGB: the same within N MB.")]
+         "auto: downscale such pairs to fit (with a warning); N or NGB: the same within N MB.",
+    rich_help_panel=ENGINE_HELP_PANEL)]
 
 
 def max_memory_option(text: str | None) -> float | str | None:

@@ -23,6 +23,7 @@ if TYPE_CHECKING:
     from icvp_infer.rectification import StereoRig
 
 from .common import (
+    ENGINE_HELP_PANEL,
     MaxMemoryOption,
     Precision,
     PrecisionOption,
@@ -41,6 +42,14 @@ from .common import (
 )
 
 PROG = "icvp-infer"
+#: The panels of --help, by what their options are for.
+INPUTS_PANEL = "Inputs and outputs"
+MATCHING_PANEL = "Matching"
+VIEWS_PANEL = "Confidence, mask and colour views"
+DEPTH_PANEL = "Depth and point clouds (with a calibration)"
+RECTIFY_PANEL = "Unrectified cameras"
+ENGINE_PANEL = ENGINE_HELP_PANEL
+CLUSTER_PANEL = "Batches on a cluster"
 app = make_app(__doc__)
 
 
@@ -59,65 +68,85 @@ def main(
                              "pair per frame); with --side-by-side, images or a video that hold both views.")],
     output: Annotated[Path, typer.Option("-o", "--output",
                                          help="Disparity file (.pfm, .png 16-bit KITTI, .npy), or a folder "
-                                              "(files named after the left images, or by frame number for a video).")],
+                                              "(files named after the left images, or by frame number for a video).",
+        rich_help_panel=INPUTS_PANEL)],
     right: Annotated[str | None, typer.Argument(
         metavar="RIGHT", help="Right image, folder, glob or video matching LEFT (none with --side-by-side).")]
     = None,
     side_by_side: Annotated[bool, typer.Option(
         "--side-by-side", help="Each LEFT image holds both views side by side at full resolution (left view in "
-                               "the left half), as stereo cameras such as ZED deliver them; no RIGHT.")] = False,
+                               "the left half), as stereo cameras such as ZED deliver them; no RIGHT.",
+        rich_help_panel=INPUTS_PANEL)] = False,
     model: Annotated[Path | None, typer.Option(
         help="ICVP .onnx graph. Default: $ICVP_MODEL, else the bundled default model (trained on synthetic "
-             "scenes; demonstration grade).")] = None,
+             "scenes; demonstration grade).",
+        rich_help_panel=MATCHING_PANEL)] = None,
     provider: ProviderOption = None,
     precision: PrecisionOption = Precision.auto,
     strict_providers: Annotated[bool, typer.Option(
-        "--strict-providers", help="Fail instead of falling back when a provider is missing.")]
+        "--strict-providers", help="Fail instead of falling back when a provider is missing.",
+        rich_help_panel=ENGINE_PANEL)]
     = False,
     threads: ThreadsOption = None,
     scale: Annotated[float | None, typer.Option(
         parser=number(*SCALE_RANGE), metavar="FLOAT",
         help=f"Resize the pair by this factor ({SCALE_RANGE[0]:g} to {SCALE_RANGE[1]:g}) before matching (for "
-             "disparities beyond the model's max); output comes back at input size, values rescaled.")] = None,
-    size: Annotated[str | None, typer.Option(metavar="HxW", help="Resize the pair to HxW before matching.")] = None,
+             "disparities beyond the model's max); output comes back at input size, values rescaled.",
+        rich_help_panel=MATCHING_PANEL)] = None,
+    size: Annotated[str | None, typer.Option(metavar="HxW", help="Resize the pair to HxW before matching.",
+        rich_help_panel=MATCHING_PANEL)] = None,
     lr_check: Annotated[float | None, typer.Option(
         parser=number(0.0), metavar="PX",
-        help="Left-right consistency threshold in px; inconsistent pixels become invalid (inf in PFM/NPY, 0 in PNG).")]
+        help="Left-right consistency threshold in px; inconsistent pixels become invalid (inf in PFM/NPY, 0 in PNG).",
+        rich_help_panel=MATCHING_PANEL)]
     = None,
     min_confidence: Annotated[float | None, typer.Option(
         parser=number(0.0, 1.0), metavar="C",
         help="Pixels whose confidence (0..1) is below C become invalid, like --lr-check's; about as selective as "
-             "--lr-check 1 at no extra time.")] = None,
+             "--lr-check 1 at no extra time.",
+        rich_help_panel=MATCHING_PANEL)] = None,
     confidence: Annotated[Path | None, typer.Option(
         help="Write the confidence, 0..1 (.pfm/.npy float, .png 16-bit of confidence x 65535; a folder for a "
-             "batch).")] = None,
-    mask: Annotated[Path | None, typer.Option(help="Write the validity mask (.png; a folder for a batch).")]
+             "batch).",
+        rich_help_panel=VIEWS_PANEL)] = None,
+    mask: Annotated[Path | None, typer.Option(help="Write the validity mask (.png; a folder for a batch).",
+        rich_help_panel=VIEWS_PANEL)]
     = None,
     color: Annotated[Path | None, typer.Option(
         help="Write a colourised view (.png/.jpg; a folder for a batch; or, for a batch, one video of them all in "
-             "order: .mp4, .mov, .m4v, .avi or .mkv).")] = None,
+             "order: .mp4, .mov, .m4v, .avi or .mkv).",
+        rich_help_panel=VIEWS_PANEL)] = None,
     color_range: Annotated[str | None, typer.Option(
-        metavar="MIN:MAX", help="Colour range MIN:MAX in px (default 0:max disparity of the model).")] = None,
+        metavar="MIN:MAX", help="Colour range MIN:MAX in px (default 0:max disparity of the model).",
+        rich_help_panel=VIEWS_PANEL)] = None,
     color_fps: Annotated[float | None, typer.Option(
         parser=number(0.0, above=True), metavar="FPS",
         help="Frame rate of a --color video (default: the input video's over --frames' step; 10 for "
-             "images).")] = None,
+             "images).",
+        rich_help_panel=VIEWS_PANEL)] = None,
     fmt: Annotated[str | None, typer.Option("--format", metavar="pfm|png|npy",
-        help="Disparity format of the files in an output folder: pfm (default), png or npy.")] = None,
+        help="Disparity format of the files in an output folder: pfm (default), png or npy.",
+        rich_help_panel=INPUTS_PANEL)] = None,
     max_memory: MaxMemoryOption = None,
     calib: Annotated[Path | None, typer.Option(
         help="Calibration for --depth / --ply: a Middlebury calib.txt or a KITTI calibration (P2/P3; P0/P1 for "
              "grey images); for LEFT/RIGHT globs, a glob with the same wildcards gives each pair its own (e.g. "
-             "'mb/*/calib.txt').")] = None,
-    focal: Annotated[float | None, typer.Option(metavar="PX", help="Plain calibration: focal length (px).")] = None,
-    baseline: Annotated[float | None, typer.Option(metavar="M", help="Plain calibration: baseline (m).")] = None,
+             "'mb/*/calib.txt').",
+        rich_help_panel=DEPTH_PANEL)] = None,
+    focal: Annotated[float | None, typer.Option(metavar="PX", help="Plain calibration: focal length (px).",
+        rich_help_panel=DEPTH_PANEL)] = None,
+    baseline: Annotated[float | None, typer.Option(metavar="M", help="Plain calibration: baseline (m).",
+        rich_help_panel=DEPTH_PANEL)] = None,
     doffs: Annotated[float | None, typer.Option(metavar="PX",
-        help="Plain calibration: disparity offset (px, default 0).")] = None,
+        help="Plain calibration: disparity offset (px, default 0).",
+        rich_help_panel=DEPTH_PANEL)] = None,
     cx: Annotated[float | None, typer.Option(metavar="PX",
-        help="Plain calibration: principal point x (px, default centre).")]
+        help="Plain calibration: principal point x (px, default centre).",
+        rich_help_panel=DEPTH_PANEL)]
     = None,
     cy: Annotated[float | None, typer.Option(metavar="PX",
-        help="Plain calibration: principal point y (px, default centre).")]
+        help="Plain calibration: principal point y (px, default centre).",
+        rich_help_panel=DEPTH_PANEL)]
     = None,
     rectify: Annotated[list[Path] | None, typer.Option(
         metavar="FILE",
@@ -126,61 +155,79 @@ def main(
              "intrinsics.yml and extrinsics.yml, or for ROS camera_info files, left first; or a Kalibr camchain, "
              "cam0 left and cam1 right; or a KITTI raw calib_cam_to_cam.txt, cameras 02 and 03). Every output is "
              "then of the rectified left view (a vertical rig's turned by 90 degrees), and --depth/--ply use its "
-             "calibration.")] = None,
+             "calibration.",
+        rich_help_panel=RECTIFY_PANEL)] = None,
     rectify_unit: Annotated[str | None, typer.Option(
         metavar="m|cm|mm", help="Unit of an OpenCV --rectify file's T (default m; ROS, Kalibr and KITTI files are "
-                                "in metres).")] = None,
+                                "in metres).",
+        rich_help_panel=RECTIFY_PANEL)] = None,
     rectify_cameras: Annotated[str | None, typer.Option(
         metavar="L,R", help="The cameras of a Kalibr camchain or KITTI calib_cam_to_cam.txt to pair, by number, left "
                             "first (default 0,1 for Kalibr; 2,3 for KITTI, its colour pair; 0,1 is KITTI's grey); "
-                            "2,1 for an OpenCV file whose camera 2 is the left.")] = None,
+                            "2,1 for an OpenCV file whose camera 2 is the left.",
+        rich_help_panel=RECTIFY_PANEL)] = None,
     rectify_alpha: Annotated[float | None, typer.Option(
         parser=number(0.0, 1.0), metavar="A",
         help="How much of the cameras' view --rectify keeps, 0 to 1: 0 (default) only pixels both saw, no black "
-             "borders; 1 every pixel, with black borders that are invalid in every output.")] = None,
+             "borders; 1 every pixel, with black borders that are invalid in every output.",
+        rich_help_panel=RECTIFY_PANEL)] = None,
     rectified: Annotated[Path | None, typer.Option(
         help="Write the rectified left view, which every output is of (.png/.tif 8 or 16-bit as the input, .jpg; "
-             "a folder for a batch).")] = None,
+             "a folder for a batch).",
+        rich_help_panel=RECTIFY_PANEL)] = None,
     rectified_pair: Annotated[Path | None, typer.Option(
         help="Write both rectified views side by side with a green line every 32 rows, to check the calibration: "
-             "where it is right, each point lies on one row in both (.png/.tif/.jpg; a folder for a batch).")]
+             "where it is right, each point lies on one row in both (.png/.tif/.jpg; a folder for a batch).",
+        rich_help_panel=RECTIFY_PANEL)]
     = None,
     depth: Annotated[Path | None, typer.Option(
-        help="Write depth: .pfm/.npy metres, .png uint16 millimetres (0 = invalid); a folder for a batch.")]
+        help="Write depth: .pfm/.npy metres, .png uint16 millimetres (0 = invalid); a folder for a batch.",
+        rich_help_panel=DEPTH_PANEL)]
     = None,
     ply: Annotated[Path | None, typer.Option(
         help="Write a coloured point cloud (.ply, binary, metres, left camera frame; see --ply-frame); a folder for "
-             "a batch.")]
+             "a batch.",
+        rich_help_panel=DEPTH_PANEL)]
     = None,
     ply_frame: Annotated[PointsFrame | None, typer.Option(
         help="With --rectify, the frame of --ply's points: rectified (default; the rectified left view's, as ROS "
-             "gives them) or camera (the first camera's own, to fuse with extrinsics calibrated to it).")] = None,
+             "gives them) or camera (the first camera's own, to fuse with extrinsics calibrated to it).",
+        rich_help_panel=DEPTH_PANEL)] = None,
     max_depth: Annotated[float | None, typer.Option(
-        parser=number(0.0, above=True), metavar="M", help="Depth and points beyond this (m) are invalid.")] = None,
+        parser=number(0.0, above=True), metavar="M", help="Depth and points beyond this (m) are invalid.",
+        rich_help_panel=DEPTH_PANEL)] = None,
     skip_existing: Annotated[bool, typer.Option(
-        "--skip-existing", help="Leave pairs whose outputs all exist (resumes a batch).")]
+        "--skip-existing", help="Leave pairs whose outputs all exist (resumes a batch).",
+        rich_help_panel=INPUTS_PANEL)]
     = False,
     dry_run: Annotated[bool, typer.Option(
         "--dry-run", help="Print each pair and its outputs (and the pairing problems) without loading the model "
-                          "or making any folder.")] = False,
+                          "or making any folder.",
+        rich_help_panel=INPUTS_PANEL)] = False,
     report_path: Annotated[Path | None, typer.Option(
         "--report", help="Write a batch's outcome as JSON (.json): pairs written, already there, failed with "
-                         "the reason, not run; seconds per pair.")] = None,
+                         "the reason, not run; seconds per pair.",
+        rich_help_panel=INPUTS_PANEL)] = None,
     frames: Annotated[str | None, typer.Option(
         metavar="START:STOP[:STEP]", help="The frames of a video to match, by number from 0, STOP not included, as "
-                                          "a Python slice: 0:300, ::10 (every 10th), 1200:.")] = None,
+                                          "a Python slice: 0:300, ::10 (every 10th), 1200:.",
+        rich_help_panel=INPUTS_PANEL)] = None,
     shard: Annotated[str | None, typer.Option(
         metavar="K/N", help="Run part K (from 0) of N of a batch, for N independent jobs (a Slurm array: "
-                            "--shard $SLURM_ARRAY_TASK_ID/N); every pair goes to exactly one part.")] = None,
+                            "--shard $SLURM_ARRAY_TASK_ID/N); every pair goes to exactly one part.",
+        rich_help_panel=CLUSTER_PANEL)] = None,
     engine: Annotated[Engine, typer.Option(help="Batch engine: local (this process) or ray (an actor pool on a "
                                                 "local or existing Ray cluster; pip install \"icvp-infer[ray]\")."
-                                           )] = Engine.local,
+                                           ,
+        rich_help_panel=CLUSTER_PANEL)] = Engine.local,
     workers: Annotated[int | None, typer.Option(min=1, metavar="N",
-        help="Ray workers (default: one per GPU, else cores / 4).")]
+        help="Ray workers (default: one per GPU, else cores / 4).",
+        rich_help_panel=CLUSTER_PANEL)]
     = None,
     ray_address: Annotated[str | None, typer.Option(metavar="HOST:PORT",
         help="Ray cluster to join (default: $RAY_ADDRESS, else a local "
-                                                         "Ray for this run).")] = None,
+                                                         "Ray for this run).",
+        rich_help_panel=CLUSTER_PANEL)] = None,
     verbose: Annotated[bool, typer.Option("-v", "--verbose", help="Print model, provider and timings.")] = False,
     version: Annotated[bool, version_option(PROG)] = False,
 ) -> None:

@@ -346,7 +346,21 @@ def test_errors(tmp_path, model, reference_pair, case, message, code):
 def test_console_script_help_and_error(tmp_path):
     exe = shutil.which("icvp-infer")
     cmd = [exe] if exe else [sys.executable, "-m", "icvp_infer.cli.infer"]
-    assert subprocess.run(cmd + ["--help"], capture_output=True, text=True).returncode == 0
+    helped = subprocess.run(cmd + ["--help"], capture_output=True, text=True)
+    assert helped.returncode == 0, helped.stderr
+    panels = {}  # the options of each panel of --help, grouped by what they are for
+    for line in helped.stdout.splitlines():
+        if line.startswith("╭─ "):
+            panel = panels.setdefault(line[3:].split(" ─")[0], [])
+        elif re.match(r"│ {1,4}(\* +)?--[a-z]", line):  # an option's row, not a description's wrapped line
+            panel.append(line.split()[2] if line.split()[1] == "*" else line.split()[1])
+    assert list(panels)[2:] == ["Inputs and outputs", "Matching", "Engine and memory",
+                                "Confidence, mask and colour views", "Depth and point clouds (with a calibration)",
+                                "Unrectified cameras", "Batches on a cluster"], list(panels)
+    assert panels["Options"] == ["--verbose", "--version", "--help"], panels["Options"]
+    assert {"--depth", "--ply", "--calib", "--focal"} <= set(panels["Depth and point clouds (with a calibration)"])
+    assert {"--provider", "--threads", "--max-memory"} <= set(panels["Engine and memory"])
+    assert panels["Inputs and outputs"][0] == "--output" and "--rectify" in panels["Unrectified cameras"]
     proc = subprocess.run(cmd + [str(tmp_path / "l.png"), str(tmp_path / "r.png"), "-o", str(tmp_path / "d.pfm"),
                                  "--model", str(tmp_path / "m.onnx")], capture_output=True, text=True)
     assert proc.returncode == 1

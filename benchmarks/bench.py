@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from icvp_infer.backends import OPENVINO_CACHE_ENV
 from icvp_infer.batch import parse_size
 from icvp_infer.config import PAD_MULTIPLE, PRESETS, get_preset
 from icvp_infer.errors import one_line
@@ -234,7 +235,8 @@ def measure(model: Model, backend: str, resolution: str, settings: Settings, cac
     except Exception as exc:
         row.status, row.reason = "failed", f"export: {type(exc).__name__}: {one_line(exc)}"
         return row
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    # A cold start: the first run compiles, whatever OpenVINO's model cache holds from earlier runs.
+    proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, OPENVINO_CACHE_ENV: "off"})
     try:
         out = json.loads(proc.stdout.strip().splitlines()[-1])
     except (IndexError, json.JSONDecodeError):

@@ -49,6 +49,14 @@ OPENVINO_CACHED_SHAPES = 1
 #: so that a process after the first starts in seconds instead of rebuilding for minutes: this
 #: variable's folder, else ~/.cache/icvp-infer/tensorrt ($XDG_CACHE_HOME where set).
 TENSORRT_CACHE_ENV = "ICVP_TENSORRT_CACHE"
+#: Where OpenVINO keeps the models it compiles for each input shape (its model cache, keyed by
+#: graph, shape, precision, threads and OpenVINO version), so that a later process loads one
+#: instead of compiling it: the bundled model at 576x960 on a 2-core AMD EPYC, 1.5 -> 0.6 s.
+#: This variable's folder, else ~/.cache/icvp-infer/openvino; ``off``: no cache.
+OPENVINO_CACHE_ENV = "ICVP_OPENVINO_CACHE"
+#: The OpenVINO cache is pruned to this many MB, the oldest compiled models first (each is
+#: about the size of its graph: 11 MB for the bundled model).
+OPENVINO_CACHE_MB = 1024
 
 
 def openvino_installed() -> bool:
@@ -151,11 +159,55 @@ def cpu_has_native_bf16() -> bool:
     return "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
 
 
-def tensorrt_cache() -> Path:
+def cache_folder(env: str, name: str) -> Path | None:
+    """A cache's folder: ``$env``, else ``~/.cache/icvp-infer/NAME`` (``$XDG_CACHE_HOME`` where
+    set); None where ``$env`` is ``off``."""
+    value = os.environ.get(env, "")
+    if value.strip().lower() == "off":
+        return None
+    if value:
+        return Path(value)
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "icvp-infer" / name
+
+
+def tensorrt_cache() -> Path | None:
     """The folder of TensorRT's engine and timing caches (``TENSORRT_CACHE_ENV``)."""
-    if os.environ.get(TENSORRT_CACHE_ENV):
-        return Path(os.environ[TENSORRT_CACHE_ENV])
-    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "icvp-infer" / "tensorrt"
+    return cache_folder(TENSORRT_CACHE_ENV, "tensorrt")
+
+
+def made_cache(folder: Path | None, what: str, env: str) -> Path | None:
+    """``folder``, made if missing; None, with a warning naming ``what`` goes without it, where
+    it cannot be made (or is None: switched off)."""
+    if folder is None:
+        return None
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        warnings.warn(f"{what}: cannot make the cache folder {folder} ({exc.strerror}; set {env})", RuntimeWarning,
+                      stacklevel=3)
+        return None
+    return folder
+
+
+def prune_cache(folder: Path, limit_mb: float, pattern: str = "*.blob") -> None:
+    """Remove the oldest files of ``folder`` matching ``pattern`` until they take at most
+    ``limit_mb`` MB; files that vanish or cannot be removed (another process) are passed over."""
+    files = []
+    for path in folder.glob(pattern):
+        try:
+            info = path.stat()
+        except OSError:
+            continue
+        files.append((info.st_mtime, info.st_size, path))
+    total = sum(size for _, size, _ in files)
+    for _, size, path in sorted(files):
+        if total <= limit_mb * 2**20:
+            break
+        try:
+            path.unlink()
+        except OSError:
+            continue
+        total -= size
 
 
 def provider_entries(providers: Sequence[str]) -> list[str | tuple[str, dict[str, str]]]:
@@ -167,12 +219,8 @@ def provider_entries(providers: Sequence[str]) -> list[str | tuple[str, dict[str
         if name != ORT_PROVIDERS["tensorrt"]:
             entries.append(name)
             continue
-        folder = tensorrt_cache()
-        try:
-            folder.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            warnings.warn(f"TensorRT builds its engines anew in every process: cannot make its cache {folder} "
-                          f"({exc.strerror}; set {TENSORRT_CACHE_ENV})", RuntimeWarning, stacklevel=2)
+        folder = made_cache(tensorrt_cache(), "TensorRT builds its engines anew in every process", TENSORRT_CACHE_ENV)
+        if folder is None:
             entries.append(name)
             continue
         entries.append((name, {"trt_engine_cache_enable": "True", "trt_engine_cache_path": str(folder),
@@ -246,6 +294,10 @@ class OpenVinoEngine:
         if threads:
             self.config["INFERENCE_NUM_THREADS"] = int(threads)
         self.providers = ["OpenVINO CPU"]
+        self.cache = made_cache(cache_folder(OPENVINO_CACHE_ENV, "openvino"),
+                                "OpenVINO compiles the graph anew in every process", OPENVINO_CACHE_ENV)
+        if self.cache is not None:
+            self.config["CACHE_DIR"] = str(self.cache)
         self._compiled: dict[tuple[int, ...], object] = {}
         self._lock = threading.Lock()  # an infer request runs one inference at a time
 
@@ -257,7 +309,16 @@ class OpenVinoEngine:
             self._compiled.pop(next(iter(self._compiled)))
         with _openvino_errors():
             self.model.reshape({"left": list(shape), "right": list(shape)})
-            compiled = self.core.compile_model(self.model, "CPU", self.config)
+            try:
+                compiled = self.core.compile_model(self.model, "CPU", self.config)
+            except RuntimeError:  # the cache's fault (a full disk)? Otherwise the same error again
+                if self.cache is None:
+                    raise
+                self.cache = None
+                del self.config["CACHE_DIR"]
+                compiled = self.core.compile_model(self.model, "CPU", self.config)
+        if self.cache is not None:
+            prune_cache(self.cache, OPENVINO_CACHE_MB)
         self.precision = compiled.get_property("INFERENCE_PRECISION_HINT").get_type_name()  # what runs
         self._compiled[shape] = compiled.create_infer_request()
         return self._compiled[shape]

@@ -7,6 +7,29 @@ import numpy as np
 import pytest
 
 FIXTURES = Path(__file__).parent / "fixtures"
+_CACHES: list[Path] = []
+
+
+def pytest_configure(config) -> None:
+    """The engines' caches (OpenVINO's compiled models, TensorRT's engines) in one folder per
+    run, for the subprocesses too: the suite neither reads what an earlier run left in the
+    user's ~/.cache nor leaves anything there."""
+    import os
+    import tempfile
+
+    from icvp_infer.backends import OPENVINO_CACHE_ENV, TENSORRT_CACHE_ENV
+
+    folder = Path(tempfile.mkdtemp(prefix="icvp-test-caches-"))
+    _CACHES.append(folder)
+    os.environ[OPENVINO_CACHE_ENV] = str(folder / "openvino")
+    os.environ[TENSORRT_CACHE_ENV] = str(folder / "tensorrt")
+
+
+def pytest_unconfigure(config) -> None:
+    import shutil
+
+    for folder in _CACHES:
+        shutil.rmtree(folder, ignore_errors=True)
 MANIFEST = json.loads((FIXTURES / "manifest.json").read_text())
 REFERENCE_MAX_DISP = MANIFEST["max_disp"]
 

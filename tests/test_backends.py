@@ -3,6 +3,7 @@ OpenVINO engine's agreement with ONNX Runtime and its per-shape compilation."""
 
 from __future__ import annotations
 
+import os
 import warnings
 
 import numpy as np
@@ -176,3 +177,45 @@ def test_tensorrt_keeps_its_engines_in_a_cache(tmp_path, monkeypatch):
     with pytest.warns(RuntimeWarning, match="TensorRT builds its engines anew in every process: cannot make"):
         assert provider_entries([trt, cpu]) == [trt, cpu]
     assert provider_entries([cpu]) == [cpu]  # no folder asked for without TensorRT
+
+
+def test_openvino_keeps_compiled_models_in_a_cache(reference_onnx, reference_pair, tmp_path, monkeypatch):
+    """A later process (here a fresh matcher) loads what OpenVINO compiled for a shape from
+    $ICVP_OPENVINO_CACHE instead of compiling it again, with the same output; ``off`` keeps
+    none; a folder that cannot be made leaves OpenVINO without one, with a warning."""
+    from icvp_infer.backends import OPENVINO_CACHE_ENV
+
+    left, right = reference_pair
+    monkeypatch.setenv(OPENVINO_CACHE_ENV, str(tmp_path / "ov"))
+
+    def disparity(crop=np.s_[:, :]) -> np.ndarray:
+        return StereoMatcher(reference_onnx["paper"], providers=["openvino"], precision="f32").predict(left[crop],
+                                                                                                        right[crop])
+
+    first = disparity()
+    blobs = {p: p.stat().st_mtime_ns for p in (tmp_path / "ov").glob("*.blob")}
+    assert len(blobs) == 1
+    assert np.array_equal(disparity(), first)
+    assert {p: p.stat().st_mtime_ns for p in (tmp_path / "ov").glob("*.blob")} == blobs  # loaded, not compiled anew
+    disparity(np.s_[:48])
+    assert len(list((tmp_path / "ov").glob("*.blob"))) == 2  # one per input shape
+    monkeypatch.setenv(OPENVINO_CACHE_ENV, "off")
+    matcher = StereoMatcher(reference_onnx["paper"], providers=["openvino"], precision="f32")
+    assert matcher._engine.cache is None and np.array_equal(matcher.predict(left, right), first)
+    (tmp_path / "file").write_text("")
+    monkeypatch.setenv(OPENVINO_CACHE_ENV, str(tmp_path / "file" / "ov"))
+    with pytest.warns(RuntimeWarning, match="OpenVINO compiles the graph anew in every process: cannot make the cache"):
+        assert np.array_equal(disparity(), first)
+
+
+def test_a_cache_is_pruned_oldest_first(tmp_path):
+    from icvp_infer.backends import prune_cache
+
+    for k in range(4):
+        (tmp_path / f"{k}.blob").write_bytes(bytes(2**20))
+        os.utime(tmp_path / f"{k}.blob", (1000 + 100 * k, 1000 + 100 * k))
+    (tmp_path / "notes.txt").write_bytes(bytes(2**22))  # not the cache's
+    prune_cache(tmp_path, 2.5)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["2.blob", "3.blob", "notes.txt"]
+    prune_cache(tmp_path, 2.5)
+    assert len(list(tmp_path.glob("*.blob"))) == 2

@@ -7,7 +7,9 @@ returns (B, 1, H, W) disparity in px.
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
+import json
 import os
 import threading
 import warnings
@@ -20,7 +22,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .errors import ModelError, ProviderUnavailableError, UsageError, one_line
+from .errors import ImageError, ModelError, ProviderUnavailableError, UsageError, one_line
+from .io import atomic_write, sha256_file
+from .limits import release_freed_memory
 
 if TYPE_CHECKING:
     import onnxruntime
@@ -49,10 +53,12 @@ OPENVINO_CACHED_SHAPES = 1
 #: so that a process after the first starts in seconds instead of rebuilding for minutes: this
 #: variable's folder, else ~/.cache/icvp-infer/tensorrt ($XDG_CACHE_HOME where set).
 TENSORRT_CACHE_ENV = "ICVP_TENSORRT_CACHE"
-#: Where OpenVINO keeps the models it compiles for each input shape (its model cache, keyed by
-#: graph, shape, precision, threads and OpenVINO version), so that a later process loads one
-#: instead of compiling it: the bundled model at 576x960 on a 2-core AMD EPYC, 1.5 -> 0.6 s.
-#: This variable's folder, else ~/.cache/icvp-infer/openvino; ``off``: no cache.
+#: Where the OpenVINO engine keeps the models it compiles, one file per graph, input shape,
+#: settings, OpenVINO version and CPU (``OpenVinoEngine.cache_key``), so that a later process
+#: loads one instead of compiling it: the bundled model at 576x960 on a 2-core AMD EPYC, 1.5 ->
+#: 0.6 s. Each file is written atomically, so processes sharing the folder (Ray workers, a job
+#: array) never read a half-written one. This variable's folder, else
+#: ~/.cache/icvp-infer/openvino ($XDG_CACHE_HOME where set); ``off``: no cache.
 OPENVINO_CACHE_ENV = "ICVP_OPENVINO_CACHE"
 #: The OpenVINO cache is pruned to this many MB, the oldest compiled models first (each is
 #: about the size of its graph: 11 MB for the bundled model).
@@ -152,6 +158,17 @@ def openvino_precision(precision: str) -> str:
 
 
 @cache
+def cpu_flags() -> list[str]:
+    """The CPU's instruction-set flags (Linux ``/proc/cpuinfo``; empty elsewhere)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            line = next((line for line in f if line.startswith(("flags", "Features"))), "")
+    except OSError:
+        return []
+    return sorted(line.split(":", 1)[1].split()) if ":" in line else []
+
+
+@cache
 def cpu_has_native_bf16() -> bool:
     """True where OpenVINO's CPU plugin computes bf16 in hardware (AVX512-BF16 or AMX)."""
     import openvino as ov
@@ -191,9 +208,12 @@ def made_cache(folder: Path | None, what: str, env: str) -> Path | None:
 
 def prune_cache(folder: Path, limit_mb: float, pattern: str = "*.blob") -> None:
     """Remove the oldest files of ``folder`` matching ``pattern`` until they take at most
-    ``limit_mb`` MB; files that vanish or cannot be removed (another process) are passed over."""
+    ``limit_mb`` MB; files that vanish or cannot be removed (another process) are passed over,
+    and so are hidden ones (being written, ``io.atomic_write``)."""
     files = []
     for path in folder.glob(pattern):
+        if path.name.startswith("."):
+            continue
         try:
             info = path.stat()
         except OSError:
@@ -294,10 +314,10 @@ class OpenVinoEngine:
         if threads:
             self.config["INFERENCE_NUM_THREADS"] = int(threads)
         self.providers = ["OpenVINO CPU"]
+        self.path = path
+        self.outputs_kept = outputs
         self.cache = made_cache(cache_folder(OPENVINO_CACHE_ENV, "openvino"),
                                 "OpenVINO compiles the graph anew in every process", OPENVINO_CACHE_ENV)
-        if self.cache is not None:
-            self.config["CACHE_DIR"] = str(self.cache)
         self._compiled: dict[tuple[int, ...], object] = {}
         self._lock = threading.Lock()  # an infer request runs one inference at a time
 
@@ -308,20 +328,49 @@ class OpenVinoEngine:
         while len(self._compiled) >= OPENVINO_CACHED_SHAPES:
             self._compiled.pop(next(iter(self._compiled)))
         with _openvino_errors():
-            self.model.reshape({"left": list(shape), "right": list(shape)})
-            try:
-                compiled = self.core.compile_model(self.model, "CPU", self.config)
-            except RuntimeError:  # the cache's fault (a full disk)? Otherwise the same error again
-                if self.cache is None:
-                    raise
-                self.cache = None
-                del self.config["CACHE_DIR"]
-                compiled = self.core.compile_model(self.model, "CPU", self.config)
-        if self.cache is not None:
-            prune_cache(self.cache, OPENVINO_CACHE_MB)
+            compiled = self._compile(shape)
         self.precision = compiled.get_property("INFERENCE_PRECISION_HINT").get_type_name()  # what runs
         self._compiled[shape] = compiled.create_infer_request()
         return self._compiled[shape]
+
+    def cache_key(self, shape: tuple[int, ...]) -> str:
+        """What a compiled model depends on, hashed: the graph file and the outputs kept, the
+        input shape, the compile settings, OpenVINO's version and the CPU (its name, what
+        OpenVINO can do on it, and its instruction-set flags)."""
+        import openvino as ov
+
+        if not hasattr(self, "_graph_digest"):
+            self._graph_digest = sha256_file(self.path)
+        facts = [self._graph_digest, sorted(self.outputs_kept or ()), list(shape), sorted(self.config.items()),
+                 ov.get_version(), self.core.get_property("CPU", "FULL_DEVICE_NAME"),
+                 sorted(self.core.get_property("CPU", "OPTIMIZATION_CAPABILITIES")), cpu_flags()]
+        return hashlib.sha256(json.dumps(facts, default=str).encode()).hexdigest()[:40]
+
+    def _compile(self, shape: tuple[int, ...]):
+        """The model compiled for ``shape``: from the cache where it holds it (a file that does
+        not load is removed), else compiled and, with a cache, written to it (a cache that cannot
+        be written warns once and is used no more)."""
+        import io
+
+        self.model.reshape({"left": list(shape), "right": list(shape)})
+        blob = self.cache / f"{self.cache_key(shape)}.blob" if self.cache is not None else None
+        if blob is not None and blob.is_file():
+            try:
+                return self.core.import_model(io.BytesIO(blob.read_bytes()), "CPU", self.config)
+            except (RuntimeError, OSError):  # another OpenVINO's, or damaged: compiled anew below
+                blob.unlink(missing_ok=True)
+        compiled = self.core.compile_model(self.model, "CPU", self.config)
+        if blob is not None:
+            try:
+                atomic_write(blob, lambda tmp: tmp.write_bytes(compiled.export_model().getvalue()))
+                release_freed_memory()  # the export's buffers (else +25 MB on the next inference's peak)
+            except (ImageError, RuntimeError) as exc:
+                warnings.warn(f"OpenVINO compiles the graph anew in every process: cannot write its cache "
+                              f"({one_line(exc)}; set {OPENVINO_CACHE_ENV})", RuntimeWarning, stacklevel=5)
+                self.cache = None
+            else:
+                prune_cache(self.cache, OPENVINO_CACHE_MB)
+        return compiled
 
     def run(self, left: np.ndarray, right: np.ndarray) -> dict[str, np.ndarray]:
         """(N, 3, H, W) float32 RGB pair -> {output name: (N, 1, H, W) float32} of ``fetched``.

@@ -124,3 +124,18 @@ def _read_kib(path: str, field: str) -> float | None:
     except (OSError, ValueError, IndexError):
         pass
     return None
+
+
+def release_freed_memory() -> None:
+    """Hand back to the system the memory the C heap keeps after large blocks are freed (glibc's
+    ``malloc_trim``), so that it does not add to the peak of what runs next; elsewhere nothing."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    try:
+        trim = ctypes.CDLL(name).malloc_trim if name else None
+    except (OSError, AttributeError):  # not glibc (musl, macOS, Windows)
+        return
+    if trim is not None:
+        trim(0)

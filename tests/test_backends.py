@@ -142,6 +142,7 @@ def test_openvino_matches_onnxruntime(reference_onnx, reference_pair):
 
 
 def test_openvino_compiles_once_per_shape(reference_onnx, reference_pair, monkeypatch):
+    monkeypatch.setenv(backends.OPENVINO_CACHE_ENV, "off")  # every compilation counted: none loaded from the cache
     m = StereoMatcher(reference_onnx["paper"], providers=["openvino"], precision="f32")
     compiled = []
     real = m._engine.core.compile_model
@@ -199,6 +200,10 @@ def test_openvino_keeps_compiled_models_in_a_cache(reference_onnx, reference_pai
     assert {p: p.stat().st_mtime_ns for p in (tmp_path / "ov").glob("*.blob")} == blobs  # loaded, not compiled anew
     disparity(np.s_[:48])
     assert len(list((tmp_path / "ov").glob("*.blob"))) == 2  # one per input shape
+    blob = next(iter(blobs))
+    blob.write_bytes(blob.read_bytes()[:100000])  # damaged (a full disk, another tool): compiled and written anew
+    assert np.array_equal(disparity(), first) and blob.stat().st_size > 100000
+    assert not [p for p in (tmp_path / "ov").iterdir() if p.name.startswith(".")]  # no temporary file left
     monkeypatch.setenv(OPENVINO_CACHE_ENV, "off")
     matcher = StereoMatcher(reference_onnx["paper"], providers=["openvino"], precision="f32")
     assert matcher._engine.cache is None and np.array_equal(matcher.predict(left, right), first)

@@ -53,9 +53,10 @@ BACKENDS: dict[str, BenchBackend] = {
 
 def _status_mb(field: str) -> float | None:
     try:
-        for line in open("/proc/self/status"):
-            if line.startswith(field + ":"):
-                return int(line.split()[1]) / 1024.0  # kB
+        with open("/proc/self/status") as lines:
+            for line in lines:
+                if line.startswith(field + ":"):
+                    return int(line.split()[1]) / 1024.0  # kB
     except OSError:
         pass
     return None

@@ -192,16 +192,19 @@ def tensorrt_cache() -> Path | None:
     return cache_folder(TENSORRT_CACHE_ENV, "tensorrt")
 
 
-def made_cache(folder: Path | None, what: str, env: str) -> Path | None:
-    """``folder``, made if missing; None, with a warning naming ``what`` goes without it, where
-    it cannot be made (or is None: switched off)."""
+def made_cache(folder: Path | None, what: str, env: str, quiet_by_default: bool = False) -> Path | None:
+    """``folder``, made if missing; None where it cannot be made (or is None: switched off),
+    with a warning naming ``what`` goes without it, unless ``quiet_by_default`` and the folder
+    is the default one (``$env`` unset: a read-only home in a container is no reason to warn
+    on every run)."""
     if folder is None:
         return None
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        warnings.warn(f"{what}: cannot make the cache folder {folder} ({exc.strerror}; set {env})", RuntimeWarning,
-                      stacklevel=3)
+        if os.environ.get(env) or not quiet_by_default:
+            warnings.warn(f"{what}: cannot make the cache folder {folder} ({exc.strerror}; set {env})",
+                          RuntimeWarning, stacklevel=3)
         return None
     return folder
 
@@ -317,7 +320,8 @@ class OpenVinoEngine:
         self.path = path
         self.outputs_kept = outputs
         self.cache = made_cache(cache_folder(OPENVINO_CACHE_ENV, "openvino"),
-                                "OpenVINO compiles the graph anew in every process", OPENVINO_CACHE_ENV)
+                                "OpenVINO compiles the graph anew in every process", OPENVINO_CACHE_ENV,
+                                quiet_by_default=True)
         self._compiled: dict[tuple[int, ...], object] = {}
         self._lock = threading.Lock()  # an infer request runs one inference at a time
 
@@ -365,8 +369,9 @@ class OpenVinoEngine:
                 atomic_write(blob, lambda tmp: tmp.write_bytes(compiled.export_model().getvalue()))
                 release_freed_memory()  # the export's buffers (else +25 MB on the next inference's peak)
             except (ImageError, RuntimeError) as exc:
-                warnings.warn(f"OpenVINO compiles the graph anew in every process: cannot write its cache "
-                              f"({one_line(exc)}; set {OPENVINO_CACHE_ENV})", RuntimeWarning, stacklevel=5)
+                if os.environ.get(OPENVINO_CACHE_ENV):  # the default folder fails quietly, as in made_cache
+                    warnings.warn(f"OpenVINO compiles the graph anew in every process: cannot write its cache "
+                                  f"({one_line(exc)}; set {OPENVINO_CACHE_ENV})", RuntimeWarning, stacklevel=5)
                 self.cache = None
             else:
                 prune_cache(self.cache, OPENVINO_CACHE_MB)

@@ -118,9 +118,10 @@ def available_mb() -> float | None:
 
 def _read_kib(path: str, field: str) -> float | None:
     try:
-        for line in open(path):
-            if line.startswith(field):
-                return float(line.split()[1])
+        with open(path) as lines:  # closed on return (left open, each memory check leaked a file handle)
+            for line in lines:
+                if line.startswith(field):
+                    return float(line.split()[1])
     except (OSError, ValueError, IndexError):
         pass
     return None

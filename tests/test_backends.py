@@ -211,6 +211,11 @@ def test_openvino_keeps_compiled_models_in_a_cache(reference_onnx, reference_pai
     monkeypatch.setenv(OPENVINO_CACHE_ENV, str(tmp_path / "file" / "ov"))
     with pytest.warns(RuntimeWarning, match="OpenVINO compiles the graph anew in every process: cannot make the cache"):
         assert np.array_equal(disparity(), first)
+    monkeypatch.delenv(OPENVINO_CACHE_ENV)  # the default folder, which cannot be made here: no warning
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "file"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert np.array_equal(disparity(), first)
 
 
 def test_a_cache_is_pruned_oldest_first(tmp_path):

@@ -14,7 +14,7 @@ import os
 import threading
 import warnings
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
@@ -317,11 +317,11 @@ class OpenVinoEngine:
         if threads:
             self.config["INFERENCE_NUM_THREADS"] = int(threads)
         self.providers = ["OpenVINO CPU"]
-        self.path = path
         self.outputs_kept = outputs
         self.cache = made_cache(cache_folder(OPENVINO_CACHE_ENV, "openvino"),
                                 "OpenVINO compiles the graph anew in every process", OPENVINO_CACHE_ENV,
                                 quiet_by_default=True)
+        self.graph_digest = sha256_file(path) if self.cache is not None else None  # of the file read above
         self._compiled: dict[tuple[int, ...], object] = {}
         self._lock = threading.Lock()  # an infer request runs one inference at a time
 
@@ -343,9 +343,7 @@ class OpenVinoEngine:
         OpenVINO can do on it, and its instruction-set flags)."""
         import openvino as ov
 
-        if not hasattr(self, "_graph_digest"):
-            self._graph_digest = sha256_file(self.path)
-        facts = [self._graph_digest, sorted(self.outputs_kept or ()), list(shape), sorted(self.config.items()),
+        facts = [self.graph_digest, sorted(self.outputs_kept or ()), list(shape), sorted(self.config.items()),
                  ov.get_version(), self.core.get_property("CPU", "FULL_DEVICE_NAME"),
                  sorted(self.core.get_property("CPU", "OPTIMIZATION_CAPABILITIES")), cpu_flags()]
         return hashlib.sha256(json.dumps(facts, default=str).encode()).hexdigest()[:40]
@@ -361,8 +359,9 @@ class OpenVinoEngine:
         if blob is not None and blob.is_file():
             try:
                 return self.core.import_model(io.BytesIO(blob.read_bytes()), "CPU", self.config)
-            except (RuntimeError, OSError):  # another OpenVINO's, or damaged: compiled anew below
-                blob.unlink(missing_ok=True)
+            except (RuntimeError, OSError):  # damaged, or gone meanwhile (pruned): compiled anew below
+                with suppress(OSError):
+                    blob.unlink(missing_ok=True)
         compiled = self.core.compile_model(self.model, "CPU", self.config)
         if blob is not None:
             try:

@@ -320,7 +320,7 @@ def test_a_full_disk_stops_the_ray_batch(monkeypatch):
     from pathlib import Path
 
     from icvp_infer import distributed
-    from icvp_infer.batch import Job, Outputs, PairOptions
+    from icvp_infer.batch import BatchReport, Job, Outputs, PairOptions
     from icvp_infer.pairing import Pair
 
     kinds = iter(["full", "healthy"])
@@ -336,8 +336,8 @@ def test_a_full_disk_stops_the_ray_batch(monkeypatch):
             return type("Remote", (), {"options": staticmethod(lambda **kw: actor)})
 
     jobs = [Job(Pair(Path(f"L/{i}.png"), Path(f"R/{i}.png"), str(i)), Outputs(Path(f"o/{i}.pfm"))) for i in range(5)]
-    report = distributed._run(Cluster, "m.onnx", jobs, PairOptions(), distributed.RayOptions(workers=2), False, (),
-                              iter)
+    report = distributed._run(Cluster, "m.onnx", jobs, PairOptions(), distributed.RayOptions(workers=2), False,
+                              BatchReport(), iter)
     assert report.failures == ["L/0.png: cannot write o/a.pfm: No space left on device"]
     assert report.written == ["L/1.png"] and report.not_run == ["L/2.png", "L/3.png", "L/4.png"]
     assert not report.ok and report.stopped == "cannot write o/a.pfm: No space left on device"
@@ -350,7 +350,7 @@ def test_actors_reserve_the_pairs_memory_on_their_node(worker_mb, reserved_mb, a
     """What the pool asks Ray for: ``worker_mb`` of memory per actor, cut to the largest node's,
     and by default as many actors as the node's memory seats (8 CPUs, 8000 MB)."""
     from icvp_infer import distributed
-    from icvp_infer.batch import Job, Outputs, PairOptions
+    from icvp_infer.batch import BatchReport, Job, Outputs, PairOptions
     from icvp_infer.pairing import Pair
 
     asked, started = [], []
@@ -368,7 +368,7 @@ def test_actors_reserve_the_pairs_memory_on_their_node(worker_mb, reserved_mb, a
 
     jobs = [Job(Pair(Path(f"L/{i}.png"), Path(f"R/{i}.png"), str(i)), Outputs(Path(f"o/{i}.pfm"))) for i in range(3)]
     report = distributed._run(Cluster, "m.onnx", jobs, PairOptions(), distributed.RayOptions(worker_mb=worker_mb),
-                              False, (), iter)
+                              False, BatchReport(), iter)
     assert report.ok and len(report.written) == 3
     assert asked[0].get("memory") == (int(reserved_mb * 2**20) if reserved_mb else None)
     assert len(started) == actors

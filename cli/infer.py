@@ -216,17 +216,15 @@ def main(
         metavar="K/N", help="Run part K (from 0) of N of a batch, for N independent jobs (a Slurm array: "
                             "--shard $SLURM_ARRAY_TASK_ID/N); every pair goes to exactly one part.",
         rich_help_panel=CLUSTER_PANEL)] = None,
-    engine: Annotated[Engine, typer.Option(help="Batch engine: local (this process) or ray (an actor pool on a "
-                                                "local or existing Ray cluster; pip install \"icvp-infer[ray]\")."
-                                           ,
+    engine: Annotated[Engine, typer.Option(
+        help="Batch engine: local (this process) or ray (an actor pool on a local or existing Ray cluster; pip "
+             "install \"icvp-infer[ray]\").",
         rich_help_panel=CLUSTER_PANEL)] = Engine.local,
-    workers: Annotated[int | None, typer.Option(min=1, metavar="N",
-        help="Ray workers (default: one per GPU, else cores / 4).",
-        rich_help_panel=CLUSTER_PANEL)]
-    = None,
-    ray_address: Annotated[str | None, typer.Option(metavar="HOST:PORT",
-        help="Ray cluster to join (default: $RAY_ADDRESS, else a local "
-                                                         "Ray for this run).",
+    workers: Annotated[int | None, typer.Option(
+        min=1, metavar="N", help="Ray workers (default: one per GPU, else cores / 4).",
+        rich_help_panel=CLUSTER_PANEL)] = None,
+    ray_address: Annotated[str | None, typer.Option(
+        metavar="HOST:PORT", help="Ray cluster to join (default: $RAY_ADDRESS, else a local Ray for this run).",
         rich_help_panel=CLUSTER_PANEL)] = None,
     verbose: Annotated[bool, typer.Option("-v", "--verbose", help="Print model, provider and timings.")] = False,
     version: Annotated[bool, version_option(PROG)] = False,

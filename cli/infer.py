@@ -290,8 +290,9 @@ def main(
             if max_depth is not None:
                 raise UsageError("--max-depth limits --depth and --ply: give one of them")
         if ply_frame is not None and (ply is None or rig is None):
+            missing = " and ".join(flag for flag, value in (("--ply", ply), ("--rectify", rig)) if value is None)
             raise UsageError("--ply-frame is the frame of --ply's points, which differs from the camera's only with "
-                             "--rectify: give --ply and --rectify")
+                             f"--rectify: give {missing}")
         if color_range is not None and color is None:
             raise UsageError("--color-range is the range of --color: give --color too")
         if color_fps is not None and (color is None or color.suffix.lower() not in VIDEO_EXTENSIONS):

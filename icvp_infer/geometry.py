@@ -69,8 +69,11 @@ class Calibration:
         path = Path(path)
         try:
             entries = calibration_entries(path.read_text())
-        except (OSError, UnicodeDecodeError) as exc:
-            raise CalibrationError(f"cannot read calibration {path}: {getattr(exc, 'strerror', None) or exc}") from None
+        except UnicodeDecodeError:
+            raise CalibrationError(f"cannot read calibration {path}: not a text file (a Middlebury calib.txt or a "
+                                   "KITTI calibration)") from None
+        except OSError as exc:
+            raise CalibrationError(f"cannot read calibration {path}: {exc.strerror or exc}") from None
         return cls.from_entries(entries, path)
 
     @classmethod

@@ -229,10 +229,11 @@ def test_cli_resized_run_keeps_the_input_calibration(tmp_path, model):
     ("cam0=[300 0 71.5; 0 300]\nbaseline=100\n", "cam0 needs 9 numbers"),
     ("P2: 1 2 3\nP3: 4 5 6\n", "P2 needs 12 numbers"),
     ("cam0:\n  camera_model: pinhole\ncam1:\n  camera_model: pinhole\n", "Kalibr) goes to --rectify"),
+    ("\x89PNG\r\n\x1a\n\xff\xfe", "not a text file (a Middlebury calib.txt or a KITTI calibration)"),  # an image
 ])
 def test_bad_calibration_is_one_line_and_writes_nothing(tmp_path, model, content, message):
     calib = tmp_path / "calib.txt"
-    calib.write_bytes(content.encode())
+    calib.write_bytes(content.encode("latin-1"))
     out = tmp_path / "out"
     out.mkdir()
     r = runner.invoke(app, [LEFT, RIGHT, "-o", str(out / "d.pfm"), "--model", model, "--calib", str(calib),

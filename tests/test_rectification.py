@@ -643,7 +643,8 @@ def test_cli_with_rectify_alpha_marks_the_black_borders_invalid_in_every_output(
 
 
 @pytest.mark.parametrize("extra, message", [
-    (["--ply-frame", "camera"], "--ply-frame is the frame of --ply's points"),
+    (["--ply-frame", "camera"], "--ply-frame is the frame of --ply's points, which differs from the camera's only "
+                                "with --rectify: give --ply\n"),
     (["--calib", "CALIB"], "--rectify calibrates the rectified views"),
     (["--focal", "100", "--baseline", "0.1"], "--rectify calibrates the rectified views"),
     (["--rectify-unit", "inch"], "--rectify-unit must be one of m, cm, mm"),

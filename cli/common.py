@@ -20,9 +20,9 @@ from icvp_infer.errors import one_line
 #: --precision of icvp-infer and icvp-eval (OpenVINO's; ONNX Runtime runs the graph's own).
 Precision = enum.Enum("Precision", {p: p for p in PRECISIONS}, type=str)
 
-#: The engine options icvp-infer and icvp-eval share, declared once.
 #: The --help panel of the options that choose and tune the inference engine.
 ENGINE_HELP_PANEL = "Engine and memory"
+#: The engine options icvp-infer and icvp-eval share, declared once.
 ProviderOption = Annotated[list[str] | None, typer.Option(
     "--provider", metavar="NAME", help="Provider in order of preference: openvino, cuda, tensorrt, cpu (ONNX Runtime "
                                        "CPU); repeatable. Default: CUDA if available, else OpenVINO, else ONNX Runtime "

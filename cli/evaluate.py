@@ -174,9 +174,9 @@ def main(
     typer.echo("\n" + markdown_table(results))  # printed before anything is written
     if json_path:
         try:
-            text = json.dumps({n: r.to_dict() for n, r in results.items()}, indent=2)
+            text = json.dumps({n: r.to_dict() for n, r in results.items()}, indent=2, ensure_ascii=False)
             make_folder_of(json_path)
-            atomic_write(json_path, lambda tmp: tmp.write_text(text))
+            atomic_write(json_path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
         except (OSError, ValueError) as exc:
             fail(PROG, f"{one_line(exc)} (the results are printed above)")
     if predicts:

@@ -417,9 +417,9 @@ def main(
 
     def write_report() -> None:
         if report_path is not None:
-            text = json.dumps(report.to_dict(), indent=2)
+            text = json.dumps(report.to_dict(), indent=2, ensure_ascii=False)  # paths as they are, in UTF-8
             try:
-                atomic_write(report_path, lambda tmp: tmp.write_text(text))
+                atomic_write(report_path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
             except (OSError, ValueError) as exc:
                 fail(PROG, f"{one_line(exc)} (the outcome is printed above)")
 

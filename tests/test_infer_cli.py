@@ -167,9 +167,12 @@ def test_batch_report_is_json_of_the_outcome(tmp_path, model, reference_pair):
     run = ["-o", tmp_path / "o3", "--report", tmp_path / "o3" / "run.json", "--color", tmp_path / "o3" / "v" / "c.avi"]
     r = invoke(left_dir, right_dir, *run, "--model", tmp_path / "report.json")
     assert r.exit_code == 1 and "not a loadable ONNX model" in r.output and not (tmp_path / "o3").exists(), r.output
+    for folder in (left_dir, right_dir):  # a name beyond ASCII, kept as it is in the report (UTF-8)
+        (folder / "é.png").write_bytes((folder / "a.png").read_bytes())
     r = invoke(left_dir, right_dir, *run, "--model", model)
-    assert r.exit_code == 1 and "c.avi: 3 frames at 10 fps, 1 of them black" in r.output, r.output
-    assert json.loads((tmp_path / "o3" / "run.json").read_text())["failures"] == report["failures"]
+    assert r.exit_code == 1 and "c.avi: 4 frames at 10 fps, 1 of them black" in r.output, r.output
+    text = (tmp_path / "o3" / "run.json").read_bytes().decode("utf-8")
+    assert json.loads(text)["failures"] == report["failures"] and f'"{left_dir / "é.png"}"' in text
     assert sorted(p.name for p in (tmp_path / "o3" / "v").iterdir()) == ["c.avi"]  # the encoder's trial: gone
     (tmp_path / "o4").write_text("a file where the report's folder would be")
     r = invoke(left_dir, right_dir, "-o", tmp_path / "o5", "--report", tmp_path / "o4" / "run.json", "--model", model)

@@ -7,7 +7,6 @@ evaluation itself is icvp_infer.evaluation.
 from __future__ import annotations
 
 import enum
-import json
 from pathlib import Path
 from typing import Annotated
 
@@ -89,7 +88,7 @@ def main(
     from icvp_infer.datasets import iter_dataset
     from icvp_infer.errors import InputError, UsageError
     from icvp_infer.evaluation import SGBMSettings, evaluate, markdown_table, onnx_matcher, sgbm_matcher
-    from icvp_infer.io import atomic_write
+    from icvp_infer.io import write_json
     from icvp_infer.models import resolve_model
 
     warnings_as_lines(PROG)
@@ -174,9 +173,8 @@ def main(
     typer.echo("\n" + markdown_table(results))  # printed before anything is written
     if json_path:
         try:
-            text = json.dumps({n: r.to_dict() for n, r in results.items()}, indent=2, ensure_ascii=False)
             make_folder_of(json_path)
-            atomic_write(json_path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
+            write_json(json_path, {n: r.to_dict() for n, r in results.items()})
         except (OSError, ValueError) as exc:
             fail(PROG, f"{one_line(exc)} (the results are printed above)")
     if predicts:

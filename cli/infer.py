@@ -9,7 +9,6 @@ icvp_infer.geometry, rectification in icvp_infer.rectification.
 from __future__ import annotations
 
 import enum
-import json
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
@@ -254,7 +253,7 @@ def main(
     )
     from icvp_infer.errors import ImageError, InputError, UsageError
     from icvp_infer.geometry import calibration_from_options
-    from icvp_infer.io import atomic_write
+    from icvp_infer.io import write_json
     from icvp_infer.models import resolve_model
     from icvp_infer.pairing import is_batch
     from icvp_infer.video import NOT_SHARED_OUT, VIDEO_EXTENSIONS, frame_rate, is_video, parse_frames
@@ -417,9 +416,8 @@ def main(
 
     def write_report() -> None:
         if report_path is not None:
-            text = json.dumps(report.to_dict(), indent=2, ensure_ascii=False)  # paths as they are, in UTF-8
             try:
-                atomic_write(report_path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
+                write_json(report_path, report.to_dict())
             except (OSError, ValueError) as exc:
                 fail(PROG, f"{one_line(exc)} (the outcome is printed above)")
 

@@ -158,22 +158,26 @@ def openvino_precision(precision: str) -> str:
 
 
 @cache
-def cpu_flags() -> list[str]:
-    """The CPU's instruction-set flags (Linux ``/proc/cpuinfo``; empty elsewhere)."""
+def cpu_identity() -> tuple[str, tuple[str, ...], tuple[str, ...]]:
+    """The CPU as OpenVINO's compiled models depend on it: OpenVINO's name for it, its
+    optimization capabilities (``BF16`` where it computes bf16 natively), and the instruction-set
+    flags (Linux ``/proc/cpuinfo``; none elsewhere)."""
+    import openvino as ov
+
+    core = ov.Core()
     try:
         with open("/proc/cpuinfo") as f:
             line = next((line for line in f if line.startswith(("flags", "Features"))), "")
     except OSError:
-        return []
-    return sorted(line.split(":", 1)[1].split()) if ":" in line else []
+        line = ""
+    flags = tuple(sorted(line.split(":", 1)[1].split())) if ":" in line else ()
+    return (core.get_property("CPU", "FULL_DEVICE_NAME"),
+            tuple(sorted(core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"))), flags)
 
 
-@cache
 def cpu_has_native_bf16() -> bool:
     """True where OpenVINO's CPU plugin computes bf16 in hardware (AVX512-BF16 or AMX)."""
-    import openvino as ov
-
-    return "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+    return "BF16" in cpu_identity()[1]
 
 
 def cache_folder(env: str, name: str) -> Path | None:
@@ -339,13 +343,11 @@ class OpenVinoEngine:
 
     def cache_key(self, shape: tuple[int, ...]) -> str:
         """What a compiled model depends on, hashed: the graph file and the outputs kept, the
-        input shape, the compile settings, OpenVINO's version and the CPU (its name, what
-        OpenVINO can do on it, and its instruction-set flags)."""
+        input shape, the compile settings, OpenVINO's version and the CPU (``cpu_identity``)."""
         import openvino as ov
 
         facts = [self.graph_digest, sorted(self.outputs_kept or ()), list(shape), sorted(self.config.items()),
-                 ov.get_version(), self.core.get_property("CPU", "FULL_DEVICE_NAME"),
-                 sorted(self.core.get_property("CPU", "OPTIMIZATION_CAPABILITIES")), cpu_flags()]
+                 ov.get_version(), cpu_identity()]
         return hashlib.sha256(json.dumps(facts, default=str).encode()).hexdigest()[:40]
 
     def _compile(self, shape: tuple[int, ...]):
@@ -354,7 +356,6 @@ class OpenVinoEngine:
         be written warns once and is used no more)."""
         import io
 
-        self.model.reshape({"left": list(shape), "right": list(shape)})
         blob = self.cache / f"{self.cache_key(shape)}.blob" if self.cache is not None else None
         if blob is not None and blob.is_file():
             try:
@@ -362,6 +363,7 @@ class OpenVinoEngine:
             except (RuntimeError, OSError):  # damaged, or gone meanwhile (pruned): compiled anew below
                 with suppress(OSError):
                     blob.unlink(missing_ok=True)
+        self.model.reshape({"left": list(shape), "right": list(shape)})  # only for compiling
         compiled = self.core.compile_model(self.model, "CPU", self.config)
         if blob is not None:
             try:

@@ -158,6 +158,14 @@ TMP_NAME_KEPT = 200
 STORAGE_ERRNOS = frozenset({errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC), errno.EROFS})
 
 
+def write_json(path: str | os.PathLike[str], data: object) -> None:
+    """``data`` as indented JSON in UTF-8 (non-ASCII paths and names kept as they are), atomically."""
+    import json
+
+    text = json.dumps(data, indent=2, ensure_ascii=False)
+    atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
+
+
 def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], None]) -> None:
     """Call ``write(tmp)`` on a temporary file next to ``path``, flush it to disk, then rename
     it into place: a failure (or a crash) never leaves a half-written file. A symlink ``path``

@@ -1,5 +1,6 @@
 """What this process may use: CPUs (affinity mask, cgroup CPU quota) and memory (RAM, cgroup
-limit, ``ulimit -v``).
+limit, ``ulimit -v``). The available RAM is read on Linux, macOS and Windows; the other
+limits are Linux's (and ``ulimit -v`` any Unix's).
 
 A cgroup limit set on any ancestor of the process's own cgroup applies to it: a Slurm job's or
 a systemd service's group sits several levels below the root, and its limit is often set on a
@@ -10,6 +11,9 @@ from __future__ import annotations
 
 import math
 import os
+import re
+import subprocess
+import sys
 from collections.abc import Callable
 from pathlib import Path
 
@@ -95,17 +99,18 @@ def usable_cpus() -> int:
 
 
 def available_mb() -> float | None:
-    """Memory this process may still take, in MB: the least of the system's available memory,
-    the memory left under a cgroup limit, and the address-space limit (``ulimit -v``) less the
-    address space in use. None where none of them can be read (Windows, macOS: no check)."""
+    """Memory this process may still take, in MB: the least of the system's available memory
+    (``system_available_mb``), the memory left under a cgroup limit, and the address-space limit
+    (``ulimit -v``) less the address space in use. None where none of them can be read (no
+    check)."""
     try:
         import resource  # Unix only
     except ImportError:
         resource = None
     limits: list[float] = []
-    meminfo = _read_kib("/proc/meminfo", "MemAvailable:")
-    if meminfo is not None:
-        limits.append(meminfo / 1024)
+    system = system_available_mb()
+    if system is not None:
+        limits.append(system)
     cgroup = cgroup_memory_left_mb()
     if cgroup is not None:
         limits.append(cgroup)
@@ -114,6 +119,52 @@ def available_mb() -> float | None:
         used = _read_kib("/proc/self/status", "VmSize:") or 0.0
         limits.append((soft / 1024 - used) / 1024)
     return min(limits) if limits else None
+
+
+def system_available_mb() -> float | None:
+    """RAM the system can give without swapping, in MB: Linux's ``MemAvailable``, the free and
+    inactive pages of macOS (``vm_stat``; what psutil counts as available there), Windows'
+    available physical memory (``GlobalMemoryStatusEx``); None where it cannot be read."""
+    if sys.platform == "darwin":
+        try:
+            report = subprocess.run(["vm_stat"], capture_output=True, text=True, timeout=5, check=True).stdout
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return vm_stat_available_mb(report)
+    if sys.platform == "win32":
+        import ctypes
+
+        return windows_available_mb(ctypes.windll.kernel32)
+    kib = _read_kib("/proc/meminfo", "MemAvailable:")
+    return kib / 1024 if kib is not None else None
+
+
+def vm_stat_available_mb(report: str) -> float | None:
+    """The free (speculative included) and inactive pages of a macOS ``vm_stat`` report, in MB,
+    at the page size its first line names; None if the report lacks any of them."""
+    size = re.search(r"page size of (\d+) bytes", report)
+    pages = dict(re.findall(r"^Pages (free|inactive|speculative):\s+(\d+)\.?\s*$", report, re.MULTILINE))
+    if size is None or len(pages) < 3:
+        return None
+    return sum(int(n) for n in pages.values()) * int(size.group(1)) / 2**20
+
+
+def windows_available_mb(kernel32) -> float | None:
+    """Windows' available physical memory in MB, from ``kernel32.GlobalMemoryStatusEx``
+    (``ctypes.windll.kernel32``); None if the call fails."""
+    import ctypes
+
+    class MemoryStatus(ctypes.Structure):  # MEMORYSTATUSEX
+        _fields_ = [("dwLength", ctypes.c_uint32), ("dwMemoryLoad", ctypes.c_uint32),
+                    *((name, ctypes.c_ulonglong) for name in (
+                        "ullTotalPhys", "ullAvailPhys", "ullTotalPageFile", "ullAvailPageFile", "ullTotalVirtual",
+                        "ullAvailVirtual", "ullAvailExtendedVirtual"))]
+
+    status = MemoryStatus()
+    status.dwLength = ctypes.sizeof(MemoryStatus)
+    if not kernel32.GlobalMemoryStatusEx(ctypes.byref(status)):
+        return None
+    return status.ullAvailPhys / 2**20
 
 
 def _read_kib(path: str, field: str) -> float | None:

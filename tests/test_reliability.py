@@ -629,14 +629,80 @@ def test_available_memory_follows_the_cgroup_limit(tmp_path, monkeypatch, versio
 
 
 def test_available_memory_without_unix_limits(monkeypatch):
-    """Windows has no ``resource`` module and no /proc: the memory check is then skipped (None),
-    instead of failing every pair with an ImportError."""
+    """Without a ``resource`` module (Windows) and without any reading of the available memory,
+    the memory check is skipped (None) instead of failing every pair with an ImportError."""
     monkeypatch.setitem(sys.modules, "resource", None)  # import resource -> ImportError
     with_proc = limits.available_mb()
     assert with_proc is not None and with_proc > 0  # /proc/meminfo here
     monkeypatch.setattr(limits, "_read_kib", lambda path, field: None)
     monkeypatch.setattr(limits, "cgroup_memory_left_mb", lambda: None)
     assert limits.available_mb() is None
+
+
+#: What ``vm_stat`` prints on an Apple silicon Mac (16 KiB pages), shortened.
+VM_STAT_REPORT = """Mach Virtual Memory Statistics: (page size of 16384 bytes)
+Pages free:                                7000.
+Pages active:                            301245.
+Pages inactive:                          120000.
+Pages speculative:                         1000.
+Pages throttled:                              0.
+Pages wired down:                        150387.
+Pages purgeable:                           4521.
+"Translation faults":                1523451234.
+Pages stored in compressor:              402133.
+"""
+
+
+def test_available_memory_on_macos(monkeypatch):
+    """macOS: the free, speculative and inactive pages of ``vm_stat`` at its page size; without
+    ``vm_stat`` or with a report it cannot read, no check (None) instead of an error."""
+    expected = (7000 + 120000 + 1000) * 16384 / 2**20  # 2000 MB
+    assert limits.vm_stat_available_mb(VM_STAT_REPORT) == expected
+    assert limits.vm_stat_available_mb(VM_STAT_REPORT.replace("Pages inactive", "Pages idle")) is None
+    assert limits.vm_stat_available_mb(VM_STAT_REPORT.replace("(page size of 16384 bytes)", "")) is None
+    monkeypatch.setattr(limits, "sys", type("FakeSys", (), {"platform": "darwin"}))
+    calls = []
+
+    def vm_stat(command, **kwargs):
+        calls.append(command)
+        return subprocess.CompletedProcess(command, 0, stdout=VM_STAT_REPORT, stderr="")
+
+    monkeypatch.setattr(limits.subprocess, "run", vm_stat)
+    monkeypatch.setattr(limits, "cgroup_memory_left_mb", lambda: None)
+    assert limits.system_available_mb() == expected and calls == [["vm_stat"]]
+    monkeypatch.setitem(sys.modules, "resource", None)  # no ulimit -v in the way
+    assert limits.available_mb() == expected
+
+    def missing(command, **kwargs):
+        raise FileNotFoundError(command[0])
+
+    monkeypatch.setattr(limits.subprocess, "run", missing)
+    assert limits.system_available_mb() is None
+
+
+def test_available_memory_on_windows(monkeypatch):
+    """Windows: the available physical memory of ``GlobalMemoryStatusEx``, called with the size
+    of MEMORYSTATUSEX (64 bytes) in its first field as Windows requires; a failed call: None."""
+    import ctypes
+
+    class Kernel32:
+        def __init__(self, succeeds: bool) -> None:
+            self.succeeds, self.lengths = succeeds, []
+
+        def GlobalMemoryStatusEx(self, pointer) -> int:  # noqa: N802 (the Windows name)
+            status = pointer._obj
+            self.lengths.append(status.dwLength)
+            status.ullTotalPhys, status.ullAvailPhys, status.ullAvailVirtual = 16 * 2**30, 3 * 2**30, 2**40
+            return int(self.succeeds)
+
+    kernel32 = Kernel32(True)
+    assert limits.windows_available_mb(kernel32) == 3072 and kernel32.lengths == [64]
+    assert limits.windows_available_mb(Kernel32(False)) is None
+    monkeypatch.setattr(limits, "sys", type("FakeSys", (), {"platform": "win32"}))
+    monkeypatch.setattr(ctypes, "windll", type("FakeWindll", (), {"kernel32": Kernel32(True)}), raising=False)
+    monkeypatch.setattr(limits, "cgroup_memory_left_mb", lambda: None)
+    monkeypatch.setitem(sys.modules, "resource", None)  # Windows has none
+    assert limits.available_mb() == 3072
 
 
 @pytest.mark.parametrize("kwargs,message", [

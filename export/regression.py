@@ -74,7 +74,8 @@ def regress_disparity(cost: torch.Tensor, height: int, width: int, max_disp: int
     soft-argmax over only the planes within ``window`` px of each pixel's argmax ("sub-pixel
     MAP", Tulyakov et al., NeurIPS 2018). Where the distribution has two modes (the two sides
     of a depth edge) it returns one of them instead of their blend, so there are fewer
-    "flying pixels" between foreground and background; it costs a second pass over the planes.
+    "flying pixels" between foreground and background; it costs a gathering of the planes
+    around the argmax (``_windowed_soft_argmax``).
     """
     cost = upsample_disparity_axis(cost[:, 0], max_disp)
     weights = torch.stack([torch.arange(max_disp, dtype=cost.dtype, device=cost.device),
@@ -87,7 +88,7 @@ def regress_disparity(cost: torch.Tensor, height: int, width: int, max_disp: int
                              align_corners=True)
 
     if window > 0:
-        return _windowed_soft_argmax(planes_at, starts, weights, window, confidence)
+        return _windowed_soft_argmax(planes_at, starts, max_disp, window, confidence)
     if confidence:
         raise ValueError("the confidence output needs a regression window > 0")
     peak = moments = None
@@ -104,39 +105,50 @@ def regress_disparity(cost: torch.Tensor, height: int, width: int, max_disp: int
     return moments[:, :1] / moments[:, 1:]
 
 
-def _windowed_soft_argmax(planes_at: Callable[[int], torch.Tensor], starts: range, weights: torch.Tensor,
-                          window: int, confidence: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
-    """Two passes over the chunks of full-resolution planes: the first finds each pixel's
-    peak value and its plane (the first one on ties), the second sums exp(V - peak) over
-    the planes within ``window`` of it (and, for ``confidence``, over all planes: the
-    softmax's normaliser, by a 1x1 conv like the other sums). Unchunked, the planes are
-    resized once, not twice."""
+def _windowed_soft_argmax(planes_at: Callable[[int], torch.Tensor], starts: range, max_disp: int, window: int,
+                          confidence: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+    """A pass over the chunks of full-resolution planes finds each pixel's peak value and its
+    plane (the first one on ties) and, for ``confidence``, the softmax's normaliser
+    sum_k exp(V_k - peak) (each chunk's sum merged by the maxima, as in the chunked soft-argmax).
+    Then the 2 * window + 1 planes around the peak are gathered per pixel, and their softmax
+    weights give the disparity and the mass within the window. Besides the planes, no tensor has
+    more than 2 * window + 1 planes: a second pass that masked every plane with the window (and,
+    for the confidence, summed every plane's scores as well) cost OpenVINO 256 MB more at 576x960
+    (1199 against 943 MB) for the same values up to float rounding. Unchunked, the planes are
+    resized once; chunked, eager PyTorch resizes each chunk again for the gathering (so one chunk
+    exists at a time), which the exported graph computes once."""
     if len(starts) == 1:
         whole = planes_at(starts[0])
         planes_at = lambda start: whole  # noqa: E731
-    peak = index = None
-    for start in starts:
-        part_peak, part_index = planes_at(start).max(dim=1, keepdim=True)
-        part_index = part_index.to(part_peak.dtype) + start  # float: no int64 tensors in the graph
-        if peak is None:
-            peak, index = part_peak, part_index
-        else:
-            better = part_peak > peak
-            peak = torch.where(better, part_peak, peak)
-            index = torch.where(better, part_index, index)
-    moments = total = None
+    peak = index = total = None
     for start in starts:
         planes = planes_at(start)
-        plane_k = weights[0, start: start + planes.shape[1]][None]  # (1, n, 1, 1) disparity of each plane
-        inside = ((plane_k - index).abs() <= window).to(planes.dtype)
-        scores = torch.exp(planes - peak)
-        part = F.conv2d(scores * inside, weights[:, start: start + planes.shape[1]])
-        moments = part if moments is None else moments + part
+        part_peak, part_index = planes.max(dim=1, keepdim=True)
+        part_index = part_index.to(part_peak.dtype) + start  # float: no int64 tensors at full size in the graph
+        part_total = torch.exp(planes - part_peak).sum(dim=1, keepdim=True) if confidence else None
+        if peak is None:
+            peak, index, total = part_peak, part_index, part_total
+            continue
+        better = part_peak > peak
+        new_peak = torch.where(better, part_peak, peak)
         if confidence:
-            part_total = F.conv2d(scores, weights[1:, start: start + planes.shape[1]])
-            total = part_total if total is None else total + part_total
-    disparity = moments[:, :1] / moments[:, 1:]
-    return (disparity, moments[:, 1:] / total) if confidence else disparity
+            total = total * torch.exp(peak - new_peak) + part_total * torch.exp(part_peak - new_peak)
+        peak, index = new_peak, torch.where(better, part_index, index)
+    offsets = torch.arange(-window, window + 1, dtype=peak.dtype, device=peak.device)[None, :, None, None]
+    window_k = index + offsets  # (N, 2 window + 1, H, W): the planes around the peak
+    inside = ((window_k >= 0) & (window_k <= max_disp - 1)).to(peak.dtype)  # those that exist
+    window_k = window_k.clamp(0, max_disp - 1)
+    step = starts.step
+    within = (window_k - torch.floor(window_k / step) * step).long()  # each plane's place in its chunk
+    values = None
+    for start in starts:
+        planes = planes_at(start)
+        got = planes.gather(1, within if planes.shape[1] == step else within.clamp(max=planes.shape[1] - 1))
+        values = got if values is None else torch.where(window_k >= start, got, values)  # chunks in order
+    scores = torch.exp(values - peak) * inside
+    mass = scores.sum(dim=1, keepdim=True)
+    disparity = (scores * window_k).sum(dim=1, keepdim=True) / mass
+    return (disparity, (mass / total).clamp(max=1.0)) if confidence else disparity
 
 
 class DisparityRegression(nn.Module):

@@ -35,17 +35,18 @@ class MemoryRule:
         return self.base_mb + batch * height * width / 1e6 * (self.mb_per_mpx + self.mb_per_mpx_disp * max_disp)
 
 
-#: What computing the confidence output adds to a rule's ``mb_per_mpx_disp``, by engine.
-#: OpenVINO f32, the bundled ``small`` model at D = 192 (2-core AMD EPYC, peak RSS with and
-#: without it, one run each): +94, +297 and +526 MB at 288x480, 576x960 and 768x1248, about
-#: 2.8 MB per Mpx and disparity plane. ONNX Runtime CPU: no measurable change (935 MB both at 540x960).
-CONFIDENCE_MB_PER_MPX_DISP = {"openvino": 2.9}
+#: What computing the confidence output adds to a rule's ``base_mb``, by engine. OpenVINO f32,
+#: the bundled ``small`` model at D = 192 (2-core AMD EPYC, peak RSS with and without it in
+#: fresh processes): +20, +8, +9 and +13 MB at 288x480, 384x768, 576x960 and 768x1248, so a
+#: constant covers it (before its normaliser moved into the first pass over the planes, it was
+#: +96, +300 and +529 MB at three of these sizes). ONNX Runtime CPU computes every output
+#: whatever is fetched: no change.
+CONFIDENCE_MB = {"openvino": 25.0}
 
 
 def with_confidence(rule: MemoryRule, engine: str) -> MemoryRule:
     """``rule`` for a run that also computes the confidence output on ``engine``."""
-    extra = CONFIDENCE_MB_PER_MPX_DISP.get(engine, 0.0)
-    return MemoryRule(rule.base_mb, rule.mb_per_mpx, rule.mb_per_mpx_disp + extra)
+    return MemoryRule(rule.base_mb + CONFIDENCE_MB.get(engine, 0.0), rule.mb_per_mpx, rule.mb_per_mpx_disp)
 
 
 #: An fp16 graph on ONNX Runtime CPU holds both widths around the casts to its float32 layers:

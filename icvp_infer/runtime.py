@@ -92,7 +92,8 @@ class StereoMatcher:
 
     ``confidence``: also compute the graph's confidence output (``Prediction.confidence``,
     ``match(min_confidence=)``); UsageError where the graph has none. Off, OpenVINO leaves it
-    out of the compiled graph: with it, OpenVINO needs about a third more memory.
+    out of the compiled graph, which saves it an exponential of every disparity plane (1-2 %
+    of the time) and 10-20 MB.
     """
 
     def __init__(self, model_path: str | os.PathLike[str] | None = None,

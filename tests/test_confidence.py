@@ -103,8 +103,8 @@ def test_a_graph_without_confidence_says_so(reference_onnx, reference_pair):
 
 @pytest.mark.parametrize("provider", ["openvino", "cpu"])
 def test_the_confidence_is_computed_only_when_asked_for(confidence_export, reference_pair, provider):
-    """Without confidence=True OpenVINO compiles the graph without the confidence output (it
-    needs about a third more memory there); asked for, both engines give the same values."""
+    """Without confidence=True OpenVINO compiles the graph without the confidence output (which
+    costs it time and a little memory); asked for, both engines give the same values."""
     pytest.importorskip("openvino") if provider == "openvino" else None
     plain = StereoMatcher(confidence_export.path, providers=[provider])
     assert plain._engine.fetched == ["disparity"] and plain.match(*reference_pair).confidence is None
@@ -116,10 +116,11 @@ def test_the_confidence_is_computed_only_when_asked_for(confidence_export, refer
     reference = reference.match(*reference_pair).confidence
     assert np.abs(asked.match(*reference_pair).confidence - reference).max() < 1e-4
     if provider == "openvino":
-        from icvp_infer.memory import CONFIDENCE_MB_PER_MPX_DISP
+        from icvp_infer.memory import CONFIDENCE_MB
 
-        extra = CONFIDENCE_MB_PER_MPX_DISP["openvino"] * 576 * 960 / 1e6 * asked.max_disp
-        assert asked.estimate_memory_mb(576, 960) == pytest.approx(plain.estimate_memory_mb(576, 960) + extra)
+        for size in ((576, 960), (1152, 1920)):  # a constant: no more at a larger size
+            extra = asked.estimate_memory_mb(*size) - plain.estimate_memory_mb(*size)
+            assert extra == pytest.approx(CONFIDENCE_MB["openvino"]) and extra > 0
 
 
 @pytest.mark.parametrize("value, error", [(1.5, InputError), (-0.1, InputError), ("0.5", TypeError)])

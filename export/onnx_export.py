@@ -172,9 +172,10 @@ def output_names(options: GraphOptions) -> list[str]:
 def export_options(options: GraphOptions) -> GraphOptions:
     """``options`` with the exported graph's memory settings (exact; see ``GraphOptions``):
     no-op crops left out (the runtime pads), 3D transposed convs 8 output channels at a time,
-    the soft-argmax 48 disparity planes at a time, the top 3D level in 4 strips."""
+    the soft-argmax 48 disparity planes at a time, the top 3D level in 4 strips and its fusion
+    split by inputs."""
     return options.replace(exact_sizes=True, deconv_chunk=DECONV_CHUNK, regression_chunk=REGRESSION_CHUNK,
-                           strips=STRIPS)
+                           strips=STRIPS, split_top_fusion=True)
 
 
 class StereoExportWrapper(nn.Module):

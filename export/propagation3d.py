@@ -9,6 +9,7 @@ of the state dict (``encoder3d_downs``, ...), which ``model.AUTHORS_KEY_MAP`` br
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from icvp_infer.config import GraphOptions, ICVPConfig
@@ -57,6 +58,7 @@ class Propagation3D(nn.Module):
         self.decoder3d_fusions = nn.ModuleList(fusions)
         self.decoder3d_completes = nn.ModuleList(dec_completes)
         self.top_level_strips = options.strips
+        self.split_top_fusion = options.split_top_fusion
 
     def forward(self, volume: torch.Tensor, encoder_gates: list[torch.Tensor] | None,
                 decoder_gates: list[torch.Tensor] | None) -> torch.Tensor:
@@ -79,10 +81,25 @@ class Propagation3D(nn.Module):
 
     def _decode(self, i: int, x: torch.Tensor, skip: torch.Tensor, gate: torch.Tensor | None) -> torch.Tensor:
         """Decoder level i: upsample ``x`` to ``skip``, fuse, add the 2D gate, complete."""
-        x = self.decoder3d_fusions[i](torch.cat([self.decoder3d_ups[i](x, like=skip), skip], dim=1))
+        x = self._fuse(i, self.decoder3d_ups[i](x, like=skip), skip)
         if gate is not None:
             x = x + gate[:, :, None]
         return self.decoder3d_completes[i](x)
+
+    def _fuse(self, i: int, upsampled: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
+        """Decoder level i's fusion of the upsampled volume with its skip volume: a conv over
+        their concatenation, at the top level with ``split_top_fusion`` the sum of a conv over
+        each. That saves the concatenation (at 576x960, 160 MB per strip), and OpenVINO adds the
+        first conv's output into the second's in place: its peak at 576x960 went 912 -> 860 MB
+        for the bundled model (benchmarks/README.md). The bias comes after the sum: added to
+        the first conv, it kept OpenVINO from that (960 MB)."""
+        fusion = self.decoder3d_fusions[i]
+        if not (self.split_top_fusion and i == len(self.decoder3d_fusions) - 1):
+            return fusion(torch.cat([upsampled, skip], dim=1))
+        parts = fusion.weight.split([upsampled.shape[1], skip.shape[1]], dim=1)
+        summed = (F.conv3d(upsampled, parts[0], padding=fusion.padding)
+                  + F.conv3d(skip, parts[1], padding=fusion.padding))
+        return summed + fusion.bias[None, :, None, None, None]
 
     def _top_level_in_strips(self, x: torch.Tensor, volume: torch.Tensor, gate: torch.Tensor | None) -> torch.Tensor:
         """The top decoder level (1/3 resolution, the largest tensors of the network) in
@@ -102,7 +119,7 @@ class Propagation3D(nn.Module):
         every size.
         """
         top = len(self.decoder3d_ups) - 1
-        up, fusion, complete = self.decoder3d_ups[top], self.decoder3d_fusions[top], self.decoder3d_completes[top]
+        up, complete = self.decoder3d_ups[top], self.decoder3d_completes[top]
         h6, height = x.shape[3], volume.shape[3]
         strips = min(self.top_level_strips, h6) if isinstance(h6, int) else self.top_level_strips
         parts = []
@@ -114,7 +131,7 @@ class Propagation3D(nn.Module):
             upsampled = up(x[:, :, :, lo6:hi6])[:, :, :, lo - 2 * lo6: hi - 2 * lo6]
             if up.crop:
                 upsampled = upsampled[..., : skip.shape[4]]
-            v = fusion(torch.cat([upsampled, skip], dim=1))
+            v = self._fuse(top, upsampled, skip)
             if gate is not None:
                 v = v + gate[:, :, None, lo:hi]
             parts.append(complete(v)[:, :, :, 2 * a6 - lo: 2 * b6 - lo])

@@ -126,6 +126,10 @@ class GraphOptions:
     #: Horizontal strips in which the top 3D level (1/3 resolution) is computed, with halos
     #: that make the result equal to the whole-image computation (1 = whole image).
     strips: int = 1
+    #: True: the top level's fusion, a 3D conv over the upsampled volume concatenated with the
+    #: correlation volume, as the sum of a conv over each (the weight split by input channels,
+    #: the bias added after), so that the concatenation never exists.
+    split_top_fusion: bool = False
     #: The authors' own regression code path: a 5-D trilinear resize of the whole volume and a
     #: softmax (same values; eager benchmarks of their code; slow in ONNX Runtime, not exported).
     authors_regression: bool = False

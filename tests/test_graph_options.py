@@ -17,6 +17,7 @@ OPTIONS = {
     "authors' regression": GraphOptions(authors_regression=True),
     "exported graph's": export_options(GraphOptions()),
     "3 strips": GraphOptions(strips=3),
+    "top fusion split": GraphOptions(split_top_fusion=True),
 }
 
 
@@ -46,6 +47,22 @@ def test_strips_equal_the_whole_image(size, strips):
         expected, got = whole(left, right), stripped(left, right)
     assert got.shape == expected.shape == (1, 1, *size)
     assert (got - expected).abs().max() < 1e-3
+
+
+@pytest.mark.parametrize("checkpoint", ["general_small.pt", "paper_small.pt"])
+@pytest.mark.parametrize("strips", [1, 4])
+def test_split_top_fusion_equals_the_concatenation(checkpoint, strips):
+    """The top level's fusion as the sum of a conv over each input equals the conv over their
+    concatenation, whole or in strips."""
+    concatenated = load_checkpoint(FIXTURES / checkpoint, max_disp=48).with_options(GraphOptions(strips=strips))
+    split = concatenated.with_options(GraphOptions(strips=strips, split_top_fusion=True))
+    assert split.propagation_3d.split_top_fusion and not concatenated.propagation_3d.split_top_fusion
+    torch.manual_seed(strips)
+    left = torch.rand(1, 3, 96, 144) * 255
+    right = torch.roll(left, -5, dims=3) * 0.9 + torch.rand(1, 3, 96, 144) * 25
+    with torch.no_grad():
+        expected, got = concatenated(left, right), split(left, right)
+    assert (got - expected).abs().max() < 1e-3 and not torch.equal(got, expected)  # rounding only
 
 
 def test_options_are_checked():

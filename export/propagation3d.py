@@ -90,7 +90,7 @@ class Propagation3D(nn.Module):
         """Decoder level i's fusion of the upsampled volume with its skip volume: a conv over
         their concatenation, at the top level with ``split_top_fusion`` the sum of a conv over
         each. That saves the concatenation (at 576x960, 160 MB per strip), and OpenVINO adds the
-        first conv's output into the second's in place: its peak at 576x960 went 912 -> 860 MB
+        first conv's output into the second's in place: its peak at 576x960 went 912 -> 861 MB
         for the bundled model (benchmarks/README.md). The bias comes after the sum: added to
         the first conv, it kept OpenVINO from that (960 MB)."""
         fusion = self.decoder3d_fusions[i]

@@ -113,8 +113,8 @@ def _windowed_soft_argmax(planes_at: Callable[[int], torch.Tensor], starts: rang
     Then the 2 * window + 1 planes around the peak are gathered per pixel, and their softmax
     weights give the disparity and the mass within the window. Besides the planes, no tensor has
     more than 2 * window + 1 planes: a second pass that masked every plane with the window (and,
-    for the confidence, summed every plane's scores as well) cost OpenVINO 256 MB more at 576x960
-    (1199 against 943 MB) for the same values up to float rounding. Unchunked, the planes are
+    for the confidence, summed every plane's scores as well) cost OpenVINO 280 MB more at 576x960
+    (1200 against 920 MB) for the same values up to float rounding. Unchunked, the planes are
     resized once; chunked, eager PyTorch resizes each chunk again for the gathering (so one chunk
     exists at a time), which the exported graph computes once."""
     if len(starts) == 1:
@@ -138,8 +138,8 @@ def _windowed_soft_argmax(planes_at: Callable[[int], torch.Tensor], starts: rang
     window_k = index + offsets  # (N, 2 window + 1, H, W): the planes around the peak
     inside = ((window_k >= 0) & (window_k <= max_disp - 1)).to(peak.dtype)  # those that exist
     window_k = window_k.clamp(0, max_disp - 1)
-    step = starts.step
-    within = (window_k - torch.floor(window_k / step) * step).long()  # each plane's place in its chunk
+    step = starts.step  # each plane's place in its chunk, by comparisons (exact in any precision, no division)
+    within = (window_k - step * sum((window_k >= start).to(peak.dtype) for start in starts[1:])).long()
     values = None
     for start in starts:
         planes = planes_at(start)

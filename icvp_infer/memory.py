@@ -37,13 +37,13 @@ class MemoryRule:
 
 #: What computing the confidence output adds to a rule's ``base_mb``, by engine. OpenVINO f32,
 #: the bundled ``small`` model at D = 192 (2-core AMD EPYC, peak RSS in fresh processes, with
-#: and without it): -1, +6, +78, +69 and -65 MB at 288x480, 384x768, 576x960, 768x1248 and
+#: and without it): -2, +7, +67, +137 and +27 MB at 288x480, 384x768, 576x960, 768x1248 and
 #: 1152x1920 (OpenVINO packs each graph's tensors into one arena, so the difference is not
-#: smooth); with it, the peaks exceed the ``small`` rule by at most 32 MB, so a constant covers
+#: smooth); with it, the peaks exceed the ``small`` rule by at most 48 MB, so a constant covers
 #: them. (Before the normaliser moved into the first pass over the planes, the output added
 #: +96, +300 and +529 MB at three of these sizes.) ONNX Runtime CPU computes every output
 #: whatever is fetched: no change.
-CONFIDENCE_MB = {"openvino": 35.0}
+CONFIDENCE_MB = {"openvino": 50.0}
 
 
 def with_confidence(rule: MemoryRule, engine: str) -> MemoryRule:

@@ -93,7 +93,7 @@ class StereoMatcher:
     ``confidence``: also compute the graph's confidence output (``Prediction.confidence``,
     ``match(min_confidence=)``); UsageError where the graph has none. Off, OpenVINO leaves it
     out of the compiled graph, which saves it an exponential of every disparity plane (1-2 %
-    of the time) and up to some 80 MB.
+    of the time) and some memory (67 MB at 576x960).
     """
 
     def __init__(self, model_path: str | os.PathLike[str] | None = None,

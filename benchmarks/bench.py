@@ -25,6 +25,7 @@ from icvp_infer.batch import parse_size
 from icvp_infer.config import PAD_MULTIPLE, PRESETS, get_preset
 from icvp_infer.errors import one_line
 from icvp_infer.io import sha256_file
+from icvp_infer.limits import cpu_model_and_flags
 
 from .worker import BACKENDS
 
@@ -99,12 +100,11 @@ def backend_status(name: str) -> str | None:
 def environment(threads: int | None) -> dict:
     env = {"python": platform.python_version(), "platform": platform.platform(), "cpu_count": os.cpu_count(),
            "threads": threads or "default"}
-    try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
-        env["cpu"] = next(line.split(":", 1)[1].strip() for line in lines if line.startswith("model name"))
-        flags = next(line.split(":", 1)[1].split() for line in lines if line.startswith("flags"))
+    model, flags = cpu_model_and_flags()
+    if model:
+        env["cpu"] = model
         env["cpu_flags"] = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile") if f in flags]
-    except (OSError, StopIteration):
+    else:
         env["cpu"] = platform.processor()
     import onnxruntime
 

@@ -78,8 +78,6 @@ def regress_disparity(cost: torch.Tensor, height: int, width: int, max_disp: int
     around the argmax (``_windowed_soft_argmax``).
     """
     cost = upsample_disparity_axis(cost[:, 0], max_disp)
-    weights = torch.stack([torch.arange(max_disp, dtype=cost.dtype, device=cost.device),
-                           torch.ones(max_disp, dtype=cost.dtype, device=cost.device)])[:, :, None, None]
     step = chunk if 0 < chunk < max_disp else max_disp
     starts = range(0, max_disp, step)
 
@@ -91,6 +89,8 @@ def regress_disparity(cost: torch.Tensor, height: int, width: int, max_disp: int
         return _windowed_soft_argmax(planes_at, starts, max_disp, window, confidence)
     if confidence:
         raise ValueError("the confidence output needs a regression window > 0")
+    weights = torch.stack([torch.arange(max_disp, dtype=cost.dtype, device=cost.device),
+                           torch.ones(max_disp, dtype=cost.dtype, device=cost.device)])[:, :, None, None]
     peak = moments = None
     for start in starts:
         planes = planes_at(start)

@@ -24,7 +24,7 @@ import numpy as np
 
 from .errors import ImageError, ModelError, ProviderUnavailableError, UsageError, one_line
 from .io import atomic_write, sha256_file
-from .limits import release_freed_memory
+from .limits import cpu_model_and_flags, release_freed_memory
 
 if TYPE_CHECKING:
     import onnxruntime
@@ -161,18 +161,12 @@ def openvino_precision(precision: str) -> str:
 def cpu_identity() -> tuple[str, tuple[str, ...], tuple[str, ...]]:
     """The CPU as OpenVINO's compiled models depend on it: OpenVINO's name for it, its
     optimization capabilities (``BF16`` where it computes bf16 natively), and the instruction-set
-    flags (Linux ``/proc/cpuinfo``; none elsewhere)."""
+    flags (``limits.cpu_model_and_flags``)."""
     import openvino as ov
 
     core = ov.Core()
-    try:
-        with open("/proc/cpuinfo") as f:
-            line = next((line for line in f if line.startswith(("flags", "Features"))), "")
-    except OSError:
-        line = ""
-    flags = tuple(sorted(line.split(":", 1)[1].split())) if ":" in line else ()
     return (core.get_property("CPU", "FULL_DEVICE_NAME"),
-            tuple(sorted(core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"))), flags)
+            tuple(sorted(core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"))), cpu_model_and_flags()[1])
 
 
 def cpu_has_native_bf16() -> bool:

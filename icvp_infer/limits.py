@@ -15,6 +15,7 @@ import re
 import subprocess
 import sys
 from collections.abc import Callable
+from functools import cache
 from pathlib import Path
 
 #: Where the cgroup hierarchies are mounted, and the file naming this process's groups.
@@ -178,16 +179,38 @@ def _read_kib(path: str, field: str) -> float | None:
     return None
 
 
+@cache
+def cpu_model_and_flags() -> tuple[str, tuple[str, ...]]:
+    """The CPU's model name and its instruction-set flags, sorted, from Linux's ``/proc/cpuinfo``
+    (``flags`` on x86, ``Features`` on Arm); empty where it cannot be read."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            lines = f.read().splitlines()
+    except OSError:
+        lines = []
+
+    def field(*names: str) -> str:
+        return next((line.split(":", 1)[1] for line in lines if line.startswith(names) and ":" in line), "")
+
+    return field("model name").strip(), tuple(sorted(field("flags", "Features").split()))
+
+
 def release_freed_memory() -> None:
     """Hand back to the system the memory the C heap keeps after large blocks are freed (glibc's
     ``malloc_trim``), so that it does not add to the peak of what runs next; elsewhere nothing."""
+    trim = _malloc_trim()
+    if trim is not None:
+        trim(0)
+
+
+@cache
+def _malloc_trim():
+    """glibc's ``malloc_trim``, looked up once (``find_library`` may run ``ldconfig``); None elsewhere."""
     import ctypes
     import ctypes.util
 
     name = ctypes.util.find_library("c")
     try:
-        trim = ctypes.CDLL(name).malloc_trim if name else None
+        return ctypes.CDLL(name).malloc_trim if name else None
     except (OSError, AttributeError):  # not glibc (musl, macOS, Windows)
-        return
-    if trim is not None:
-        trim(0)
+        return None

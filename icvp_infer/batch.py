@@ -1,7 +1,9 @@
 """Batches of stereo pairs (``pairing`` finds them): planning every output path before any
 inference, and the per-pair pipeline (read -> match -> write atomically) with a failure report.
 
-The CLI (local loop) and any distributed engine share ``plan_batch`` and ``process_pair``.
+The CLI's local loop (``run_batch``, which reads and writes on a helper thread while the network
+matches) and any distributed engine share ``plan_batch`` and the pipeline's steps
+(``process_pair``: ``read_job``, ``match_prepared``, ``write_outputs``).
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import os
 import re
 import time
 from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -47,7 +50,7 @@ from .pairing import (
     wildcard_count,
 )
 from .rectification import StereoRig, epipolar_check
-from .runtime import StereoMatcher, check_match_options, check_same_size
+from .runtime import Prediction, StereoMatcher, check_match_options, check_same_size
 from .video import WRITTEN_VIDEO_CODECS, check_video_writable, frame_count, is_video, read_frame, write_video
 
 
@@ -498,28 +501,50 @@ def prepare_pair(job: Job, options: PairOptions) -> tuple[np.ndarray, np.ndarray
     return left, right, calibration.for_image(left.shape[1], left.shape[0], is_grey(left)) if calibration else None
 
 
-def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions) -> float:
-    """Read, match and write one pair (each file atomically); returns the matching seconds."""
-    if job.outputs.confidence is not None:
+@dataclass(frozen=True)
+class PreparedPair:
+    """A pair read for matching (``prepare_pair``): its views in their stored type and the
+    calibration of the left one (None without one)."""
+
+    job: Job
+    left: np.ndarray
+    right: np.ndarray
+    calibration: Calibration | None
+
+
+def read_job(job: Job, options: PairOptions) -> PreparedPair:
+    """``prepare_pair`` as one value."""
+    return PreparedPair(job, *prepare_pair(job, options))
+
+
+def match_prepared(matcher: StereoMatcher, pair: PreparedPair, options: PairOptions) -> tuple[Prediction, float]:
+    """The network's prediction of a read pair (a rig's black borders invalid) and the matching
+    seconds."""
+    if pair.job.outputs.confidence is not None:
         matcher.check_confidence("a confidence file")
-    left, right, calibration = prepare_pair(job, options)  # match checks the rest, then converts
     start = time.perf_counter()
-    pred = matcher.match(left, right, scale=options.scale, size=options.size, lr_check=options.lr_check,
+    pred = matcher.match(pair.left, pair.right, scale=options.scale, size=options.size, lr_check=options.lr_check,
                          min_confidence=options.min_confidence)
     seconds = time.perf_counter() - start
     region = options.rectification.valid_region if options.rectification is not None else None
     if region is not None and not region.all():  # the black borders a rig's alpha keeps match nothing
         pred = replace(pred, disparity=np.where(region, pred.disparity, np.float32(np.inf)), valid=pred.valid & region)
-    out = job.outputs
+    return pred, seconds
+
+
+def write_outputs(pair: PreparedPair, pred: Prediction, options: PairOptions, max_disp: int) -> None:
+    """Every output of the pair's job, each file atomically; ``max_disp``: the model's, for the
+    colour view's default range."""
+    out, left = pair.job.outputs, pair.left
     write_disparity(out.disparity, pred.disparity)
     if out.mask is not None:
         write_mask(out.mask, pred.valid)
     if out.color is not None:
-        write_color(out.color, pred.disparity, *options.colors(matcher.max_disp))
+        write_color(out.color, pred.disparity, *options.colors(max_disp))
     if out.depth is not None:
-        write_depth(out.depth, calibration.depth(pred.disparity, options.max_depth))
+        write_depth(out.depth, pair.calibration.depth(pred.disparity, options.max_depth))
     if out.ply is not None:
-        points, colours = calibration.points(pred.disparity, to_rgb_float(left), options.max_depth)
+        points, colours = pair.calibration.points(pred.disparity, to_rgb_float(left), options.max_depth)
         if options.points_frame == "camera":
             points = points @ options.rectification.rectified_rotation.astype(points.dtype)
         write_ply(out.ply, points, colours)
@@ -528,7 +553,16 @@ def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions) -> floa
     if out.rectified is not None:
         write_image(out.rectified, left)
     if out.rectified_pair is not None:
-        write_image(out.rectified_pair, epipolar_check(left, right))
+        write_image(out.rectified_pair, epipolar_check(left, pair.right))
+
+
+def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions) -> float:
+    """Read, match and write one pair (each file atomically); returns the matching seconds."""
+    if job.outputs.confidence is not None:
+        matcher.check_confidence("a confidence file")
+    pair = read_job(job, options)  # match checks the rest, then converts
+    pred, seconds = match_prepared(matcher, pair, options)
+    write_outputs(pair, pred, options, matcher.max_disp)
     return seconds
 
 
@@ -561,6 +595,10 @@ def done(job: Job) -> bool:
     return all(p.is_file() and p.stat().st_size > 0 for p in job.outputs.paths())
 
 
+#: What fails one pair of a batch (the batch goes on); OutputStorageError among them stops it.
+PAIR_ERRORS = (OSError, ValueError, MemoryError, RuntimeError)
+
+
 def run_batch(matcher: StereoMatcher, jobs: list[Job], options: PairOptions, *, skip_existing: bool = False,
               problems: Iterable[str] = (), progress: Callable[[Iterable[Job]], Iterator[Job]] = iter,
               report: BatchReport | None = None) -> BatchReport:
@@ -569,25 +607,97 @@ def run_batch(matcher: StereoMatcher, jobs: list[Job], options: PairOptions, *, 
     it: the pairs after it are counted as not run. ``progress`` wraps the iteration (a
     progress bar). ``check_matcher`` runs first. ``report``: filled in as the batch goes (and
     returned), so that a caller that is interrupted (KeyboardInterrupt) still has what was
-    done (``BatchReport.interrupted``); None: a new one."""
+    done (``BatchReport.interrupted``); None: a new one.
+
+    While the network matches a pair, one helper thread writes the previous pair's outputs and
+    reads the next pair (``BatchPipeline``), so that a fast engine (a GPU) does not wait for the
+    files. The report is filled in the jobs' order all the same, and a pair counts as written
+    only once all its files are."""
     check_matcher(matcher, jobs, options)
     report = report if report is not None else BatchReport()
     report.failures += problems
-    for job in progress(jobs):
-        if skip_existing and done(job):
-            report.skipped.append(job.pair.label)
-            continue
-        if report.stopped:
-            report.not_run.append(job.pair.label)
-            continue
-        try:
-            report.seconds.append(process_pair(matcher, job, options))
-            report.written.append(job.pair.label)
-        except (OSError, ValueError, MemoryError, RuntimeError) as exc:
-            report.failures.append(f"{job.pair.label}: {one_line(exc)}")
-            if isinstance(exc, OutputStorageError):
-                report.stop(one_line(exc))
+    runs = [not (skip_existing and done(job)) for job in jobs]  # decided before any pair is written
+    with BatchPipeline(matcher, jobs, runs, options, report) as pipeline:
+        pipeline.read_ahead(0)
+        for index, job in enumerate(progress(jobs)):
+            if not runs[index] or report.stopped:
+                pipeline.finish_writing()  # the previous pair's outcome first: the report stays in order
+                (report.skipped if not runs[index] else report.not_run).append(job.pair.label)
+                continue
+            pair = pipeline.take_read(index)
+            pipeline.read_ahead(index + 1)
+            failure = pair if isinstance(pair, str) else None
+            if failure is None:
+                try:
+                    pred, seconds = match_prepared(matcher, pair, options)  # meanwhile the helper writes and reads
+                except PAIR_ERRORS as exc:
+                    failure = one_line(exc)
+            pipeline.finish_writing()
+            if failure is not None:
+                report.failures.append(f"{job.pair.label}: {failure}")
+            elif report.stopped:  # the previous pair's write found the output storage full or read-only
+                report.not_run.append(job.pair.label)
+            else:
+                pipeline.write(pair, pred, seconds)
     return report
+
+
+class BatchPipeline:
+    """``run_batch``'s helper thread: it reads the next job that will run (``runs``) ahead of
+    the network, and writes each matched pair's outputs, in the order they are given. Leaving
+    the ``with`` block (an interrupt too) waits for the write under way and records it, and
+    drops the reads not yet begun."""
+
+    def __init__(self, matcher: StereoMatcher, jobs: list[Job], runs: list[bool], options: PairOptions,
+                 report: BatchReport) -> None:
+        self.jobs, self.runs, self.options, self.report, self.max_disp = jobs, runs, options, report, matcher.max_disp
+        self.reads: dict[int, Future] = {}  # job index -> its PreparedPair
+        self.writing: tuple[str, float, Future] | None = None  # label, matching seconds, the write
+
+    def __enter__(self) -> BatchPipeline:
+        self.helper = ThreadPoolExecutor(max_workers=1, thread_name_prefix="icvp-batch-io")
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        try:
+            self.finish_writing()
+        finally:
+            self.helper.shutdown(wait=True, cancel_futures=True)
+
+    def read_ahead(self, start: int) -> None:
+        """Start reading the first job from index ``start`` on that will run."""
+        index = next((i for i in range(start, len(self.jobs)) if self.runs[i]), None)
+        if index is not None and index not in self.reads:
+            self.reads[index] = self.helper.submit(read_job, self.jobs[index], self.options)
+
+    def take_read(self, index: int) -> PreparedPair | str:
+        """Job ``index``'s read pair, or why it could not be read (one line)."""
+        future = self.reads.pop(index, None) or self.helper.submit(read_job, self.jobs[index], self.options)
+        try:
+            return future.result()
+        except PAIR_ERRORS as exc:
+            return one_line(exc)
+
+    def write(self, pair: PreparedPair, pred: Prediction, seconds: float) -> None:
+        """Start writing ``pair``'s outputs (after ``finish_writing``)."""
+        future = self.helper.submit(write_outputs, pair, pred, self.options, self.max_disp)
+        self.writing = (pair.job.pair.label, seconds, future)
+
+    def finish_writing(self) -> None:
+        """Wait for the write under way, if any, and record its outcome in the report."""
+        if self.writing is None:
+            return
+        label, seconds, future = self.writing
+        self.writing = None
+        try:
+            future.result()
+        except PAIR_ERRORS as exc:
+            self.report.failures.append(f"{label}: {one_line(exc)}")
+            if isinstance(exc, OutputStorageError):
+                self.report.stop(one_line(exc))
+            return
+        self.report.seconds.append(seconds)
+        self.report.written.append(label)
 
 
 def check_color_video(path: Path, left: str, jobs: list[Job]) -> None:

@@ -475,8 +475,9 @@ def test_skip_existing_redoes_an_empty_output(tmp_path, model):
 
 
 def test_batch_stops_when_the_disk_is_full(tmp_path, model, reference_pair, monkeypatch):
-    """Every later pair would fail the same way: no more inference, the rest counted as not run,
-    and --skip-existing resumes once there is room."""
+    """Every later pair would fail the same way: no inference after the pair under way while the
+    write failed (c, matched as b's outputs were written), that one and the rest counted as not
+    run and left unwritten, and --skip-existing resumes once there is room."""
     for side, image in (("L", reference_pair[0]), ("R", reference_pair[1])):
         (tmp_path / side).mkdir()
         for name in "abcd":
@@ -491,7 +492,7 @@ def test_batch_stops_when_the_disk_is_full(tmp_path, model, reference_pair, monk
     assert f"failed: {tmp_path / 'L' / 'b.png'}: cannot write {tmp_path / 'o' / 'b.pfm'}: No space left" in r.output
     assert ("1 of 4 pairs written to" in r.output and "; stopped (cannot write" in r.output
             and "2 pairs not run: rerun with --skip-existing to resume" in r.output), r.output
-    assert len(matched) == 2 and sorted(p.name for p in (tmp_path / "o").iterdir()) == ["a.pfm"]
+    assert len(matched) == 3 and sorted(p.name for p in (tmp_path / "o").iterdir()) == ["a.pfm"]
     monkeypatch.undo()
     r = invoke(*args, "--skip-existing")
     assert r.exit_code == 0 and "3 of 4 pairs written" in r.output and "1 already there" in r.output, r.output

@@ -1,0 +1,151 @@
+"""The batch loop (``batch.run_batch``): pairs read and written on a helper thread while the
+network matches, and a report in the jobs' order whatever fails where."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from icvp_infer import batch
+from icvp_infer.batch import BatchReport, Outputs, PairOptions, plan, run_batch
+from icvp_infer.io import read_disparity
+from icvp_infer.runtime import Prediction
+
+from .conftest import write_rgb
+
+WAIT = 10.0  # s; what a test waits for the helper thread before it calls the overlap missing
+
+
+class FakeMatcher:
+    """``StereoMatcher``'s part ``run_batch`` uses: the disparity is the left view's first
+    channel; ``before_match(label)`` runs at the start of each match."""
+
+    max_disp = 192
+
+    def __init__(self, before_match=lambda label: None) -> None:
+        self.before_match = before_match
+        self.threads: list[str] = []
+
+    def check_confidence(self, what: str) -> None:
+        raise AssertionError("no confidence asked")
+
+    def match(self, left, right, **options) -> Prediction:
+        self.threads.append(threading.current_thread().name)
+        self.before_match(int(left[0, 0, 0]))
+        disparity = left[..., 0].astype(np.float32)
+        return Prediction(disparity, np.ones(disparity.shape, bool))
+
+
+def folders(tmp_path, count: int, corrupt: tuple[int, ...] = ()) -> list:
+    """``count`` pairs L/NN.png, R/NN.png, pair k's left view all k (so its disparity is k);
+    those in ``corrupt`` not images. Returns the planned jobs (disparity into out/)."""
+    for side in "LR":
+        (tmp_path / side).mkdir()
+        for k in range(count):
+            path = tmp_path / side / f"{k:02d}.png"
+            if k in corrupt:
+                path.write_bytes(b"not a png")
+            else:
+                write_rgb(path, np.full((8, 12, 3), k, np.uint8))
+    jobs, problems = plan(str(tmp_path / "L"), str(tmp_path / "R"), Outputs(tmp_path / "out"))
+    assert not problems
+    return jobs
+
+
+def labels(jobs, ks) -> list[str]:
+    return [jobs[k].pair.label for k in ks]
+
+
+def test_the_next_pair_is_read_and_the_last_written_while_one_matches(tmp_path, monkeypatch):
+    """Pair k's match waits until the helper thread has read pair k+1, and pair k's write waits
+    until pair k+1's match has begun: run one after another, either would wait in vain."""
+    jobs = folders(tmp_path, 4)
+    read, matching = {}, {}
+    real_read, real_write = batch.read_job, batch.write_outputs
+
+    def event(events, k):
+        return events.setdefault(k, threading.Event())
+
+    def read_job(job, options):
+        pair = real_read(job, options)
+        event(read, int(pair.left[0, 0, 0])).set()
+        return pair
+
+    def write_outputs(pair, pred, options, max_disp):
+        k = int(pair.left[0, 0, 0])
+        if k + 1 < len(jobs):
+            assert event(matching, k + 1).wait(WAIT), f"pair {k} written before pair {k + 1} began to match"
+        real_write(pair, pred, options, max_disp)
+
+    def before_match(k):
+        event(matching, k).set()
+        if k + 1 < len(jobs):
+            assert event(read, k + 1).wait(WAIT), f"pair {k + 1} not read while pair {k} matched"
+
+    monkeypatch.setattr(batch, "read_job", read_job)
+    monkeypatch.setattr(batch, "write_outputs", write_outputs)
+    matcher = FakeMatcher(before_match)
+    report = run_batch(matcher, jobs, PairOptions())
+    assert report.ok and report.written == labels(jobs, range(4)) and len(report.seconds) == 4
+    assert set(matcher.threads) == {threading.current_thread().name}  # the network runs in the caller's thread
+    for k, job in enumerate(jobs):
+        assert np.array_equal(read_disparity(job.outputs.disparity), np.full((8, 12), k, np.float32))
+
+
+def test_failures_are_reported_in_the_jobs_order_and_the_batch_goes_on(tmp_path):
+    """A pair that cannot be read (1), one whose match fails (3) and one whose write fails (4, its
+    output path a folder): each fails alone, and every list of the report is in the jobs' order."""
+    jobs = folders(tmp_path, 6, corrupt=(1,))
+    jobs[4].outputs.disparity.mkdir(parents=True)
+
+    def before_match(k):
+        if k == 3:
+            raise MemoryError("out of memory for pair 3")
+
+    report = run_batch(FakeMatcher(before_match), jobs, PairOptions())
+    assert report.written == labels(jobs, (0, 2, 5)) and len(report.seconds) == 3
+    assert [f.split(": ")[0] for f in report.failures] == labels(jobs, (1, 3, 4)), report.failures
+    assert "out of memory for pair 3" in report.failures[1] and not report.not_run and not report.stopped
+    assert not jobs[3].outputs.disparity.exists()
+
+
+def test_skipped_pairs_are_not_read(tmp_path, monkeypatch):
+    jobs = folders(tmp_path, 4)
+    for k in (0, 2):
+        jobs[k].outputs.disparity.parent.mkdir(exist_ok=True)
+        jobs[k].outputs.disparity.write_bytes(b"earlier result")
+    read = []
+    real_read = batch.read_job
+    monkeypatch.setattr(batch, "read_job", lambda job, options: read.append(job.pair.label) or real_read(job, options))
+    report = run_batch(FakeMatcher(), jobs, PairOptions(), skip_existing=True)
+    assert report.skipped == labels(jobs, (0, 2)) and report.written == labels(jobs, (1, 3))
+    assert read == labels(jobs, (1, 3)) and jobs[0].outputs.disparity.read_bytes() == b"earlier result"
+
+
+def test_an_interrupt_during_a_match_still_records_the_write_under_way(tmp_path, monkeypatch):
+    """Ctrl-C while pair 2 matches: pair 1's write, started before, is waited for and reported
+    as written; pair 2 and the rest are left to ``BatchReport.interrupted``."""
+    jobs = folders(tmp_path, 4)
+    real_write = batch.write_outputs
+    started = threading.Event()
+
+    def write_outputs(pair, pred, options, max_disp):
+        if int(pair.left[0, 0, 0]) == 1:
+            started.set()
+            threading.Event().wait(0.3)  # still writing when the interrupt comes
+        real_write(pair, pred, options, max_disp)
+
+    def before_match(k):
+        if k == 2:
+            assert started.wait(WAIT)
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(batch, "write_outputs", write_outputs)
+    report = BatchReport()
+    with pytest.raises(KeyboardInterrupt):
+        run_batch(FakeMatcher(before_match), jobs, PairOptions(), report=report)
+    assert report.written == labels(jobs, (0, 1)) and jobs[1].outputs.disparity.is_file()
+    report.interrupted(jobs, "interrupted")
+    assert report.not_run == labels(jobs, (2, 3)) and not jobs[2].outputs.disparity.exists()

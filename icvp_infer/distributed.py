@@ -1,5 +1,7 @@
-"""The batch on Ray: the same jobs and the same per-pair pipeline as the local loop
-(``batch.process_pair``), on a pool of actors that each load the model once.
+"""The batch on Ray: the same jobs and the same per-pair steps as the local loop
+(``batch.read_job``, ``match_prepared``, ``write_outputs``), on a pool of actors that each load
+the model once and hold ``PAIRS_PER_WORKER`` pairs, so that one is read or written while
+another matches.
 
 Needs the ``ray`` extra (``pip install "icvp-infer[ray]"``). Paths must be visible to every
 worker (a shared filesystem). Without an address (``--ray-address`` or ``RAY_ADDRESS``) a local
@@ -16,7 +18,18 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from types import ModuleType
 
-from .batch import BatchReport, Job, PairOptions, done, needs_confidence, process_pair, read_pair
+from .batch import (
+    PAIR_ERRORS,
+    BatchReport,
+    Job,
+    PairOptions,
+    done,
+    match_prepared,
+    needs_confidence,
+    read_job,
+    read_pair,
+    write_outputs,
+)
 from .errors import InputError, OutputStorageError, UsageError, one_line
 from .runtime import StereoMatcher
 from .video import NOT_SHARED_OUT
@@ -144,14 +157,23 @@ def check_fits(node_cpus: list[int], cuda: bool, workers: int, threads: int, nod
             f"{sum(node_cpus)}: {fit} start now, the others only if the cluster grows")
 
 
+#: Pairs each worker holds at once: its matches run one at a time, and while one runs the other
+#: pair is read or its files are written (as ``batch.run_batch`` does with its helper thread).
+PAIRS_PER_WORKER = 2
+
+
 class _PairWorker:
-    """One actor: the model loaded once, then any number of pairs."""
+    """One actor (``PAIRS_PER_WORKER`` calls at once, on threads): the model loaded once, then
+    any number of pairs."""
 
     def __init__(self, model_path: str, matcher_kwargs: dict, options: PairOptions) -> None:
+        import threading
+
         from . import StereoMatcher
 
         self.matcher = StereoMatcher(model_path, **matcher_kwargs)
         self.options = options
+        self.matching = threading.Lock()  # one match at a time: its memory is what the worker reserved
 
     def describe(self) -> str:
         return self.matcher.describe()
@@ -163,8 +185,12 @@ class _PairWorker:
 
         node = ray.get_runtime_context().get_node_id()
         try:
-            return node, process_pair(self.matcher, job, self.options), "", False
-        except (OSError, ValueError, MemoryError, RuntimeError) as exc:
+            pair = read_job(job, self.options)
+            with self.matching:
+                pred, seconds = match_prepared(self.matcher, pair, self.options)
+            write_outputs(pair, pred, self.options, self.matcher.max_disp)
+            return node, seconds, "", False
+        except PAIR_ERRORS as exc:
             return node, None, one_line(exc), isinstance(exc, OutputStorageError)
 
 
@@ -219,7 +245,8 @@ def _run(ray, model_path, jobs, options, ray_options, skip_existing, report, pro
         warnings.warn(note, RuntimeWarning, stacklevel=3)
     memory = {"memory": int(reserve * 2**20)} if reserve else {}
     actor = ray.remote(_PairWorker).options(num_cpus=0 if cuda else threads, num_gpus=1 if cuda else 0,
-                                            max_restarts=1, max_task_retries=0, **memory)
+                                            max_restarts=1, max_task_retries=0, max_concurrency=PAIRS_PER_WORKER,
+                                            **memory)
     kwargs = {**ray_options.matcher_kwargs, "threads": threads}
     kwargs["confidence"] = kwargs.get("confidence", False) or needs_confidence(jobs, options)
     pool = [actor.remote(model_path, kwargs, options) for _ in range(workers)]
@@ -247,14 +274,15 @@ NOT_RUN = "not run"
 
 def _pairs_done(ray, pool: list, todo: list[Job]) -> Iterator[tuple[Job, str, float | None, str, bool]]:
     """(job, node id, seconds or None, error, stop) as pairs finish. A worker takes pairs only
-    once it has started (loaded the model), one at a time: a worker that waits for resources
-    holds no pair, and one that fails to start takes none; one that dies is asked again and
-    takes pairs only if Ray restarted it. If no worker is left, the remaining pairs fail with
-    the reason. After a pair that says stop (a full output filesystem), no pair is handed out:
-    those running finish and the rest come back as ``NOT_RUN``."""
+    once it has started (loaded the model), ``PAIRS_PER_WORKER`` at a time: a worker that waits
+    for resources holds no pair, and one that fails to start takes none; one that dies is asked
+    again and takes pairs only if Ray restarted it. If no worker is left, the remaining pairs
+    fail with the reason. After a pair that says stop (a full output filesystem), no pair is
+    handed out: those running finish and the rest come back as ``NOT_RUN``."""
     queue = list(reversed(todo))
     starting = {worker.describe.remote(): worker for worker in pool}
     running: dict = {}  # pair ref -> (worker, job)
+    held: dict = {}  # worker -> the pairs it holds
     ran: set = set()  # workers that have started
     last_error = ""
     stopped = False
@@ -276,20 +304,23 @@ def _pairs_done(ray, pool: list, todo: list[Job]) -> Iterator[tuple[Job, str, fl
             ran.add(worker)
         else:
             worker, job = running.pop(ref)
+            held[worker] -= 1
             try:
                 node, seconds, error, stop = ray.get(ref)
             except ray.exceptions.RayError as exc:  # the worker died (killed, out of memory)
                 last_error = f"worker failed: {one_line(exc)[:200]}"
                 yield job, "", None, last_error, False
-                starting[worker.describe.remote()] = worker  # takes pairs again only if Ray restarted it
+                if worker not in starting.values():  # takes pairs again only if Ray restarted it
+                    starting[worker.describe.remote()] = worker
                 continue
             yield job, node, seconds, error, stop
             stopped = stopped or stop
         while queue and stopped:
             yield queue.pop(), "", None, NOT_RUN, False
-        if queue:
+        while queue and held.get(worker, 0) < PAIRS_PER_WORKER and worker not in starting.values():
             job = queue.pop()
             running[worker.process.remote(job)] = (worker, job)
+            held[worker] = held.get(worker, 0) + 1
 
 
 def _counted(items, total: int):

@@ -290,19 +290,20 @@ class _FakeWorker:
         return _Ref((self.kind, 0.5, "", False))
 
 
-@pytest.mark.parametrize("kinds,expected", [
+@pytest.mark.parametrize("kinds,expected", [  # each worker holds PAIRS_PER_WORKER = 2 pairs at once
     (["healthy", "pending"], {"healthy": 5}),
-    (["dies", "healthy"], {"healthy": 4, "worker failed: the actor died unexpectedly": 1}),
+    (["dies", "healthy"], {"healthy": 3, "worker failed: the actor died unexpectedly": 2}),
     (["broken", "healthy"], {"healthy": 5}),
     (["broken"], {"no Ray worker could run it: worker failed to start: cannot load the model": 5}),
-    (["dies"], {"worker failed: the actor died unexpectedly": 1,
-                "no Ray worker could run it: worker failed: the actor died unexpectedly": 4}),
-    (["full", "healthy"], {"cannot write o/a.pfm: No space left on device": 1, "healthy": 1, "not run": 3}),
+    (["dies"], {"worker failed: the actor died unexpectedly": 2,
+                "no Ray worker could run it: worker failed: the actor died unexpectedly": 3}),
+    (["full", "healthy"], {"cannot write o/a.pfm: No space left on device": 2, "healthy": 2, "not run": 1}),
 ])
 def test_pairs_go_only_to_workers_that_run(kinds, expected):
-    """A worker waiting for resources, failing to start or dying takes no further pair; the
-    healthy ones take them all, and with none left the rest fail by name instead of waiting. A
-    full disk stops the hand-out: the pair already running finishes, the rest are not run."""
+    """A worker waiting for resources, failing to start or dying takes no further pair (one that
+    dies fails the two it held); the healthy ones take them all, and with none left the rest fail
+    by name instead of waiting. A full disk stops the hand-out: the pairs already handed out
+    finish, the rest are not run."""
     from collections import Counter
 
     from icvp_infer.distributed import _pairs_done
@@ -311,12 +312,13 @@ def test_pairs_go_only_to_workers_that_run(kinds, expected):
     results = list(_pairs_done(_FakeRay, [_FakeWorker(k) for k in kinds], jobs))
     assert sorted(job for job, *_ in results) == jobs
     assert Counter(node if seconds is not None else error for _, node, seconds, error, _ in results) == expected
-    assert [stop for *_, stop in results].count(True) == ("full" in kinds)
+    assert [stop for *_, stop in results].count(True) == (2 if "full" in kinds else 0)
 
 
 def test_a_full_disk_stops_the_ray_batch(monkeypatch):
-    """The report of a Ray batch whose first pair finds the disk full: that pair failed, the
-    one already running on the other worker written, the rest not run and the batch stopped."""
+    """The report of a Ray batch whose first pair finds the disk full: the two pairs of that
+    worker failed, the two already handed to the other worker written, the rest not run and the
+    batch stopped."""
     from pathlib import Path
 
     from icvp_infer import distributed
@@ -338,10 +340,10 @@ def test_a_full_disk_stops_the_ray_batch(monkeypatch):
     jobs = [Job(Pair(Path(f"L/{i}.png"), Path(f"R/{i}.png"), str(i)), Outputs(Path(f"o/{i}.pfm"))) for i in range(5)]
     report = distributed._run(Cluster, "m.onnx", jobs, PairOptions(), distributed.RayOptions(workers=2), False,
                               BatchReport(), iter)
-    assert report.failures == ["L/0.png: cannot write o/a.pfm: No space left on device"]
-    assert report.written == ["L/1.png"] and report.not_run == ["L/2.png", "L/3.png", "L/4.png"]
+    assert report.failures == [f"L/{i}.png: cannot write o/a.pfm: No space left on device" for i in (0, 1)]
+    assert report.written == ["L/2.png", "L/3.png"] and report.not_run == ["L/4.png"]
     assert not report.ok and report.stopped == "cannot write o/a.pfm: No space left on device"
-    assert report.summary(Path("o")).endswith("; stopped (cannot write o/a.pfm: No space left on device), 3 pairs "
+    assert report.summary(Path("o")).endswith("; stopped (cannot write o/a.pfm: No space left on device), 1 pair "
                                               "not run: rerun with --skip-existing to resume")
 
 
@@ -372,3 +374,39 @@ def test_actors_reserve_the_pairs_memory_on_their_node(worker_mb, reserved_mb, a
     assert report.ok and len(report.written) == 3
     assert asked[0].get("memory") == (int(reserved_mb * 2**20) if reserved_mb else None)
     assert len(started) == actors
+
+
+def test_a_worker_reads_and_writes_one_pair_while_it_matches_another(tmp_path, local_ray):
+    """A worker's two calls at once (``PAIRS_PER_WORKER``): both pairs written, their matches
+    one after another (the memory a worker reserves is one match's)."""
+    import threading
+    import time
+
+    from icvp_infer.batch import PairOptions
+    from icvp_infer.distributed import PAIRS_PER_WORKER, _PairWorker
+    from icvp_infer.io import read_disparity
+
+    from .test_batch import FakeMatcher, folders
+
+    assert PAIRS_PER_WORKER == 2
+    jobs = folders(tmp_path, 2)
+    active, most = [], []
+
+    def before_match(k):
+        active.append(k)
+        most.append(len(active))
+        time.sleep(0.3)  # long enough for the other call to reach its match
+        active.remove(k)
+
+    worker = object.__new__(_PairWorker)  # its model replaced: __init__ would load one
+    worker.matcher, worker.options, worker.matching = FakeMatcher(before_match), PairOptions(), threading.Lock()
+    results = [None, None]
+    calls = [threading.Thread(target=lambda k=k: results.__setitem__(k, worker.process(jobs[k]))) for k in (0, 1)]
+    for call in calls:
+        call.start()
+    for call in calls:
+        call.join()
+    assert all(r[1] is not None and r[2:] == ("", False) for r in results), results
+    assert max(most) == 1, "two matches ran at once"
+    for k, job in enumerate(jobs):
+        assert np.array_equal(read_disparity(job.outputs.disparity), np.full((8, 12), k, np.float32))

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -166,32 +167,46 @@ def evaluate(matcher: Matcher, samples: Iterable[Sample], *, max_disp: float | N
     if submission is None:
         samples = [s for s in samples if s.gt_path is not None]
     samples = samples[:limit] if limit else samples
-    for sample in progress(samples) if progress else samples:
-        try:
-            left, right = read_image(sample.left), read_image(sample.right)
-            scored = sample.gt_path is not None
-            gt, noc_mask = (sample.read_gt(), sample.read_noc_mask()) if scored else (None, None)
-            for what, array in (("ground truth", gt), ("non-occluded mask", noc_mask)):
-                if array is not None and array.shape != left.shape[:2]:
-                    raise InputError(f"{what} is {array.shape[1]}x{array.shape[0]}, the images "
-                                     f"{left.shape[1]}x{left.shape[0]}")
-            start = time.perf_counter()
-            pred = matcher(left, right, largest_disparity(gt) if scored else None)
-            seconds = time.perf_counter() - start
-        except (ValueError, OSError, MemoryError, RuntimeError) as exc:
-            result.failed.append(Failure(sample.name, one_line(exc)))
-            continue
-        if scored:
-            calibration = sample.calibration.for_image(left.shape[1], left.shape[0]) if sample.calibration else None
-            scores = metrics.pair_metrics(pred, gt, max_disp=max_disp, noc_mask=noc_mask, calibration=calibration)
-            result.pairs.append(PairResult(sample.name, seconds, scores))
-        if submission is not None:
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="icvp-eval-read") as helper:
+        ahead = helper.submit(read_sample, samples[0]) if samples else None
+        for index, sample in enumerate(progress(samples) if progress else samples):
+            arrays = ahead  # the next pair is read while this one is matched
+            ahead = helper.submit(read_sample, samples[index + 1]) if index + 1 < len(samples) else None
             try:
-                _write_submission(submission, sample.name, pred, seconds)
-                result.submitted.append(sample.name)
-            except (OSError, ValueError) as exc:
+                left, right, gt, noc_mask = arrays.result()
+                start = time.perf_counter()
+                pred = matcher(left, right, largest_disparity(gt) if gt is not None else None)
+                seconds = time.perf_counter() - start
+            except (ValueError, OSError, MemoryError, RuntimeError) as exc:
                 result.failed.append(Failure(sample.name, one_line(exc)))
+                continue
+            scored = gt is not None
+            if scored:
+                calibration = sample.calibration.for_image(left.shape[1], left.shape[0]) if sample.calibration else None
+                scores = metrics.pair_metrics(pred, gt, max_disp=max_disp, noc_mask=noc_mask, calibration=calibration)
+                result.pairs.append(PairResult(sample.name, seconds, scores))
+            if submission is not None:
+                try:
+                    _write_submission(submission, sample.name, pred, seconds)
+                    result.submitted.append(sample.name)
+                except (OSError, ValueError) as exc:
+                    result.failed.append(Failure(sample.name, one_line(exc)))
     return result
+
+
+def read_sample(sample: Sample) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """A sample's views ((H, W, 3) RGB float32 0..255), its ground truth ((H, W) px, inf where
+    unknown) and non-occluded mask ((H, W) bool), both None without ground truth. InputError
+    where the ground truth or the mask is of another size than the views."""
+    left, right = read_image(sample.left), read_image(sample.right)
+    if sample.gt_path is None:
+        return left, right, None, None
+    gt, noc_mask = sample.read_gt(), sample.read_noc_mask()
+    for what, array in (("ground truth", gt), ("non-occluded mask", noc_mask)):
+        if array is not None and array.shape != left.shape[:2]:
+            raise InputError(f"{what} is {array.shape[1]}x{array.shape[0]}, the images "
+                             f"{left.shape[1]}x{left.shape[0]}")
+    return left, right, gt, noc_mask
 
 
 def _write_submission(submission: tuple[str, Path], name: str, pred: np.ndarray, seconds: float) -> None:

@@ -351,3 +351,39 @@ def test_a_matcher_gets_the_pairs_largest_disparity_never_its_ground_truth(tmp_p
     assert seen == [20.0, None] and result.pairs[0].metrics["epe"] == 0.0
     assert largest_disparity(np.array([[np.inf, 3.5], [80.25, 0.0]])) == 80.25
     assert [tightest_range(t) for t in (0.0, 14.9, 15.0, 80.25)] == [16, 16, 16, 96]
+
+
+def test_the_next_pair_is_read_while_one_is_matched_and_failures_keep_their_place(tmp_path, monkeypatch):
+    """The matcher of pair k waits until pair k+1 has been read (without the read-ahead it would
+    wait in vain); a pair whose ground truth has another size fails alone, in its place."""
+    import threading
+
+    from icvp_infer import evaluation
+
+    for scene in ("a", "b", "c", "d"):
+        _pair(tmp_path / scene, ("left.png", "right.png"))
+        sio.write_pfm(tmp_path / scene / "disp.pfm", _gt()[:10] if scene == "c" else _gt())
+    samples = list(iter_dataset("folder", tmp_path))
+    assert [s.name for s in samples] == ["a", "b", "c", "d"]
+    read = {s.name: threading.Event() for s in samples}
+    real_read = evaluation.read_sample
+
+    def read_sample(sample):
+        try:
+            return real_read(sample)
+        finally:
+            read[sample.name].set()
+
+    matched, matches = [], iter(["a", "b", "d"])  # c fails on reading: its images never reach the matcher
+    following = {"a": "b", "b": "c", "d": None}
+
+    def matcher(left, right, top):
+        matched.append(next(matches))
+        after = following[matched[-1]]
+        assert after is None or read[after].wait(10.0), f"{after} not read while {matched[-1]} was matched"
+        return np.full(left.shape[:2], 12.5, np.float32)
+
+    monkeypatch.setattr(evaluation, "read_sample", read_sample)
+    result = evaluation.evaluate(matcher, samples)
+    assert [p.name for p in result.pairs] == ["a", "b", "d"] and matched == ["a", "b", "d"]
+    assert [(f.name, f.error) for f in result.failed] == [("c", "ground truth is 30x10, the images 30x20")]

@@ -684,18 +684,20 @@ class BatchPipeline:
         self.writing = (pair.job.pair.label, seconds, future)
 
     def finish_writing(self) -> None:
-        """Wait for the write under way, if any, and record its outcome in the report."""
+        """Wait for the write under way, if any, and record its outcome in the report. A wait
+        that is interrupted (Ctrl-C) leaves the write to the next call (``__exit__``'s)."""
         if self.writing is None:
             return
         label, seconds, future = self.writing
-        self.writing = None
         try:
             future.result()
         except PAIR_ERRORS as exc:
+            self.writing = None
             self.report.failures.append(f"{label}: {one_line(exc)}")
             if isinstance(exc, OutputStorageError):
                 self.report.stop(one_line(exc))
             return
+        self.writing = None
         self.report.seconds.append(seconds)
         self.report.written.append(label)
 

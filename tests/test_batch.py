@@ -149,3 +149,24 @@ def test_an_interrupt_during_a_match_still_records_the_write_under_way(tmp_path,
     assert report.written == labels(jobs, (0, 1)) and jobs[1].outputs.disparity.is_file()
     report.interrupted(jobs, "interrupted")
     assert report.not_run == labels(jobs, (2, 3)) and not jobs[2].outputs.disparity.exists()
+
+
+def test_an_interrupted_wait_for_a_write_leaves_it_to_be_recorded(tmp_path):
+    """Ctrl-C while the loop waits for a write: the write stays pending, and the wait when the
+    pipeline closes records it."""
+    jobs = folders(tmp_path, 1)
+
+    class Write:  # a write whose first wait is interrupted
+        waits = 0
+
+        def result(self):
+            self.waits += 1
+            if self.waits == 1:
+                raise KeyboardInterrupt
+
+    report = BatchReport()
+    with pytest.raises(KeyboardInterrupt), batch.BatchPipeline(FakeMatcher(), jobs, [True], PairOptions(),
+                                                               report) as pipeline:
+        pipeline.writing = (jobs[0].pair.label, 0.5, Write())
+        pipeline.finish_writing()
+    assert report.written == labels(jobs, [0]) and report.seconds == [0.5]

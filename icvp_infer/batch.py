@@ -3,7 +3,7 @@ inference, and the per-pair pipeline (read -> match -> write atomically) with a 
 
 The CLI's local loop (``run_batch``, which reads and writes on a helper thread while the network
 matches) and any distributed engine share ``plan_batch`` and the pipeline's steps
-(``process_pair``: ``read_job``, ``match_prepared``, ``write_outputs``).
+(``process_pair``: ``prepare_pair``, ``match_prepared``, ``write_outputs``).
 """
 
 from __future__ import annotations
@@ -481,10 +481,22 @@ def parse_range(text: str) -> tuple[float, float]:
     return float(m.group(1)), float(m.group(2))
 
 
-def prepare_pair(job: Job, options: PairOptions) -> tuple[np.ndarray, np.ndarray, Calibration | None]:
+@dataclass(frozen=True)
+class PreparedPair:
+    """A pair read for matching (``prepare_pair``): its views as decoded (``io.decode_image``:
+    (H, W) grey or (H, W, 3) RGB, in the file's type) and the calibration of the left one (None
+    without one)."""
+
+    job: Job
+    left: np.ndarray
+    right: np.ndarray
+    calibration: Calibration | None
+
+
+def prepare_pair(job: Job, options: PairOptions) -> PreparedPair:
     """The pair's two views as the network gets them, in their stored type (decoded, split
     where side by side, rectified with ``options.rectification``), and the calibration of the
-    left view for its depth and points (None without one). Everything about a pair that needs
+    left view for its depth and points. Everything about a pair that needs
     no model is checked here: decoding, equal sizes, the rig's and the calibration's image size
     (a single pair runs it before the model loads)."""
     rig = options.rectification
@@ -498,23 +510,8 @@ def prepare_pair(job: Job, options: PairOptions) -> tuple[np.ndarray, np.ndarray
     if rig is not None:
         left, right = rig.rectify(left, right)
     calibration = rig.calibration if rig is not None else job.calibration or options.calibration
-    return left, right, calibration.for_image(left.shape[1], left.shape[0], is_grey(left)) if calibration else None
-
-
-@dataclass(frozen=True)
-class PreparedPair:
-    """A pair read for matching (``prepare_pair``): its views in their stored type and the
-    calibration of the left one (None without one)."""
-
-    job: Job
-    left: np.ndarray
-    right: np.ndarray
-    calibration: Calibration | None
-
-
-def read_job(job: Job, options: PairOptions) -> PreparedPair:
-    """``prepare_pair`` as one value."""
-    return PreparedPair(job, *prepare_pair(job, options))
+    return PreparedPair(job, left, right,
+                        calibration.for_image(left.shape[1], left.shape[0], is_grey(left)) if calibration else None)
 
 
 def match_prepared(matcher: StereoMatcher, pair: PreparedPair, options: PairOptions) -> tuple[Prediction, float]:
@@ -558,9 +555,7 @@ def write_outputs(pair: PreparedPair, pred: Prediction, options: PairOptions, ma
 
 def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions) -> float:
     """Read, match and write one pair (each file atomically); returns the matching seconds."""
-    if job.outputs.confidence is not None:
-        matcher.check_confidence("a confidence file")
-    pair = read_job(job, options)  # match checks the rest, then converts
+    pair = prepare_pair(job, options)  # match checks the rest, then converts
     pred, seconds = match_prepared(matcher, pair, options)
     write_outputs(pair, pred, options, matcher.max_disp)
     return seconds
@@ -668,11 +663,11 @@ class BatchPipeline:
         """Start reading the first job from index ``start`` on that will run."""
         index = next((i for i in range(start, len(self.jobs)) if self.runs[i]), None)
         if index is not None and index not in self.reads:
-            self.reads[index] = self.helper.submit(read_job, self.jobs[index], self.options)
+            self.reads[index] = self.helper.submit(prepare_pair, self.jobs[index], self.options)
 
     def take_read(self, index: int) -> PreparedPair | str:
         """Job ``index``'s read pair, or why it could not be read (one line)."""
-        future = self.reads.pop(index, None) or self.helper.submit(read_job, self.jobs[index], self.options)
+        future = self.reads.pop(index, None) or self.helper.submit(prepare_pair, self.jobs[index], self.options)
         try:
             return future.result()
         except PAIR_ERRORS as exc:

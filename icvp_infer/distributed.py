@@ -1,5 +1,5 @@
 """The batch on Ray: the same jobs and the same per-pair steps as the local loop
-(``batch.read_job``, ``match_prepared``, ``write_outputs``), on a pool of actors that each load
+(``batch.prepare_pair``, ``match_prepared``, ``write_outputs``), on a pool of actors that each load
 the model once and hold ``PAIRS_PER_WORKER`` pairs, so that one is read or written while
 another matches.
 
@@ -26,7 +26,7 @@ from .batch import (
     done,
     match_prepared,
     needs_confidence,
-    read_job,
+    prepare_pair,
     read_pair,
     write_outputs,
 )
@@ -185,7 +185,7 @@ class _PairWorker:
 
         node = ray.get_runtime_context().get_node_id()
         try:
-            pair = read_job(job, self.options)
+            pair = prepare_pair(job, self.options)
             with self.matching:
                 pred, seconds = match_prepared(self.matcher, pair, self.options)
             write_outputs(pair, pred, self.options, self.matcher.max_disp)

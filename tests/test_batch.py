@@ -63,12 +63,12 @@ def test_the_next_pair_is_read_and_the_last_written_while_one_matches(tmp_path, 
     until pair k+1's match has begun: run one after another, either would wait in vain."""
     jobs = folders(tmp_path, 4)
     read, matching = {}, {}
-    real_read, real_write = batch.read_job, batch.write_outputs
+    real_read, real_write = batch.prepare_pair, batch.write_outputs
 
     def event(events, k):
         return events.setdefault(k, threading.Event())
 
-    def read_job(job, options):
+    def read_pair(job, options):
         pair = real_read(job, options)
         event(read, int(pair.left[0, 0, 0])).set()
         return pair
@@ -84,7 +84,7 @@ def test_the_next_pair_is_read_and_the_last_written_while_one_matches(tmp_path, 
         if k + 1 < len(jobs):
             assert event(read, k + 1).wait(WAIT), f"pair {k + 1} not read while pair {k} matched"
 
-    monkeypatch.setattr(batch, "read_job", read_job)
+    monkeypatch.setattr(batch, "prepare_pair", read_pair)
     monkeypatch.setattr(batch, "write_outputs", write_outputs)
     matcher = FakeMatcher(before_match)
     report = run_batch(matcher, jobs, PairOptions())
@@ -117,8 +117,9 @@ def test_skipped_pairs_are_not_read(tmp_path, monkeypatch):
         jobs[k].outputs.disparity.parent.mkdir(exist_ok=True)
         jobs[k].outputs.disparity.write_bytes(b"earlier result")
     read = []
-    real_read = batch.read_job
-    monkeypatch.setattr(batch, "read_job", lambda job, options: read.append(job.pair.label) or real_read(job, options))
+    real_read = batch.prepare_pair
+    monkeypatch.setattr(batch, "prepare_pair",
+                        lambda job, options: read.append(job.pair.label) or real_read(job, options))
     report = run_batch(FakeMatcher(), jobs, PairOptions(), skip_existing=True)
     assert report.skipped == labels(jobs, (0, 2)) and report.written == labels(jobs, (1, 3))
     assert read == labels(jobs, (1, 3)) and jobs[0].outputs.disparity.read_bytes() == b"earlier result"

@@ -355,9 +355,10 @@ def main(
             raise typer.Exit(1 if problems else 0)
         if engine == Engine.ray and not is_batch(left):
             typer.echo(f"{PROG}: warning: --engine ray runs batches; a single pair runs in this process", err=True)
+        prepared = None  # a single pair's views, read before the model loads
         if not is_batch(left) and not (skip_existing and done(jobs[0])):
-            try:  # its images, sizes and calibration before the model (decoded again there)
-                prepare_pair(jobs[0], options)
+            try:  # its images, sizes and calibration before the model
+                prepared = prepare_pair(jobs[0], options)
             except MemoryError:
                 raise ImageError(f"not enough memory to decode the pair of {left}") from None
     except (InputError, ImageError, ModelError, OSError) as exc:  # OSError: a name too long, a folder not searchable
@@ -403,7 +404,7 @@ def main(
             typer.echo(f"{PROG}: the outputs of {left} exist, left as they are (--skip-existing)", err=True)
             return
         try:
-            seconds = process_pair(matcher, jobs[0], options)
+            seconds = process_pair(matcher, jobs[0], options, prepared)
         except (OSError, ValueError, MemoryError, RuntimeError) as exc:
             fail(PROG, one_line(exc))
         if verbose:

@@ -553,9 +553,10 @@ def write_outputs(pair: PreparedPair, pred: Prediction, options: PairOptions, ma
         write_image(out.rectified_pair, epipolar_check(left, pair.right))
 
 
-def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions) -> float:
-    """Read, match and write one pair (each file atomically); returns the matching seconds."""
-    pair = prepare_pair(job, options)  # match checks the rest, then converts
+def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions, pair: PreparedPair | None = None) -> float:
+    """Read (unless ``pair`` holds the job's views read already), match and write one pair (each
+    file atomically); returns the matching seconds."""
+    pair = pair if pair is not None else prepare_pair(job, options)  # match checks the rest, then converts
     pred, seconds = match_prepared(matcher, pair, options)
     write_outputs(pair, pred, options, matcher.max_disp)
     return seconds

@@ -171,3 +171,18 @@ def test_an_interrupted_wait_for_a_write_leaves_it_to_be_recorded(tmp_path):
         pipeline.writing = (jobs[0].pair.label, 0.5, Write())
         pipeline.finish_writing()
     assert report.written == labels(jobs, [0]) and report.seconds == [0.5]
+
+
+def test_a_single_pair_is_decoded_once(tmp_path, model, monkeypatch):
+    """icvp-infer reads a single pair before it loads the model (to check it) and matches what
+    it read: each image is decoded once."""
+    from icvp_infer import io
+
+    from .conftest import LEFT, RIGHT, invoke_infer
+
+    decoded = []
+    real_decode = io.decode_image
+    monkeypatch.setattr(batch, "decode_image", lambda path: decoded.append(str(path)) or real_decode(path))
+    r = invoke_infer(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model)
+    assert r.exit_code == 0, r.output
+    assert sorted(decoded) == sorted([LEFT, RIGHT]) and read_disparity(tmp_path / "d.pfm").shape == (96, 144)

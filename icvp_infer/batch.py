@@ -14,6 +14,7 @@ import re
 import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -553,11 +554,14 @@ def write_outputs(pair: PreparedPair, pred: Prediction, options: PairOptions, ma
         write_image(out.rectified_pair, epipolar_check(left, pair.right))
 
 
-def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions, pair: PreparedPair | None = None) -> float:
+def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions, pair: PreparedPair | None = None,
+                 matching: AbstractContextManager | None = None) -> float:
     """Read (unless ``pair`` holds the job's views read already), match and write one pair (each
-    file atomically); returns the matching seconds."""
+    file atomically); returns the matching seconds. ``matching`` is held while the network
+    runs (a lock, where several threads share ``matcher``)."""
     pair = pair if pair is not None else prepare_pair(job, options)  # match checks the rest, then converts
-    pred, seconds = match_prepared(matcher, pair, options)
+    with matching or nullcontext():
+        pred, seconds = match_prepared(matcher, pair, options)
     write_outputs(pair, pred, options, matcher.max_disp)
     return seconds
 

@@ -1,7 +1,6 @@
 """The batch on Ray: the same jobs and the same per-pair steps as the local loop
-(``batch.prepare_pair``, ``match_prepared``, ``write_outputs``), on a pool of actors that each load
-the model once and hold ``PAIRS_PER_WORKER`` pairs, so that one is read or written while
-another matches.
+(``batch.process_pair``), on a pool of actors that each load the model once and hold
+``PAIRS_PER_WORKER`` pairs, so that one is read or written while another matches.
 
 Needs the ``ray`` extra (``pip install "icvp-infer[ray]"``). Paths must be visible to every
 worker (a shared filesystem). Without an address (``--ray-address`` or ``RAY_ADDRESS``) a local
@@ -18,18 +17,7 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from types import ModuleType
 
-from .batch import (
-    PAIR_ERRORS,
-    BatchReport,
-    Job,
-    PairOptions,
-    done,
-    match_prepared,
-    needs_confidence,
-    prepare_pair,
-    read_pair,
-    write_outputs,
-)
+from .batch import PAIR_ERRORS, BatchReport, Job, PairOptions, done, needs_confidence, process_pair, read_pair
 from .errors import InputError, OutputStorageError, UsageError, one_line
 from .runtime import StereoMatcher
 from .video import NOT_SHARED_OUT
@@ -185,11 +173,7 @@ class _PairWorker:
 
         node = ray.get_runtime_context().get_node_id()
         try:
-            pair = prepare_pair(job, self.options)
-            with self.matching:
-                pred, seconds = match_prepared(self.matcher, pair, self.options)
-            write_outputs(pair, pred, self.options, self.matcher.max_disp)
-            return node, seconds, "", False
+            return node, process_pair(self.matcher, job, self.options, matching=self.matching), "", False
         except PAIR_ERRORS as exc:
             return node, None, one_line(exc), isinstance(exc, OutputStorageError)
 

@@ -34,3 +34,7 @@ icvp-bench --variant icvp_infer/models/icvp_small_synthetic.onnx --variant "$bun
   --json "$out/gpu_bundled.json" > "$out/gpu_bundled.md" \
   || echo "gpu_table: some bundled-model rows failed (exit 1); their reasons are in the table" >&2
 cat "$out/gpu_bundled.md"
+# The batch loop on the GPU (bundled model, 24 synthetic 540x960 pairs, disparity and colour view):
+# its seconds per pair beside the match's show whether reading and writing hide behind the match.
+python -m icvp_infer.benchmarks.batch_loop --pairs 24 --provider cuda --json "$out/gpu_batch_loop.json" \
+  || echo "gpu_table: the batch-loop run failed" >&2

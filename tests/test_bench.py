@@ -189,3 +189,19 @@ def test_stored_memory_rules_are_the_fits_of_their_points():
         assert rule["cpus"], key
         assert (round(a, 1), round(b, 2), round(c, 4)) == (rule["base_mb"], rule["mb_per_mpx"],
                                                            rule["mb_per_mpx_disp"]), key
+
+
+def test_the_batch_loop_benchmark_times_a_batch_it_wrote(tmp_path, reference_onnx, monkeypatch):
+    """``benchmarks.batch_loop`` on three small pairs: every pair matched, the loop's seconds per
+    pair at least the match's."""
+    import sys
+
+    from icvp_infer.benchmarks import batch_loop
+
+    out = tmp_path / "row.json"
+    monkeypatch.setattr(sys, "argv", ["batch_loop", "--pairs", "3", "--size", "64x96", "--model",
+                                      str(reference_onnx["general"]), "--provider", "cpu", "--json", str(out)])
+    batch_loop.main()
+    row = json.loads(out.read_text())
+    assert row["pairs"] == 3 and row["engine"].startswith("onnxruntime")
+    assert 0 < row["match_s_per_pair"] <= row["loop_s_per_pair"]

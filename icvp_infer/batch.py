@@ -38,6 +38,7 @@ from .io import (
     write_image,
     write_mask,
 )
+from .limits import available_mb
 from .pairing import (
     Pair,
     check_same_kind,
@@ -625,13 +626,19 @@ def run_batch(matcher: StereoMatcher, jobs: list[Job], options: PairOptions, *, 
                 (report.skipped if not runs[index] else report.not_run).append(job.pair.label)
                 continue
             pair = pipeline.take_read(index)
-            pipeline.read_ahead(index + 1)
+            alone = not isinstance(pair, str) and needs_the_memory(matcher, pair, options)
+            if alone:  # the helper's buffers are outside the memory rule: the last write ends first
+                pipeline.finish_writing()
+            else:
+                pipeline.read_ahead(index + 1)
             failure = pair if isinstance(pair, str) else None
             if failure is None:
                 try:
                     pred, seconds = match_prepared(matcher, pair, options)  # meanwhile the helper writes and reads
                 except PAIR_ERRORS as exc:
                     failure = one_line(exc)
+            if alone:
+                pipeline.read_ahead(index + 1)
             pipeline.finish_writing()
             if failure is not None:
                 report.failures.append(f"{job.pair.label}: {failure}")
@@ -640,6 +647,22 @@ def run_batch(matcher: StereoMatcher, jobs: list[Job], options: PairOptions, *, 
             else:
                 pipeline.write(pair, pred, seconds)
     return report
+
+
+#: A pair whose match is estimated to need more than this share of the memory available (or of
+#: ``max_memory``) runs alone in ``run_batch``: no file is read or written beside it, since the
+#: helper thread's buffers (the next pair's views, the last pair's point cloud) are not in the
+#: memory rule.
+ALONE_MEMORY_SHARE = 0.5
+
+
+def needs_the_memory(matcher: StereoMatcher, pair: PreparedPair, options: PairOptions) -> bool:
+    """Whether ``pair``'s match is estimated to need more than ``ALONE_MEMORY_SHARE`` of the
+    memory it may use (False without an estimate: GPU providers, or no reading of the memory)."""
+    height, width = pair.left.shape[:2]
+    need = matcher.pair_memory_mb(height, width, scale=options.scale, size=options.size, lr_check=options.lr_check)
+    budget = matcher.max_memory if isinstance(matcher.max_memory, (int, float)) else available_mb()
+    return need is not None and budget is not None and need > ALONE_MEMORY_SHARE * budget
 
 
 class BatchPipeline:

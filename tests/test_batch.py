@@ -23,10 +23,15 @@ class FakeMatcher:
     channel; ``before_match(label)`` runs at the start of each match."""
 
     max_disp = 192
+    max_memory = 1000.0  # MB
 
-    def __init__(self, before_match=lambda label: None) -> None:
+    def __init__(self, before_match=lambda label: None, need_mb: float | None = None) -> None:
         self.before_match = before_match
+        self.need_mb = need_mb  # every pair's estimated match memory (None: no estimate, as on a GPU)
         self.threads: list[str] = []
+
+    def pair_memory_mb(self, height, width, **options) -> float | None:
+        return self.need_mb
 
     def check_confidence(self, what: str) -> None:
         raise AssertionError("no confidence asked")
@@ -92,6 +97,35 @@ def test_the_next_pair_is_read_and_the_last_written_while_one_matches(tmp_path, 
     assert set(matcher.threads) == {threading.current_thread().name}  # the network runs in the caller's thread
     for k, job in enumerate(jobs):
         assert np.array_equal(read_disparity(job.outputs.disparity), np.full((8, 12), k, np.float32))
+
+
+@pytest.mark.parametrize("need_mb", [None, 400.0])
+def test_pairs_that_leave_room_overlap_and_one_that_needs_the_memory_runs_alone(tmp_path, monkeypatch, need_mb):
+    """Of max_memory 1000 MB: a match estimated at 400 MB (or not estimated) has the next pair
+    read beside it; one at 900 MB starts only once the last pair is written, and the next is
+    read after it."""
+    jobs = folders(tmp_path, 3)
+    events = []
+    real_read, real_write = batch.prepare_pair, batch.write_outputs
+    monkeypatch.setattr(batch, "prepare_pair", lambda job, o: events.append(("read", job.pair.label)) or
+                        real_read(job, o))
+    monkeypatch.setattr(batch, "write_outputs", lambda pair, *a: real_write(pair, *a) or
+                        events.append(("written", pair.job.pair.label)))
+
+    def before_match(k):
+        threading.Event().wait(0.2)  # time for the helper to do what it may do beside the match
+        events.append(("matched", jobs[k].pair.label))
+
+    assert run_batch(FakeMatcher(before_match, need_mb=900.0), jobs, PairOptions()).ok
+    a, b, c = labels(jobs, range(3))
+    assert events == [("read", a), ("matched", a), ("read", b), ("written", a), ("matched", b), ("read", c),
+                      ("written", b), ("matched", c), ("written", c)]
+    events.clear()
+    for job in jobs:
+        job.outputs.disparity.unlink()
+    assert run_batch(FakeMatcher(before_match, need_mb=need_mb), jobs, PairOptions()).ok
+    assert events.index(("read", b)) < events.index(("matched", a))  # read beside the match
+    assert events.index(("written", a)) < events.index(("matched", b))
 
 
 def test_failures_are_reported_in_the_jobs_order_and_the_batch_goes_on(tmp_path):

@@ -649,20 +649,27 @@ def run_batch(matcher: StereoMatcher, jobs: list[Job], options: PairOptions, *, 
     return report
 
 
-#: A pair whose match is estimated to need more than this share of the memory available (or of
-#: ``max_memory``) runs alone in ``run_batch``: no file is read or written beside it, since the
-#: helper thread's buffers (the next pair's views, the last pair's point cloud) are not in the
-#: memory rule.
-ALONE_MEMORY_SHARE = 0.5
+#: Memory of the files beside a match in ``run_batch`` (the next pair's views coming in, the
+#: last pair's outputs going out), in bytes per pixel of the input, which the memory rule leaves
+#: out: writing the disparity, colour view, depth and point cloud peaked at 45 MB for a 540x960
+#: pair and 504 MB for 2000x3000 (``tracemalloc``; about 87 bytes a pixel), and the next pair's
+#: views take 6 (uint8) to 12 (uint16) more.
+PIPELINE_BYTES_PER_PIXEL = 100
+
+
+def pipeline_mb(height: int, width: int) -> float:
+    """MB that reading and writing beside the match of an (H, W) input pair may take."""
+    return PIPELINE_BYTES_PER_PIXEL * height * width / 2**20
 
 
 def needs_the_memory(matcher: StereoMatcher, pair: PreparedPair, options: PairOptions) -> bool:
-    """Whether ``pair``'s match is estimated to need more than ``ALONE_MEMORY_SHARE`` of the
-    memory it may use (False without an estimate: GPU providers, or no reading of the memory)."""
+    """Whether ``pair``'s match, estimated, leaves no room for the files beside it
+    (``pipeline_mb``) in the memory it may use: ``max_memory``, else what is available. False
+    without an estimate (GPU providers) or a reading of the memory."""
     height, width = pair.left.shape[:2]
     need = matcher.pair_memory_mb(height, width, scale=options.scale, size=options.size, lr_check=options.lr_check)
     budget = matcher.max_memory if isinstance(matcher.max_memory, (int, float)) else available_mb()
-    return need is not None and budget is not None and need > ALONE_MEMORY_SHARE * budget
+    return need is not None and budget is not None and need + pipeline_mb(height, width) > budget
 
 
 class BatchPipeline:

@@ -17,7 +17,17 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from types import ModuleType
 
-from .batch import PAIR_ERRORS, BatchReport, Job, PairOptions, done, needs_confidence, process_pair, read_pair
+from .batch import (
+    PAIR_ERRORS,
+    BatchReport,
+    Job,
+    PairOptions,
+    done,
+    needs_confidence,
+    pipeline_mb,
+    process_pair,
+    read_pair,
+)
 from .errors import InputError, OutputStorageError, UsageError, one_line
 from .runtime import StereoMatcher
 from .video import NOT_SHARED_OUT
@@ -49,8 +59,9 @@ MEMORY_SAMPLE_PAIRS = 8
 def worker_memory_mb(matcher: StereoMatcher, jobs: list[Job], options: PairOptions) -> float | None:
     """The largest peak memory of matching, as ``options`` say, the pairs of a sample of
     ``MEMORY_SAMPLE_PAIRS`` spread over ``jobs`` (they stand for the batch; each worker still
-    checks every pair), from ``matcher``'s memory rule. None without a rule (GPU providers),
-    without jobs, or when no sampled image can be read (those pairs fail by name in the batch)."""
+    checks every pair), from ``matcher``'s memory rule, with the files of the worker's other pair
+    beside it (``batch.pipeline_mb``). None without a rule (GPU providers), without jobs, or when
+    no sampled image can be read (those pairs fail by name in the batch)."""
     sample = jobs[::max(1, len(jobs) // MEMORY_SAMPLE_PAIRS)][:MEMORY_SAMPLE_PAIRS]
     peaks = []
     for job in sample:
@@ -58,8 +69,9 @@ def worker_memory_mb(matcher: StereoMatcher, jobs: list[Job], options: PairOptio
             height, width = read_pair(job.pair)[0].shape[:2]
         except (OSError, ValueError, MemoryError):  # its worker reports it
             continue
-        peaks.append(matcher.pair_memory_mb(height, width, scale=options.scale, size=options.size,
-                                            lr_check=options.lr_check))
+        match = matcher.pair_memory_mb(height, width, scale=options.scale, size=options.size,
+                                       lr_check=options.lr_check)
+        peaks.append(None if match is None else match + pipeline_mb(height, width))
     return max((p for p in peaks if p is not None), default=None)
 
 

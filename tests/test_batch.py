@@ -99,33 +99,58 @@ def test_the_next_pair_is_read_and_the_last_written_while_one_matches(tmp_path, 
         assert np.array_equal(read_disparity(job.outputs.disparity), np.full((8, 12), k, np.float32))
 
 
-@pytest.mark.parametrize("need_mb", [None, 400.0])
-def test_pairs_that_leave_room_overlap_and_one_that_needs_the_memory_runs_alone(tmp_path, monkeypatch, need_mb):
-    """Of max_memory 1000 MB: a match estimated at 400 MB (or not estimated) has the next pair
-    read beside it; one at 900 MB starts only once the last pair is written, and the next is
-    read after it."""
-    jobs = folders(tmp_path, 3)
-    events = []
+def logged_steps(monkeypatch, events: list) -> None:
+    """``events`` gets ("read", label) as each read begins and ("written", label) as each write ends."""
     real_read, real_write = batch.prepare_pair, batch.write_outputs
     monkeypatch.setattr(batch, "prepare_pair", lambda job, o: events.append(("read", job.pair.label)) or
                         real_read(job, o))
     monkeypatch.setattr(batch, "write_outputs", lambda pair, *a: real_write(pair, *a) or
                         events.append(("written", pair.job.pair.label)))
 
+
+def test_a_pair_that_needs_the_memory_runs_alone(tmp_path, monkeypatch):
+    """Of max_memory 1000 MB, a match estimated at 999.999 MB leaves less than the files' 0.009
+    MB (``pipeline_mb`` of 8x12 pairs): each pair starts only once the last one is written, and
+    the next is read after it."""
+    jobs = folders(tmp_path, 3)
+    events = []
+    logged_steps(monkeypatch, events)
+
     def before_match(k):
-        threading.Event().wait(0.2)  # time for the helper to do what it may do beside the match
+        threading.Event().wait(0.2)  # time for the helper to do what it must not do beside the match
         events.append(("matched", jobs[k].pair.label))
 
-    assert run_batch(FakeMatcher(before_match, need_mb=900.0), jobs, PairOptions()).ok
+    assert batch.pipeline_mb(8, 12) == pytest.approx(0.00916, abs=1e-5)
+    assert run_batch(FakeMatcher(before_match, need_mb=999.999), jobs, PairOptions()).ok
     a, b, c = labels(jobs, range(3))
     assert events == [("read", a), ("matched", a), ("read", b), ("written", a), ("matched", b), ("read", c),
                       ("written", b), ("matched", c), ("written", c)]
-    events.clear()
-    for job in jobs:
-        job.outputs.disparity.unlink()
+
+
+@pytest.mark.parametrize("need_mb", [None, 999.9])
+def test_a_pair_that_leaves_room_for_the_files_has_them_beside_it(tmp_path, monkeypatch, need_mb):
+    """Of max_memory 1000 MB, a match estimated at 999.9 MB (or not estimated, as on a GPU) has
+    the next pair read beside it."""
+    jobs = folders(tmp_path, 2)
+    events = []
+    logged_steps(monkeypatch, events)
+    read_b = threading.Event()
+    real_read = batch.prepare_pair
+
+    def read(job, options):
+        pair = real_read(job, options)
+        if job is jobs[1]:
+            read_b.set()
+        return pair
+
+    monkeypatch.setattr(batch, "prepare_pair", read)
+
+    def before_match(k):
+        if k == 0:
+            assert read_b.wait(WAIT), "the next pair was not read beside the match"
+
     assert run_batch(FakeMatcher(before_match, need_mb=need_mb), jobs, PairOptions()).ok
-    assert events.index(("read", b)) < events.index(("matched", a))  # read beside the match
-    assert events.index(("written", a)) < events.index(("matched", b))
+    assert events.count(("written", jobs[0].pair.label)) == 1
 
 
 def test_failures_are_reported_in_the_jobs_order_and_the_batch_goes_on(tmp_path):

@@ -140,7 +140,7 @@ def test_workers_reserve_the_memory_of_a_pair_so_a_node_never_runs_more_than_it_
     """Each CPU worker reserves its pair's estimated peak (Ray's memory resource): the default
     count is what the nodes' memory seats, never more than a node offers (one worker there)."""
     from icvp_infer import StereoMatcher
-    from icvp_infer.batch import Job, Outputs, PairOptions
+    from icvp_infer.batch import Job, Outputs, PairOptions, pipeline_mb
     from icvp_infer.distributed import check_fits, plan_workers, reservation_mb, worker_memory_mb
     from icvp_infer.pairing import Pair
 
@@ -155,15 +155,19 @@ def test_workers_reserve_the_memory_of_a_pair_so_a_node_never_runs_more_than_it_
     matcher = StereoMatcher(model, providers=["cpu"])
     h, w = reference_pair[0].shape[:2]
     job = Job(Pair(Path(LEFT), Path(RIGHT), "left"), Outputs(Path("o.pfm")))
-    assert worker_memory_mb(matcher, [job], PairOptions()) == matcher.estimate_memory_mb(h, w) > 0
+
+    def reserved(height, width, batch=1, input_size=None):  # the match's estimate and the other pair's files
+        return matcher.estimate_memory_mb(height, width, batch=batch) + pipeline_mb(*(input_size or (height, width)))
+
+    assert worker_memory_mb(matcher, [job], PairOptions()) == reserved(h, w) > pipeline_mb(h, w) > 0
     checked = worker_memory_mb(matcher, [job], PairOptions(lr_check=1.0, scale=2.0))
-    assert checked == matcher.estimate_memory_mb(2 * h, 2 * w, batch=2) > matcher.estimate_memory_mb(h, w)
+    assert checked == reserved(2 * h, 2 * w, batch=2, input_size=(h, w)) > reserved(h, w)
     assert worker_memory_mb(matcher, [], PairOptions()) is None
     big = write_rgb(tmp_path / "big.png", np.zeros((2 * h, 3 * w, 3), np.uint8))
     jobs = [job, Job(Pair(big, big, "big"), Outputs(Path("b.pfm"))), job]  # the largest sampled pair decides
-    assert worker_memory_mb(matcher, jobs, PairOptions()) == matcher.estimate_memory_mb(2 * h, 3 * w)
+    assert worker_memory_mb(matcher, jobs, PairOptions()) == reserved(2 * h, 3 * w)
     unreadable = Job(Pair(tmp_path / "gone.png", tmp_path / "gone.png", "gone"), Outputs(Path("g.pfm")))
-    assert worker_memory_mb(matcher, [unreadable, job], PairOptions()) == matcher.estimate_memory_mb(h, w)
+    assert worker_memory_mb(matcher, [unreadable, job], PairOptions()) == reserved(h, w)
 
 
 def test_a_pair_larger_than_any_node_still_runs_on_one_worker(tmp_path, model, reference_pair, local_ray,

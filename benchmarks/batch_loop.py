@@ -18,24 +18,17 @@ import time
 from pathlib import Path
 
 from icvp_infer import StereoMatcher
-from icvp_infer.batch import Outputs, PairOptions, parse_size, plan, run_batch
-from icvp_infer.benchmarks.ray_throughput import make_pairs
-from icvp_infer.errors import UsageError
+from icvp_infer.batch import Outputs, PairOptions, plan, run_batch
+from icvp_infer.benchmarks.ray_throughput import make_pairs, pair_arguments
+
+
+def more_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scale", type=float, default=None, help="match at this fraction of the size")
+    p.add_argument("--provider", action="append", default=None, help="as icvp-infer's (default: its default)")
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--pairs", type=int, default=12)
-    p.add_argument("--size", default="540x960")
-    p.add_argument("--scale", type=float, default=None, help="match at this fraction of the size")
-    p.add_argument("--provider", action="append", default=None, help="as icvp-infer's (default: its default)")
-    p.add_argument("--model", default=None, help="default: the bundled default model")
-    p.add_argument("--json", type=Path)
-    args = p.parse_args()
-    try:
-        h, w = parse_size(args.size)
-    except UsageError as exc:
-        p.error(str(exc))
+    args, h, w = pair_arguments(__doc__.splitlines()[0], more_arguments)
     matcher = StereoMatcher(args.model, providers=args.provider)
     options = PairOptions(scale=args.scale)
     with tempfile.TemporaryDirectory() as tmp:

@@ -17,6 +17,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -49,17 +50,26 @@ def run(folder: Path, out: str, extra: list[str], model: str | None) -> dict:
             "summary": summary, "matching_s_per_pair": per_pair}
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def pair_arguments(description: str, more: Callable[[argparse.ArgumentParser], None] = lambda p: None,
+                   ) -> tuple[argparse.Namespace, int, int]:
+    """The options of a benchmark on synthetic pairs (``--pairs``, ``--size``, ``--model``,
+    ``--json``, and what ``more`` adds), parsed, with the size as (H, W)."""
+    p = argparse.ArgumentParser(description=description)
     p.add_argument("--pairs", type=int, default=12)
     p.add_argument("--size", default="540x960")
     p.add_argument("--model", default=None, help="default: the bundled default model")
     p.add_argument("--json", type=Path)
+    more(p)
     args = p.parse_args()
     try:
         h, w = parse_size(args.size)
     except UsageError as exc:
         p.error(str(exc))
+    return args, h, w
+
+
+def main() -> None:
+    args, h, w = pair_arguments(__doc__.splitlines()[0])
     cores = os.cpu_count() or 1
     settings = [[], ["--engine", "ray", "--workers", "1", "--threads", str(cores)]]
     if cores >= 2:

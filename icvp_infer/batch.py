@@ -38,7 +38,6 @@ from .io import (
     write_image,
     write_mask,
 )
-from .limits import available_mb
 from .pairing import (
     Pair,
     check_same_kind,
@@ -668,7 +667,7 @@ def needs_the_memory(matcher: StereoMatcher, pair: PreparedPair, options: PairOp
     without an estimate (GPU providers) or a reading of the memory."""
     height, width = pair.left.shape[:2]
     need = matcher.pair_memory_mb(height, width, scale=options.scale, size=options.size, lr_check=options.lr_check)
-    budget = matcher.max_memory if isinstance(matcher.max_memory, (int, float)) else available_mb()
+    budget = matcher.memory_budget_mb()
     return need is not None and budget is not None and need + pipeline_mb(height, width) > budget
 
 
@@ -702,9 +701,8 @@ class BatchPipeline:
 
     def take_read(self, index: int) -> PreparedPair | str:
         """Job ``index``'s read pair, or why it could not be read (one line)."""
-        future = self.reads.pop(index, None) or self.helper.submit(prepare_pair, self.jobs[index], self.options)
         try:
-            return future.result()
+            return self.reads.pop(index).result()  # read_ahead started it
         except PAIR_ERRORS as exc:
             return one_line(exc)
 

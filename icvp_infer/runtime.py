@@ -196,12 +196,17 @@ class StereoMatcher:
         target = self._target_size(height, width, scale, size)
         return self.estimate_memory_mb(*target, 2 if lr_check is not None else 1)
 
+    def memory_budget_mb(self) -> float | None:
+        """MB a match may take: ``max_memory`` where it is a number, else what is available now
+        (``limits.available_mb``; None where that cannot be read)."""
+        return self.max_memory if isinstance(self.max_memory, (int, float)) else available_mb()
+
     def _fit_memory(self, h: int, w: int, target: tuple[int, int], batch: int) -> tuple[int, int]:
         """``target`` if its estimated peak fits the budget, else a smaller size that does
         (``max_memory`` given) or ``MemoryLimitError`` with the scale to use."""
         need = self.estimate_memory_mb(*target, batch)
         auto = self.max_memory is not None
-        budget = self.max_memory if isinstance(self.max_memory, (int, float)) else available_mb()
+        budget = self.memory_budget_mb()
         if need is None or budget is None or need <= budget:
             return target
         fixed = self.memory_rule.base_mb

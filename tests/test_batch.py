@@ -23,7 +23,9 @@ class FakeMatcher:
     channel; ``before_match(label)`` runs at the start of each match."""
 
     max_disp = 192
-    max_memory = 1000.0  # MB
+
+    def memory_budget_mb(self) -> float:
+        return 1000.0  # MB
 
     def __init__(self, before_match=lambda label: None, need_mb: float | None = None) -> None:
         self.before_match = before_match
@@ -109,7 +111,7 @@ def logged_steps(monkeypatch, events: list) -> None:
 
 
 def test_a_pair_that_needs_the_memory_runs_alone(tmp_path, monkeypatch):
-    """Of max_memory 1000 MB, a match estimated at 999.999 MB leaves less than the files' 0.009
+    """Of a memory budget of 1000 MB, a match estimated at 999.999 MB leaves less than the files' 0.009
     MB (``pipeline_mb`` of 8x12 pairs): each pair starts only once the last one is written, and
     the next is read after it."""
     jobs = folders(tmp_path, 3)
@@ -129,7 +131,7 @@ def test_a_pair_that_needs_the_memory_runs_alone(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("need_mb", [None, 999.9])
 def test_a_pair_that_leaves_room_for_the_files_has_them_beside_it(tmp_path, monkeypatch, need_mb):
-    """Of max_memory 1000 MB, a match estimated at 999.9 MB (or not estimated, as on a GPU) has
+    """Of a memory budget of 1000 MB, a match estimated at 999.9 MB (or not estimated, as on a GPU) has
     the next pair read beside it."""
     jobs = folders(tmp_path, 2)
     events = []

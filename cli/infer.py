@@ -251,7 +251,7 @@ def main(
         run_batch,
         write_color_video,
     )
-    from icvp_infer.errors import ImageError, InputError, UsageError
+    from icvp_infer.errors import PAIR_ERRORS, ImageError, InputError, UsageError
     from icvp_infer.geometry import calibration_from_options
     from icvp_infer.io import write_json
     from icvp_infer.models import resolve_model
@@ -405,7 +405,7 @@ def main(
             return
         try:
             seconds = process_pair(matcher, jobs[0], options, prepared)
-        except (OSError, ValueError, MemoryError, RuntimeError) as exc:
+        except PAIR_ERRORS as exc:
             fail(PROG, one_line(exc))
         if verbose:
             typer.echo(f"{left}: {seconds:.3f} s -> {jobs[0].outputs.disparity}", err=True)

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ImageError, InputError, OutputStorageError, UsageError, one_line
+from .errors import PAIR_ERRORS, ImageError, InputError, OutputStorageError, UsageError, one_line
 from .geometry import DEPTH_FORMATS, POINTS_FRAMES, Calibration, CalibrationError, write_depth, write_ply
 from .io import (
     CONFIDENCE_FORMATS,
@@ -593,10 +593,6 @@ def done(job: Job) -> bool:
     """All of the job's outputs exist and are not empty (``--skip-existing``; an empty file is
     what another tool's crash leaves, never an output)."""
     return all(p.is_file() and p.stat().st_size > 0 for p in job.outputs.paths())
-
-
-#: What fails one pair of a batch (the batch goes on); OutputStorageError among them stops it.
-PAIR_ERRORS = (OSError, ValueError, MemoryError, RuntimeError)
 
 
 def run_batch(matcher: StereoMatcher, jobs: list[Job], options: PairOptions, *, skip_existing: bool = False,

@@ -18,7 +18,6 @@ from dataclasses import dataclass, field
 from types import ModuleType
 
 from .batch import (
-    PAIR_ERRORS,
     BatchReport,
     Job,
     PairOptions,
@@ -28,7 +27,7 @@ from .batch import (
     process_pair,
     read_pair,
 )
-from .errors import InputError, OutputStorageError, UsageError, one_line
+from .errors import PAIR_ERRORS, InputError, OutputStorageError, UsageError, one_line
 from .runtime import StereoMatcher
 from .video import NOT_SHARED_OUT
 

@@ -34,6 +34,11 @@ class OutputStorageError(ImageError):
     read-only: every later output there would fail the same way, so a batch stops."""
 
 
+#: What fails one pair of a batch or an evaluation (the others go on): unreadable or mismatched
+#: input, an engine's failure, too little memory; ``OutputStorageError`` among them stops a batch.
+PAIR_ERRORS = (OSError, ValueError, MemoryError, RuntimeError)
+
+
 def one_line(exc: BaseException) -> str:
     """The first line of an exception's message, or its type name when it has none; an OS
     error as ``FILE: what went wrong``."""

@@ -18,7 +18,7 @@ import numpy as np
 
 from . import metrics
 from .datasets import Sample, iter_dataset
-from .errors import InputError, one_line
+from .errors import PAIR_ERRORS, InputError, one_line
 from .io import atomic_write, read_image, write_disparity
 
 if TYPE_CHECKING:
@@ -177,7 +177,7 @@ def evaluate(matcher: Matcher, samples: Iterable[Sample], *, max_disp: float | N
                 start = time.perf_counter()
                 pred = matcher(left, right, largest_disparity(gt) if gt is not None else None)
                 seconds = time.perf_counter() - start
-            except (ValueError, OSError, MemoryError, RuntimeError) as exc:
+            except PAIR_ERRORS as exc:
                 result.failed.append(Failure(sample.name, one_line(exc)))
                 continue
             scored = gt is not None

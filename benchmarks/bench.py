@@ -25,7 +25,7 @@ from icvp_infer.batch import parse_size
 from icvp_infer.config import PAD_MULTIPLE, PRESETS, get_preset
 from icvp_infer.errors import one_line
 from icvp_infer.io import sha256_file
-from icvp_infer.limits import cpu_model_and_flags
+from icvp_infer.limits import cpu_family_model, cpu_model_and_flags
 
 from .worker import BACKENDS
 
@@ -103,6 +103,8 @@ def environment(threads: int | None) -> dict:
     model, flags = cpu_model_and_flags()
     if model:
         env["cpu"] = model
+        if cpu_family_model():
+            env["cpu_family_model"] = cpu_family_model()
         env["cpu_flags"] = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile") if f in flags]
     else:
         env["cpu"] = platform.processor()

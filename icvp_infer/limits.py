@@ -180,19 +180,35 @@ def _read_kib(path: str, field: str) -> float | None:
 
 
 @cache
-def cpu_model_and_flags() -> tuple[str, tuple[str, ...]]:
-    """The CPU's model name and its instruction-set flags, sorted, from Linux's ``/proc/cpuinfo``
-    (``flags`` on x86, ``Features`` on Arm); empty where it cannot be read."""
+def _cpuinfo_first() -> dict[str, str]:
+    """The first value of each field of Linux's ``/proc/cpuinfo`` (its first CPU); empty where
+    it cannot be read."""
     try:
         with open("/proc/cpuinfo") as f:
             lines = f.read().splitlines()
     except OSError:
-        lines = []
+        return {}
+    fields: dict[str, str] = {}
+    for line in lines:
+        name, sep, value = line.partition(":")
+        if sep:
+            fields.setdefault(name.strip(), value.strip())
+    return fields
 
-    def field(*names: str) -> str:
-        return next((line.split(":", 1)[1] for line in lines if line.startswith(names) and ":" in line), "")
 
-    return field("model name").strip(), tuple(sorted(field("flags", "Features").split()))
+def cpu_model_and_flags() -> tuple[str, tuple[str, ...]]:
+    """The CPU's model name and its instruction-set flags, sorted, from Linux's ``/proc/cpuinfo``
+    (``flags`` on x86, ``Features`` on Arm); empty where it cannot be read."""
+    info = _cpuinfo_first()
+    return info.get("model name", ""), tuple(sorted((info.get("flags") or info.get("Features", "")).split()))
+
+
+def cpu_family_model() -> str:
+    """``family F model M`` of an x86 CPU (decimal, from ``/proc/cpuinfo``), which tells its
+    generation where a VM reports only "AMD EPYC" (family 25: Zen 3 or Zen 4, 26: Zen 5);
+    empty elsewhere."""
+    info = _cpuinfo_first()
+    return f"family {info['cpu family']} model {info['model']}" if "cpu family" in info and "model" in info else ""
 
 
 def release_freed_memory() -> None:

@@ -353,9 +353,12 @@ def synthetic_pair(rng: np.random.Generator, h: int, w: int, shift: int = 6) -> 
 #: by 0.2 px mean, random weights with perturbed BatchNorm statistics by up to 0.9 px.
 BF16_MEAN_FRACTION = 0.01
 #: Bounds of the confidence output (a probability): max |diff| of fp32 engines (or twice the
-#: network's float32 noise floor), and mean |diff| of half-width runs.
+#: network's float32 noise floor), and mean |diff| of half-width runs. A ratio of sums of
+#: exponentials, it moves more under bf16 than the disparity: the reference ``paper``
+#: checkpoint with a 4 px window 0.025-0.026 mean with AVX512-BF16 (AMD EPYC, Zen 5; its
+#: disparity 0.5 px of a 0.96 px bound), under 0.02 with AMX (Xeon); the bundled model 0.004.
 CONFIDENCE_TOLERANCE = 1e-3
-CONFIDENCE_MEAN_BOUND = 0.02
+CONFIDENCE_MEAN_BOUND = 0.05
 
 
 def validation_engines(precision: str) -> list[tuple[str, object, str]]:

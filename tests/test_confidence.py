@@ -51,7 +51,10 @@ def test_export_checks_and_records_the_confidence(confidence_export):
     path = report.path
     labels = [c.engine for c in report.checks]
     assert "onnxruntime fp32 confidence" in labels and "onnxruntime fp32" in labels
-    assert all(c.max_diff < 1e-3 for c in report.checks if c.engine.endswith("confidence"))
+    full_width = [c for c in report.checks if c.engine.endswith("confidence") and c.kind == "max"]
+    assert full_width and all(c.max_diff < 1e-3 for c in full_width)
+    # OpenVINO bf16, where the CPU computes it natively: checked on the mean (a few pixels flip).
+    assert all(c.mean_diff <= c.bound for c in report.checks if c.kind == "mean")
     assert "|diff| max" in report.summary() and "confidence 96x144" in report.summary()
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     assert [o.name for o in session.get_outputs()] == ["disparity", "confidence"]

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -74,8 +72,8 @@ def regress_disparity(cost: torch.Tensor, height: int, width: int, max_disp: int
     soft-argmax over only the planes within ``window`` px of each pixel's argmax ("sub-pixel
     MAP", Tulyakov et al., NeurIPS 2018). Where the distribution has two modes (the two sides
     of a depth edge) it returns one of them instead of their blend, so there are fewer
-    "flying pixels" between foreground and background; it costs a gathering of the planes
-    around the argmax (``_windowed_soft_argmax``).
+    "flying pixels" between foreground and background; it costs a second pass over the
+    planes (``_windowed_soft_argmax``).
     """
     cost = upsample_disparity_axis(cost[:, 0], max_disp)
     step = chunk if 0 < chunk < max_disp else max_disp
@@ -86,7 +84,7 @@ def regress_disparity(cost: torch.Tensor, height: int, width: int, max_disp: int
                              align_corners=True)
 
     if window > 0:
-        return _windowed_soft_argmax(planes_at, starts, max_disp, window, confidence)
+        return _windowed_soft_argmax(cost, height, width, starts, window, confidence)
     if confidence:
         raise ValueError("the confidence output needs a regression window > 0")
     weights = torch.stack([torch.arange(max_disp, dtype=cost.dtype, device=cost.device),
@@ -105,26 +103,43 @@ def regress_disparity(cost: torch.Tensor, height: int, width: int, max_disp: int
     return moments[:, :1] / moments[:, 1:]
 
 
-def _windowed_soft_argmax(planes_at: Callable[[int], torch.Tensor], starts: range, max_disp: int, window: int,
+def after(tensor: torch.Tensor, earlier: torch.Tensor) -> torch.Tensor:
+    """``tensor`` unchanged, computed after ``earlier`` (a finite tensor): an ordering edge in the
+    exported graph. OpenVINO orders independent nodes by their depth in the graph, so without it
+    every chunk's full-resolution planes were resized first and alive at once."""
+    return tensor + earlier[:, :1, :1, :1] * 0
+
+
+def _windowed_soft_argmax(cost: torch.Tensor, height: int, width: int, starts: range, window: int,
                           confidence: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
-    """A pass over the chunks of full-resolution planes finds each pixel's peak value and its
-    plane (the first one on ties) and, for ``confidence``, the softmax's normaliser
-    sum_k exp(V_k - peak) (each chunk's sum merged by the maxima, as in the chunked soft-argmax).
-    Then the 2 * window + 1 planes around the peak are gathered per pixel, and their softmax
-    weights give the disparity and the mass within the window. Besides the planes, no tensor has
-    more than 2 * window + 1 planes: a second pass that masked every plane with the window (and,
-    for the confidence, summed every plane's scores as well) cost OpenVINO 280 MB more at 576x960
-    (1200 against 920 MB) for the same values up to float rounding. Unchunked, the planes are
-    resized once; chunked, eager PyTorch resizes each chunk again for the gathering (so one chunk
-    exists at a time), which the exported graph computes once."""
-    if len(starts) == 1:
-        whole = planes_at(starts[0])
-        planes_at = lambda start: whole  # noqa: E731
+    """``cost``: (N, D, h, w), the volume upsampled along disparities; ``starts``: the chunks'
+    first planes. Two passes over the chunks of full-resolution planes, each chunk resized in
+    turn (``after`` the previous one's result, so that one chunk exists at a time):
+
+    1. each pixel's peak value and plane (the first one on ties: one TopK node reads the
+       chunk), merged over the chunks, and for ``confidence`` the softmax's normaliser
+       sum_k exp(V_k - peak), merged by the maxima (as in the chunked soft-argmax);
+    2. sum_k exp(V_k - peak) * (k, 1) over the planes within ``window`` of the peak, by a mask
+       and a 1x1 conv per chunk: the disparity and the mass within the window.
+
+    The second pass resizes one plane more than the first (the plane before the chunk, or after
+    the first chunk, with weight 0), so that no engine merges the two resizes into one whose
+    output lives through both passes. Gathering the planes around the peak instead (one pass
+    and a GatherElements per chunk) kept every chunk alive for the gathering and needed a layout
+    change of each chunk before it: the bundled graph at 576x960 took 835 MB on OpenVINO bf16
+    against the non-windowed ``small`` graph's 529 MB, and the regression alone 1.16 s of f32
+    time (2-core AMD EPYC, Zen 5); ``benchmarks/README.md`` has the figures."""
+    num_planes, step = cost.shape[1], starts.step
     peak = index = total = None
     for start in starts:
-        planes = planes_at(start)
-        part_peak, part_index = planes.max(dim=1, keepdim=True)
-        part_index = part_index.to(part_peak.dtype) + start  # float: no int64 tensors at full size in the graph
+        end = min(start + step, num_planes)
+        chunk = cost[:, start:end] if peak is None else after(cost[:, start:end], total if confidence else peak)
+        planes = F.interpolate(chunk, size=(height, width), mode="bilinear", align_corners=True)
+        part_peak, part_index = planes.topk(1, dim=1)
+        # A no-op reduction over the one plane: the exported graph's shapes then say 1 there
+        # (after TopK they leave it symbolic, and so would the confidence output's).
+        part_peak = part_peak.amax(dim=1, keepdim=True)
+        part_index = part_index.to(part_peak.dtype).amax(dim=1, keepdim=True) + start  # float: no int64 maps
         part_total = torch.exp(planes - part_peak).sum(dim=1, keepdim=True) if confidence else None
         if peak is None:
             peak, index, total = part_peak, part_index, part_total
@@ -134,21 +149,20 @@ def _windowed_soft_argmax(planes_at: Callable[[int], torch.Tensor], starts: rang
         if confidence:
             total = total * torch.exp(peak - new_peak) + part_total * torch.exp(part_peak - new_peak)
         peak, index = new_peak, torch.where(better, part_index, index)
-    offsets = torch.arange(-window, window + 1, dtype=peak.dtype, device=peak.device)[None, :, None, None]
-    window_k = index + offsets  # (N, 2 window + 1, H, W): the planes around the peak
-    inside = ((window_k >= 0) & (window_k <= max_disp - 1)).to(peak.dtype)  # those that exist
-    window_k = window_k.clamp(0, max_disp - 1)
-    step = starts.step  # each plane's place in its chunk, by comparisons (exact in any precision, no division)
-    within = (window_k - step * sum((window_k >= start).to(peak.dtype) for start in starts[1:])).long()
-    values = None
+    moments = None
     for start in starts:
-        planes = planes_at(start)
-        got = planes.gather(1, within if planes.shape[1] == step else within.clamp(max=planes.shape[1] - 1))
-        values = got if values is None else torch.where(window_k >= start, got, values)  # chunks in order
-    scores = torch.exp(values - peak) * inside
-    mass = scores.sum(dim=1, keepdim=True)
-    disparity = (scores * window_k).sum(dim=1, keepdim=True) / mass
-    return (disparity, (mass / total).clamp(max=1.0)) if confidence else disparity
+        end = min(start + step, num_planes)
+        lo, hi = (start - 1, end) if start > 0 else (start, min(end + 1, num_planes))
+        chunk = after(cost[:, lo:hi], index if moments is None else moments)
+        planes = F.interpolate(chunk, size=(height, width), mode="bilinear", align_corners=True)
+        k = torch.arange(lo, hi, dtype=planes.dtype, device=planes.device)[None, :, None, None]
+        own = ((k >= start) & (k < end)).to(planes.dtype)  # the extra plane: weight 0
+        near = ((k - index).abs() <= window).to(planes.dtype)
+        weights = torch.cat([k * own, own]).reshape(2, hi - lo, 1, 1)
+        part = F.conv2d(torch.exp(planes - peak) * near, weights)
+        moments = part if moments is None else moments + part
+    disparity = moments[:, :1] / moments[:, 1:]
+    return (disparity, (moments[:, 1:] / total).clamp(max=1.0)) if confidence else disparity
 
 
 class DisparityRegression(nn.Module):

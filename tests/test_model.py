@@ -264,6 +264,25 @@ def test_windowed_regression_is_soft_argmax_around_the_argmax(chunk, window):
     assert (regress_disparity(cost, h, w, 48, chunk=chunk, window=48) - full).abs().max() < 1e-3
 
 
+@pytest.mark.parametrize("window", [1, 4, 5])
+def test_windowed_regression_across_chunk_boundaries(window):
+    """Where a pixel's window straddles two chunks (or the volume's ends), each chunk's second
+    pass adds its own planes of the window: the same disparity and confidence as the whole
+    volume at once, for the pixels whose argmax lies next to a boundary too."""
+    torch.manual_seed(4)
+    h, w, chunk = 23, 37, 16
+    cost = torch.randn(2, 1, 16, 9, 13) * 8
+    volume = F.interpolate(cost, size=(48, h, w), mode="trilinear", align_corners=True)[:, 0]
+    peak = volume.argmax(1)
+    near_boundary = ((peak % chunk) < window) | ((peak % chunk) >= chunk - window)
+    assert near_boundary.float().mean() > 0.2  # the halo is exercised
+    assert (peak < window).any() and (peak >= 48 - window).any()  # and the clamps at both ends
+    whole = regress_disparity(cost, h, w, 48, window=window, confidence=True)
+    chunked = regress_disparity(cost, h, w, 48, chunk=chunk, window=window, confidence=True)
+    assert (chunked[0] - whole[0]).abs().max() < 1e-4
+    assert (chunked[1] - whole[1]).abs().max() < 1e-5
+
+
 @pytest.mark.parametrize("chunk", [0, 7, 48])
 def test_confidence_is_the_probability_within_the_window(chunk):
     """The confidence output: the softmax mass within ``window`` px of the argmax of the

@@ -155,7 +155,7 @@ def _windowed_soft_argmax(cost: torch.Tensor, height: int, width: int, starts: r
         lo, hi = (start - 1, end) if start > 0 else (start, min(end + 1, num_planes))
         chunk = after(cost[:, lo:hi], index if moments is None else moments)
         planes = F.interpolate(chunk, size=(height, width), mode="bilinear", align_corners=True)
-        k = torch.arange(lo, hi, dtype=planes.dtype, device=planes.device)[None, :, None, None]
+        k = torch.tensor(list(range(lo, hi)), dtype=planes.dtype, device=planes.device)[None, :, None, None]
         own = ((k >= start) & (k < end)).to(planes.dtype)  # the extra plane: weight 0
         near = ((k - index).abs() <= window).to(planes.dtype)
         weights = torch.cat([k * own, own]).reshape(2, hi - lo, 1, 1)

@@ -109,11 +109,11 @@ def test_the_confidence_is_computed_only_when_asked_for(confidence_export, refer
     """Without confidence=True OpenVINO compiles the graph without the confidence output (which
     costs it time and a little memory); asked for, both engines give the same values."""
     pytest.importorskip("openvino") if provider == "openvino" else None
-    plain = StereoMatcher(confidence_export.path, providers=[provider])
+    plain = StereoMatcher(confidence_export.path, providers=[provider], precision="f32")  # as asked, below
     assert plain._engine.fetched == ["disparity"] and plain.match(*reference_pair).confidence is None
     with pytest.raises(UsageError, match=r"min_confidence needs the confidence: StereoMatcher\(..., confidence=True\)"):
         plain.match(*reference_pair, min_confidence=0.5)
-    asked = StereoMatcher(confidence_export.path, providers=[provider], confidence=True)
+    asked = StereoMatcher(confidence_export.path, providers=[provider], confidence=True, precision="f32")
     assert asked._engine.fetched == ["disparity", "confidence"]
     reference = StereoMatcher(confidence_export.path, providers=["cpu"], confidence=True)
     reference = reference.match(*reference_pair).confidence

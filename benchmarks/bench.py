@@ -103,8 +103,8 @@ def environment(threads: int | None) -> dict:
     model, flags = cpu_model_and_flags()
     if model:
         env["cpu"] = model
-        if cpu_family_model():
-            env["cpu_family_model"] = cpu_family_model()
+        if family_model := cpu_family_model():
+            env["cpu_family_model"] = family_model
         env["cpu_flags"] = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile") if f in flags]
     else:
         env["cpu"] = platform.processor()

@@ -25,6 +25,12 @@ def _linear_weights(size_in: int, size_out: int) -> tuple[list[int], list[int], 
     return lo, hi, frac
 
 
+def full_resolution(planes: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """(N, K, h, w) disparity planes -> (N, K, height, width), bilinear with align_corners=True
+    (the spatial part of the authors' trilinear resize)."""
+    return F.interpolate(planes, size=(height, width), mode="bilinear", align_corners=True)
+
+
 def upsample_disparity_axis(cost: torch.Tensor, size_out: int) -> torch.Tensor:
     """(N, D, h, w) -> (N, size_out, h, w), linear with align_corners=True along axis 1.
 
@@ -79,10 +85,6 @@ def regress_disparity(cost: torch.Tensor, height: int, width: int, max_disp: int
     step = chunk if 0 < chunk < max_disp else max_disp
     starts = range(0, max_disp, step)
 
-    def planes_at(start: int) -> torch.Tensor:
-        return F.interpolate(cost[:, start: start + step], size=(height, width), mode="bilinear",
-                             align_corners=True)
-
     if window > 0:
         return _windowed_soft_argmax(cost, height, width, starts, window, confidence)
     if confidence:
@@ -91,7 +93,7 @@ def regress_disparity(cost: torch.Tensor, height: int, width: int, max_disp: int
                            torch.ones(max_disp, dtype=cost.dtype, device=cost.device)])[:, :, None, None]
     peak = moments = None
     for start in starts:
-        planes = planes_at(start)
+        planes = full_resolution(cost[:, start: start + step], height, width)
         part_peak = planes.amax(dim=1, keepdim=True)
         part = F.conv2d(torch.exp(planes - part_peak), weights[:, start: start + planes.shape[1]])
         if moments is None:
@@ -122,9 +124,8 @@ def _windowed_soft_argmax(cost: torch.Tensor, height: int, width: int, starts: r
     2. sum_k exp(V_k - peak) * (k, 1) over the planes within ``window`` of the peak, by a mask
        and a 1x1 conv per chunk: the disparity and the mass within the window.
 
-    The second pass resizes one plane more than the first (the plane before the chunk, or after
-    the first chunk, with weight 0), so that no engine merges the two resizes into one whose
-    output lives through both passes. Gathering the planes around the peak instead (one pass
+    Its ``after`` edge also keeps the engines from merging the two passes' resizes of a chunk
+    into one whose output lives through both passes. Gathering the planes around the peak instead (one pass
     and a GatherElements per chunk) kept every chunk alive for the gathering and needed a layout
     change of each chunk before it: the bundled graph at 576x960 took 835 MB on OpenVINO bf16
     against the non-windowed ``small`` graph's 529 MB, and the regression alone 1.16 s of f32
@@ -134,7 +135,7 @@ def _windowed_soft_argmax(cost: torch.Tensor, height: int, width: int, starts: r
     for start in starts:
         end = min(start + step, num_planes)
         chunk = cost[:, start:end] if peak is None else after(cost[:, start:end], total if confidence else peak)
-        planes = F.interpolate(chunk, size=(height, width), mode="bilinear", align_corners=True)
+        planes = full_resolution(chunk, height, width)
         part_peak, part_index = planes.topk(1, dim=1)
         # A no-op reduction over the one plane: the exported graph's shapes then say 1 there
         # (after TopK they leave it symbolic, and so would the confidence output's).
@@ -152,13 +153,10 @@ def _windowed_soft_argmax(cost: torch.Tensor, height: int, width: int, starts: r
     moments = None
     for start in starts:
         end = min(start + step, num_planes)
-        lo, hi = (start - 1, end) if start > 0 else (start, min(end + 1, num_planes))
-        chunk = after(cost[:, lo:hi], index if moments is None else moments)
-        planes = F.interpolate(chunk, size=(height, width), mode="bilinear", align_corners=True)
-        k = torch.tensor(list(range(lo, hi)), dtype=planes.dtype, device=planes.device)[None, :, None, None]
-        own = ((k >= start) & (k < end)).to(planes.dtype)  # the extra plane: weight 0
+        planes = full_resolution(after(cost[:, start:end], index if moments is None else moments), height, width)
+        k = torch.tensor(list(range(start, end)), dtype=planes.dtype, device=planes.device)[None, :, None, None]
         near = ((k - index).abs() <= window).to(planes.dtype)
-        weights = torch.cat([k * own, own]).reshape(2, hi - lo, 1, 1)
+        weights = torch.cat([k, torch.ones_like(k)]).reshape(2, end - start, 1, 1)  # sum_k (k, 1) * score_k
         part = F.conv2d(torch.exp(planes - peak) * near, weights)
         moments = part if moments is None else moments + part
     disparity = moments[:, :1] / moments[:, 1:]

@@ -42,9 +42,9 @@ class MemoryRule:
 #: smooth); with it, the peaks exceed the ``small`` rule by at most 48 MB, so a constant covers
 #: them. (Before the normaliser moved into the first pass over the planes, the output added
 #: +96, +300 and +529 MB at three of these sizes.) With the two-pass windowed regression
-#: (2026-12-21, 2-core AMD EPYC Zen 5, ``StereoMatcher`` in fresh processes): bf16 +50 and +67
-#: MB at 576x960 and 768x1248, f32 +7 and +18 MB; the peaks with it stay hundreds of MB under
-#: the bf16 rules and under the f32 rule plus this constant (933 against 958 MB at 576x960).
+#: (2026-12-21, 2-core AMD EPYC Zen 5, ``StereoMatcher`` in fresh processes): bf16 +34 and +63
+#: MB at 576x960 and 768x1248, f32 -62 and -69 MB; the peaks with it stay hundreds of MB under
+#: the bf16 rules and under the f32 rule plus this constant (859 against 958 MB at 576x960).
 #: ONNX Runtime CPU computes every output whatever is fetched: no change.
 CONFIDENCE_MB = {"openvino": 50.0}
 

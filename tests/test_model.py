@@ -275,7 +275,7 @@ def test_windowed_regression_across_chunk_boundaries(window):
     volume = F.interpolate(cost, size=(48, h, w), mode="trilinear", align_corners=True)[:, 0]
     peak = volume.argmax(1)
     near_boundary = ((peak % chunk) < window) | ((peak % chunk) >= chunk - window)
-    assert near_boundary.float().mean() > 0.2  # the halo is exercised
+    assert near_boundary.float().mean() > 0.2  # windows across chunk boundaries are exercised
     assert (peak < window).any() and (peak >= 48 - window).any()  # and the clamps at both ends
     whole = regress_disparity(cost, h, w, 48, window=window, confidence=True)
     chunked = regress_disparity(cost, h, w, 48, chunk=chunk, window=window, confidence=True)

@@ -523,18 +523,18 @@ def test_cli_rectifies_before_matching_and_uses_the_rectified_calibration(tmp_pa
     raw = rig.unrectify(*rectified)
     raw_paths = write_rgb(tmp_path / "raw_left.png", raw[0]), write_rgb(tmp_path / "raw_right.png", raw[1])
     r = invoke(*raw_paths, "-o", tmp_path / "d.pfm", "--model", model, "--rectify", tmp_path / "rig.yml",
-               "--depth", tmp_path / "z.npy", "--ply", tmp_path / "p.ply", "-v")
+               "--depth", tmp_path / "z.npy", "--ply", tmp_path / "p.ply", "--precision", "f32", "-v")
     assert r.exit_code == 0, r.output
     c = rig.calibration
     assert (f"rectifying 144x96 pairs with {tmp_path / 'rig.yml'}; the rectified views: focal {c.focal:.3f} px, "
             f"principal point ({c.cx:.3f}, {c.cy:.3f}) px, baseline {c.baseline:.6f} m") in r.output
     disparity = sio.read_pfm(tmp_path / "d.pfm")
-    matcher = StereoMatcher(model, providers=["openvino"])
+    matcher = StereoMatcher(model, providers=["openvino"], precision="f32")  # bf16's rounding would add to the bound
     # exactly the network's disparity of the rectified views
     assert np.array_equal(disparity, matcher.predict(*rig.rectify(*(sio.decode_image(p) for p in raw_paths))))
     # which is the disparity of the pair before it was unrectified, up to the two resamplings
     truth = matcher.predict(*rectified)
-    assert np.median(np.abs(inner(disparity) - inner(truth))) < 0.6  # 0.505 with bf16 on AVX512-BF16 (Zen 5)
+    assert np.median(np.abs(inner(disparity) - inner(truth))) < 0.5
     unrectified = matcher.predict(*raw)
     assert np.median(np.abs(inner(unrectified) - inner(truth))) > 2 * np.median(np.abs(inner(disparity) - inner(truth)))
     assert np.allclose(np.load(tmp_path / "z.npy"), rig.calibration.depth(disparity))

@@ -370,6 +370,49 @@ def test_bf16_training_keeps_the_regression_in_float32(monkeypatch, tmp_path, ca
     assert all(v.dtype != torch.bfloat16 for v in ck["model_state_dict"].values())
 
 
+def test_planar_inputs_give_dilated_convolutions_a_right_bf16_weight_gradient():
+    """With ``planar_dilated_conv_inputs`` the bfloat16 weight gradient of a dilated convolution fed
+    channels-last (as ``to_batch``'s permuted images are) is finite and within bfloat16's rounding
+    of float32's, every time; on a Zen 5 EPYC (avx512_bf16, no AMX) without it, it was not
+    (``bf16_dilated_weight_grad_ok`` is False there)."""
+    torch = pytest.importorskip("torch")
+    from training import train
+
+    gen = torch.Generator().manual_seed(1)
+    conv = torch.nn.Conv2d(24, 24, 3, padding=3, dilation=3, bias=False)
+    x = torch.randn(1, 32, 64, 24, generator=gen).permute(0, 3, 1, 2)  # channels-last strides
+    target = torch.randn(1, 24, 32, 64, generator=gen)
+    loss = lambda: (conv(x) * target).sum()  # noqa: E731
+    loss().backward()
+    reference = conv.weight.grad.clone()
+    assert train.planar_dilated_conv_inputs(torch.nn.Sequential(conv, torch.nn.Conv2d(24, 1, 3))) == 1
+    for _ in range(5):
+        conv.weight.grad = None
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            loss().backward()
+        grad = conv.weight.grad
+        assert bool(torch.isfinite(grad).all()) and float((grad - reference).norm() / reference.norm()) < 0.05
+
+
+def test_training_skips_non_finite_gradients_and_stops_after_many(monkeypatch, tmp_path, capsys):
+    """A pass whose gradient is not finite never reaches the weights or their average; after
+    ``MAX_NON_FINITE_STEPS`` in a row the run stops, saving the weights it started from."""
+    torch = pytest.importorskip("torch")
+    from training import train
+
+    start = _train(monkeypatch, "--out", str(tmp_path / "a"))
+    monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", lambda params, clip: torch.tensor(float("nan")))
+    ck = _train(monkeypatch, "--out", str(tmp_path / "b"), "--init", str(tmp_path / "a" / "last.pt"),
+                "--freeze-bn", "--ema", "0.9", "--minutes", "5")
+    assert f"{train.MAX_NON_FINITE_STEPS} passes in a row had non-finite gradients" in capsys.readouterr().err
+    assert ck["step"] == 0
+    averaged = torch.load(tmp_path / "b" / "ema_last.pt", weights_only=True)["model_state_dict"]
+    for weights in (ck["model_state_dict"], averaged):
+        assert all(torch.equal(weights[k], v) for k, v in start["model_state_dict"].items())
+    log = [json.loads(line) for line in (tmp_path / "b" / "log.txt").read_text().splitlines()]
+    assert sum("skipped" in e for e in log) == train.MAX_NON_FINITE_STEPS
+
+
 #: In a fresh interpreter: allocate, touch and free a 256 MB tensor four times and count the page
 #: faults of the last time (the first ones may grow the heap: each aligned allocation asks glibc
 #: for a few bytes more than the block last freed). Prints "<keep_freed_memory's result> <faults>".

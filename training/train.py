@@ -57,6 +57,9 @@ from .widen import widen
 SLOW_BATCH1_BELOW_HEIGHT = 224
 VAL_SEED = 10_000_019  # held-out scenes: a seed range training never uses
 
+#: Training stops (saving the last good weights) after this many skipped passes in a row.
+MAX_NON_FINITE_STEPS = 20
+
 
 def to_batch(samples: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[torch.Tensor, ...]:
     left = torch.from_numpy(np.stack([s[0] for s in samples])).permute(0, 3, 1, 2).float()
@@ -110,6 +113,35 @@ def native_bf16(device: torch.device) -> bool:
         return True
     probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")  # private torch API: may be absent
     return any(getattr(torch.cpu, probe, lambda: False)() for probe in probes)
+
+
+def bf16_dilated_weight_grad_ok() -> bool:
+    """Whether this CPU's bfloat16 weight gradient of a dilated 2D convolution on a channels-last
+    input is right. With torch 2.13 on a Zen 5 EPYC (``avx512_bf16``, no AMX) it is not: for 24
+    channels at 32x64, dilation 3, it came out non-finite in 37-100 % of the calls, and otherwise
+    off by up to 1e36 (training/README.md, Model v21). Compares three calls with float32."""
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(1, 24, 32, 64, generator=gen).contiguous(memory_format=torch.channels_last)
+    grad_out = torch.randn(1, 24, 32, 64, generator=gen).contiguous(memory_format=torch.channels_last) * 0.01
+    weight = torch.randn(24, 24, 3, 3, generator=gen) * 0.1
+
+    def weight_grad(dtype: torch.dtype) -> torch.Tensor:
+        return torch.ops.aten.convolution_backward(
+            grad_out.to(dtype), x.to(dtype), weight.to(dtype), None, [1, 1], [3, 3], [3, 3], False, [0, 0], 1,
+            [False, True, False])[1].float()
+
+    reference = weight_grad(torch.float32)
+    return all(bool(torch.isfinite(g).all()) and float((g - reference).norm() / reference.norm()) < 0.05
+               for g in (weight_grad(torch.bfloat16) for _ in range(3)))
+
+
+def planar_dilated_conv_inputs(model: torch.nn.Module) -> int:
+    """Make the input of every dilated ``Conv2d`` of ``model`` contiguous (NCHW), which avoids
+    the wrong channels-last kernel of ``bf16_dilated_weight_grad_ok``. Returns how many."""
+    convs = [m for m in model.modules() if isinstance(m, torch.nn.Conv2d) and max(m.dilation) > 1]
+    for conv in convs:
+        conv.register_forward_pre_hook(lambda module, args: (args[0].contiguous(),) + args[1:])
+    return len(convs)
 
 
 def keep_freed_memory() -> bool:
@@ -226,6 +258,11 @@ def main() -> None:
             p.error(f"{start} is no preset's network: give --preset")
     model = build_model(args.preset, max_disp=args.max_disp).to(device)
     regression_in_float32(model)
+    if args.bf16 and device.type == "cpu" and not bf16_dilated_weight_grad_ok():
+        n = planar_dilated_conv_inputs(model)
+        print(f"note: this CPU's bfloat16 weight gradient of dilated channels-last convolutions is wrong; "
+              f"the inputs of the {n} dilated 2D convolutions are made planar (training/README.md, Model v21)",
+              file=sys.stderr)
     optim = torch.optim.Adam(model.parameters(), lr=args.lr)
     step, elapsed_before = 0, 0.0
     prior = {"steps": 0, "elapsed_s": 0.0}  # training of the weights an --init fine-tune started from
@@ -288,6 +325,7 @@ def main() -> None:
 
     signal.signal(signal.SIGTERM, stop)  # kill or Ctrl-C: finish the step, save, exit
     signal.signal(signal.SIGINT, stop)
+    non_finite = 0  # passes in a row whose gradient was not finite (skipped)
     with log_path.open("a") as log:
         while time.time() - start < budget and not stop_requested:
             elapsed = elapsed_before + time.time() - start
@@ -304,7 +342,16 @@ def main() -> None:
             loss = F.smooth_l1_loss(pred[valid], gt[valid])
             optim.zero_grad(set_to_none=True)
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)
+            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)
+            if not torch.isfinite(grad_norm):  # an overflow or a wrong kernel: keep it out of the weights
+                non_finite += 1
+                log.write(json.dumps({"step": step, "skipped": "non-finite gradient"}) + "\n")
+                if non_finite == MAX_NON_FINITE_STEPS:
+                    print(f"error: {non_finite} passes in a row had non-finite gradients; stopped with the "
+                          f"weights of step {step}", file=sys.stderr)
+                    break
+                continue
+            non_finite = 0
             optim.step()
             step += 1
             with torch.no_grad():

@@ -29,7 +29,9 @@ of the weights as well (``ema_state_dict`` in ``last.pt``); each snapshot ``step
 optimizer, the loss and the disparity regression stay float32; validation runs in float32). On a
 CPU with AMX (``amx_bf16``) a 320x640 training pass takes about a third of the float32 time
 (training/README.md, Model v12); a CPU without native bfloat16 emulates it, which is slower than
-float32, so the trainer says so and refuses nothing.
+float32, so the trainer says so and refuses nothing. With AVX512-BF16 but no AMX (Zen 5) a
+384x768 pass takes 0.6x float32's time, once a wrong kernel there is avoided (the trainer checks
+for it at start; Model v21). A pass whose gradient is not finite is skipped, never applied.
 """
 
 from __future__ import annotations

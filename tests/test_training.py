@@ -396,15 +396,19 @@ def test_planar_inputs_give_dilated_convolutions_a_right_bf16_weight_gradient():
 
 def test_training_skips_non_finite_gradients_and_stops_after_many(monkeypatch, tmp_path, capsys):
     """A pass whose gradient is not finite never reaches the weights or their average; after
-    ``MAX_NON_FINITE_STEPS`` in a row the run stops, saving the weights it started from."""
+    ``MAX_NON_FINITE_STEPS`` in a row the run stops with exit status 1, saving the weights it
+    started from."""
     torch = pytest.importorskip("torch")
     from training import train
 
     start = _train(monkeypatch, "--out", str(tmp_path / "a"))
     monkeypatch.setattr(torch.nn.utils, "clip_grad_norm_", lambda params, clip: torch.tensor(float("nan")))
-    ck = _train(monkeypatch, "--out", str(tmp_path / "b"), "--init", str(tmp_path / "a" / "last.pt"),
-                "--freeze-bn", "--ema", "0.9", "--minutes", "5")
+    with pytest.raises(SystemExit) as stopped:
+        _train(monkeypatch, "--out", str(tmp_path / "b"), "--init", str(tmp_path / "a" / "last.pt"),
+               "--freeze-bn", "--ema", "0.9", "--minutes", "5")
+    assert stopped.value.code == 1
     assert f"{train.MAX_NON_FINITE_STEPS} passes in a row had non-finite gradients" in capsys.readouterr().err
+    ck = torch.load(tmp_path / "b" / "last.pt", weights_only=True)
     assert ck["step"] == 0
     averaged = torch.load(tmp_path / "b" / "ema_last.pt", weights_only=True)["model_state_dict"]
     for weights in (ck["model_state_dict"], averaged):

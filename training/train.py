@@ -382,6 +382,8 @@ def main() -> None:
         save(ema_path=args.out / "ema_last.pt")
         log.write(json.dumps({"step": step, "val_epe": round(validation_epe(model, val_batches), 4),
                               "done": True}) + "\n")
+    if non_finite >= MAX_NON_FINITE_STEPS:
+        sys.exit(1)
 
 
 if __name__ == "__main__":

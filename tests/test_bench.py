@@ -25,10 +25,9 @@ def test_tiny_bench_json(tmp_path):
     assert "| tiny | ort-cpu |" in result.output and "**Input 144x240**" in result.output
     data = json.loads(out.read_text())
     assert data["environment"]["onnxruntime"] and data["environment"]["cpu_count"] >= 1
-    cpuinfo = Path("/proc/cpuinfo")
-    if cpuinfo.is_file() and "cpu family" in cpuinfo.read_text():  # x86 Linux: the generation named
-        family = re.search(r"^cpu family\s*:\s*(\d+)", cpuinfo.read_text(), re.M).group(1)
-        assert re.fullmatch(rf"family {family} model \d+", data["environment"]["cpu_family_model"])
+    cpuinfo = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").is_file() else ""
+    if found := re.search(r"^cpu family\s*:\s*(\d+)", cpuinfo, re.M):  # x86 Linux: the generation named
+        assert re.fullmatch(rf"family {found.group(1)} model \d+", data["environment"]["cpu_family_model"])
     rows = {(r["backend"], r["resolution"]): r for r in data["rows"]}
     assert len(rows) == 10
     for backend in backends[:-1]:

@@ -284,6 +284,24 @@ def test_selection_rule_guards_every_subset():
     assert pick(base) == "v1"
 
 
+def test_selection_rule_asks_the_objects_subset_to_improve():
+    """A candidate better over all scenes ships only if it is also better, in EPE and bad-3, on
+    the large untextured objects (the kind the shipped model loses on)."""
+    from training.validate import select
+
+    def scores(layered: float, objects: float, objects_bad_3: float) -> dict[str, dict[str, float]]:
+        return {"layered": {"epe": layered, "bad_3": 30.0}, "objects": {"epe": objects, "bad_3": objects_bad_3},
+                "all": {"epe": (layered + objects) / 2, "bad_3": (30.0 + objects_bad_3) / 2}}
+
+    base = {"v18": scores(8.5, 17.2, 57.2)}
+    assert select({**base, "a": scores(8.0, 17.1, 57.0)}, "v18", guard=base | {"a": scores(8.0, 17.1, 57.0)}) == "a"
+    # v21's pattern: the total improves through the layered scenes while the objects get worse
+    v21 = scores(8.0, 17.3, 57.0)
+    assert select({**base, "v21": v21}, "v18", guard=base | {"v21": v21}) == "v18"
+    lower_epe_only = scores(8.0, 17.1, 57.5)  # objects EPE lower, bad-3 higher
+    assert select({**base, "c": lower_epe_only}, "v18", guard=base | {"c": lower_epe_only}) == "v18"
+
+
 def test_selection_rule_guards_the_small_validation_set():
     """The 384x768 scores pick; the pick ships only if its EPE over all 192x384 scenes is at most
     5 % above the baseline's there."""

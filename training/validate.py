@@ -31,6 +31,10 @@ from .train import keep_freed_memory, to_batch
 #: How much worse than the baseline a candidate may be on one subset, or over all scenes of the
 #: guard set (EPE ratio).
 SUBSET_TOLERANCE = 1.05
+#: Subsets on which a candidate must beat the baseline in both EPE and bad-3: the kind of scene the
+#: shipped model loses on (large untextured objects, Plastic's kind). From v22 on: v21's total rose on
+#: layered scenes while this subset fell (training/README.md, Model v21).
+MUST_IMPROVE = ("objects",)
 
 
 @dataclass(frozen=True)
@@ -69,7 +73,8 @@ VALIDATION_LARGE = replace(VALIDATION, height=384, width=768)
 SELECTION_RULE = (f"lowest EPE over all {VALIDATION_LARGE.size} validation scenes; it ships only if both its EPE and "
                   "its bad-3 over all of them are below those of the model shipped before, its EPE on no "
                   f"{VALIDATION_LARGE.size} subset is more than {(SUBSET_TOLERANCE - 1) * 100:.0f} % above that "
-                  f"model's, and neither is its EPE over all {VALIDATION.size} scenes")
+                  f"model's, neither is its EPE over all {VALIDATION.size} scenes, and its EPE and bad-3 on "
+                  f"the {', '.join(MUST_IMPROVE)} subset are below that model's")
 
 
 def scenes(vset: ValidationSet = VALIDATION,
@@ -123,7 +128,9 @@ def select(results: dict[str, dict[str, dict[str, float]]], baseline: str,
                           for n in results[baseline] if n != "all")
     guard_holds = guard[best]["all"]["epe"] <= SUBSET_TOLERANCE * guard[baseline]["all"]["epe"]
     better = b["epe"] < base["epe"] and b["bad_3"] < base["bad_3"]
-    return best if better and no_subset_worse and guard_holds else baseline
+    failing_kinds_improve = all(results[best][n][m] < results[baseline][n][m]
+                                for n in MUST_IMPROVE if n in results[baseline] for m in ("epe", "bad_3"))
+    return best if better and no_subset_worse and guard_holds and failing_kinds_improve else baseline
 
 
 def main() -> None:

@@ -266,6 +266,32 @@ def test_scene_workers_feed_the_trainer(tmp_path):
     assert ck["step"] >= 1 and all(v.device.type == "cpu" for v in ck["model_state_dict"].values())
 
 
+def test_gpu_visit_script_runs_end_to_end(tmp_path: Path):
+    """training/gpu_train.sh, the one-shot device visit, on the CPU: a stand-in nvidia-smi, and
+    arguments after OUT_DIR overriding the recipe's device, workers and crop size."""
+    torch = pytest.importorskip("torch")
+    root = Path(__file__).resolve().parents[1]
+    bin_dir, out = tmp_path / "bin", tmp_path / "out"
+    bin_dir.mkdir()
+    (bin_dir / "nvidia-smi").write_text("#!/bin/sh\necho 'stand-in GPU, 0 MiB'\n")
+    (bin_dir / "nvidia-smi").chmod(0o755)
+    run = subprocess.run(["bash", "training/gpu_train.sh", "icvp_infer/models/icvp_small_synthetic.pt", "0.002",
+                          str(out), "--device", "cpu", "--workers", "0", "--threads", "1", "--batch", "1",
+                          "--height", "48", "--width", "96", "--max-disp", "48"],
+                         capture_output=True, text=True, cwd=root, timeout=300,
+                         env={**os.environ, "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}"})
+    assert run.returncode == 0, run.stderr
+    assert (out / "gpu_device.txt").read_text().strip() == "stand-in GPU, 0 MiB"
+    assert json.loads((out / "gpu_log.txt").read_text().splitlines()[-1])["done"]
+    weights = torch.load(out / "gpu_weights.pt", weights_only=True)
+    assert "optimizer" not in weights and "ema_state_dict" not in weights  # small enough to come back
+    assert json.loads(weights["train_args"]["max_disp"]) == 48  # the override reached the trainer
+    averaged = torch.load(out / "gpu_weights_ema.pt", weights_only=True)
+    assert averaged["model_state_dict"].keys() == weights["model_state_dict"].keys()
+    assert sorted(p.name for p in out.iterdir()) == ["gpu_device.txt", "gpu_log.txt", "gpu_weights.pt",
+                                                     "gpu_weights_ema.pt"]
+
+
 def test_selection_rule_guards_every_subset():
     """A candidate better over all scenes ships only if no subset got more than 5 % worse."""
     from training.validate import select

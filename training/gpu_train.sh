@@ -8,10 +8,15 @@
 #     bash training/gpu_train.sh icvp_infer/models/icvp_small_synthetic.pt 8 "$OUT"
 #   back here:  python -m training.validate icvp_infer/models/icvp_small_synthetic.pt <files_at>/gpu_weights{,_ema}.pt
 #
+# Arguments after OUT_DIR go to training.train after the recipe's own, so they override it (the
+# last of a repeated option wins): e.g. "--large-plain 0.6" (training/README.md, Model v22).
+#
 # Needs only what the device image has (torch with CUDA, opencv, scikit-image, numpy): the
 # repository is put on PYTHONPATH, nothing is installed. Scenes come from 12 worker processes.
 set -euo pipefail
 init="$1"; minutes="${2:-8}"; out="${3:-${OUT:-runs/gpu}}"
+run="$(mktemp -d)"  # the live checkpoint (with its optimizer, ~40 MB) stays out of OUT_DIR
+trap 'rm -rf "$run"' EXIT
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
 mkdir -p "$out"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/gpu_device.txt"
@@ -19,17 +24,17 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/gpu_d
 # frozen BatchNorm, a weight average, bf16 autocast; batch 4 (about 4 x 5 GB of float32
 # activations at 384x768, half that in bf16, measured on a CPU) with the learning rate scaled by
 # sqrt(4) from v18's 3e-5 at batch 1.
-python -m training.train --out /tmp/gpu_run --init "$init" --minutes "$minutes" --device cuda \
+python -m training.train --out "$run" --init "$init" --minutes "$minutes" --device cuda \
     --workers 12 --threads 4 --batch 4 --height 384 --width 768 --max-disp 192 --near-min 0.15 \
     --lr 6e-5 --warmup-steps 50 --freeze-bn --ema 0.999 --bf16 --val-every 500 --snapshot-minutes 0 \
-    --seed 20
-cp /tmp/gpu_run/log.txt "$out/gpu_log.txt"
-cp /tmp/gpu_run/ema_last.pt "$out/gpu_weights_ema.pt"
-python - "$out/gpu_weights.pt" <<'PY'
+    --seed 20 "${@:4}"
+cp "$run/log.txt" "$out/gpu_log.txt"
+cp "$run/ema_last.pt" "$out/gpu_weights_ema.pt"
+python - "$run/last.pt" "$out/gpu_weights.pt" <<'PY'
 import sys, torch
-ck = torch.load("/tmp/gpu_run/last.pt", map_location="cpu", weights_only=True)
+ck = torch.load(sys.argv[1], map_location="cpu", weights_only=True)
 for entry in ("optimizer", "ema_state_dict"):  # the device's files come back only under 16 MB each
     ck.pop(entry)
-torch.save(ck, sys.argv[1])
+torch.save(ck, sys.argv[2])
 PY
 ls -la "$out"

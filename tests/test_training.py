@@ -267,19 +267,24 @@ def test_scene_workers_feed_the_trainer(tmp_path):
 
 
 def test_gpu_visit_script_runs_end_to_end(tmp_path: Path):
-    """training/gpu_train.sh, the one-shot device visit, on the CPU: a stand-in nvidia-smi, and
-    arguments after OUT_DIR overriding the recipe's device, workers and crop size."""
+    """training/gpu_train.sh, the one-shot device visit, on the CPU: a stand-in nvidia-smi and a
+    stand-in scikit-image (one photograph), and arguments after OUT_DIR overriding the recipe's
+    device, workers and crop size."""
     torch = pytest.importorskip("torch")
     root = Path(__file__).resolve().parents[1]
-    bin_dir, out = tmp_path / "bin", tmp_path / "out"
+    bin_dir, site, out = tmp_path / "bin", tmp_path / "site", tmp_path / "out"
     bin_dir.mkdir()
     (bin_dir / "nvidia-smi").write_text("#!/bin/sh\necho 'stand-in GPU, 0 MiB'\n")
     (bin_dir / "nvidia-smi").chmod(0o755)
+    (site / "skimage" / "data").mkdir(parents=True)
+    (site / "skimage" / "__init__.py").write_text("")
+    cv2.imwrite(str(site / "skimage" / "data" / "photo.png"), _photo()[0][:, :, ::-1])
     run = subprocess.run(["bash", "training/gpu_train.sh", "icvp_infer/models/icvp_small_synthetic.pt", "0.002",
                           str(out), "--device", "cpu", "--workers", "0", "--threads", "1", "--batch", "1",
                           "--height", "48", "--width", "96", "--max-disp", "48"],
                          capture_output=True, text=True, cwd=root, timeout=300,
-                         env={**os.environ, "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}"})
+                         env={**os.environ, "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}",
+                              "PYTHONPATH": str(site)})
     assert run.returncode == 0, run.stderr
     assert (out / "gpu_device.txt").read_text().strip() == "stand-in GPU, 0 MiB"
     assert json.loads((out / "gpu_log.txt").read_text().splitlines()[-1])["done"]

@@ -118,7 +118,8 @@ def score(checkpoint: str, data: dict[str, list], vset: ValidationSet = VALIDATI
 def select(results: dict[str, dict[str, dict[str, float]]], baseline: str,
            guard: dict[str, dict[str, dict[str, float]]]) -> str:
     """``SELECTION_RULE``: the candidate to ship, or ``baseline`` when none beats it. ``results``
-    are ``score``s on ``VALIDATION_LARGE`` by checkpoint, ``guard`` those on ``VALIDATION``."""
+    are ``score``s on ``VALIDATION_LARGE`` by checkpoint, ``guard`` those on ``VALIDATION``.
+    A ``MUST_IMPROVE`` subset the scores lack (a validation set without it) asks nothing."""
     candidates = [k for k in results if k != baseline]
     if not candidates:
         return baseline

@@ -290,7 +290,7 @@ def test_gpu_visit_script_runs_end_to_end(tmp_path: Path):
     assert json.loads((out / "gpu_log.txt").read_text().splitlines()[-1])["done"]
     weights = torch.load(out / "gpu_weights.pt", weights_only=True)
     assert "optimizer" not in weights and "ema_state_dict" not in weights  # small enough to come back
-    assert json.loads(weights["train_args"]["max_disp"]) == 48  # the override reached the trainer
+    assert weights["train_args"]["max_disp"] == "48"  # str()ed by the trainer; the override reached the trainer
     averaged = torch.load(out / "gpu_weights_ema.pt", weights_only=True)
     assert averaged["model_state_dict"].keys() == weights["model_state_dict"].keys()
     assert sorted(p.name for p in out.iterdir()) == ["gpu_device.txt", "gpu_log.txt", "gpu_weights.pt",

@@ -421,6 +421,62 @@ def test_bf16_training_keeps_the_regression_in_float32(monkeypatch, tmp_path, ca
     assert all(v.dtype != torch.bfloat16 for v in ck["model_state_dict"].values())
 
 
+def test_distribution_loss_is_least_at_its_unimodal_target():
+    """The cross-entropy's logit gradient is zero where the softmax equals the Laplace target
+    (there it is the target's entropy), and the loss is higher for a second mode or a shifted one;
+    invalid pixels do not count."""
+    torch = pytest.importorskip("torch")
+    from training import train
+
+    gt = torch.tensor([[[[3.0, 10.25], [20.5, 40.0]]]])  # (1, 1, 2, 2) px
+    valid = torch.tensor([[[[True, True], [True, False]]]])
+    planes = torch.arange(48.0)[None, :, None, None]
+    logits = (-(planes - gt).abs() / train.TARGET_SCALE_PX).requires_grad_()
+    best = train.distribution_loss(torch.log_softmax(logits, dim=1), gt, valid)
+    (gradient,) = torch.autograd.grad(best, logits)
+    best = float(best.detach())
+    assert float(gradient.abs().max()) < 1e-6
+    target = torch.softmax(logits.detach(), dim=1)
+    entropy = -(target * target.log()).sum(dim=1, keepdim=True)[valid].mean()
+    assert best == pytest.approx(float(entropy), rel=1e-5)
+    two_modes = torch.logsumexp(torch.stack([logits.detach(), logits.detach().roll(12, dims=1)]), dim=0)
+    shifted = logits.detach().roll(2, dims=1)
+    for worse in (two_modes, shifted):
+        assert float(train.distribution_loss(torch.log_softmax(worse, dim=1), gt, valid)) > best + 0.3
+    garbage = torch.where(valid, logits.detach(), torch.randn(1, 48, 2, 2) * 50)  # only the invalid pixel changes
+    assert float(train.distribution_loss(torch.log_softmax(garbage, dim=1), gt, valid)) == pytest.approx(best)
+
+
+def test_log_probabilities_give_the_authors_disparity_and_train(monkeypatch, tmp_path):
+    """``keep_log_probabilities`` computes the same disparity as the model's own regression (window
+    0) from the log-softmax it keeps in training mode only; ``--distribution-loss`` trains."""
+    torch = pytest.importorskip("torch")
+    from icvp_infer.export import load_checkpoint
+    from icvp_infer.models import BUNDLED_DIR, DEFAULT_CHECKPOINT_NAME
+    from training import train
+
+    left, right, _ = train.to_batch([SceneGenerator(SceneConfig(height=48, width=96, max_disp=48), seed=6,
+                                                    photos=_photo()).sample()])
+    model = load_checkpoint(BUNDLED_DIR / DEFAULT_CHECKPOINT_NAME, max_disp=48)
+    model.eval()
+    with torch.no_grad():
+        reference = model(left, right)
+        store = train.keep_log_probabilities(model)
+        evaluated = model(left, right)
+        assert not store  # eval mode keeps nothing
+        train.set_training(model, freeze_bn=True)
+        trained = model(left, right)
+    assert float((evaluated - reference).abs().max()) < 1e-3 and torch.equal(evaluated, trained)
+    log_p = store["log_p"]
+    assert log_p.shape == (1, 48, 48, 96)
+    assert float((log_p.exp().sum(dim=1) - 1).abs().max()) < 1e-5
+
+    ck = _train(monkeypatch, "--out", str(tmp_path / "d"), "--distribution-loss", "1")
+    assert ck["step"] >= 1 and ck["train_args"]["distribution_loss"] == "1.0"
+    losses = [json.loads(line) for line in (tmp_path / "d" / "log.txt").read_text().splitlines()]
+    assert all(np.isfinite(e["val_epe"]) for e in losses if "val_epe" in e)
+
+
 def test_planar_inputs_give_dilated_convolutions_a_right_bf16_weight_gradient():
     """With ``planar_dilated_conv_inputs`` the bfloat16 weight gradient of a dilated convolution fed
     channels-last (as ``to_batch``'s permuted images are) is finite and within bfloat16's rounding

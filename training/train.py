@@ -6,7 +6,9 @@
         --width 288 --near-min 0.15 --lr 2.5e-4     # fine-tune at the shipped max disparity
     python -m training.train ... --device cuda --workers 12 --batch 8   # on a GPU (training/gpu_train.sh)
 
-Loss: smooth L1 (paper), Adam, gradient clipping at max norm 0.1 (paper), learning rate
+Loss: smooth L1 (paper) on the soft-argmax, plus with ``--distribution-loss W`` W times the
+cross-entropy of the softmax over disparity planes against a unimodal target at the ground truth
+(``distribution_loss``), Adam, gradient clipping at max norm 0.1 (paper), learning rate
 halved at 60/75/85/93 % of this run's time budget (a resumed run starts again at ``--lr``),
 optionally ramped up over the first ``--warmup-steps`` of the run.
 Checkpoints are written in the authors' format (``model_state_dict``, ``epoch``,
@@ -50,6 +52,7 @@ import torch
 import torch.nn.functional as F
 
 from icvp_infer.export import ICVP, PRESETS, CheckpointError, build_model, infer_config, load_state_dict
+from icvp_infer.export.regression import full_resolution, upsample_disparity_axis
 
 from .scenes import SceneConfig, SceneGenerator, load_photographs
 from .widen import widen
@@ -58,6 +61,10 @@ from .widen import widen
 #: at 192 px high (Model v5), not at 320 (Model v9); the boundary between is not measured.
 SLOW_BATCH1_BELOW_HEIGHT = 224
 VAL_SEED = 10_000_019  # held-out scenes: a seed range training never uses
+
+#: Scale (px) of the Laplace target of ``--distribution-loss``: softmax_k(-|k - gt| / scale), the
+#: unimodal target of AcfNet (Zhang et al., AAAI 2020) at its base scale.
+TARGET_SCALE_PX = 1.0
 
 #: Training stops (saving the last good weights) after this many skipped passes in a row.
 MAX_NON_FINITE_STEPS = 20
@@ -107,6 +114,39 @@ def regression_in_float32(model: torch.nn.Module) -> None:
             return bare_forward(cost.float(), height, width)
 
     model.regression.forward = float32_forward
+
+
+def keep_log_probabilities(model: ICVP) -> dict[str, torch.Tensor]:
+    """Make ``model.regression`` the authors' soft-argmax (window 0) computed from log-probabilities,
+    and in training mode leave the (N, max_disp, H, W) log-softmax over the disparity planes of
+    each forward pass in the returned dict under ``"log_p"`` (for ``distribution_loss``, without
+    resizing the volume twice). The disparity equals ``regress_disparity``'s up to float rounding.
+    Changes this model object only, not its weights or its export."""
+    store: dict[str, torch.Tensor] = {}
+
+    def forward(cost: torch.Tensor, height: int, width: int) -> torch.Tensor:
+        volume = full_resolution(upsample_disparity_axis(cost[:, 0], model.max_disp), height, width)
+        log_p = torch.log_softmax(volume, dim=1)
+        planes = torch.arange(model.max_disp, dtype=log_p.dtype, device=log_p.device)[None, :, None, None]
+        if model.training:
+            store["log_p"] = log_p
+        return (log_p.exp() * planes).sum(dim=1, keepdim=True)
+
+    model.regression.forward = forward
+    return store
+
+
+def distribution_loss(log_p: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor,
+                      scale: float = TARGET_SCALE_PX) -> torch.Tensor:
+    """Mean cross-entropy (nats) over the ``valid`` pixels between the (N, D, H, W) log-softmax
+    ``log_p`` over planes 0..D-1 px and the Laplace target softmax_k(-|k - gt| / scale); ``gt``
+    and ``valid``: (N, 1, H, W) px and bool. The soft-argmax loss alone is indifferent to how the
+    probability is spread as long as its mean is right; this one asks for one sharp mode at the
+    ground truth, which is what the exported windowed soft-argmax reads (and its confidence)."""
+    planes = torch.arange(log_p.shape[1], dtype=log_p.dtype, device=log_p.device)[None, :, None, None]
+    target = torch.softmax(-(planes - gt).abs() / scale, dim=1)
+    cross_entropy = -(target * log_p).sum(dim=1, keepdim=True)
+    return cross_entropy[valid].mean()
 
 
 def native_bf16(device: torch.device) -> bool:
@@ -232,6 +272,9 @@ def main() -> None:
     p.add_argument("--ema", type=float, default=0.0, help="decay of a moving average of the weights (0: off)")
     p.add_argument("--snapshot-minutes", type=float, default=0.0,
                    help="also keep OUT/step_N.pt every this many minutes (candidates for selection; 0: off)")
+    p.add_argument("--distribution-loss", type=float, default=0.0, metavar="W",
+                   help="add W x the cross-entropy against a unimodal target at the ground truth "
+                        "(distribution_loss; 0: the paper's smooth L1 alone)")
     p.add_argument("--bf16", action="store_true",
                    help="bfloat16 autocast for the forward pass (mixed precision; fast with AMX or on CUDA)")
     args = p.parse_args()
@@ -259,6 +302,7 @@ def main() -> None:
         if args.preset not in PRESETS:
             p.error(f"{start} is no preset's network: give --preset")
     model = build_model(args.preset, max_disp=args.max_disp).to(device)
+    distribution = keep_log_probabilities(model) if args.distribution_loss else None
     regression_in_float32(model)
     if args.bf16 and device.type == "cpu" and not bf16_dilated_weight_grad_ok():
         n = planar_dilated_conv_inputs(model)
@@ -342,6 +386,8 @@ def main() -> None:
                 pred = model(left, right)
             valid = gt < args.max_disp - 1
             loss = F.smooth_l1_loss(pred[valid], gt[valid])
+            if distribution is not None:
+                loss = loss + args.distribution_loss * distribution_loss(distribution.pop("log_p"), gt, valid)
             optim.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)

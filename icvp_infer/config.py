@@ -88,7 +88,13 @@ TINY = ICVPConfig(
 #: Trained by widening a trained ``tiny`` (training/widen.py).
 SMALL = TINY.replace(name="small", channels_3d=(24, 32, 40, 48), channel_3d_last=24)
 
-PRESETS: dict[str, ICVPConfig] = {c.name: c for c in (PAPER, GENERAL, SMALL, TINY)}
+#: ``small`` with wider coarse levels (1/12 to 1/48: 40, 56, 80 channels instead of 32, 40, 48),
+#: where the volumes are small, so more parameters (4.12 M) at about ``small``'s compute. Its
+#: float32 weights (16.5 MB) are over the bundled model's 10 MB bar, so a bundled file stores them
+#: as float16. Trained by widening a trained ``small`` (training/widen.py).
+MEDIUM = SMALL.replace(name="medium", channels_3d=(24, 40, 56, 80))
+
+PRESETS: dict[str, ICVPConfig] = {c.name: c for c in (PAPER, GENERAL, MEDIUM, SMALL, TINY)}
 
 
 def get_preset(name: str) -> ICVPConfig:

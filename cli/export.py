@@ -32,6 +32,9 @@ def main(
         help=f"Max disparity in pixels, fixed in the graph; multiple of {MAX_DISP_MULTIPLE}.")] = 192,
     opset: Annotated[int, typer.Option(min=13, max=21, help="ONNX opset.")] = 17,
     fp16: Annotated[bool, typer.Option("--fp16", help="Half-precision body for GPUs (I/O stays float32).")] = False,
+    float16_weights: Annotated[bool, typer.Option(
+        "--float16-weights", help="Store the weights rounded to float16 (half the file); the graph still computes "
+                                  "in float32 and is checked against the rounded model.")] = False,
     verify: Annotated[bool, typer.Option("--verify/--no-verify", help="Check ONNX Runtime against PyTorch.")] = True,
     random_init: Annotated[Preset | None, typer.Option(
         help="Export an untrained preset (runtime/memory benchmarks) instead of a checkpoint.")] = None,
@@ -58,6 +61,8 @@ def main(
     if random_init is not None and (variant != Variant.auto or trust_checkpoint):  # would change nothing
         fail(PROG, f"{'--variant' if variant != Variant.auto else '--trust-checkpoint'} is about a CHECKPOINT; "
                    "--random-init names the preset", 2)
+    if fp16 and float16_weights:
+        fail(PROG, "--fp16 stores the weights in float16 already; --float16-weights is for the float32 graph", 2)
     if tolerance is not None and not verify:
         fail(PROG, "--tolerance is the validation's; --no-verify skips it", 2)
     try:
@@ -93,7 +98,8 @@ def main(
             model = load_checkpoint(checkpoint, variant=variant.value, max_disp=max_disp, trusted=trust_checkpoint,
                                     options=options)
             trained, digest = True, sha256_file(checkpoint)
-        report = export_onnx(model, output, opset=opset, fp16=fp16, verify=verify, tolerance=tolerance,
+        report = export_onnx(model, output, opset=opset, fp16=fp16, float16_weights=float16_weights,
+                             verify=verify, tolerance=tolerance,
                              trained=trained, source_sha256=digest)
     except (CheckpointError, ExportError, MemoryLimitError) as exc:
         fail(PROG, one_line(exc))

@@ -15,12 +15,12 @@ except ImportError:
 
 from icvp_infer.config import GENERAL, PAPER, PRESETS, SMALL, TINY, GraphOptions, ICVPConfig, get_preset
 
-from .checkpoint import CheckpointError, infer_config, load_checkpoint, load_state_dict
+from .checkpoint import CheckpointError, float16_state_dict, infer_config, load_checkpoint, load_state_dict
 from .model import ICVP, build_model, count_parameters
 
 __all__ = [
     "CheckpointError", "GENERAL", "GraphOptions", "ICVP", "ICVPConfig", "PAPER", "PRESETS", "SMALL", "TINY",
-    "build_model", "count_parameters", "get_preset", "infer_config", "load_checkpoint",
+    "build_model", "count_parameters", "float16_state_dict", "get_preset", "infer_config", "load_checkpoint",
     "load_state_dict",
 ]
 

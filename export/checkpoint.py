@@ -124,6 +124,12 @@ def load_state_dict(model: ICVP, sd: Mapping[str, torch.Tensor], note: str = "")
     model.load_state_dict(sd, strict=True)
 
 
+def float16_state_dict(sd: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """``sd`` with its floating-point tensors rounded to float16 (half the storage; loading it
+    into a float32 model casts them back, so the model computes with the rounded weights)."""
+    return {k: v.half() if v.is_floating_point() else v for k, v in sd.items()}
+
+
 def load_checkpoint(path: str | os.PathLike[str], *, variant: str = "auto", max_disp: int = 192,
                     trusted: bool = False, options: GraphOptions = GraphOptions()) -> ICVP:
     """Load an ICVP checkpoint into a model in eval mode.

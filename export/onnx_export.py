@@ -28,6 +28,7 @@ from icvp_infer.errors import MemoryLimitError, one_line
 from icvp_infer.io import sha256_file  # noqa: F401  (re-exported by icvp_infer.export)
 from icvp_infer.limits import available_mb
 
+from .checkpoint import float16_state_dict
 from .model import ICVP
 
 INPUT_NAMES = ["left", "right"]
@@ -201,13 +202,15 @@ class ExportReport:
     precision: str
     trained: bool
     regression: str = meta.SOFT_ARGMAX
+    weights: str = meta.FLOAT32_WEIGHTS
     file_bytes: int = 0
     export_seconds: float = 0.0
     checks: list[ExportCheck] = field(default_factory=list)
 
     def summary(self) -> str:
         lines = [f"exported {self.variant} (max disparity {self.max_disp}, opset {self.opset}, "
-                 f"{self.precision}{'' if self.trained else ', untrained'}, {self.regression}) to {self.path}",
+                 f"{self.precision}{'' if self.trained else ', untrained'}, {self.regression}"
+                 f"{', weights stored as float16' if self.weights == meta.FLOAT16_WEIGHTS else ''}) to {self.path}",
                  f"  file size {self.file_bytes / 2**20:.1f} MiB, export {self.export_seconds:.1f} s"]
         lines += [c.line() for c in self.checks]
         if not self.checks:
@@ -215,7 +218,7 @@ class ExportReport:
         return "\n".join(lines)
 
 
-def _metadata(model: ICVP, trained: bool, source_sha256: str, precision: str,
+def _metadata(model: ICVP, trained: bool, source_sha256: str, precision: str, weights: str,
               extra: dict[str, str] | None) -> dict[str, str]:
     props = {
         meta.VARIANT: model.cfg.name,
@@ -228,6 +231,7 @@ def _metadata(model: ICVP, trained: bool, source_sha256: str, precision: str,
         meta.SOURCE_SHA256: source_sha256,
         meta.TRAINED: "true" if trained else "false",
         meta.PRECISION: precision,
+        meta.WEIGHTS: weights,
         meta.BATCH: "dynamic",
         meta.REGRESSION: regression_name(model.options.regression_window),
         meta.OPTIONS: json.dumps(export_options(model.options).to_dict()),
@@ -251,7 +255,9 @@ def _check_writable(path: Path) -> None:
         raise ExportError(f"cannot write {path}: it is a folder")
 
 
-def _trace(model: ICVP, path: Path, opset: int) -> None:
+def _trace(model: ICVP, path: Path, opset: int, fold: bool = True) -> None:
+    """``fold``: constant folding, which also fuses BatchNorm into the convolution before it
+    (engines fuse them at load anyway; unfolded, the initializers are the model's own weights)."""
     size = 2 * model.cfg.pad_multiple, 3 * model.cfg.pad_multiple
     example = (torch.rand(1, 3, *size) * 255, torch.rand(1, 3, *size) * 255)
     with warnings.catch_warnings():
@@ -262,7 +268,7 @@ def _trace(model: ICVP, path: Path, opset: int) -> None:
         torch.onnx.export(StereoExportWrapper(model).eval(), example, str(path), dynamo=False,
                           input_names=INPUT_NAMES, output_names=outputs,
                           dynamic_axes={name: {0: "batch", 2: "height", 3: "width"} for name in INPUT_NAMES + outputs},
-                          opset_version=opset, do_constant_folding=True)
+                          opset_version=opset, do_constant_folding=fold)
 
 
 def _to_fp16(path: Path) -> None:
@@ -279,6 +285,34 @@ def _to_fp16(path: Path) -> None:
     _retype_casts(model)
     _float32_outputs(model)
     onnx.save(model, str(path))
+
+
+def _store_float16_weights(path: Path) -> int:
+    """Store each float32 initializer whose values float16 holds exactly as float16, read back
+    through a Cast to float32 (lossless: the graph computes what it did, in float32); returns
+    how many values were converted. The model's weights must have been rounded to float16
+    before tracing, and traced unfolded (``_trace``), for this to cover them."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    model = onnx.load(str(path))
+    casts, kept, converted = [], [], 0
+    for init in model.graph.initializer:
+        values = numpy_helper.to_array(init)
+        if init.data_type != TensorProto.FLOAT or not np.array_equal(values.astype(np.float16), values):
+            kept.append(init)
+            continue
+        stored = f"{init.name}_float16"
+        kept.append(numpy_helper.from_array(values.astype(np.float16), stored))
+        casts.append(helper.make_node("Cast", [stored], [init.name], to=TensorProto.FLOAT, name=f"{stored}_cast"))
+        converted += values.size
+    del model.graph.initializer[:]
+    model.graph.initializer.extend(kept)
+    nodes = casts + list(model.graph.node)
+    del model.graph.node[:]
+    model.graph.node.extend(nodes)
+    onnx.save(model, str(path))
+    return converted
 
 
 def _retype_casts(model) -> None:
@@ -444,29 +478,40 @@ def _outputs(result: torch.Tensor | tuple[torch.Tensor, ...], names: list[str]) 
 
 
 def export_onnx(model: ICVP, output: str | os.PathLike[str], *, opset: int = DEFAULT_OPSET,
-                fp16: bool = False, verify: bool = True, tolerance: float | None = None,
-                trained: bool = True, source_sha256: str = "none",
+                fp16: bool = False, float16_weights: bool = False, verify: bool = True,
+                tolerance: float | None = None, trained: bool = True, source_sha256: str = "none",
                 extra_metadata: dict[str, str] | None = None) -> ExportReport:
     """Export ``model`` to ``output`` atomically: nothing is left there unless the export
     (and, by default, validation on every engine, see ``verify_onnx``) succeeded. A model whose
     export would not fit the memory this process may use raises MemoryLimitError first.
-    ``tolerance`` defaults to a max of 5e-3 px (fp32) or a mean of 0.2 px (fp16)."""
+    ``tolerance`` defaults to a max of 5e-3 px (fp32) or a mean of 0.2 px (fp16).
+    ``float16_weights``: the weights rounded to float16 and stored so (half the file), the
+    compute float32; the graph is validated against the rounded model, to float32 precision."""
     output = Path(output)
     _check_writable(output)
+    if fp16 and float16_weights:
+        raise ExportError("the fp16 graph stores its weights in float16 already; float16 weights are for the "
+                          "float32 graph")
     check_export_memory(model.cfg.name, model.max_disp, verify)
     precision = "fp16" if fp16 else "fp32"
     tolerance = tolerance if tolerance is not None else (0.2 if fp16 else 5e-3)
+    weights = meta.FLOAT16_WEIGHTS if float16_weights or fp16 else meta.FLOAT32_WEIGHTS
     report = ExportReport(output, model.cfg.name, model.max_disp, opset, precision, trained,
-                          regression_name(model.options.regression_window))
+                          regression_name(model.options.regression_window), weights)
     model = model.eval()
+    if float16_weights:
+        model = copy.deepcopy(model)
+        model.load_state_dict(float16_state_dict(model.state_dict()))
     start = time.time()
     with tempfile.TemporaryDirectory(dir=output.parent, prefix=".icvp-export-") as tmp:
         tmp_path = Path(tmp) / "model.onnx"
         try:
-            _trace(model, tmp_path, opset)
+            _trace(model, tmp_path, opset, fold=not float16_weights)
             if fp16:
                 _to_fp16(tmp_path)
-            _write_metadata(tmp_path, _metadata(model, trained, source_sha256, precision, extra_metadata))
+            if float16_weights:
+                _store_float16_weights(tmp_path)
+            _write_metadata(tmp_path, _metadata(model, trained, source_sha256, precision, weights, extra_metadata))
         except ExportError:
             raise
         except Exception as exc:

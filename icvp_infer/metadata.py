@@ -23,6 +23,9 @@ BATCH = PREFIX + "batch"
 TRAINING_INFO = PREFIX + "training"
 REGRESSION = PREFIX + "regression"
 OPTIONS = PREFIX + "options"
+#: How the weights are stored: float32, or float16 (rounded, read back to float32 by Casts).
+WEIGHTS = PREFIX + "weights"
+FLOAT32_WEIGHTS, FLOAT16_WEIGHTS = "float32", "float16"
 
 INPUT_CONTRACT = "left,right: float32 (N, 3, H, W), RGB, 0..255; H, W multiples of icvp.pad_multiple"
 #: The graph's output names: the disparity, and the optional confidence (GraphOptions.confidence).

@@ -98,7 +98,7 @@ def test_graph_contract_and_metadata(exported):
     assert props[meta.PAD_MULTIPLE] == "48"
     assert "RGB" in props[meta.INPUT] and "0..255" in props[meta.INPUT]
     assert props[meta.TRAINED] == "true" and props[meta.SOURCE_SHA256] == "abc"
-    assert props[meta.PRECISION] == "fp32"
+    assert props[meta.PRECISION] == "fp32" and props[meta.WEIGHTS] == meta.FLOAT32_WEIGHTS
     info = meta.ModelInfo.from_props(props)
     assert info.regression == props[meta.REGRESSION] == "soft-argmax"  # the authors' by default
     assert info.config["channels_3d"] == [8, 16, 16, 32]
@@ -148,7 +148,7 @@ def test_failed_validation_leaves_no_file(tmp_path, monkeypatch):
     model = build_model("tiny", max_disp=48)
     real_trace = ox._trace
     perturbed = build_model("tiny", max_disp=48)  # other random weights
-    monkeypatch.setattr(ox, "_trace", lambda m, p, o: real_trace(perturbed, p, o))
+    monkeypatch.setattr(ox, "_trace", lambda m, p, o, **kw: real_trace(perturbed, p, o, **kw))
     with pytest.raises(ExportValidationError):
         export_onnx(model, tmp_path / "x.onnx")
     assert list(tmp_path.iterdir()) == []
@@ -160,7 +160,7 @@ def test_fp16_export(tmp_path):
     assert report.precision == "fp16"
     assert all(c.kind == "mean" for c in report.checks if c.engine == "onnxruntime fp16")
     props = {p.key: p.value for p in onnx.load(str(tmp_path / "h.onnx")).metadata_props}
-    assert props[meta.PRECISION] == "fp16"
+    assert props[meta.PRECISION] == "fp16" and props[meta.WEIGHTS] == meta.FLOAT16_WEIGHTS
     session = ort.InferenceSession(str(tmp_path / "h.onnx"), providers=["CPUExecutionProvider"])
     assert [v.type for v in session.get_inputs() + session.get_outputs()] == ["tensor(float)"] * 3
 
@@ -202,6 +202,41 @@ def test_fp16_export_of_a_windowed_regression_with_confidence(tmp_path):
 runner = CliRunner()
 
 
+def test_float16_weights_export(tmp_path):
+    """--float16-weights: every weight stored as float16 (about half the file), the graph in
+    float32 equal to the rounded model to float32 precision on every engine; a checkpoint stored
+    in float16 loads as any other."""
+    from icvp_infer.export import float16_state_dict
+
+    options = GraphOptions(regression_window=4, confidence=True)
+    model = load_checkpoint(FIXTURES / "paper_small.pt", max_disp=48, options=options)
+    half_pt = tmp_path / "half.pt"
+    torch.save({"model_state_dict": float16_state_dict(model.state_dict())}, half_pt)
+    out = tmp_path / "w16.onnx"
+    result = runner.invoke(app, [str(half_pt), "--max-disp", "48", "--regression-window", "4", "--confidence",
+                                 "--float16-weights", "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "weights stored as float16" in result.output
+    assert all(f"check {e} 96x144: |diff| max" in result.output for e in ("onnxruntime fp32", "openvino f32"))
+    graph = onnx.load(str(out))
+    floats = [t for t in graph.graph.initializer if t.data_type in (onnx.TensorProto.FLOAT, onnx.TensorProto.FLOAT16)]
+    stored = sum(int(np.prod(t.dims)) for t in floats if t.data_type == onnx.TensorProto.FLOAT16)
+    assert stored >= sum(p.numel() for p in model.parameters())  # every weight (and BatchNorm statistic)
+    props = {p.key: p.value for p in graph.metadata_props}
+    assert props[meta.WEIGHTS] == meta.FLOAT16_WEIGHTS and props[meta.PRECISION] == "fp32"
+    export_onnx(model, tmp_path / "w32.onnx", verify=False)
+    assert out.stat().st_size < 0.6 * (tmp_path / "w32.onnx").stat().st_size
+
+    rounded = load_checkpoint(half_pt, max_disp=48, options=options)
+    left, right = synthetic_pair(np.random.default_rng(7), 144, 192)
+    with torch.no_grad():
+        expected = rounded(torch.from_numpy(left), torch.from_numpy(right))[0].numpy()
+        unrounded = model(torch.from_numpy(left), torch.from_numpy(right))[0].numpy()
+    got = run(out, left, right)
+    assert np.abs(got - expected).max() < 5e-3
+    assert 0 < np.abs(got - unrounded).mean() < 0.05  # the rounding moved it, a little
+
+
 def test_cli_random_init(tmp_path):
     out = tmp_path / "tiny.onnx"
     result = runner.invoke(app, ["--random-init", "tiny", "--max-disp", "48", "-o", str(out)])
@@ -236,6 +271,7 @@ def test_cli_random_init(tmp_path):
         (["--random-init", "tiny", "--trust-checkpoint"], "--trust-checkpoint is about a CHECKPOINT"),
         (["--random-init", "tiny", "--no-verify", "--tolerance", "0.1"], "--tolerance is the validation's"),
         (["--variant", "huge"], "huge"),
+        (["--random-init", "tiny", "--fp16", "--float16-weights"], "--fp16 stores the weights in float16 already"),
     ],
 )
 def test_cli_errors(tmp_path, args, message):

@@ -556,3 +556,24 @@ def test_keep_freed_memory_stops_large_tensors_being_faulted_in_again():
     if kept != "True":
         pytest.skip("the C library is not glibc")
     assert int(faults) < 655, f"{faults} page faults for a tensor whose memory should have been reused"
+
+
+def test_packaging_with_float16_weights(tmp_path):
+    """training.package --float16-weights: the bundled checkpoint holds the weights rounded to
+    float16 (half the file), keeps the trainer's record, and --reexport then stores them so again."""
+    torch = pytest.importorskip("torch")
+    from icvp_infer.export import build_model
+    from training.package import is_float16, package_checkpoint
+
+    model = build_model("tiny", max_disp=48)
+    trainer_ck = tmp_path / "last.pt"
+    torch.save({"model_state_dict": model.state_dict(), "step": 7, "elapsed_s": 60.0}, trainer_ck)
+    full, half = tmp_path / "full.pt", tmp_path / "half.pt"
+    record = package_checkpoint(trainer_ck, "note", full)
+    assert package_checkpoint(trainer_ck, "note", half, float16_weights=True) == record
+    assert record["steps"] == 7 and not is_float16(full) and is_float16(half)
+    assert half.stat().st_size < 0.6 * full.stat().st_size
+    stored = torch.load(half, weights_only=True)["model_state_dict"]
+    for key, value in model.state_dict().items():
+        expected = value.half() if value.is_floating_point() else value
+        assert torch.equal(stored[key], expected), key

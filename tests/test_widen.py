@@ -7,7 +7,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from icvp_infer.config import PAPER, SMALL, TINY  # noqa: E402
+from icvp_infer.config import MEDIUM, PAPER, SMALL, TINY  # noqa: E402
 from icvp_infer.export import build_model, count_parameters, infer_config  # noqa: E402
 from training.widen import channel_maps, check_widenable, widen  # noqa: E402
 
@@ -16,11 +16,11 @@ from .test_training import _train  # noqa: E402
 MAX_DISP = 48
 
 
-def _narrow(seed: int = 0):
-    """A tiny network with random weights and random BatchNorm statistics and affine parameters,
+def _narrow(seed: int = 0, cfg=TINY):
+    """A network (tiny by default) with random weights and random BatchNorm statistics and affine parameters,
     so that copying all four is checked, not only the default ones."""
     torch.manual_seed(seed)
-    model = build_model(TINY, max_disp=MAX_DISP)
+    model = build_model(cfg, max_disp=MAX_DISP)
     with torch.no_grad():
         for m in model.modules():
             if isinstance(m, (torch.nn.BatchNorm2d, torch.nn.BatchNorm3d)):
@@ -37,11 +37,12 @@ def _pair() -> tuple:
     return left, torch.roll(left, -4, dims=3)
 
 
-def test_widened_network_computes_what_the_narrow_one_did():
-    narrow = _narrow()
-    wide = widen(narrow, SMALL, seed=3)
-    assert wide.cfg == SMALL and infer_config(wide.state_dict()) == SMALL
-    assert count_parameters(wide) == count_parameters(build_model(SMALL, max_disp=MAX_DISP))
+@pytest.mark.parametrize("narrow_cfg, wide_cfg", [(TINY, SMALL), (SMALL, MEDIUM)], ids=["tiny-small", "small-medium"])
+def test_widened_network_computes_what_the_narrow_one_did(narrow_cfg, wide_cfg):
+    narrow = _narrow(cfg=narrow_cfg)
+    wide = widen(narrow, wide_cfg, seed=3)
+    assert wide.cfg == wide_cfg and infer_config(wide.state_dict()) == wide_cfg
+    assert count_parameters(wide) == count_parameters(build_model(wide_cfg, max_disp=MAX_DISP))
     costs = {}
     for name, model in (("narrow", narrow), ("wide", wide)):
         model.propagation_3d.register_forward_hook(lambda m, args, out, name=name: costs.__setitem__(name, out))

@@ -2,11 +2,13 @@
 
     python -m training.package runs/tiny/last.pt [--max-disp 192] [--regression-window 4 --confidence]
     python -m training.package --reexport [--regression-window 4 --confidence]   # same weights, current graph
+    ... [--float16-weights]   # weights rounded to float16 in both files (a preset over 10 MB in float32)
 
 Writes into this checkout's ``icvp_infer/models/`` (never an installed copy): the checkpoint
 in the authors' format (weights only, no optimizer), its validated fp32 ONNX export with
 training metadata, and a JSON card. ``--reexport`` exports the bundled checkpoint again (after
-a change of the exported graph's form) with the training record of its card.
+a change of the exported graph's form) with the training record of its card, storing the
+weights as the bundled checkpoint does.
 """
 
 from __future__ import annotations
@@ -18,7 +20,8 @@ from pathlib import Path
 import torch
 
 from icvp_infer import metadata as meta
-from icvp_infer.export import GraphOptions, export_onnx, load_checkpoint, output_names, sha256_file
+from icvp_infer.export import GraphOptions, export_onnx, float16_state_dict, load_checkpoint, output_names, sha256_file
+from icvp_infer.export.checkpoint import extract_state_dict, read_checkpoint
 from icvp_infer.models import DEFAULT_CARD_NAME, DEFAULT_CHECKPOINT_NAME, DEFAULT_MODEL_NAME
 
 from .train import training_so_far
@@ -36,22 +39,35 @@ def main() -> None:
                    help="0: the authors' soft-argmax; R > 0: soft-argmax within R px of the argmax")
     p.add_argument("--confidence", action="store_true",
                    help="add the confidence output (GraphOptions.confidence; needs --regression-window)")
+    p.add_argument("--float16-weights", action="store_true",
+                   help="store the weights rounded to float16 in the checkpoint and the ONNX file (compute stays "
+                        "float32); --reexport takes this from the bundled checkpoint")
     p.add_argument("--note", default="", help="how the run went (restarts, generator changes), for the card")
     args = p.parse_args()
     if args.reexport == (args.checkpoint is not None):
         p.error("give a CHECKPOINT or --reexport")
     pt_path = MODELS_DIR / DEFAULT_CHECKPOINT_NAME
     if args.reexport:
+        if args.float16_weights:
+            p.error("--reexport stores the weights as the bundled checkpoint does; --float16-weights is for a new one")
         training = json.loads(CARD_PATH.read_text())["training"]
+        float16_weights = is_float16(pt_path)
     else:
-        training = package_checkpoint(args.checkpoint, args.note, pt_path)
+        training = package_checkpoint(args.checkpoint, args.note, pt_path, args.float16_weights)
+        float16_weights = args.float16_weights
     export_bundled(pt_path, training, args.max_disp, GraphOptions(regression_window=args.regression_window,
-                                                                  confidence=args.confidence))
+                                                                  confidence=args.confidence), float16_weights)
 
 
-def package_checkpoint(checkpoint: Path, note: str, pt_path: Path) -> dict:
-    """Write the trainer's checkpoint's weights to ``pt_path`` in the authors' format; returns
-    its training record."""
+def is_float16(pt_path: Path) -> bool:
+    """Whether the checkpoint's weights are stored as float16."""
+    sd = extract_state_dict(read_checkpoint(pt_path))
+    return all(v.dtype == torch.float16 for v in sd.values() if v.is_floating_point())
+
+
+def package_checkpoint(checkpoint: Path, note: str, pt_path: Path, float16_weights: bool = False) -> dict:
+    """Write the trainer's checkpoint's weights to ``pt_path`` in the authors' format (rounded
+    to float16 with ``float16_weights``); returns its training record."""
     raw = torch.load(checkpoint, map_location="cpu", weights_only=True)
     log_path = checkpoint.parent / "log.txt"
     log = [json.loads(line) for line in log_path.read_text().splitlines()] if log_path.exists() else []
@@ -67,19 +83,22 @@ def package_checkpoint(checkpoint: Path, note: str, pt_path: Path) -> dict:
         "args": raw.get("train_args", {}), "final_val_epe_px": val[-1] if val else None,
         "loss": "smooth L1", "optimizer": "Adam, grad-clip 0.1",
     }
-    torch.save({"model_state_dict": raw["model_state_dict"], "epoch": raw.get("step", 0), "training": training},
-               pt_path)
+    weights = float16_state_dict(raw["model_state_dict"]) if float16_weights else raw["model_state_dict"]
+    torch.save({"model_state_dict": weights, "epoch": raw.get("step", 0), "training": training}, pt_path)
     return training
 
 
-def export_bundled(pt_path: Path, training: dict, max_disp: int, options: GraphOptions) -> None:
+def export_bundled(pt_path: Path, training: dict, max_disp: int, options: GraphOptions,
+                   float16_weights: bool = False) -> None:
     """The validated ONNX export of ``pt_path`` with its training record, and the card."""
     model = load_checkpoint(pt_path, max_disp=max_disp, options=options)
-    report = export_onnx(model, MODELS_DIR / DEFAULT_MODEL_NAME, source_sha256=sha256_file(pt_path),
+    report = export_onnx(model, MODELS_DIR / DEFAULT_MODEL_NAME, float16_weights=float16_weights,
+                         source_sha256=sha256_file(pt_path),
                          extra_metadata={meta.TRAINING_INFO: json.dumps(training)})
     print(report.summary())
     card = {"model": DEFAULT_MODEL_NAME, "checkpoint": pt_path.name, "variant": model.cfg.name,
             "max_disp": max_disp, "regression": report.regression, "outputs": output_names(options),
+            "weights": report.weights,
             "training": training,
             "statement": "demonstration-grade model trained on synthetic scenes; for benchmark accuracy "
                          "bring ICVP weights trained on real data"}

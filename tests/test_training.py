@@ -269,7 +269,8 @@ def test_scene_workers_feed_the_trainer(tmp_path):
 def test_gpu_visit_script_runs_end_to_end(tmp_path: Path):
     """training/gpu_train.sh, the one-shot device visit, on the CPU: a stand-in nvidia-smi and a
     stand-in scikit-image (one photograph), and arguments after OUT_DIR overriding the recipe's
-    device, workers and crop size."""
+    device, workers and crop size, and a wider preset, whose weights come back as float16 (under the
+    device's 16 MB a file)."""
     torch = pytest.importorskip("torch")
     root = Path(__file__).resolve().parents[1]
     bin_dir, site, out = tmp_path / "bin", tmp_path / "site", tmp_path / "out"
@@ -281,7 +282,7 @@ def test_gpu_visit_script_runs_end_to_end(tmp_path: Path):
     cv2.imwrite(str(site / "skimage" / "data" / "photo.png"), _photo()[0][:, :, ::-1])
     run = subprocess.run(["bash", "training/gpu_train.sh", "icvp_infer/models/icvp_small_synthetic.pt", "0.002",
                           str(out), "--device", "cpu", "--workers", "0", "--threads", "1", "--batch", "1",
-                          "--height", "48", "--width", "96", "--max-disp", "48"],
+                          "--height", "48", "--width", "96", "--max-disp", "48", "--preset", "medium"],
                          capture_output=True, text=True, cwd=root, timeout=300,
                          env={**os.environ, "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}",
                               "PYTHONPATH": str(site)})
@@ -293,6 +294,10 @@ def test_gpu_visit_script_runs_end_to_end(tmp_path: Path):
     assert weights["train_args"]["max_disp"] == "48"  # str()ed by the trainer; the override reached the trainer
     averaged = torch.load(out / "gpu_weights_ema.pt", weights_only=True)
     assert averaged["model_state_dict"].keys() == weights["model_state_dict"].keys()
+    assert weights["model_state_dict"]["encoder3d_downs.3.0.conv.weight"].shape[0] == 80  # medium
+    assert all(v.dtype == torch.float16 for ck in (weights, averaged) for v in ck["model_state_dict"].values()
+               if v.is_floating_point())
+    assert max((out / name).stat().st_size for name in ("gpu_weights.pt", "gpu_weights_ema.pt")) < 16 * 2**20
     assert sorted(p.name for p in out.iterdir()) == ["gpu_device.txt", "gpu_log.txt", "gpu_weights.pt",
                                                      "gpu_weights_ema.pt"]
 

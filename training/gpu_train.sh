@@ -9,7 +9,8 @@
 #   back here:  python -m training.validate icvp_infer/models/icvp_small_synthetic.pt <files_at>/gpu_weights{,_ema}.pt
 #
 # Arguments after OUT_DIR go to training.train after the recipe's own, so they override it (the
-# last of a repeated option wins): e.g. "--large-plain 0.6" (training/README.md, Model v22).
+# last of a repeated option wins): e.g. "--large-plain 0.6" (training/README.md, Model v22), or
+# "--preset medium" (widened from the small checkpoint; its weights come back as float16).
 #
 # Needs only what the device image has (torch with CUDA, opencv, scikit-image, numpy): the
 # repository is put on PYTHONPATH, nothing is installed. Scenes come from 12 worker processes.
@@ -29,12 +30,17 @@ python -m training.train --out "$run" --init "$init" --minutes "$minutes" --devi
     --lr 6e-5 --warmup-steps 50 --freeze-bn --ema 0.999 --bf16 --val-every 500 --snapshot-minutes 0 \
     --seed 20 "${@:4}"
 cp "$run/log.txt" "$out/gpu_log.txt"
-cp "$run/ema_last.pt" "$out/gpu_weights_ema.pt"
-python - "$run/last.pt" "$out/gpu_weights.pt" <<'PY'
+python - "$run/last.pt" "$out/gpu_weights.pt" "$run/ema_last.pt" "$out/gpu_weights_ema.pt" <<'PY'
 import sys, torch
-ck = torch.load(sys.argv[1], map_location="cpu", weights_only=True)
-for entry in ("optimizer", "ema_state_dict"):  # the device's files come back only under 16 MB each
-    ck.pop(entry)
-torch.save(ck, sys.argv[2])
+from icvp_infer.export import float16_state_dict
+COME_BACK_BYTES = 15 * 2**20  # the device's files come back only under 16 MB each
+for source, target in zip(sys.argv[1::2], sys.argv[2::2]):
+    ck = torch.load(source, map_location="cpu", weights_only=True)
+    for entry in ("optimizer", "ema_state_dict"):
+        ck.pop(entry, None)
+    weights = ck["model_state_dict"]
+    if sum(v.numel() * v.element_size() for v in weights.values()) > COME_BACK_BYTES:  # medium: 16.5 MB
+        ck["model_state_dict"] = float16_state_dict(weights)  # as a bundled medium stores them anyway
+    torch.save(ck, target)
 PY
 ls -la "$out"

@@ -287,16 +287,16 @@ def _to_fp16(path: Path) -> None:
     onnx.save(model, str(path))
 
 
-def _store_float16_weights(path: Path) -> int:
+def _store_float16_weights(path: Path) -> None:
     """Store each float32 initializer whose values float16 holds exactly as float16, read back
-    through a Cast to float32 (lossless: the graph computes what it did, in float32); returns
-    how many values were converted. The model's weights must have been rounded to float16
-    before tracing, and traced unfolded (``_trace``), for this to cover them."""
+    through a Cast to float32 (lossless: the graph computes what it did, in float32). The model's
+    weights must have been rounded to float16 before tracing, and traced unfolded (``_trace``),
+    for this to cover them."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 
     model = onnx.load(str(path))
-    casts, kept, converted = [], [], 0
+    casts, kept = [], []
     for init in model.graph.initializer:
         values = numpy_helper.to_array(init)
         if init.data_type != TensorProto.FLOAT or not np.array_equal(values.astype(np.float16), values):
@@ -305,14 +305,12 @@ def _store_float16_weights(path: Path) -> int:
         stored = f"{init.name}_float16"
         kept.append(numpy_helper.from_array(values.astype(np.float16), stored))
         casts.append(helper.make_node("Cast", [stored], [init.name], to=TensorProto.FLOAT, name=f"{stored}_cast"))
-        converted += values.size
     del model.graph.initializer[:]
     model.graph.initializer.extend(kept)
     nodes = casts + list(model.graph.node)
     del model.graph.node[:]
     model.graph.node.extend(nodes)
     onnx.save(model, str(path))
-    return converted
 
 
 def _retype_casts(model) -> None:

@@ -51,12 +51,10 @@ def main() -> None:
         if args.float16_weights:
             p.error("--reexport stores the weights as the bundled checkpoint does; --float16-weights is for a new one")
         training = json.loads(CARD_PATH.read_text())["training"]
-        float16_weights = is_float16(pt_path)
     else:
         training = package_checkpoint(args.checkpoint, args.note, pt_path, args.float16_weights)
-        float16_weights = args.float16_weights
     export_bundled(pt_path, training, args.max_disp, GraphOptions(regression_window=args.regression_window,
-                                                                  confidence=args.confidence), float16_weights)
+                                                                  confidence=args.confidence))
 
 
 def is_float16(pt_path: Path) -> bool:
@@ -88,11 +86,11 @@ def package_checkpoint(checkpoint: Path, note: str, pt_path: Path, float16_weigh
     return training
 
 
-def export_bundled(pt_path: Path, training: dict, max_disp: int, options: GraphOptions,
-                   float16_weights: bool = False) -> None:
-    """The validated ONNX export of ``pt_path`` with its training record, and the card."""
+def export_bundled(pt_path: Path, training: dict, max_disp: int, options: GraphOptions) -> None:
+    """The validated ONNX export of ``pt_path`` with its training record, and the card; the
+    ONNX file stores the weights as the checkpoint does (float16 or float32)."""
     model = load_checkpoint(pt_path, max_disp=max_disp, options=options)
-    report = export_onnx(model, MODELS_DIR / DEFAULT_MODEL_NAME, float16_weights=float16_weights,
+    report = export_onnx(model, MODELS_DIR / DEFAULT_MODEL_NAME, float16_weights=is_float16(pt_path),
                          source_sha256=sha256_file(pt_path),
                          extra_metadata={meta.TRAINING_INFO: json.dumps(training)})
     print(report.summary())

@@ -577,8 +577,12 @@ def test_packaging_with_float16_weights(tmp_path):
     record = package_checkpoint(trainer_ck, "note", full)
     assert package_checkpoint(trainer_ck, "note", half, float16_weights=True) == record
     assert record["steps"] == 7 and not is_float16(full) and is_float16(half)
+    assert record["loss"] == "smooth L1"
     assert half.stat().st_size < 0.6 * full.stat().st_size
     stored = torch.load(half, weights_only=True)["model_state_dict"]
     for key, value in model.state_dict().items():
         expected = value.half() if value.is_floating_point() else value
         assert torch.equal(stored[key], expected), key
+    # the card names the loss of the run that made the weights: --distribution-loss is a second term
+    torch.save({"model_state_dict": model.state_dict(), "train_args": {"distribution_loss": "1.0"}}, trainer_ck)
+    assert package_checkpoint(trainer_ck, "", full)["loss"].startswith("smooth L1 + 1 x cross-entropy")

@@ -79,11 +79,19 @@ def package_checkpoint(checkpoint: Path, note: str, pt_path: Path, float16_weigh
         "steps": so_far["steps"], "wall_minutes": round(so_far["elapsed_s"] / 60, 1),
         "hardware": "2-core CPU, shared with other work at times", "note": note,
         "args": raw.get("train_args", {}), "final_val_epe_px": val[-1] if val else None,
-        "loss": "smooth L1", "optimizer": "Adam, grad-clip 0.1",
+        "loss": loss_description(raw.get("train_args", {})), "optimizer": "Adam, grad-clip 0.1",
     }
     weights = float16_state_dict(raw["model_state_dict"]) if float16_weights else raw["model_state_dict"]
     torch.save({"model_state_dict": weights, "epoch": raw.get("step", 0), "training": training}, pt_path)
     return training
+
+
+def loss_description(train_args: dict[str, str]) -> str:
+    """The loss of the trainer's last run, from its saved arguments (stored as strings)."""
+    weight = float(train_args.get("distribution_loss", 0) or 0)
+    if not weight:
+        return "smooth L1"
+    return f"smooth L1 + {weight:g} x cross-entropy to a Laplace target at the ground truth (distribution_loss)"
 
 
 def export_bundled(pt_path: Path, training: dict, max_disp: int, options: GraphOptions) -> None:

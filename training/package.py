@@ -71,6 +71,7 @@ def package_checkpoint(checkpoint: Path, note: str, pt_path: Path, float16_weigh
     log = [json.loads(line) for line in log_path.read_text().splitlines()] if log_path.exists() else []
     so_far = training_so_far(raw)  # a fine-tune counts the run(s) it started from
     val = [entry["val_epe"] for entry in log if "val_epe" in entry]
+    train_args = raw.get("train_args", {})
     training = {
         "data": "procedural scenes (training/scenes.py): z-buffered slanted planes with scikit-image photographs, "
                 "procedural, untextured, low-contrast and glossy textures; thin strips, see-through shapes, thin "
@@ -78,8 +79,8 @@ def package_checkpoint(checkpoint: Path, note: str, pt_path: Path, float16_weigh
                 "never the held-out test pairs",
         "steps": so_far["steps"], "wall_minutes": round(so_far["elapsed_s"] / 60, 1),
         "hardware": "2-core CPU, shared with other work at times", "note": note,
-        "args": raw.get("train_args", {}), "final_val_epe_px": val[-1] if val else None,
-        "loss": loss_description(raw.get("train_args", {})), "optimizer": "Adam, grad-clip 0.1",
+        "args": train_args, "final_val_epe_px": val[-1] if val else None,
+        "loss": loss_description(train_args), "optimizer": "Adam, grad-clip 0.1",
     }
     weights = float16_state_dict(raw["model_state_dict"]) if float16_weights else raw["model_state_dict"]
     torch.save({"model_state_dict": weights, "epoch": raw.get("step", 0), "training": training}, pt_path)
@@ -88,7 +89,7 @@ def package_checkpoint(checkpoint: Path, note: str, pt_path: Path, float16_weigh
 
 def loss_description(train_args: dict[str, str]) -> str:
     """The loss of the trainer's last run, from its saved arguments (stored as strings)."""
-    weight = float(train_args.get("distribution_loss", 0) or 0)
+    weight = float(train_args.get("distribution_loss", 0))
     if not weight:
         return "smooth L1"
     return f"smooth L1 + {weight:g} x cross-entropy to a Laplace target at the ground truth (distribution_loss)"

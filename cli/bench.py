@@ -27,10 +27,10 @@ from icvp_infer.benchmarks.bench import (
 from icvp_infer.benchmarks.worker import BACKENDS
 from icvp_infer.config import PRESETS, check_max_disp
 from icvp_infer.datasets import iter_dataset
-from icvp_infer.errors import ImageError, InputError
+from icvp_infer.errors import ImageError, InputError, one_line
 from icvp_infer.io import atomic_write
 
-from .common import export_extra_hint, fail, make_app, one_line, run_app, version_option
+from .common import export_extra_hint, fail, make_app, run_app, version_option
 
 PROG = "icvp-bench"
 app = make_app(__doc__)

@@ -15,7 +15,7 @@ from typing import Annotated, NoReturn
 import typer
 
 from icvp_infer.backends import PRECISIONS
-from icvp_infer.errors import one_line
+from icvp_infer.errors import unforeseen
 
 #: --precision of icvp-infer and icvp-eval (OpenVINO's; ONNX Runtime runs the graph's own).
 Precision = enum.Enum("Precision", {p: p for p in PRECISIONS}, type=str)
@@ -126,11 +126,6 @@ def _duration(seconds: float) -> str:
 
 #: Set to show the traceback of a failure no tool foresaw instead of its one line.
 TRACEBACK_ENV = "ICVP_TRACEBACK"
-
-
-def unforeseen(exc: BaseException) -> str:
-    """The one line of an exception no handler expected: its type, then its message."""
-    return f"{type(exc).__name__}: {one_line(exc)}"
 
 
 #: What the ``export`` extra installs, which icvp-export (and icvp-bench's torch rows) need.

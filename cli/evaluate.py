@@ -13,6 +13,7 @@ from typing import Annotated
 import typer
 
 from icvp_infer.datasets import DATASETS
+from icvp_infer.errors import one_line
 from icvp_infer.evaluation import SUBMISSION_LAYOUTS
 from icvp_infer.runtime import SCALE_RANGE
 
@@ -26,7 +27,6 @@ from .common import (
     make_app,
     max_memory_option,
     number,
-    one_line,
     progress,
     run_app,
     version_option,

@@ -9,10 +9,10 @@ from typing import Annotated
 import typer
 
 from icvp_infer.config import MAX_DISP_MULTIPLE, PRESETS, check_max_disp
-from icvp_infer.errors import MemoryLimitError
+from icvp_infer.errors import MemoryLimitError, one_line, unforeseen
 from icvp_infer.models import BUNDLED_DIR
 
-from .common import export_extra_hint, fail, make_app, number, one_line, run_app, unforeseen, version_option
+from .common import export_extra_hint, fail, make_app, number, run_app, version_option
 
 PROG = "icvp-export"
 app = make_app(__doc__)

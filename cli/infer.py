@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from icvp_infer.errors import one_line
 from icvp_infer.geometry import POINTS_FRAMES
 from icvp_infer.runtime import SCALE_RANGE
 
@@ -33,7 +34,6 @@ from .common import (
     make_app,
     max_memory_option,
     number,
-    one_line,
     progress,
     run_app,
     version_option,

@@ -27,7 +27,7 @@ from .batch import (
     process_pair,
     read_pair,
 )
-from .errors import PAIR_ERRORS, InputError, OutputStorageError, UsageError, one_line
+from .errors import PAIR_ERRORS, InputError, OutputStorageError, UsageError, one_line, unforeseen
 from .runtime import StereoMatcher
 from .video import NOT_SHARED_OUT
 
@@ -302,14 +302,17 @@ def _pairs_done(ray, pool: list, todo: list[Job]) -> Iterator[tuple[Job, str, fl
             held[worker] -= 1
             try:
                 node, seconds, error, stop = ray.get(ref)
+            except ray.exceptions.RayTaskError as exc:  # the pair raised what no pair should; the worker lives
+                yield job, "", None, f"worker failed: {unforeseen(exc.cause)[:200]}", False
             except ray.exceptions.RayError as exc:  # the worker died (killed, out of memory)
                 last_error = f"worker failed: {one_line(exc)[:200]}"
                 yield job, "", None, last_error, False
                 if worker not in starting.values():  # takes pairs again only if Ray restarted it
                     starting[worker.describe.remote()] = worker
                 continue
-            yield job, node, seconds, error, stop
-            stopped = stopped or stop
+            else:
+                yield job, node, seconds, error, stop
+                stopped = stopped or stop
         while queue and stopped:
             yield queue.pop(), "", None, NOT_RUN, False
         while queue and held.get(worker, 0) < PAIRS_PER_WORKER and worker not in starting.values():

@@ -51,3 +51,9 @@ def one_line(exc: BaseException) -> str:
     if not text:
         return type(exc).__name__
     return text[0]
+
+
+def unforeseen(exc: BaseException) -> str:
+    """The one line of an exception no handler expected (a bug): its type, then its message,
+    as ``KeyError: 'right'``."""
+    return f"{type(exc).__name__}: {one_line(exc)}"

@@ -258,16 +258,19 @@ class StereoRig:
         return d if d.size else None  # OpenCV's "no distortion"
 
     def _tables(self) -> dict:
-        """The remap tables (fixed point) of each camera, made on first use."""
-        if "left" not in self._cache:
+        """The remap tables (fixed point) of each camera, made on first use. Both are stored in
+        one step: a pair rectified on another thread meanwhile (a Ray worker runs two) finds
+        neither or both."""
+        if "right" not in self._cache:
             import cv2
 
             geometry = self._rectified()
             size = (geometry["calibration"].width, geometry["calibration"].height)  # the rectified views'
             tables = cv2.fisheye.initUndistortRectifyMap if self.fisheye else cv2.initUndistortRectifyMap
-            for side, camera, k in (("left", 1, self.K1), ("right", 2, self.K2)):
-                self._cache[side] = tables(k, self._distortion(camera), geometry[f"R{camera}"], geometry[f"P{camera}"],
-                                           size, cv2.CV_16SC2)
+            made = {side: tables(k, self._distortion(camera), geometry[f"R{camera}"], geometry[f"P{camera}"], size,
+                                 cv2.CV_16SC2)
+                    for side, camera, k in (("left", 1, self.K1), ("right", 2, self.K2))}
+            self._cache.update(made)
         return self._cache
 
     @property

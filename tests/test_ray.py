@@ -249,6 +249,13 @@ class _FakeRay:
         class RayError(Exception):
             pass
 
+        class RayTaskError(RayError):
+            """What the task raised (``cause``) behind a first line that names only the call."""
+
+            def __init__(self, cause):
+                super().__init__("ray::_PairWorker.process() (pid=1, ip=192.0.2.2, repr=<_PairWorker>)")
+                self.cause = cause
+
     @staticmethod
     def wait(refs, num_returns):
         ready = [r for r in refs if r.ready]
@@ -270,7 +277,7 @@ class _Ref:
 class _FakeWorker:
     """'healthy'; 'pending' (never gets resources); 'broken' (fails to start); 'dies' (its
     first pair kills it, and Ray does not restart it); 'full' (its first pair finds the output
-    disk full)."""
+    disk full); 'buggy' (each pair raises an exception no pair should, and the worker lives)."""
 
     def __init__(self, kind: str):
         self.kind, self.alive = kind, True
@@ -289,6 +296,8 @@ class _FakeWorker:
         if self.kind == "dies":
             self.alive = False
             return _Ref(_FakeRay.exceptions.RayError("the actor died unexpectedly"))
+        if self.kind == "buggy":
+            return _Ref(_FakeRay.exceptions.RayTaskError(KeyError("right")))
         if self.kind == "full":
             return _Ref((self.kind, None, "cannot write o/a.pfm: No space left on device", True))
         return _Ref((self.kind, 0.5, "", False))
@@ -302,12 +311,14 @@ class _FakeWorker:
     (["dies"], {"worker failed: the actor died unexpectedly": 2,
                 "no Ray worker could run it: worker failed: the actor died unexpectedly": 3}),
     (["full", "healthy"], {"cannot write o/a.pfm: No space left on device": 2, "healthy": 2, "not run": 1}),
+    (["buggy", "healthy"], {"worker failed: KeyError: 'right'": 3, "healthy": 2}),
 ])
 def test_pairs_go_only_to_workers_that_run(kinds, expected):
     """A worker waiting for resources, failing to start or dying takes no further pair (one that
     dies fails the two it held); the healthy ones take them all, and with none left the rest fail
     by name instead of waiting. A full disk stops the hand-out: the pairs already handed out
-    finish, the rest are not run."""
+    finish, the rest are not run. A pair that raises what no pair should fails with the
+    exception's own type and message, and its worker goes on taking pairs."""
     from collections import Counter
 
     from icvp_infer.distributed import _pairs_done

@@ -516,6 +516,24 @@ def test_a_pickled_rig_carries_no_tables_and_rectifies_the_same():
     assert np.array_equal(copy.rectify(left, left)[0], expected)
 
 
+def test_a_rig_used_by_two_threads_never_shows_one_table_without_the_other():
+    """A Ray worker rectifies two pairs at once on a rig that arrived without its tables: while
+    one thread makes them, the other must find neither (and make them too) or both, never the
+    left alone (which failed the second pair with a KeyError)."""
+    import threading
+
+    rig = make_rig(width=WIDTH * 8, height=HEIGHT * 8)  # tables that take a while to make
+    image = np.zeros((HEIGHT * 8, WIDTH * 8), np.uint8)
+    making = threading.Thread(target=rig.rectify, args=(image, image))
+    making.start()
+    halves = 0
+    while making.is_alive():
+        tables = set(rig._cache) & {"left", "right"}
+        halves += len(tables) == 1
+    making.join()
+    assert halves == 0 and {"left", "right"} <= set(rig._cache)
+
+
 def test_cli_rectifies_before_matching_and_uses_the_rectified_calibration(tmp_path, model):
     rig = make_rig()
     write_rig(tmp_path / "rig.yml", rig)

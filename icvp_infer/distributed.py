@@ -272,8 +272,9 @@ def _pairs_done(ray, pool: list, todo: list[Job]) -> Iterator[tuple[Job, str, fl
     once it has started (loaded the model), ``PAIRS_PER_WORKER`` at a time: a worker that waits
     for resources holds no pair, and one that fails to start takes none; one that dies is asked
     again and takes pairs only if Ray restarted it. If no worker is left, the remaining pairs
-    fail with the reason. After a pair that says stop (a full output filesystem), no pair is
-    handed out: those running finish and the rest come back as ``NOT_RUN``."""
+    fail with the reason. A pair that raises what no pair should (a bug) fails as ``internal
+    error: TYPE: message`` and its worker goes on. After a pair that says stop (a full output
+    filesystem), no pair is handed out: those running finish and the rest come back as ``NOT_RUN``."""
     queue = list(reversed(todo))
     starting = {worker.describe.remote(): worker for worker in pool}
     running: dict = {}  # pair ref -> (worker, job)
@@ -303,7 +304,7 @@ def _pairs_done(ray, pool: list, todo: list[Job]) -> Iterator[tuple[Job, str, fl
             try:
                 node, seconds, error, stop = ray.get(ref)
             except ray.exceptions.RayTaskError as exc:  # the pair raised what no pair should; the worker lives
-                yield job, "", None, f"worker failed: {unforeseen(exc.cause)[:200]}", False
+                yield job, "", None, f"internal error: {unforeseen(exc.cause)[:200]}", False
             except ray.exceptions.RayError as exc:  # the worker died (killed, out of memory)
                 last_error = f"worker failed: {one_line(exc)[:200]}"
                 yield job, "", None, last_error, False

@@ -311,7 +311,7 @@ class _FakeWorker:
     (["dies"], {"worker failed: the actor died unexpectedly": 2,
                 "no Ray worker could run it: worker failed: the actor died unexpectedly": 3}),
     (["full", "healthy"], {"cannot write o/a.pfm: No space left on device": 2, "healthy": 2, "not run": 1}),
-    (["buggy", "healthy"], {"worker failed: KeyError: 'right'": 3, "healthy": 2}),
+    (["buggy", "healthy"], {"internal error: KeyError: 'right'": 3, "healthy": 2}),
 ])
 def test_pairs_go_only_to_workers_that_run(kinds, expected):
     """A worker waiting for resources, failing to start or dying takes no further pair (one that

@@ -404,7 +404,7 @@ def session_options(threads: int | None = None) -> onnxruntime.SessionOptions:
 
     Memory-pattern planning is off: with dynamic shapes it doubled the CPU peak from the
     second run on (3.8 -> 7.8 GB for ``general`` at 576x960) and made runs no faster. The CPU
-    memory arena stays on: without it the bundled model's peak rose 1.5-1.9x and runs took 2-3x
+    memory arena stays on: without it the bundled model's peak rose 1.5-1.9x and runs took 1.9-3.2x
     as long (benchmarks/README.md, "Windowed regression in two passes").
     """
     import onnxruntime as ort

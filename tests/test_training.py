@@ -506,6 +506,26 @@ def test_planar_inputs_give_dilated_convolutions_a_right_bf16_weight_gradient():
         assert bool(torch.isfinite(grad).all()) and float((grad - reference).norm() / reference.norm()) < 0.05
 
 
+def test_bf16_kernel_probe_counts_a_crash_as_wrong(monkeypatch):
+    """The bfloat16 kernel probe runs in a child process: a child killed by SIGSEGV (as the real
+    probe was on a Zen 5 EPYC) or exiting non-zero means wrong, exit status 0 means right, and the
+    real probe's verdict agrees with the child's."""
+    pytest.importorskip("torch")
+    from training import train
+
+    real = train.BF16_PROBE
+    monkeypatch.setattr(train, "BF16_PROBE", "import os, signal; os.kill(os.getpid(), signal.SIGSEGV)")
+    assert train.bf16_dilated_weight_grad_ok() is False
+    monkeypatch.setattr(train, "BF16_PROBE", "import sys; sys.exit(3)")
+    assert train.bf16_dilated_weight_grad_ok() is False
+    monkeypatch.setattr(train, "BF16_PROBE", "import training.train")
+    assert train.bf16_dilated_weight_grad_ok() is True
+    monkeypatch.setattr(train, "BF16_PROBE", real)
+    verdict = subprocess.run([sys.executable, "-c", real], cwd=Path(train.__file__).resolve().parents[1],
+                             env={**os.environ, "PYTHONPATH": str(Path(train.__file__).resolve().parents[1])})
+    assert train.bf16_dilated_weight_grad_ok() is (verdict.returncode == 0)
+
+
 def test_training_skips_non_finite_gradients_and_stops_after_many(monkeypatch, tmp_path, capsys):
     """A pass whose gradient is not finite never reaches the weights or their average; after
     ``MAX_NON_FINITE_STEPS`` in a row the run stops with exit status 1, saving the weights it

@@ -41,7 +41,9 @@ from __future__ import annotations
 import argparse
 import ctypes
 import json
+import os
 import signal
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -157,11 +159,13 @@ def native_bf16(device: torch.device) -> bool:
     return any(getattr(torch.cpu, probe, lambda: False)() for probe in probes)
 
 
-def bf16_dilated_weight_grad_ok() -> bool:
+def bf16_dilated_weight_grad_matches() -> bool:
     """Whether this CPU's bfloat16 weight gradient of a dilated 2D convolution on a channels-last
     input is right. With torch 2.13 on a Zen 5 EPYC (``avx512_bf16``, no AMX) it is not: for 24
     channels at 32x64, dilation 3, it came out non-finite in 37-100 % of the calls, and otherwise
-    off by up to 1e36 (training/README.md, Model v21). Compares three calls with float32."""
+    off by up to 1e36 (training/README.md, Model v21); on another such VM the same call crashed
+    the process (SIGSEGV). Compares three calls with float32; may crash: run it through
+    ``bf16_dilated_weight_grad_ok``."""
     gen = torch.Generator().manual_seed(0)
     x = torch.randn(1, 24, 32, 64, generator=gen).contiguous(memory_format=torch.channels_last)
     grad_out = torch.randn(1, 24, 32, 64, generator=gen).contiguous(memory_format=torch.channels_last) * 0.01
@@ -175,6 +179,18 @@ def bf16_dilated_weight_grad_ok() -> bool:
     reference = weight_grad(torch.float32)
     return all(bool(torch.isfinite(g).all()) and float((g - reference).norm() / reference.norm()) < 0.05
                for g in (weight_grad(torch.bfloat16) for _ in range(3)))
+
+
+#: What ``bf16_dilated_weight_grad_ok`` runs in its child process: exit status 0 where the kernel is right.
+BF16_PROBE = "import sys; from training.train import bf16_dilated_weight_grad_matches as ok; sys.exit(0 if ok() else 3)"
+
+
+def bf16_dilated_weight_grad_ok() -> bool:
+    """``bf16_dilated_weight_grad_matches`` in a child process, so that a kernel that crashes
+    counts as wrong instead of ending the run (about 2 s, the child's torch import)."""
+    root = str(Path(__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, (root, os.environ.get("PYTHONPATH"))))}
+    return subprocess.run([sys.executable, "-c", BF16_PROBE], env=env, cwd=root, capture_output=True).returncode == 0
 
 
 def planar_dilated_conv_inputs(model: torch.nn.Module) -> int:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -509,7 +510,7 @@ def test_planar_inputs_give_dilated_convolutions_a_right_bf16_weight_gradient():
 def test_bf16_kernel_probe_counts_a_crash_as_wrong(monkeypatch):
     """The bfloat16 kernel probe runs in a child process: a child killed by SIGSEGV (as the real
     probe was on a Zen 5 EPYC) or exiting non-zero means wrong, exit status 0 means right, and the
-    real probe's verdict agrees with the child's."""
+    real probe runs in the child to a verdict (right, wrong, or that crash), not an import error."""
     pytest.importorskip("torch")
     from training import train
 
@@ -521,9 +522,7 @@ def test_bf16_kernel_probe_counts_a_crash_as_wrong(monkeypatch):
     monkeypatch.setattr(train, "BF16_PROBE", "import training.train")
     assert train.bf16_dilated_weight_grad_ok() is True
     monkeypatch.setattr(train, "BF16_PROBE", real)
-    verdict = subprocess.run([sys.executable, "-c", real], cwd=Path(train.__file__).resolve().parents[1],
-                             env={**os.environ, "PYTHONPATH": str(Path(train.__file__).resolve().parents[1])})
-    assert train.bf16_dilated_weight_grad_ok() is (verdict.returncode == 0)
+    assert train.bf16_probe_status() in (0, 3, -signal.SIGSEGV)
 
 
 def test_training_skips_non_finite_gradients_and_stops_after_many(monkeypatch, tmp_path, capsys):

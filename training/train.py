@@ -185,12 +185,18 @@ def bf16_dilated_weight_grad_matches() -> bool:
 BF16_PROBE = "import sys; from training.train import bf16_dilated_weight_grad_matches as ok; sys.exit(0 if ok() else 3)"
 
 
-def bf16_dilated_weight_grad_ok() -> bool:
-    """``bf16_dilated_weight_grad_matches`` in a child process, so that a kernel that crashes
-    counts as wrong instead of ending the run (about 2 s, the child's torch import)."""
+def bf16_probe_status() -> int:
+    """Exit status of ``BF16_PROBE`` run in a child process with this repository importable:
+    0 right, 3 wrong, negative the signal that killed it (about 2 s, the child's torch import)."""
     root = str(Path(__file__).resolve().parents[1])
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, (root, os.environ.get("PYTHONPATH"))))}
-    return subprocess.run([sys.executable, "-c", BF16_PROBE], env=env, cwd=root, capture_output=True).returncode == 0
+    return subprocess.run([sys.executable, "-c", BF16_PROBE], env=env, cwd=root, capture_output=True).returncode
+
+
+def bf16_dilated_weight_grad_ok() -> bool:
+    """``bf16_dilated_weight_grad_matches`` in a child process, so that a kernel that crashes
+    counts as wrong instead of ending the run."""
+    return bf16_probe_status() == 0
 
 
 def planar_dilated_conv_inputs(model: torch.nn.Module) -> int:

@@ -6,6 +6,7 @@ import json
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -176,16 +177,38 @@ def test_accuracy_column_with_gt(tmp_path, reference_onnx):
 def test_memory_rule_merge_keeps_the_larger_peak_of_each_point():
     from icvp_infer.benchmarks.memory_rule import merge
 
-    stored = [(192, 384, 96, 400.0), (288, 576, 96, 500.0)]
+    stored = [(192, 384, 96, 400.0), (288, 576, 96, 500.0), (96, 192, 96, 300.0)]
     measured = [(192, 384, 96, 420.0), (288, 576, 96, 480.0), (384, 768, 96, 650.0)]
-    assert merge(stored, measured) == [(192, 384, 96, 420.0), (288, 576, 96, 500.0), (384, 768, 96, 650.0)]
+    assert sorted(merge(stored, measured)) == [(96, 192, 96, 300.0), (192, 384, 96, 420.0), (288, 576, 96, 500.0),
+                                               (384, 768, 96, 650.0)]
+
+
+def test_memory_rule_fit_is_the_tightest_rule_above_every_peak():
+    """Peaks on a known rule are fitted back exactly; with scatter added, no peak is above the
+    fit, three lie on it, and it is below the least-squares fit raised to cover them all."""
+    from icvp_infer.benchmarks.memory_rule import fit
+
+    sizes = [(192, 384), (288, 576), (384, 768), (576, 960), (1104, 1920)]
+    exact = [(h, w, d, 200 + h * w / 1e6 * (50 + 8 * d)) for h, w in sizes for d in (96, 192)]
+    assert np.allclose(fit(exact), (200, 50, 8))
+    scatter = np.random.default_rng(0).uniform(-40, 40, len(exact))
+    noisy = [(h, w, d, m + e) for (h, w, d, m), e in zip(exact, scatter)]
+    a, b, c = fit(noisy)
+    design = np.array([[1, h * w / 1e6, h * w * d / 1e6] for h, w, d, _ in noisy])
+    peaks = np.array([p[3] for p in noisy])
+    excess = design @ (a, b, c) - peaks
+    assert excess.min() >= -1e-6 and np.sum(excess < 1e-6) >= 3
+    least_squares = np.linalg.lstsq(design, peaks, rcond=None)[0]
+    raised = design @ least_squares - peaks
+    raised -= raised.min()
+    assert np.sum(excess / peaks) < np.sum(raised / peaks)
 
 
 def test_stored_memory_rules_are_the_fits_of_their_points():
-    """Each rule in icvp_infer/memory_rules.json is the least-squares fit of the points stored
-    beside it, and names the CPUs they were measured on."""
+    """Each rule in icvp_infer/memory_rules.json is the fit of the points stored beside it (so
+    no stored peak is above it), and names the CPUs they were measured on."""
     from icvp_infer.benchmarks.memory_rule import fit
-    from icvp_infer.memory import RULES_PATH
+    from icvp_infer.memory import RULES_PATH, MemoryRule
 
     rules = json.loads(RULES_PATH.read_text())
     assert rules
@@ -194,6 +217,8 @@ def test_stored_memory_rules_are_the_fits_of_their_points():
         assert rule["cpus"], key
         assert (round(a, 1), round(b, 2), round(c, 4)) == (rule["base_mb"], rule["mb_per_mpx"],
                                                            rule["mb_per_mpx_disp"]), key
+        stored = MemoryRule(rule["base_mb"], rule["mb_per_mpx"], rule["mb_per_mpx_disp"])
+        assert all(stored.estimate_mb(h, w, d) >= m - 0.5 for h, w, d, m in rule["points"]), key
 
 
 def test_the_batch_loop_benchmark_times_a_batch_it_wrote(tmp_path, reference_onnx, monkeypatch):

@@ -2,8 +2,9 @@
 
 Peak resident memory of one inference (model load and compilation included), for padded input
 H x W and max disparity D: ``base + H * W / 1e6 * (per_mpx + per_mpx_disp * D)`` MB. The 2D
-features grow with H * W, the cost volumes with H * W * D. A batch (the left-right check runs
-two pairs) multiplies the variable part.
+features grow with H * W, the cost volumes with H * W * D. Each rule is the tightest of that
+form that no peak measured for it is above. A batch (the left-right check runs two pairs)
+multiplies the variable part.
 """
 
 from __future__ import annotations
@@ -44,7 +45,8 @@ class MemoryRule:
 #: +96, +300 and +529 MB at three of these sizes.) With the two-pass windowed regression
 #: (2026-12-21, 2-core AMD EPYC Zen 5, ``StereoMatcher`` in fresh processes): bf16 +34 and +63
 #: MB at 576x960 and 768x1248, f32 -62 and -69 MB; the peaks with it stay hundreds of MB under
-#: the bf16 rules and under the f32 rule plus this constant (859 against 958 MB at 576x960).
+#: the bf16 rules and under the f32 rule plus this constant (859 against 958 MB at 576x960; 990 with
+#: the rule of 2026-12-25).
 #: ONNX Runtime CPU computes every output whatever is fetched: no change.
 CONFIDENCE_MB = {"openvino": 50.0}
 

@@ -42,8 +42,8 @@ def fit(points: list[tuple[int, int, int, float]]) -> tuple[float, float, float]
     """The rule peak_mb = a + h*w*(b + c*d) (b, c per megapixel) over points (h, w, d, peak_mb)
     that no measured peak exceeds, with the least total relative overestimate: a linear programme
     in (a, b, c), whose optimum lies where three of the points are met exactly, so every such
-    triple is tried. A least-squares fit would put some peaks above the rule (ONNX Runtime's 2
-    Mpx peak was 7 % above it), and the runtime's memory check would let that size through."""
+    triple is tried. (A least-squares fit leaves some peaks above the rule, which the runtime's
+    memory check would let through with too little memory.)"""
     design = np.array([[1.0, h * w / 1e6, h * w * d / 1e6] for h, w, d, _ in points])
     peaks = np.array([p[3] for p in points], dtype=float)
     weights = design.T @ (1.0 / peaks)  # the total relative estimate is weights @ (a, b, c)
@@ -100,6 +100,7 @@ def rule_entry(points: list[tuple[int, int, int, float]], cpus: list[str]) -> di
 
 
 def describe(rule: dict) -> str:
+    """One line for the log: the stored rule and its worst residual."""
     return (f"{rule['base_mb']:.0f} MB + H*W/1e6 * ({rule['mb_per_mpx']:.1f} + {rule['mb_per_mpx_disp']:.3f} * D) MB; "
             f"worst residual {rule['worst_residual_mb']:.0f} MB")
 

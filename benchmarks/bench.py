@@ -182,7 +182,8 @@ def export_for_engine(model: Model, max_disp: int, fp16: bool, cache: Path) -> P
 def memory_floor_problem(backend: str, height: int, width: int, max_disp: int) -> str | None:
     """Why a CPU row cannot fit the memory this process may use, or None: the smallest preset's
     measured peak on the row's engine (ONNX Runtime's for the eager torch rows, which peak
-    higher) already exceeds it. A floor, so no row that might fit is skipped; GPU rows: None."""
+    higher) already exceeds it. A floor (under every measured peak), so no row that might fit is
+    skipped; GPU rows: None."""
     from icvp_infer.backends import openvino_precision, resolve_backend
     from icvp_infer.limits import available_mb
     from icvp_infer.memory import rule_for

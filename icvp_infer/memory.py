@@ -72,9 +72,10 @@ def _rules() -> dict[str, dict]:
 def rule_for(variant: str | None, engine: str, precision: str, bound: str = "upper") -> MemoryRule | None:
     """The measured rule of a preset on an engine; for other configurations (``variant`` None
     or not a preset) the largest of the presets' rules on that engine (an upper bound for
-    anything not wider than ``paper`` or ``general``), or with ``bound="lower"`` the smallest
-    (a floor: no preset peaks below it). None where nothing was measured (GPU providers). An
-    fp16 graph on ONNX Runtime: the float32 rule scaled (``FP16_ONNXRUNTIME_FACTOR``)."""
+    anything not wider than ``paper`` or ``general``), or with ``bound="lower"`` a floor: the
+    smallest of the presets' rules, each scaled down until it is under all of its measured peaks
+    (a rule is above them). None where nothing was measured (GPU providers). An fp16 graph on
+    ONNX Runtime: the float32 rule scaled (``FP16_ONNXRUNTIME_FACTOR``)."""
     key = engine_key(engine, precision)
     rules = {k.split("/")[0]: v for k, v in _rules().items() if k.endswith("/" + key)}
     if not rules:
@@ -82,13 +83,21 @@ def rule_for(variant: str | None, engine: str, precision: str, bound: str = "upp
     fields = ("base_mb", "mb_per_mpx", "mb_per_mpx_disp")
     if variant in rules:
         rule = MemoryRule(*(rules[variant][f] for f in fields))
+    elif bound == "upper":
+        rule = MemoryRule(*(max(r[f] for r in rules.values()) for f in fields))
     else:
-        pick = max if bound == "upper" else min
-        rule = MemoryRule(*(pick(r[f] for r in rules.values()) for f in fields))
+        floors = [_under_its_peaks(MemoryRule(*(r[f] for f in fields)), r["points"]) for r in rules.values()]
+        rule = MemoryRule(*(min(getattr(f, name) for f in floors) for name in fields))
     if engine == "onnxruntime" and precision == "fp16" and bound == "upper":
         return MemoryRule(rule.base_mb, rule.mb_per_mpx * FP16_ONNXRUNTIME_FACTOR,
                           rule.mb_per_mpx_disp * FP16_ONNXRUNTIME_FACTOR)
     return rule
+
+
+def _under_its_peaks(rule: MemoryRule, points: list) -> MemoryRule:
+    """``rule`` scaled by the smallest ratio of a measured peak (h, w, d, MB) to its estimate."""
+    shrink = min([1.0] + [peak / rule.estimate_mb(h, w, d) for h, w, d, peak in points])
+    return MemoryRule(rule.base_mb * shrink, rule.mb_per_mpx * shrink, rule.mb_per_mpx_disp * shrink)
 
 
 def parse_max_memory(text: str | None) -> float | str | None:

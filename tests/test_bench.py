@@ -221,6 +221,20 @@ def test_stored_memory_rules_are_the_fits_of_their_points():
         assert all(stored.estimate_mb(h, w, d) >= m - 0.5 for h, w, d, m in rule["points"]), key
 
 
+def test_memory_floor_is_under_every_stored_peak_and_the_fallback_above():
+    """``rule_for`` for a graph of no measured preset: the upper fallback is at or above, the
+    floor (which skips benchmark rows that cannot fit) at or below, every preset's stored peaks."""
+    from icvp_infer.memory import RULES_PATH, rule_for
+
+    rules = json.loads(RULES_PATH.read_text())
+    for engine, precision, key in (("openvino", "bf16", "openvino-bf16"), ("openvino", "f32", "openvino-f32"),
+                                   ("onnxruntime", "fp32", "onnxruntime")):
+        upper, floor = rule_for(None, engine, precision), rule_for(None, engine, precision, bound="lower")
+        points = [p for name, rule in rules.items() if name.endswith("/" + key) for p in rule["points"]]
+        assert len(points) >= 6, key
+        assert all(floor.estimate_mb(h, w, d) <= m <= upper.estimate_mb(h, w, d) + 0.5 for h, w, d, m in points), key
+
+
 def test_the_batch_loop_benchmark_times_a_batch_it_wrote(tmp_path, reference_onnx, monkeypatch):
     """``benchmarks.batch_loop`` on three small pairs: every pair matched, the loop's seconds per
     pair at least the match's."""

@@ -28,7 +28,7 @@ import numpy as np
 
 from icvp_infer.batch import parse_size
 from icvp_infer.config import PRESETS
-from icvp_infer.memory import RULES_PATH, engine_key
+from icvp_infer.memory import RULES_PATH, MemoryRule, engine_key
 from icvp_infer.metadata import ModelInfo
 
 from .bench import Model, Settings, environment, measure
@@ -94,7 +94,7 @@ def measure_points(model: Model, backend: str, sizes: list[tuple[int, int]], max
 def rule_entry(points: list[tuple[int, int, int, float]], cpus: list[str]) -> dict:
     """The stored form of the rule fitted to ``points`` (``memory_rules.json``)."""
     a, b, c = fit(points)
-    worst = max(abs(a + h * w * (b + c * d) / 1e6 - m) for h, w, d, m in points)
+    worst = max(abs(MemoryRule(a, b, c).estimate_mb(h, w, d) - m) for h, w, d, m in points)
     return {"base_mb": round(a, 1), "mb_per_mpx": round(b, 2), "mb_per_mpx_disp": round(c, 4),
             "worst_residual_mb": round(worst, 1), "cpus": cpus, "points": points}
 

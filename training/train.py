@@ -201,7 +201,7 @@ def bf16_dilated_weight_grad_ok() -> bool:
 
 def planar_dilated_conv_inputs(model: torch.nn.Module) -> int:
     """Make the input of every dilated ``Conv2d`` of ``model`` contiguous (NCHW), which avoids
-    the wrong channels-last kernel of ``bf16_dilated_weight_grad_ok``. Returns how many."""
+    the wrong channels-last kernel that ``bf16_dilated_weight_grad_matches`` probes. Returns how many."""
     convs = [m for m in model.modules() if isinstance(m, torch.nn.Conv2d) and max(m.dilation) > 1]
     for conv in convs:
         conv.register_forward_pre_hook(lambda module, args: (args[0].contiguous(),) + args[1:])

@@ -13,7 +13,9 @@ peaks of an exported graph (the bundled model's options differ) to its preset's 
 ``--merge`` keeps the points already stored (measured on another CPU) and fits the larger of
 the two peaks at each point, so that the rule is an upper bound on every CPU it was measured
 on; ``cpus`` lists them. Without it, this CPU's points replace the stored ones. ``--refit``
-fits the stored points again and measures nothing.
+fits the stored points again and measures nothing. The key of a rule is this CPU's
+(``memory.engine_key``): OpenVINO bf16 on a CPU with AVX512-BF16 and no AMX is stored apart from
+the AMX rules.
 """
 
 from __future__ import annotations

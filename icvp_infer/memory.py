@@ -15,12 +15,30 @@ from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 
+from .limits import cpu_model_and_flags
+
 RULES_PATH = Path(__file__).with_name("memory_rules.json")
 
 
+#: The rules of OpenVINO bf16 on a CPU that computes bf16 with AVX512-BF16 and has no AMX (AMD
+#: Zen 4 and 5, Intel Cooper Lake): its kernels take less memory than AMX's (the bundled model
+#: at 1104x1920: 1483 MB on a Zen 5 EPYC, 2013 MB on a Xeon with AMX), so it has rules of its
+#: own. ``openvino-bf16`` is the AMX rule, used too where the CPU's flags cannot be read.
+BF16_WITHOUT_AMX = "openvino-bf16-avx512"
+
+
 def engine_key(engine: str, precision: str) -> str:
-    """``openvino-bf16``, ``openvino-f32`` or ``onnxruntime`` (ONNX Runtime CPU)."""
-    return f"openvino-{precision}" if engine == "openvino" else engine
+    """The rules' key of an engine on this CPU: ``openvino-bf16`` (AMX, or flags unread),
+    ``openvino-bf16-avx512`` (``BF16_WITHOUT_AMX``), ``openvino-f32`` or ``onnxruntime`` (ONNX
+    Runtime CPU)."""
+    if engine != "openvino":
+        return engine
+    return BF16_WITHOUT_AMX if precision == "bf16" and _bf16_without_amx() else f"openvino-{precision}"
+
+
+def _bf16_without_amx() -> bool:
+    flags = set(cpu_model_and_flags()[1])
+    return "avx512_bf16" in flags and "amx_bf16" not in flags
 
 
 @dataclass(frozen=True)
@@ -36,24 +54,23 @@ class MemoryRule:
         return self.base_mb + batch * height * width / 1e6 * (self.mb_per_mpx + self.mb_per_mpx_disp * max_disp)
 
 
-#: What computing the confidence output adds to a rule's ``base_mb``, by engine. OpenVINO f32,
-#: the bundled ``small`` model at D = 192 (2-core AMD EPYC, peak RSS in fresh processes, with
-#: and without it): -2, +7, +67, +137 and +27 MB at 288x480, 384x768, 576x960, 768x1248 and
-#: 1152x1920 (OpenVINO packs each graph's tensors into one arena, so the difference is not
-#: smooth); with it, the peaks exceed the ``small`` rule by at most 48 MB, so a constant covers
-#: them. (Before the normaliser moved into the first pass over the planes, the output added
-#: +96, +300 and +529 MB at three of these sizes.) With the two-pass windowed regression
-#: (2026-12-21, 2-core AMD EPYC Zen 5, ``StereoMatcher`` in fresh processes): bf16 +34 and +63
-#: MB at 576x960 and 768x1248, f32 -62 and -69 MB; the peaks with it stay hundreds of MB under
-#: the bf16 rules and under the f32 rule plus this constant (859 against 958 MB at 576x960; 990 with
-#: the rule of 2026-12-25).
+#: What computing the confidence output adds to a rule, by engine: (MB, MB per megapixel of
+#: padded input). OpenVINO bf16 without AMX, the bundled model (2026-12-25, 2-core AMD EPYC Zen 5,
+#: ``StereoMatcher`` in fresh processes, peak RSS above the level before the matcher, with and
+#: without it): +31, +61 and +135 MB at 540x960, 768x1248 and 1080x1920, about 64 MB per
+#: megapixel, which the tight rule of that kind does not hold (1708 MB against 1636 at 1080x1920
+#: with the constant alone). OpenVINO f32 there: -64, -73 and -63 MB (OpenVINO packs each graph's
+#: tensors into one arena, so the difference need not be positive or smooth); earlier graphs
+#: added up to +137 MB at 768x1248 (Zen 3, before the two-pass regression). 50 MB + 64 MB per
+#: megapixel covers every one of these.
 #: ONNX Runtime CPU computes every output whatever is fetched: no change.
-CONFIDENCE_MB = {"openvino": 50.0}
+CONFIDENCE_MB = {"openvino": (50.0, 64.0)}
 
 
 def with_confidence(rule: MemoryRule, engine: str) -> MemoryRule:
     """``rule`` for a run that also computes the confidence output on ``engine``."""
-    return MemoryRule(rule.base_mb + CONFIDENCE_MB.get(engine, 0.0), rule.mb_per_mpx, rule.mb_per_mpx_disp)
+    fixed, per_mpx = CONFIDENCE_MB.get(engine, (0.0, 0.0))
+    return MemoryRule(rule.base_mb + fixed, rule.mb_per_mpx + per_mpx, rule.mb_per_mpx_disp)
 
 
 #: An fp16 graph on ONNX Runtime CPU holds both widths around the casts to its float32 layers:
@@ -70,14 +87,15 @@ def _rules() -> dict[str, dict]:
 
 
 def rule_for(variant: str | None, engine: str, precision: str, bound: str = "upper") -> MemoryRule | None:
-    """The measured rule of a preset on an engine; for other configurations (``variant`` None
+    """The measured rule of a preset on an engine (on this CPU's kind of bf16, ``engine_key``:
+    without AMX the AMX rules stand in where none of its own were measured); for other configurations (``variant`` None
     or not a preset) the largest of the presets' rules on that engine (an upper bound for
     anything not wider than ``paper`` or ``general``), or with ``bound="lower"`` a floor: the
     smallest of the presets' rules, each scaled down until it is under all of its measured peaks
     (a rule is above them). None where nothing was measured (GPU providers). An fp16 graph on
     ONNX Runtime: the float32 rule scaled (``FP16_ONNXRUNTIME_FACTOR``)."""
     key = engine_key(engine, precision)
-    rules = {k.split("/")[0]: v for k, v in _rules().items() if k.endswith("/" + key)}
+    rules = _rules_of(key) or (_rules_of("openvino-bf16") if key == BF16_WITHOUT_AMX else {})
     if not rules:
         return None
     fields = ("base_mb", "mb_per_mpx", "mb_per_mpx_disp")
@@ -92,6 +110,11 @@ def rule_for(variant: str | None, engine: str, precision: str, bound: str = "upp
         return MemoryRule(rule.base_mb, rule.mb_per_mpx * FP16_ONNXRUNTIME_FACTOR,
                           rule.mb_per_mpx_disp * FP16_ONNXRUNTIME_FACTOR)
     return rule
+
+
+def _rules_of(key: str) -> dict[str, dict]:
+    """Preset -> stored rule, of one engine key."""
+    return {k.split("/")[0]: v for k, v in _rules().items() if k.endswith("/" + key)}
 
 
 def _under_its_peaks(rule: MemoryRule, points: list) -> MemoryRule:

@@ -221,18 +221,53 @@ def test_stored_memory_rules_are_the_fits_of_their_points():
         assert all(stored.estimate_mb(h, w, d) >= m - 0.5 for h, w, d, m in rule["points"]), key
 
 
-def test_memory_floor_is_under_every_stored_peak_and_the_fallback_above():
+@pytest.mark.parametrize("flags", ["avx512_bf16 amx_bf16 amx_tile", "avx512_bf16"])
+def test_memory_floor_is_under_every_stored_peak_and_the_fallback_above(flags, monkeypatch):
     """``rule_for`` for a graph of no measured preset: the upper fallback is at or above, the
-    floor (which skips benchmark rows that cannot fit) at or below, every preset's stored peaks."""
+    floor (which skips benchmark rows that cannot fit) at or below, every preset's stored peaks
+    (bf16: those of the CPU's kind, with AMX or without)."""
+    from icvp_infer import memory
     from icvp_infer.memory import RULES_PATH, rule_for
 
+    monkeypatch.setattr(memory, "cpu_model_and_flags", lambda: ("a CPU", tuple(flags.split())))
     rules = json.loads(RULES_PATH.read_text())
-    for engine, precision, key in (("openvino", "bf16", "openvino-bf16"), ("openvino", "f32", "openvino-f32"),
+    bf16 = memory.BF16_WITHOUT_AMX if "amx_bf16" not in flags else "openvino-bf16"
+    for engine, precision, key in (("openvino", "bf16", bf16), ("openvino", "f32", "openvino-f32"),
                                    ("onnxruntime", "fp32", "onnxruntime")):
         upper, floor = rule_for(None, engine, precision), rule_for(None, engine, precision, bound="lower")
         points = [p for name, rule in rules.items() if name.endswith("/" + key) for p in rule["points"]]
         assert len(points) >= 6, key
         assert all(floor.estimate_mb(h, w, d) <= m <= upper.estimate_mb(h, w, d) + 0.5 for h, w, d, m in points), key
+
+
+def test_bf16_memory_rules_follow_the_cpus_kind_of_bf16(monkeypatch):
+    """OpenVINO bf16 on a CPU with AVX512-BF16 and no AMX has rules of its own, below the AMX
+    ones at large sizes; with AMX, or where the flags cannot be read, the AMX rules apply, and
+    they stand in where the CPU's kind has no rule stored."""
+    from icvp_infer import memory
+    from icvp_infer.memory import RULES_PATH, MemoryRule, engine_key, rule_for
+
+    rules = json.loads(RULES_PATH.read_text())
+
+    def stored(key):
+        r = rules[key]
+        return MemoryRule(r["base_mb"], r["mb_per_mpx"], r["mb_per_mpx_disp"])
+
+    def on(flags):
+        monkeypatch.setattr(memory, "cpu_model_and_flags", lambda: ("a CPU", tuple(flags.split())))
+
+    on("avx2 avx512f avx512_bf16")
+    assert engine_key("openvino", "bf16") == memory.BF16_WITHOUT_AMX and engine_key("openvino", "f32") == "openvino-f32"
+    without_amx = rule_for("small", "openvino", "bf16")
+    assert without_amx == stored("small/" + memory.BF16_WITHOUT_AMX)
+    assert without_amx.estimate_mb(1104, 1920, 192) < stored("small/openvino-bf16").estimate_mb(1104, 1920, 192)
+    for flags in ("avx2 avx512f avx512_bf16 amx_bf16 amx_tile", ""):
+        on(flags)
+        assert engine_key("openvino", "bf16") == "openvino-bf16"
+        assert rule_for("small", "openvino", "bf16") == stored("small/openvino-bf16")
+    on("avx512_bf16")
+    monkeypatch.setattr(memory, "_rules", lambda: {k: v for k, v in rules.items() if "avx512" not in k})
+    assert rule_for("small", "openvino", "bf16") == stored("small/openvino-bf16")
 
 
 def test_the_batch_loop_benchmark_times_a_batch_it_wrote(tmp_path, reference_onnx, monkeypatch):

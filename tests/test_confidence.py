@@ -121,9 +121,10 @@ def test_the_confidence_is_computed_only_when_asked_for(confidence_export, refer
     if provider == "openvino":
         from icvp_infer.memory import CONFIDENCE_MB
 
-        for size in ((576, 960), (1152, 1920)):  # a constant: no more at a larger size
+        fixed, per_mpx = CONFIDENCE_MB["openvino"]
+        for size in ((576, 960), (1152, 1920)):  # grows with the image
             extra = asked.estimate_memory_mb(*size) - plain.estimate_memory_mb(*size)
-            assert extra == pytest.approx(CONFIDENCE_MB["openvino"]) and extra > 0
+            assert extra == pytest.approx(fixed + per_mpx * size[0] * size[1] / 1e6) and extra > fixed > 0
 
 
 @pytest.mark.parametrize("value, error", [(1.5, InputError), (-0.1, InputError), ("0.5", TypeError)])

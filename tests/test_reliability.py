@@ -92,7 +92,10 @@ def test_scale_suggested_fits(reference_onnx, monkeypatch):
 
 
 def test_batch_goes_on_past_a_pair_beyond_memory(tmp_path, model, reference_pair, monkeypatch):
-    monkeypatch.setattr(runtime, "available_mb", lambda: 400.0)
+    rule = StereoMatcher(model)  # this CPU's rule: the available memory lies between the two pairs' needs
+    need = rule.pair_memory_mb(96, 144), rule.pair_memory_mb(960, 1440)
+    assert need[0] < need[1]
+    monkeypatch.setattr(runtime, "available_mb", lambda: sum(need) / 2)
     (tmp_path / "L").mkdir()
     (tmp_path / "R").mkdir()
     for name, img in (("a.png", reference_pair), ("big.png", (np.zeros((960, 1440, 3), np.uint8),) * 2)):

@@ -87,13 +87,14 @@ def _rules() -> dict[str, dict]:
 
 
 def rule_for(variant: str | None, engine: str, precision: str, bound: str = "upper") -> MemoryRule | None:
-    """The measured rule of a preset on an engine (on this CPU's kind of bf16, ``engine_key``:
-    without AMX the AMX rules stand in where none of its own were measured); for other configurations (``variant`` None
-    or not a preset) the largest of the presets' rules on that engine (an upper bound for
-    anything not wider than ``paper`` or ``general``), or with ``bound="lower"`` a floor: the
-    smallest of the presets' rules, each scaled down until it is under all of its measured peaks
-    (a rule is above them). None where nothing was measured (GPU providers). An fp16 graph on
-    ONNX Runtime: the float32 rule scaled (``FP16_ONNXRUNTIME_FACTOR``)."""
+    """The measured rule of a preset on an engine (for bf16, of this CPU's kind, ``engine_key``;
+    the AMX rules stand in where a CPU without AMX has none of its own); for other
+    configurations (``variant`` None or not a preset) the largest of the presets' rules on that
+    engine (an upper bound for anything not wider than ``paper`` or ``general``), or with
+    ``bound="lower"`` a floor: the smallest of the presets' rules, each scaled down until it is
+    under all of its measured peaks (a rule is above them). None where nothing was measured (GPU
+    providers). An fp16 graph on ONNX Runtime: the float32 rule scaled
+    (``FP16_ONNXRUNTIME_FACTOR``)."""
     key = engine_key(engine, precision)
     rules = _rules_of(key) or (_rules_of("openvino-bf16") if key == BF16_WITHOUT_AMX else {})
     if not rules:

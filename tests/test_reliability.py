@@ -92,8 +92,8 @@ def test_scale_suggested_fits(reference_onnx, monkeypatch):
 
 
 def test_batch_goes_on_past_a_pair_beyond_memory(tmp_path, model, reference_pair, monkeypatch):
-    rule = StereoMatcher(model)  # this CPU's rule: the available memory lies between the two pairs' needs
-    need = rule.pair_memory_mb(96, 144), rule.pair_memory_mb(960, 1440)
+    matcher = StereoMatcher(model)  # this CPU's rule: the available memory lies between the two pairs' needs
+    need = matcher.pair_memory_mb(96, 144), matcher.pair_memory_mb(960, 1440)
     assert need[0] < need[1]
     monkeypatch.setattr(runtime, "available_mb", lambda: sum(need) / 2)
     (tmp_path / "L").mkdir()

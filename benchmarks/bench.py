@@ -58,6 +58,7 @@ class Row:
     min_s: float | None = None
     runs: int = 0
     memory_mb: float | None = None
+    rule_mb: float | None = None  # the runtime's memory rule for this graph on this CPU (engine rows on a CPU)
     memory_reserved_mb: float | None = None
     memory_kind: str = ""
     precision: str = "fp32"
@@ -253,7 +254,7 @@ def measure(model: Model, backend: str, resolution: str, settings: Settings, cac
     row.median_s, row.p90_s, row.min_s = float(np.median(times)), float(np.percentile(times, 90)), float(times.min())
     row.first_s = out["first_s"]
     row.runs, row.padded_size = len(times), out["padded_size"]
-    row.memory_mb, row.memory_kind = out["memory_mb"], out["memory_kind"]
+    row.memory_mb, row.memory_kind, row.rule_mb = out["memory_mb"], out["memory_kind"], out.get("rule_mb")
     row.memory_reserved_mb = out.get("memory_reserved_mb")
     row.ran_on = out.get("ran_on", BACKENDS[backend].description)
     row.precision = out.get("precision", row.precision)
@@ -280,6 +281,25 @@ def markdown(rows: list[Row]) -> str:
             lines.append(f"| {r.model} | {r.backend}{' fp16' if r.precision == 'fp16' else ''} | {first} | "
                          f"{r.median_s:.3f} | {r.p90_s:.3f} | {r.min_s:.3f} | {mem} | {acc_epe} | {acc_bad} |")
     return "\n".join(lines).strip() + "\n"
+
+
+#: A peak this far above its rule is noted: the rules meet some of their measured points exactly,
+#: and a peak measured again differs by a few MB.
+RULE_TOLERANCE = 0.01
+
+
+def above_rule_note(rows: list[Row]) -> str:
+    """A note naming each row whose measured peak is above the runtime's memory rule on this CPU
+    by more than ``RULE_TOLERANCE`` (the check would let such a pair through with too little
+    memory); empty if none is."""
+    over = [f"note: {r.model} | {r.backend} | {r.resolution}: {r.memory_mb:.0f} MB, above the memory rule's "
+            f"{r.rule_mb:.0f} MB on this CPU" for r in rows
+            if r.status == "ok" and r.rule_mb is not None and r.memory_mb > r.rule_mb * (1 + RULE_TOLERANCE)]
+    if not over:
+        return ""
+    return "\n".join(over + ["The memory check would let such a pair through with too little memory: python -m "
+                              "icvp_infer.benchmarks.memory_rule --merge measures this CPU's peaks into the rules "
+                              "(benchmarks/README.md, \"Peak-memory rule\")."])
 
 
 def write_json(path: Path, rows: list[Row], settings: Settings) -> None:

@@ -177,6 +177,8 @@ def run_engine(args: argparse.Namespace, backend: BenchBackend, h: int, w: int) 
     times = _timed(run, max(args.warmup - 1, 0), args.runs)
     out = {"times": times, "first_s": first, "ran_on": f"{engine.engine} ({', '.join(engine.providers)}), "
                                                          f"{engine.precision}", "precision": engine.precision}
+    if choice.on_cpu:
+        out["rule_mb"] = rule_mb(engine, h, w)
     if backend.gpu and base_gpu is not None:
         out["memory_mb"] = gpu_peak - base_gpu
         out["memory_kind"] = "device memory used above baseline (NVML, sampled after runs)"
@@ -184,6 +186,20 @@ def run_engine(args: argparse.Namespace, backend: BenchBackend, h: int, w: int) 
         out["memory_mb"] = rss.above_base()
         out["memory_kind"] = "peak RSS above baseline (CPU)"
     return out
+
+
+def rule_mb(engine, h: int, w: int) -> float | None:
+    """The peak the runtime's memory check estimates for ``engine``'s graph at padded (h, w), MB
+    (the disparity alone, as measured here); None for a graph the rules do not cover."""
+    from icvp_infer.memory import rule_for
+    from icvp_infer.metadata import ModelInfo
+
+    try:
+        info = ModelInfo.from_props(engine.props)
+    except ValueError:  # no metadata: not a graph the runtime would run
+        return None
+    rule = rule_for(info.variant, engine.engine, engine.precision)
+    return None if rule is None else rule.estimate_mb(h, w, info.max_disp)
 
 
 def main() -> None:

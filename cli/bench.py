@@ -15,6 +15,7 @@ from icvp_infer.batch import check_result_file, make_folder_of, parse_size
 from icvp_infer.benchmarks.bench import (
     PAPER_SIZES,
     Settings,
+    above_rule_note,
     accuracy,
     export_for_engine,
     markdown,
@@ -107,11 +108,14 @@ def main(
                     row = measure(m, b, size, settings, Path(tmp))
                     if gt is not None and row.status == "ok" and BACKENDS[b].kind == "engine":
                         row.accuracy = accuracy(export_for_engine(m, max_disp, fp16, Path(tmp)), gt, b)
+                    rule = f" (rule {row.rule_mb:.0f} MB)" if row.rule_mb is not None else ""
                     typer.echo(f"{row.model} | {b} | {size}: "
-                               + (f"first {row.first_s:.2f} s, {row.median_s:.3f} s, {row.memory_mb:.0f} MB"
+                               + (f"first {row.first_s:.2f} s, {row.median_s:.3f} s, {row.memory_mb:.0f} MB{rule}"
                                   if row.status == "ok" else f"{row.status} ({row.reason})"), err=True)
                     rows.append(row)
     typer.echo(markdown(rows))  # printed before anything is written
+    if note := above_rule_note(rows):
+        typer.echo(note, err=True)
     for path, write in ((json_path, lambda p: write_json(p, rows, settings)), (csv_path, lambda p: write_csv(p, rows)),
                         (plot_path, lambda p: plot(rows, p))):
         if path is not None:

@@ -39,6 +39,12 @@ def test_tiny_bench_json(tmp_path):
             assert len(r["model_sha256"]) == 64 or r["model_sha256"] == "random-init"
         assert large["memory_mb"] > small["memory_mb"] > 0
     assert rows[("openvino-f32", "48x96")]["ran_on"] == "openvino (OpenVINO CPU), f32"
+    from icvp_infer.memory import rule_for
+
+    for backend, engine, precision in (("ort-cpu", "onnxruntime", "fp32"), ("openvino-f32", "openvino", "f32")):
+        r = rows[(backend, "144x240")]  # the runtime's estimate for the graph, at the padded size
+        assert r["rule_mb"] == pytest.approx(rule_for("tiny", engine, precision).estimate_mb(144, 240, 192))
+    assert rows[("torch-cpu", "144x240")]["rule_mb"] is None
     skipped = rows[("ort-tensorrt", "48x96")]
     assert skipped["status"] == "skipped" and "TensorrtExecutionProvider" in skipped["reason"]
     assert (tmp_path / "out.csv").read_text().count("\n") == 11
@@ -136,6 +142,20 @@ def test_markdown_shows_missing_accuracy_as_dash():
     row = Row("tiny", "ort-cpu", "48x96", padded_size="48x96", first_s=1.5, median_s=0.1, p90_s=0.1, min_s=0.1,
               memory_mb=5)
     assert "| tiny | ort-cpu | 1.50 | 0.100 | 0.100 | 0.100 | 5 | - | - |" in markdown([row])
+
+
+def test_a_peak_above_the_memory_rule_is_noted():
+    from icvp_infer.benchmarks.bench import Row, above_rule_note
+
+    def row(backend, memory_mb, rule_mb):
+        return Row("tiny", backend, "540x960", padded_size="576x960", first_s=1, median_s=1, p90_s=1, min_s=1,
+                   memory_mb=memory_mb, rule_mb=rule_mb)
+
+    assert above_rule_note([row("ort-cpu", 500, 520), row("torch-cpu", 900, None), row("default", 1484, 1483.6)]) == ""
+    note = above_rule_note([row("ort-cpu", 500, 520), row("openvino-f32", 530.4, 510.2)])
+    assert note.splitlines()[0] == ("note: tiny | openvino-f32 | 540x960: 530 MB, above the memory rule's 510 MB "
+                                    "on this CPU")
+    assert len(note.splitlines()) == 2 and "memory_rule --merge" in note
 
 
 def test_ablation_rows_run(tmp_path):

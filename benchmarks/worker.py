@@ -13,8 +13,12 @@ import resource
 import sys
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from icvp_infer.backends import OpenVinoEngine, OrtEngine
 
 
 @dataclass(frozen=True)
@@ -188,7 +192,7 @@ def run_engine(args: argparse.Namespace, backend: BenchBackend, h: int, w: int) 
     return out
 
 
-def rule_mb(engine, h: int, w: int) -> float | None:
+def rule_mb(engine: OrtEngine | OpenVinoEngine, h: int, w: int) -> float | None:
     """The peak the runtime's memory check estimates for ``engine``'s graph at padded (h, w), MB
     (the disparity alone, as measured here); None for a graph the rules do not cover."""
     from icvp_infer.memory import rule_for

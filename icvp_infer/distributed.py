@@ -17,6 +17,7 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from types import ModuleType
 
+from .backends import OPENVINO, openvino_precision, resolve_backend
 from .batch import (
     BatchReport,
     Job,
@@ -28,6 +29,7 @@ from .batch import (
     read_pair,
 )
 from .errors import PAIR_ERRORS, InputError, OutputStorageError, UsageError, one_line, unforeseen
+from .memory import CPU_ENGINE_KEYS, engine_key
 from .runtime import StereoMatcher
 from .video import NOT_SHARED_OUT
 
@@ -41,37 +43,85 @@ class RayOptions:
     """``workers`` None: one per GPU with CUDA, else as many as the nodes seat (cores //
     threads, and node memory // ``worker_mb``); ``threads`` None: the cores divided among the
     workers (CPU), so that workers x threads = cores. ``worker_mb``: the memory each CPU worker
-    reserves on its node (Ray's ``memory`` resource; ``worker_memory_mb``), so that workers on
-    one node never start more pairs at once than its memory holds; None: none reserved."""
+    reserves on its node (Ray's ``memory`` resource), so that workers on one node never start
+    more pairs at once than its memory holds: MB, or MB by the memory rules' key of the engine
+    that runs them (``worker_memory_mb``), of which the largest among the keys of the cluster's
+    nodes is reserved (``nodes_rules_keys``); None: none reserved."""
 
     address: str | None = None
     workers: int | None = None
     threads: int | None = None
     matcher_kwargs: dict = field(default_factory=dict)  # providers, precision, max_memory
-    worker_mb: float | None = None
+    worker_mb: float | dict[str, float] | None = None
 
 
 #: Pairs, spread over the batch, whose sizes decide what each Ray worker reserves.
 MEMORY_SAMPLE_PAIRS = 8
 
 
-def worker_memory_mb(matcher: StereoMatcher, jobs: list[Job], options: PairOptions) -> float | None:
-    """The largest peak memory of matching, as ``options`` say, the pairs of a sample of
-    ``MEMORY_SAMPLE_PAIRS`` spread over ``jobs`` (they stand for the batch; each worker still
-    checks every pair), from ``matcher``'s memory rule, with the files of the worker's other pair
-    beside it (``batch.pipeline_mb``). None without a rule (GPU providers), without jobs, or when
-    no sampled image can be read (those pairs fail by name in the batch)."""
+def worker_memory_mb(matcher: StereoMatcher, jobs: list[Job], options: PairOptions) -> dict[str, float] | None:
+    """By the memory rules' key of the CPU engine a worker runs (``memory.CPU_ENGINE_KEYS``: the
+    nodes' CPUs need not be this one's), the largest peak memory of matching, as ``options``
+    say, the pairs of a sample of ``MEMORY_SAMPLE_PAIRS`` spread over ``jobs`` (they stand for
+    the batch; each worker still checks every pair), from ``matcher``'s graph's rule there, with
+    the files of the worker's other pair beside it (``batch.pipeline_mb``), whatever engine the
+    driver's ``matcher`` runs itself. None without jobs, or when no sampled image can be read
+    (those pairs fail by name in the batch)."""
     sample = jobs[::max(1, len(jobs) // MEMORY_SAMPLE_PAIRS)][:MEMORY_SAMPLE_PAIRS]
-    peaks = []
+    sizes = []
     for job in sample:
         try:
-            height, width = read_pair(job.pair)[0].shape[:2]
+            sizes.append(read_pair(job.pair)[0].shape[:2])
         except (OSError, ValueError, MemoryError):  # its worker reports it
             continue
-        match = matcher.pair_memory_mb(height, width, scale=options.scale, size=options.size,
-                                       lr_check=options.lr_check)
-        peaks.append(None if match is None else match + pipeline_mb(height, width))
-    return max((p for p in peaks if p is not None), default=None)
+    peaks = {}
+    for key in CPU_ENGINE_KEYS:
+        matches = [(matcher.pair_memory_mb(h, w, scale=options.scale, size=options.size, lr_check=options.lr_check,
+                                           key=key), h, w) for h, w in sizes]
+        if sizes and all(match is not None for match, _, _ in matches):
+            peaks[key] = max(match + pipeline_mb(h, w) for match, h, w in matches)
+    return peaks or None
+
+
+def rules_key_here(providers: list[str] | None, precision: str) -> str | None:
+    """The memory rules' key (``memory.engine_key``) of the engine a CPU worker on this machine
+    runs with these ``StereoMatcher`` arguments; None where it would not run on a CPU."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a missing provider: the workers warn
+        choice = resolve_backend(providers or None)
+    if not choice.on_cpu:
+        return None
+    return engine_key(choice.engine, openvino_precision(precision) if choice.engine == OPENVINO else "fp32")
+
+
+#: Seconds the nodes are given to say their engines' rules keys before the largest estimate is reserved.
+PROBE_TIMEOUT_S = 60
+
+
+def nodes_rules_keys(ray, node_ids: list[str], matcher_kwargs: dict) -> set[str] | None:
+    """The memory rules' keys (``rules_key_here``) of the CPU workers ``matcher_kwargs`` start on
+    the nodes ``node_ids``, asked of each node by a task pinned there; None where a node does not
+    answer within ``PROBE_TIMEOUT_S`` (then every key's estimate stands)."""
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    probe = ray.remote(rules_key_here)
+    args = (matcher_kwargs.get("providers"), matcher_kwargs.get("precision", "auto"))
+    refs = [probe.options(num_cpus=0, scheduling_strategy=NodeAffinitySchedulingStrategy(node, soft=False))
+            .remote(*args) for node in node_ids]
+    try:
+        return {key for key in ray.get(refs, timeout=PROBE_TIMEOUT_S) if key is not None}
+    except Exception:  # a node gone or too slow, whatever Ray raises for it
+        return None
+
+
+def estimate_for_nodes(worker_mb: float | dict[str, float] | None, keys: set[str] | None) -> float | None:
+    """What ``RayOptions.worker_mb`` asks a worker to reserve on nodes whose engines have the
+    rules' ``keys``: a number as it is; by key, the largest of those keys' (of all keys where
+    ``keys`` is None or names none of them)."""
+    if not isinstance(worker_mb, dict):
+        return worker_mb
+    ours = [mb for key, mb in worker_mb.items() if keys and key in keys]
+    return max(ours or worker_mb.values(), default=None)
 
 
 def import_ray() -> ModuleType:
@@ -226,12 +276,17 @@ def _run(ray, model_path, jobs, options, ray_options, skip_existing, report, pro
     if not todo:
         return report
     resources = ray.cluster_resources()
-    alive = [n["Resources"] for n in ray.nodes() if n.get("Alive")]
+    alive_nodes = [n for n in ray.nodes() if n.get("Alive")]
+    alive = [n["Resources"] for n in alive_nodes]
     node_cpus = [int(n.get("CPU", 0)) for n in alive]
     providers = ray_options.matcher_kwargs.get("providers") or ()
     cuda = bool(resources.get("GPU")) and (not providers or any(p in ("cuda", "tensorrt") for p in providers))
     node_mb = [n.get("memory", 0) / 2**20 for n in alive]
-    reserve = None if cuda else reservation_mb(node_mb, ray_options.worker_mb)
+    worker_mb = ray_options.worker_mb
+    if isinstance(worker_mb, dict) and not cuda:
+        seats = [n["NodeID"] for n in alive_nodes if n["Resources"].get("CPU", 0) >= 1]
+        worker_mb = estimate_for_nodes(worker_mb, nodes_rules_keys(ray, seats, ray_options.matcher_kwargs))
+    reserve = None if cuda else reservation_mb(node_mb, worker_mb)
     workers, threads = plan_workers(node_cpus, int(resources.get("GPU", 0)), cuda, ray_options.workers,
                                     ray_options.threads, node_mb, reserve)
     workers = min(workers, len(todo))

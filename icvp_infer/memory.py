@@ -26,6 +26,9 @@ RULES_PATH = Path(__file__).with_name("memory_rules.json")
 #: own. ``openvino-bf16`` is the AMX rule, used too where the CPU's flags cannot be read.
 BF16_WITHOUT_AMX = "openvino-bf16-avx512"
 
+#: Every key of the CPU engines' rules: what ``engine_key`` gives on some CPU.
+CPU_ENGINE_KEYS = ("openvino-f32", "openvino-bf16", BF16_WITHOUT_AMX, "onnxruntime")
+
 
 def engine_key(engine: str, precision: str) -> str:
     """The rules' key of an engine on this CPU: ``openvino-bf16`` (AMX, or flags unread),
@@ -86,16 +89,18 @@ def _rules() -> dict[str, dict]:
     return json.loads(RULES_PATH.read_text()) if RULES_PATH.is_file() else {}
 
 
-def rule_for(variant: str | None, engine: str, precision: str, bound: str = "upper") -> MemoryRule | None:
-    """The measured rule of a preset on an engine (for bf16, of this CPU's kind, ``engine_key``;
-    the AMX rules stand in where a CPU without AMX has none of its own); for other
+def rule_for(variant: str | None, engine: str, precision: str, bound: str = "upper",
+             key: str | None = None) -> MemoryRule | None:
+    """The measured rule of a preset on an engine (for bf16, of this CPU's kind, ``engine_key``,
+    or of ``key``'s where it runs on another machine, ``engine_key`` there; the AMX rules stand
+    in where a CPU without AMX has none of its own); for other
     configurations (``variant`` None or not a preset) the largest of the presets' rules on that
     engine (an upper bound for anything not wider than ``paper`` or ``general``), or with
     ``bound="lower"`` a floor: the smallest of the presets' rules, each scaled down until it is
     under all of its measured peaks (a rule is above them). None where nothing was measured (GPU
     providers). An fp16 graph on ONNX Runtime: the float32 rule scaled
     (``FP16_ONNXRUNTIME_FACTOR``)."""
-    key = engine_key(engine, precision)
+    key = key or engine_key(engine, precision)
     rules = _rules_of(key) or (_rules_of("openvino-bf16") if key == BF16_WITHOUT_AMX else {})
     if not rules:
         return None

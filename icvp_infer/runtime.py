@@ -22,7 +22,7 @@ from .backends import open_engine, resolve_backend
 from .errors import InputError, MemoryLimitError, ModelError, ProviderUnavailableError, UsageError, one_line
 from .io import decode_image, rgb_layout, to_rgb_float
 from .limits import available_mb, usable_cpus
-from .memory import rule_for, with_confidence
+from .memory import MemoryRule, rule_for, with_confidence
 from .metadata import CONFIDENCE, DISPARITY, ModelInfo
 from .models import resolve_model
 
@@ -127,20 +127,22 @@ class StereoMatcher:
         self.engine: str = self._engine.engine
         self.providers: list[str] = list(self._engine.providers)
         self.max_memory = max_memory
-        cpu = self.engine == "openvino" or self.providers[0] == "CPUExecutionProvider"
-        if cpu and self.info.precision == "fp16":
+        if self.on_cpu and self.info.precision == "fp16":
             warnings.warn(f"{self.model_path.name} is a half-precision graph, which is for GPUs: on a CPU it runs no "
                           "faster than its float32 export (ONNX Runtime: slower, with more memory)",
                           RuntimeWarning, stacklevel=2)
-        self.memory_rule = rule_for(self.info.variant, self.engine, self.precision) if cpu else None
-        if self.memory_rule is not None and confidence:
-            self.memory_rule = with_confidence(self.memory_rule, self.engine)
+        self.memory_rule = self.memory_rule_on()
 
     @property
     def precision(self) -> str:
         """What runs: ``fp32``/``fp16`` (ONNX Runtime, the graph's own), ``f32`` or ``bf16``
         (OpenVINO; read back from the compiled model once a pair has run)."""
         return self._engine.precision
+
+    @property
+    def on_cpu(self) -> bool:
+        """OpenVINO, or ONNX Runtime with its CPU provider first."""
+        return self.engine == "openvino" or self.providers[0] == "CPUExecutionProvider"
 
     def describe(self) -> str:
         """One line: engine, providers and precision, e.g. ``openvino (OpenVINO CPU), bf16``."""
@@ -182,19 +184,37 @@ class StereoMatcher:
             raise RuntimeError(f"{self.engine} failed: {message[:200]}") from None
         return {name: values[:, 0] for name, values in out.items()}
 
-    def estimate_memory_mb(self, height: int, width: int, batch: int = 1) -> float | None:
-        """Estimated peak MB of matching an (H, W) pair (padded here); None without a rule (GPU)."""
-        if self.memory_rule is None:
+    def memory_rule_on(self, key: str | None = None) -> MemoryRule | None:
+        """This graph's memory rule, with the confidence's term where this matcher computes it:
+        on this CPU's engine, or with ``key`` on another machine's CPU engine of that rules' key
+        (``memory.engine_key`` there: ``memory.CPU_ENGINE_KEYS``). None where nothing was
+        measured, and with ``key`` None on GPU providers."""
+        if key is None:
+            if not self.on_cpu:
+                return None
+            engine, precision = self.engine, self.precision
+        else:
+            engine = "onnxruntime" if key == "onnxruntime" else "openvino"
+            precision = self.info.precision if engine == "onnxruntime" else "bf16" if "bf16" in key else "f32"
+        rule = rule_for(self.info.variant, engine, precision, key=key)
+        return with_confidence(rule, engine) if rule is not None and self.confidence else rule
+
+    def estimate_memory_mb(self, height: int, width: int, batch: int = 1, key: str | None = None) -> float | None:
+        """Estimated peak MB of matching an (H, W) pair (padded here), on this machine or with
+        ``key`` on another's CPU engine (``memory_rule_on``); None without a rule (GPU)."""
+        rule = self.memory_rule if key is None else self.memory_rule_on(key)
+        if rule is None:
             return None
-        return self.memory_rule.estimate_mb(*Padding(height, width, self.info.pad_multiple).padded,
-                                            self.max_disp, batch)
+        return rule.estimate_mb(*Padding(height, width, self.info.pad_multiple).padded, self.max_disp, batch)
 
     def pair_memory_mb(self, height: int, width: int, *, scale: float | None = None,
-                       size: tuple[int, int] | None = None, lr_check: float | None = None) -> float | None:
+                       size: tuple[int, int] | None = None, lr_check: float | None = None,
+                       key: str | None = None) -> float | None:
         """Estimated peak MB of ``match`` on an (H, W) pair with these options (before any
-        downscaling by ``max_memory``); None without a rule (GPU providers)."""
+        downscaling by ``max_memory``), here or with ``key`` on another machine's CPU engine
+        (``memory_rule_on``); None without a rule (GPU providers)."""
         target = self._target_size(height, width, scale, size)
-        return self.estimate_memory_mb(*target, 2 if lr_check is not None else 1)
+        return self.estimate_memory_mb(*target, 2 if lr_check is not None else 1, key=key)
 
     def memory_budget_mb(self) -> float | None:
         """MB a match may take: ``max_memory`` where it is a number, else what is available now

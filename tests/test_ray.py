@@ -153,21 +153,76 @@ def test_workers_reserve_the_memory_of_a_pair_so_a_node_never_runs_more_than_it_
     assert reservation_mb([3000.0, 8000.0], 20000.0) == 8000.0 and reservation_mb([3000.0], None) is None
 
     matcher = StereoMatcher(model, providers=["cpu"])
+    here = matcher_key(matcher)
     h, w = reference_pair[0].shape[:2]
     job = Job(Pair(Path(LEFT), Path(RIGHT), "left"), Outputs(Path("o.pfm")))
 
     def reserved(height, width, batch=1, input_size=None):  # the match's estimate and the other pair's files
         return matcher.estimate_memory_mb(height, width, batch=batch) + pipeline_mb(*(input_size or (height, width)))
 
-    assert worker_memory_mb(matcher, [job], PairOptions()) == reserved(h, w) > pipeline_mb(h, w) > 0
-    checked = worker_memory_mb(matcher, [job], PairOptions(lr_check=1.0, scale=2.0))
+    assert worker_memory_mb(matcher, [job], PairOptions())[here] == reserved(h, w) > pipeline_mb(h, w) > 0
+    checked = worker_memory_mb(matcher, [job], PairOptions(lr_check=1.0, scale=2.0))[here]
     assert checked == reserved(2 * h, 2 * w, batch=2, input_size=(h, w)) > reserved(h, w)
     assert worker_memory_mb(matcher, [], PairOptions()) is None
     big = write_rgb(tmp_path / "big.png", np.zeros((2 * h, 3 * w, 3), np.uint8))
     jobs = [job, Job(Pair(big, big, "big"), Outputs(Path("b.pfm"))), job]  # the largest sampled pair decides
-    assert worker_memory_mb(matcher, jobs, PairOptions()) == reserved(2 * h, 3 * w)
+    assert worker_memory_mb(matcher, jobs, PairOptions())[here] == reserved(2 * h, 3 * w)
     unreadable = Job(Pair(tmp_path / "gone.png", tmp_path / "gone.png", "gone"), Outputs(Path("g.pfm")))
-    assert worker_memory_mb(matcher, [unreadable, job], PairOptions()) == reserved(h, w)
+    assert worker_memory_mb(matcher, [unreadable, job], PairOptions())[here] == reserved(h, w)
+    assert worker_memory_mb(matcher, [unreadable], PairOptions()) is None
+
+
+def matcher_key(matcher) -> str:
+    """The memory rules' key of ``matcher``'s engine on this CPU."""
+    from icvp_infer.memory import engine_key
+
+    return engine_key(matcher.engine, matcher.precision)
+
+
+def test_workers_reserve_what_their_nodes_cpus_need_not_what_the_drivers_does(model, reference_pair):
+    """The driver's CPU need not be the workers': the estimate is made for every CPU engine's
+    rule, and the largest of the kinds the nodes have is reserved (of all kinds where the nodes
+    do not say)."""
+    from icvp_infer import StereoMatcher
+    from icvp_infer.batch import Job, Outputs, PairOptions, pipeline_mb
+    from icvp_infer.distributed import estimate_for_nodes, worker_memory_mb
+    from icvp_infer.memory import BF16_WITHOUT_AMX, CPU_ENGINE_KEYS, rule_for
+    from icvp_infer.pairing import Pair
+    from icvp_infer.runtime import Padding
+
+    matcher = StereoMatcher(model, providers=["openvino"], precision="f32")
+    h, w = reference_pair[0].shape[:2]
+    peaks = worker_memory_mb(matcher, [Job(Pair(Path(LEFT), Path(RIGHT), "left"), Outputs(Path("o.pfm")))],
+                             PairOptions())
+    assert set(peaks) == set(CPU_ENGINE_KEYS)
+    padded_h, padded_w = Padding(h, w, matcher.min_size).padded
+    for key, precision in [("openvino-f32", "f32"), ("openvino-bf16", "bf16"), (BF16_WITHOUT_AMX, "bf16")]:
+        rule = rule_for(matcher.info.variant, "openvino", precision, key=key)
+        assert peaks[key] == pytest.approx(rule.estimate_mb(padded_h, padded_w, matcher.max_disp) + pipeline_mb(h, w))
+    assert len(set(peaks.values())) == len(peaks)  # which kind runs it matters
+    assert estimate_for_nodes(peaks, {BF16_WITHOUT_AMX}) == peaks[BF16_WITHOUT_AMX]
+    mixed = {BF16_WITHOUT_AMX, "openvino-bf16"}
+    assert estimate_for_nodes(peaks, mixed) == max(peaks[k] for k in mixed) > min(peaks[k] for k in mixed)
+    assert estimate_for_nodes(peaks, None) == estimate_for_nodes(peaks, set()) == max(peaks.values())
+    assert estimate_for_nodes(1234.0, {"openvino-f32"}) == 1234.0 and estimate_for_nodes(None, None) is None
+
+
+def test_each_node_says_which_memory_rule_its_workers_run_under(local_ray, monkeypatch):
+    """A task pinned to each node answers with its CPU engine's rules' key, as a worker started
+    there with the same arguments would run; None where the workers would not run on a CPU."""
+    from icvp_infer import StereoMatcher, distributed
+    from icvp_infer.backends import BackendChoice
+    from icvp_infer.distributed import nodes_rules_keys, rules_key_here
+
+    nodes = [n["NodeID"] for n in ray.nodes() if n.get("Alive")]
+    for kwargs in [dict(providers=["openvino"], precision="f32"), dict(providers=["openvino"]),
+                   dict(providers=["cpu"])]:
+        expected = matcher_key(StereoMatcher(providers=kwargs["providers"], precision=kwargs.get("precision", "auto")))
+        assert nodes_rules_keys(ray, nodes, kwargs) == {expected}
+    assert rules_key_here(["openvino"], "auto") == matcher_key(StereoMatcher(providers=["openvino"]))
+    gpu = BackendChoice("onnxruntime", ("CUDAExecutionProvider", "CPUExecutionProvider"))
+    monkeypatch.setattr(distributed, "resolve_backend", lambda providers: gpu)
+    assert rules_key_here(["cuda"], "auto") is None
 
 
 def test_a_pair_larger_than_any_node_still_runs_on_one_worker(tmp_path, model, reference_pair, local_ray,

@@ -1,4 +1,5 @@
-"""--engine ray on a two-node cluster on this machine: the work lands on both nodes."""
+"""--engine ray on a two-node cluster on this machine: each node is asked for its engine, and the work lands on
+both nodes."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import time
 import pytest
 
 from icvp_infer.batch import Outputs, PairOptions, plan
-from icvp_infer.distributed import RayOptions, run_batch_ray
+from icvp_infer.distributed import RayOptions, nodes_rules_keys, run_batch_ray
 
 from .conftest import write_rgb
 
@@ -34,6 +35,8 @@ def test_work_lands_on_both_nodes(tmp_path, reference_onnx, reference_pair):
             (tmp_path / side).mkdir()
             for i in range(6):
                 write_rgb(tmp_path / side / f"{i}.png", img)
+        nodes = [n["NodeID"] for n in ray.nodes() if n.get("Alive")]
+        assert len(nodes) == 2 and nodes_rules_keys(ray, nodes, {"providers": ["cpu"]}) == {"onnxruntime"}
         jobs, problems = plan(str(tmp_path / "L"), str(tmp_path / "R"), Outputs(tmp_path / "out"))
         report = run_batch_ray(str(reference_onnx["general"]), jobs, PairOptions(),
                                RayOptions(workers=2, threads=1, matcher_kwargs={"providers": ["cpu"]}),

@@ -49,6 +49,8 @@ BACKENDS: dict[str, BenchBackend] = {
     "default": BenchBackend("engine", "StereoMatcher with no provider named (what icvp-infer runs)"),
     "openvino-f32": BenchBackend("engine", "OpenVINO CPU, f32", providers=("openvino",), precision="f32"),
     "openvino-bf16": BenchBackend("engine", "OpenVINO CPU, bf16", providers=("openvino",), precision="bf16"),
+    "openvino-int8": BenchBackend("engine", "OpenVINO CPU, f32 with the 3D network's top level in int8 (graphs "
+                                  "calibrated for it)", providers=("openvino",), precision="int8"),
     "ort-cpu": BenchBackend("engine", "ONNX Runtime CPU", providers=("cpu",)),
     "ort-cuda": BenchBackend("engine", "ONNX Runtime CUDA", providers=("cuda",)),
     "ort-tensorrt": BenchBackend("engine", "ONNX Runtime TensorRT", providers=("tensorrt",)),

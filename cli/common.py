@@ -28,7 +28,8 @@ ProviderOption = Annotated[list[str] | None, typer.Option(
                                        "CPU); repeatable. Default: CUDA if available, else OpenVINO, else ONNX Runtime "
                                        "CPU.", rich_help_panel=ENGINE_HELP_PANEL)]
 PrecisionOption = Annotated[Precision, typer.Option(
-    "--precision", help="OpenVINO precision: auto (bf16 where the CPU has native bf16, else f32), f32 or bf16.",
+    "--precision", help="OpenVINO precision: auto (bf16 where the CPU has native bf16, else int8 for a graph "
+                        "calibrated for it, else f32), f32 (exact), bf16 or int8 (the 3D network's top level in int8).",
     rich_help_panel=ENGINE_HELP_PANEL)]
 ThreadsOption = Annotated[int | None, typer.Option("--threads", min=1, metavar="N",
                                                    help="CPU threads (default: one per core).",

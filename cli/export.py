@@ -6,6 +6,7 @@ import enum
 from pathlib import Path
 from typing import Annotated
 
+import numpy as np
 import typer
 
 from icvp_infer.config import MAX_DISP_MULTIPLE, PRESETS, check_max_disp
@@ -15,6 +16,8 @@ from icvp_infer.models import BUNDLED_DIR
 from .common import export_extra_hint, fail, make_app, number, run_app, version_option
 
 PROG = "icvp-export"
+#: Calibration pairs read at most (--int8-calibration): ranges of activations settle within tens.
+MAX_CALIBRATION_PAIRS = 32
 app = make_app(__doc__)
 
 
@@ -50,6 +53,12 @@ def main(
         "--confidence", help="Add a second output, the confidence (0..1): the probability within the regression "
                              "window of the argmax (icvp-infer --confidence, --min-confidence). Needs "
                              "--regression-window.")] = False,
+    int8_calibration: Annotated[tuple[str, str] | None, typer.Option(
+        metavar="LEFT RIGHT", help="Calibrate the graph for precision int8 (the default on CPUs without native "
+                                   "bf16: the 3D network's top level in int8, about 1.3-1.5x faster) on these pairs "
+                                   "(two folders or globs, as icvp-infer pairs them; up to "
+                                   f"{MAX_CALIBRATION_PAIRS} spread over them; pairs like those it will "
+                                   "match).")] = None,
     version: Annotated[bool, version_option(PROG)] = False,
 ) -> None:
     """Export CHECKPOINT (or --random-init PRESET) to ONNX with dynamic batch, height and width."""
@@ -73,6 +82,9 @@ def main(
         fail(PROG, f"--regression-window must be in [0, {max_disp}), got {regression_window}", 2)
     if confidence and regression_window == 0:
         fail(PROG, "--confidence is the probability within the regression window: give --regression-window R > 0", 2)
+    if fp16 and int8_calibration is not None:
+        fail(PROG, "--int8-calibration is for the float32 graph (OpenVINO's CPU runs it); --fp16 is for GPUs", 2)
+    calibration = calibration_pairs(*int8_calibration) if int8_calibration is not None else None
     if output.suffix.lower() != ".onnx":
         fail(PROG, f"output must end in .onnx: {output}", 2)
     if output.is_file() and output.resolve().parent == BUNDLED_DIR.resolve():
@@ -100,12 +112,37 @@ def main(
             trained, digest = True, sha256_file(checkpoint)
         report = export_onnx(model, output, opset=opset, fp16=fp16, float16_weights=float16_weights,
                              verify=verify, tolerance=tolerance,
-                             trained=trained, source_sha256=digest)
+                             trained=trained, source_sha256=digest, int8_calibration=calibration,
+                             int8_source=f"{int8_calibration[0]} + {int8_calibration[1]}" if calibration else "")
     except (CheckpointError, ExportError, MemoryLimitError) as exc:
         fail(PROG, one_line(exc))
     except Exception as exc:  # a failure of torch's exporter on an unusual checkpoint still ends as one line
         fail(PROG, unforeseen(exc))
     typer.echo(report.summary())
+
+
+def calibration_pairs(left: str, right: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Up to ``MAX_CALIBRATION_PAIRS`` pairs of (H, W, 3) float32 RGB views found in ``left``
+    and ``right`` (folders or globs), spread over them; exits with a one-line error where there
+    are none or one cannot be read."""
+    from icvp_infer.errors import ImageError, InputError, UsageError
+    from icvp_infer.io import read_image
+    from icvp_infer.pairing import find_pairs
+
+    try:
+        pairs, _ = find_pairs(left, right)
+    except (InputError, OSError) as exc:
+        fail(PROG, f"--int8-calibration: {one_line(exc)}", 2 if isinstance(exc, UsageError) else 1)
+    if not pairs:
+        fail(PROG, f"--int8-calibration: no image pairs found for {left} and {right}", 2)
+    chosen = pairs[::max(1, len(pairs) // MAX_CALIBRATION_PAIRS)][:MAX_CALIBRATION_PAIRS]
+    views = []
+    for pair in chosen:
+        try:
+            views.append((read_image(pair.left), read_image(pair.right)))
+        except (ImageError, OSError) as exc:
+            fail(PROG, f"--int8-calibration: {one_line(exc)}")
+    return views
 
 
 def entry() -> None:

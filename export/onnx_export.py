@@ -14,6 +14,7 @@ import os
 import tempfile
 import time
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -206,12 +207,14 @@ class ExportReport:
     file_bytes: int = 0
     export_seconds: float = 0.0
     checks: list[ExportCheck] = field(default_factory=list)
+    int8: str = ""  # the int8 calibration's line, where the graph was calibrated
 
     def summary(self) -> str:
         lines = [f"exported {self.variant} (max disparity {self.max_disp}, opset {self.opset}, "
                  f"{self.precision}{'' if self.trained else ', untrained'}, {self.regression}"
                  f"{', weights stored as float16' if self.weights == meta.FLOAT16_WEIGHTS else ''}) to {self.path}",
                  f"  file size {self.file_bytes / 2**20:.1f} MiB, export {self.export_seconds:.1f} s"]
+        lines += [f"  {self.int8}"] if self.int8 else []
         lines += [c.line() for c in self.checks]
         if not self.checks:
             lines.append("  validation skipped (--no-verify)")
@@ -393,9 +396,32 @@ CONFIDENCE_TOLERANCE = 1e-3
 CONFIDENCE_MEAN_BOUND = 0.05
 
 
-def validation_engines(precision: str) -> list[tuple[str, object, str]]:
+def _calibrate_int8(path: Path, pairs: Sequence[tuple[np.ndarray, np.ndarray]], source: str) -> str:
+    """Calibrate the graph at ``path`` for precision int8 (``export.int8``), check it on the
+    pairs, and say so in a line."""
+    from .int8 import INT8_MOVED_LIMIT, calibrate, moved_share, write_table
+
+    try:
+        table = calibrate(path, pairs, source)
+        write_table(path, table)
+        moved = moved_share(path, pairs[:INT8_CHECKED_PAIRS])
+    except (ValueError, RuntimeError) as exc:
+        raise ExportError(f"int8 calibration failed: {one_line(exc)}") from exc
+    if moved > INT8_MOVED_LIMIT:
+        raise ExportError(f"int8 calibration refused: it moves {moved:.1f} % of the calibration pairs' pixels by more "
+                          f"than 1 px from float32 (at most {INT8_MOVED_LIMIT:g} %)")
+    return (f"int8 top level: {len(table.convs)} convolutions calibrated on {table.source}; {moved:.2f} % of the "
+            f"pixels of {min(len(pairs), INT8_CHECKED_PAIRS)} of them moved by more than 1 px from float32")
+
+
+#: Calibration pairs the int8 path is checked on against float32.
+INT8_CHECKED_PAIRS = 4
+
+
+def validation_engines(precision: str, int8: bool = False) -> list[tuple[str, object, str]]:
     """(label, BackendChoice, precision) of each engine the export is checked on: ONNX Runtime
-    CPU, and OpenVINO f32 and bf16 (where the CPU computes bf16 natively) when installed."""
+    CPU, and OpenVINO f32, bf16 (where the CPU computes bf16 natively) and int8 (``int8``: a
+    graph calibrated for it) when installed."""
     from icvp_infer.backends import OPENVINO, BackendChoice, cpu_has_native_bf16, openvino_installed
 
     engines = [(f"onnxruntime {precision}", BackendChoice("onnxruntime", ("CPUExecutionProvider",)), "auto")]
@@ -403,6 +429,8 @@ def validation_engines(precision: str) -> list[tuple[str, object, str]]:
         engines.append(("openvino f32", BackendChoice(OPENVINO), "f32"))
         if cpu_has_native_bf16():
             engines.append(("openvino bf16", BackendChoice(OPENVINO), "bf16"))
+        if int8:
+            engines.append(("openvino int8", BackendChoice(OPENVINO), "int8"))
     return engines
 
 
@@ -417,8 +445,8 @@ def verify_onnx(path: Path, model: ICVP, tolerance: float, sizes: list[tuple[int
     rounding. Trained with the windowed regression, a near tie can move a pixel by pixels, so
     ``NEAR_TIE_FRACTION`` of the pixels may exceed the bound, the mean of the others staying
     within it.
-    Half-width runs (an fp16 graph, OpenVINO bf16): mean |diff| within ``tolerance`` (fp16) or
-    ``BF16_MEAN_FRACTION`` of the max disparity. A confidence output is checked the same way,
+    Half-width runs (an fp16 graph, OpenVINO bf16 or int8): mean |diff| within ``tolerance``
+    (fp16) or ``BF16_MEAN_FRACTION`` of the max disparity. A confidence output is checked the same way,
     against ``CONFIDENCE_TOLERANCE`` and ``CONFIDENCE_MEAN_BOUND``.
     """
     import onnx
@@ -427,8 +455,9 @@ def verify_onnx(path: Path, model: ICVP, tolerance: float, sizes: list[tuple[int
 
     try:
         onnx.checker.check_model(str(path))
+        int8 = any(p.key == meta.INT8_TOP for p in onnx.load(str(path), load_external_data=False).metadata_props)
         engines = [(label, open_engine(path, choice, precision)) for label, choice, precision
-                   in validation_engines("fp16" if fp16 else "fp32")]
+                   in validation_engines("fp16" if fp16 else "fp32", int8)]
     except Exception as exc:
         raise ExportRuntimeError(f"exported graph does not load: {type(exc).__name__}: {one_line(exc)}") from exc
     model64 = copy.deepcopy(model).double()
@@ -452,12 +481,13 @@ def verify_onnx(path: Path, model: ICVP, tolerance: float, sizes: list[tuple[int
                     raise ExportShapeError(f"{label} {name} shape {got[name].shape} != torch "
                                            f"{expected[name].shape} at {h}x{w}")
                 noise = float(np.abs(expected[name] - exact[name]).max())
-                half = label.endswith("bf16") or fp16
+                reduced = label.endswith(("bf16", "int8"))
+                half = reduced or fp16
                 if name == CONFIDENCE:
                     kind, bound = ("mean", CONFIDENCE_MEAN_BOUND) if half else ("max", max(CONFIDENCE_TOLERANCE,
                                                                                            2 * noise))
                 elif half:
-                    kind, bound = "mean", BF16_MEAN_FRACTION * model.max_disp if label.endswith("bf16") else tolerance
+                    kind, bound = "mean", BF16_MEAN_FRACTION * model.max_disp if reduced else tolerance
                 else:
                     kind, bound = "max", max(tolerance, 2 * noise)
                 check = ExportCheck.measure(label if name == DISPARITY else f"{label} {name}", (h, w),
@@ -478,18 +508,25 @@ def _outputs(result: torch.Tensor | tuple[torch.Tensor, ...], names: list[str]) 
 def export_onnx(model: ICVP, output: str | os.PathLike[str], *, opset: int = DEFAULT_OPSET,
                 fp16: bool = False, float16_weights: bool = False, verify: bool = True,
                 tolerance: float | None = None, trained: bool = True, source_sha256: str = "none",
-                extra_metadata: dict[str, str] | None = None) -> ExportReport:
+                extra_metadata: dict[str, str] | None = None,
+                int8_calibration: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
+                int8_source: str = "calibration pairs") -> ExportReport:
     """Export ``model`` to ``output`` atomically: nothing is left there unless the export
     (and, by default, validation on every engine, see ``verify_onnx``) succeeded. A model whose
     export would not fit the memory this process may use raises MemoryLimitError first.
     ``tolerance`` defaults to a max of 5e-3 px (fp32) or a mean of 0.2 px (fp16).
     ``float16_weights``: the weights rounded to float16 and stored so (half the file), the
-    compute float32; the graph is validated against the rounded model, to float32 precision."""
+    compute float32; the graph is validated against the rounded model, to float32 precision.
+    ``int8_calibration``: (H, W, 3) uint8 RGB pairs to calibrate the graph for precision
+    ``int8`` on (``export.int8``; ``int8_source`` says what they are, in the metadata); refused
+    where that path moves more than ``INT8_MOVED_LIMIT`` % of their pixels by over 1 px."""
     output = Path(output)
     _check_writable(output)
     if fp16 and float16_weights:
         raise ExportError("the fp16 graph stores its weights in float16 already; float16 weights are for the "
                           "float32 graph")
+    if fp16 and int8_calibration is not None:
+        raise ExportError("int8 calibration is for the float32 graph (precision int8 runs it on OpenVINO's CPU)")
     check_export_memory(model.cfg.name, model.max_disp, verify)
     precision = "fp16" if fp16 else "fp32"
     tolerance = tolerance if tolerance is not None else (0.2 if fp16 else 5e-3)
@@ -515,6 +552,8 @@ def export_onnx(model: ICVP, output: str | os.PathLike[str], *, opset: int = DEF
         except Exception as exc:
             raise ExportError(f"export failed: {type(exc).__name__}: {one_line(exc)}") from exc
         report.export_seconds = time.time() - start
+        if int8_calibration is not None:
+            report.int8 = _calibrate_int8(tmp_path, int8_calibration, int8_source)
         if verify:
             report.checks = verify_onnx(tmp_path, model, tolerance, validation_sizes(model), fp16=fp16)
         os.replace(tmp_path, output)

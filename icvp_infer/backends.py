@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .errors import ImageError, ModelError, ProviderUnavailableError, UsageError, one_line
+from .int8 import Int8Table, quantize_top_level
 from .io import atomic_write, sha256_file
 from .limits import cpu_model_and_flags, release_freed_memory
 
@@ -42,8 +43,9 @@ ORT_PROVIDERS = {
 }
 OPENVINO = "openvino"
 #: OpenVINO inference precisions: ``auto`` is bf16 where the CPU computes bf16 natively
-#: (AVX512-BF16 or AMX), else f32.
-PRECISIONS = ("auto", "f32", "bf16")
+#: (AVX512-BF16 or AMX), else int8 where the graph is calibrated for it, else f32. ``int8``: f32
+#: with the 3D network's top level in int8 (``icvp_infer.int8``).
+PRECISIONS = ("auto", "f32", "bf16", "int8")
 #: Compiled OpenVINO models kept per input shape (B, 3, H, W): a new shape compiles once (1-3 s
 #: for the presets at 576x960), a batch or video of same-size pairs never recompiles. Each
 #: compiled model holds its own activation memory, so only the latest is kept: the memory rule
@@ -106,12 +108,12 @@ def provider_names(requested: str | Sequence[str]) -> list[str]:
 
 def check_providers(requested: str | Sequence[str] | None, precision: str = "auto") -> None:
     """Before any engine is opened: UsageError for an unknown provider name (``provider_names``)
-    or for bf16 asked of providers none of which is OpenVINO (ONNX Runtime runs the graph's own
+    or for bf16 or int8 asked of providers none of which is OpenVINO (ONNX Runtime runs the graph's own
     precision). ``requested`` None: the default choice, always valid."""
     if requested is None:
         return
     names = provider_names(requested)
-    if precision == "bf16" and OPENVINO not in names:
+    if precision in ("bf16", "int8") and OPENVINO not in names:
         raise UsageError(f"precision {precision} needs the openvino provider (ONNX Runtime runs the graph's own)")
 
 
@@ -151,10 +153,12 @@ def resolve_backend(requested: str | Sequence[str] | None, strict: bool = False)
     return choice
 
 
-def openvino_precision(precision: str) -> str:
+def openvino_precision(precision: str, int8_calibrated: bool = False) -> str:
     """The precision OpenVINO runs for a requested one: ``auto`` is bf16 where the CPU computes
-    it natively, else f32."""
-    return ("bf16" if cpu_has_native_bf16() else "f32") if precision == "auto" else precision
+    it natively, else int8 for a graph calibrated for it (``int8_calibrated``), else f32."""
+    if precision != "auto":
+        return precision
+    return "bf16" if cpu_has_native_bf16() else "int8" if int8_calibrated else "f32"
 
 
 @cache
@@ -306,8 +310,17 @@ class OpenVinoEngine:
             if outputs is not None and not result.output(0).get_names() & set(outputs):
                 self.model.remove_result(result)
         self.fetched = [p.get_any_name() for p in self.model.outputs]
-        self.precision = openvino_precision(precision)
-        self.config = {"INFERENCE_PRECISION_HINT": self.precision, "PERFORMANCE_HINT": "LATENCY"}
+        table = Int8Table.from_props(self.props)
+        if precision == "int8" and table is None:
+            raise UsageError(f"precision int8 needs a graph calibrated for it: {path.name} is not (icvp-export "
+                             "--int8-calibration)")
+        self.precision = openvino_precision(precision, table is not None)
+        if self.precision == "int8":
+            quantize_top_level(self.model, table)
+        #: Whether the top level runs in int8; precision then stays int8 (the hint is f32).
+        self.int8_top = self.precision == "int8"
+        self.config = {"INFERENCE_PRECISION_HINT": "f32" if self.int8_top else self.precision,
+                       "PERFORMANCE_HINT": "LATENCY"}
         if self.precision == "bf16" and not cpu_has_native_bf16():
             warnings.warn("bf16 asked for, but this CPU computes no bf16 natively (no avx512_bf16 or amx_bf16): "
                           "OpenVINO runs f32 instead", RuntimeWarning, stacklevel=4)
@@ -331,7 +344,8 @@ class OpenVinoEngine:
             self._compiled.pop(next(iter(self._compiled)))
         with _openvino_errors():
             compiled = self._compile(shape)
-        self.precision = compiled.get_property("INFERENCE_PRECISION_HINT").get_type_name()  # what runs
+        if not self.int8_top:
+            self.precision = compiled.get_property("INFERENCE_PRECISION_HINT").get_type_name()  # what runs
         self._compiled[shape] = compiled.create_infer_request()
         return self._compiled[shape]
 
@@ -341,7 +355,7 @@ class OpenVinoEngine:
         import openvino as ov
 
         facts = [self.graph_digest, sorted(self.outputs_kept or ()), list(shape), sorted(self.config.items()),
-                 ov.get_version(), cpu_identity()]
+                 ov.get_version(), cpu_identity(), self.int8_top]
         return hashlib.sha256(json.dumps(facts, default=str).encode()).hexdigest()[:40]
 
     def _compile(self, shape: tuple[int, ...]):

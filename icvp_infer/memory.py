@@ -32,10 +32,12 @@ CPU_ENGINE_KEYS = ("openvino-f32", "openvino-bf16", BF16_WITHOUT_AMX, "onnxrunti
 
 def engine_key(engine: str, precision: str) -> str:
     """The rules' key of an engine on this CPU: ``openvino-bf16`` (AMX, or flags unread),
-    ``openvino-bf16-avx512`` (``BF16_WITHOUT_AMX``), ``openvino-f32`` or ``onnxruntime`` (ONNX
-    Runtime CPU)."""
+    ``openvino-bf16-avx512`` (``BF16_WITHOUT_AMX``), ``openvino-f32`` (also for ``int8``) or
+    ``onnxruntime`` (ONNX Runtime CPU)."""
     if engine != "openvino":
         return engine
+    if precision == "int8":  # f32 with int8 convolutions at the top level: below the f32 rule (880 against 947 MB)
+        return "openvino-f32"
     return BF16_WITHOUT_AMX if precision == "bf16" and _bf16_without_amx() else f"openvino-{precision}"
 
 

@@ -26,6 +26,9 @@ OPTIONS = PREFIX + "options"
 #: How the weights are stored: float32, or float16 (rounded, read back to float32 by Casts).
 WEIGHTS = PREFIX + "weights"
 FLOAT32_WEIGHTS, FLOAT16_WEIGHTS = "float32", "float16"
+#: The int8 scales of the 3D network's top-level convolutions (JSON, ``icvp_infer.int8.Int8Table``),
+#: in a graph calibrated for precision ``int8``.
+INT8_TOP = PREFIX + "int8_top"
 
 INPUT_CONTRACT = "left,right: float32 (N, 3, H, W), RGB, 0..255; H, W multiples of icvp.pad_multiple"
 #: The graph's output names: the disparity, and the optional confidence (GraphOptions.confidence).

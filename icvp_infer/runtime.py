@@ -81,7 +81,9 @@ class StereoMatcher:
     instead. ``None`` (default): CUDA when ONNX Runtime has it, else OpenVINO (the fastest CPU
     path) when installed, else ONNX Runtime CPU, without warning. ``strict_providers``: raise
     instead of falling back. ``precision`` (OpenVINO): ``auto`` (bf16 where the CPU computes it
-    natively, else f32), ``f32`` or ``bf16``. ``threads``: intra-op threads (None: one per
+    natively, else int8 where the graph is calibrated for it, else f32), ``f32`` (the exported
+    graph exactly), ``bf16`` or ``int8`` (f32 with the 3D network's top level in int8, for
+    calibrated graphs: ``icvp_infer.int8``). ``threads``: intra-op threads (None: one per
     physical core). ``self.providers`` and ``self.precision`` are what actually runs.
 
     ``max_memory``: before a pair runs, its peak memory is estimated from the graph's measured
@@ -136,7 +138,8 @@ class StereoMatcher:
     @property
     def precision(self) -> str:
         """What runs: ``fp32``/``fp16`` (ONNX Runtime, the graph's own), ``f32`` or ``bf16``
-        (OpenVINO; read back from the compiled model once a pair has run)."""
+        (OpenVINO; read back from the compiled model once a pair has run), or ``int8`` (OpenVINO
+        f32 with the 3D network's top level in int8, ``icvp_infer.int8``)."""
         return self._engine.precision
 
     @property

@@ -25,6 +25,14 @@ from icvp_infer.export.checkpoint import extract_state_dict, read_checkpoint
 from icvp_infer.models import DEFAULT_CARD_NAME, DEFAULT_CHECKPOINT_NAME, DEFAULT_MODEL_NAME
 
 from .train import training_so_far
+from .validate import Subset, ValidationSet, scenes
+
+#: The generated scenes the bundled model's int8 scales are calibrated on (precision int8,
+#: ``icvp_infer.int8``): the validation set's three kinds at its guard size, from seeds no
+#: training run or validation set uses.
+INT8_CALIBRATION = ValidationSet(subsets=(Subset("layered", 8, 61_000_001),
+                                          Subset("objects", 8, 61_000_002, large_plain=1.0),
+                                          Subset("driving", 8, 61_000_003, driving=1.0)))
 
 #: The checkout's model folder, whatever copy of icvp_infer is installed.
 MODELS_DIR = Path(__file__).resolve().parents[1] / "icvp_infer" / "models"
@@ -96,12 +104,16 @@ def loss_description(train_args: dict[str, str]) -> str:
 
 
 def export_bundled(pt_path: Path, training: dict, max_disp: int, options: GraphOptions) -> None:
-    """The validated ONNX export of ``pt_path`` with its training record, and the card; the
-    ONNX file stores the weights as the checkpoint does (float16 or float32)."""
+    """The validated ONNX export of ``pt_path`` with its training record, calibrated for
+    precision int8 (``INT8_CALIBRATION``), and the card; the ONNX file stores the weights as the
+    checkpoint does (float16 or float32)."""
     model = load_checkpoint(pt_path, max_disp=max_disp, options=options)
+    calibration = [(left, right) for kind in scenes(INT8_CALIBRATION).values() for left, right, _ in kind]
     report = export_onnx(model, MODELS_DIR / DEFAULT_MODEL_NAME, float16_weights=is_float16(pt_path),
                          source_sha256=sha256_file(pt_path),
-                         extra_metadata={meta.TRAINING_INFO: json.dumps(training)})
+                         extra_metadata={meta.TRAINING_INFO: json.dumps(training)}, int8_calibration=calibration,
+                         int8_source=f"{len(calibration)} generated {INT8_CALIBRATION.size} scenes "
+                                     "(training/package.py INT8_CALIBRATION)")
     print(report.summary())
     card = {"model": DEFAULT_MODEL_NAME, "checkpoint": pt_path.name, "variant": model.cfg.name,
             "max_disp": max_disp, "regression": report.regression, "outputs": output_names(options),

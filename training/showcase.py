@@ -2,6 +2,7 @@
 
     python -m training.showcase                 # the README's table and docs/default_model_pairs.png
     python -m training.showcase --model candidate.onnx   # the same table for another export (no picture)
+    python -m training.showcase --precision int8         # the default path of a CPU without bf16 (no picture)
     python -m training.showcase --detail ../shared/data/middlebury2014_motorcycle_q data/middlebury2006_aloe_third
 
 Pairs: every ``folder``-layout pair in ``../shared/data`` and ``data/`` (held out from training:
@@ -28,6 +29,7 @@ import numpy as np
 
 from icvp_infer import StereoMatcher
 from icvp_infer import metadata as meta
+from icvp_infer.backends import PRECISIONS
 from icvp_infer.datasets import Sample, iter_dataset
 from icvp_infer.evaluation import SGBMSettings, evaluate, fill_holes, sgbm_matcher
 from icvp_infer.io import colorize, read_image
@@ -140,10 +142,13 @@ def main() -> None:
     p.add_argument("--picture", type=Path, help="where to draw the picture (default: the README's, for the "
                                                 "bundled model only)")
     p.add_argument("--detail", type=Path, nargs="+", metavar="ROOT", help="every variant on these pairs")
+    p.add_argument("--precision", default="auto", choices=PRECISIONS,
+                   help="OpenVINO's precision on the default path (auto: what icvp-infer runs on this CPU)")
     args = p.parse_args()
     model_path = args.model or bundled_model()
-    picture = args.picture or (None if args.model else REPO / "docs" / "default_model_pairs.png")
-    default = StereoMatcher(model_path)  # what icvp-infer runs with no provider named
+    exact_default = args.model is None and args.precision == "auto"
+    picture = args.picture or (REPO / "docs" / "default_model_pairs.png" if exact_default else None)
+    default = StereoMatcher(model_path, precision=args.precision)  # with auto, what icvp-infer runs
     print(f"{model_path.name}, default path: {default.describe()}\n")
     if not args.detail:
         samples = real_pairs()

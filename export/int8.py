@@ -77,7 +77,7 @@ def calibrate(path: Path, pairs: Sequence[tuple[np.ndarray, np.ndarray]], source
     if missing:
         raise ValueError(f"ONNX Runtime's quantizer left {len(missing)} top-level conv(s) as they were, e.g. "
                          f"{missing[0]}")
-    return Int8Table(convs, f"{source}; {len(inputs)} pairs")
+    return Int8Table(convs, f"{source}; {len(inputs)} pair{'s' if len(inputs) != 1 else ''}")
 
 
 def write_table(path: Path, table: Int8Table) -> None:

@@ -7,8 +7,8 @@ each of those convolutions' inputs and weights, found by ONNX Runtime's static q
 symmetric int8, weights per output channel, ranges from the calibration pairs). At load the
 runtime puts an OpenVINO FakeQuantize with those ranges on each of them, which OpenVINO compiles
 to int8 convolutions (VNNI where the CPU has it); everything else stays float32. On the bundled
-model this moved 2.0 % of the pixels by more than 1 px from float32 (bf16: 2.2 %) with the same
-EPE on generated scenes, and ran 1.34x faster on an AMD EPYC Zen 5 with AVX512-VNNI
+model this moved 1.1 % of the pixels by more than 1 px from float32 (bf16: 2.2 %) with the same
+EPE on generated scenes, and ran 1.4x faster than f32 on an AMD EPYC Zen 5 with AVX512-VNNI
 (benchmarks/README.md, "int8 top level").
 """
 

@@ -119,7 +119,7 @@ def test_cli_int8_calibration(tmp_path, reference_pair):
     r = runner.invoke(app, ["--random-init", "tiny", "--max-disp", "48", "--regression-window", "4", "-o", str(out),
                             "--int8-calibration", str(tmp_path / "L"), str(tmp_path / "R")])
     assert r.exit_code == 0, r.output
-    assert f"calibrated on {tmp_path / 'L'} + {tmp_path / 'R'}; 1 pairs" in r.output
+    assert f"calibrated on {tmp_path / 'L'} + {tmp_path / 'R'}; 1 pair;" in r.output
     assert any(p.key == meta.INT8_TOP for p in onnx.load(str(out)).metadata_props)
     (tmp_path / "E").mkdir()
     (tmp_path / "bad").mkdir()

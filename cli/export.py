@@ -55,8 +55,8 @@ def main(
                              "--regression-window.")] = False,
     int8_calibration: Annotated[tuple[str, str] | None, typer.Option(
         metavar="LEFT RIGHT", help="Calibrate the graph for precision int8 (the default on CPUs without native "
-                                   "bf16: the 3D network's top level in int8, about 1.3-1.5x faster) on these pairs "
-                                   "(two folders or globs, as icvp-infer pairs them; up to "
+                                   "bf16: the 3D network's top level in int8, 1.3-1.4x f32's speed with VNNI) on "
+                                   "these pairs (two folders or globs, as icvp-infer pairs them; up to "
                                    f"{MAX_CALIBRATION_PAIRS} spread over them; pairs like those it will "
                                    "match).")] = None,
     version: Annotated[bool, version_option(PROG)] = False,

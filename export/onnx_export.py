@@ -517,7 +517,7 @@ def export_onnx(model: ICVP, output: str | os.PathLike[str], *, opset: int = DEF
     ``tolerance`` defaults to a max of 5e-3 px (fp32) or a mean of 0.2 px (fp16).
     ``float16_weights``: the weights rounded to float16 and stored so (half the file), the
     compute float32; the graph is validated against the rounded model, to float32 precision.
-    ``int8_calibration``: (H, W, 3) uint8 RGB pairs to calibrate the graph for precision
+    ``int8_calibration``: pairs of (H, W, 3) RGB views in 0..255 to calibrate the graph for precision
     ``int8`` on (``export.int8``; ``int8_source`` says what they are, in the metadata); refused
     where that path moves more than ``INT8_MOVED_LIMIT`` % of their pixels by over 1 px."""
     output = Path(output)

@@ -59,6 +59,8 @@ def test_python_api_example_runs(tmp_path, monkeypatch):
     report = names["report"]
     assert names["problems"] == [] and [Path(p).name for p in names["batch"].written] == ["a.png", "b.png"]
     assert sio.read_pfm(tmp_path / "out" / "a.pfm").shape == left_rgb.shape[:2]
+    assert sorted(Path(p).name for p in names["on_ray"].written) == ["a.png", "b.png"]  # in the order they ended
+    assert set(names["reserve"]) >= {"openvino-f32", "onnxruntime"}
     assert [w["left"] for w in names["outcome"]["written"]] == names["batch"].written
     assert (tmp_path / "out_color" / "b.png").is_file()
     assert len(names["matched"].written) == 2 and (tmp_path / "frames_out" / "000001.pfm").is_file()

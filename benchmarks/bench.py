@@ -163,20 +163,26 @@ def parse_models(variants: list[str], ablation: bool) -> list[Model]:
     return models
 
 
-def export_for_engine(model: Model, max_disp: int, fp16: bool, cache: Path) -> Path:
-    """The .onnx an engine row runs: given, or exported once from the preset / checkpoint."""
+def export_for_engine(model: Model, max_disp: int, fp16: bool, cache: Path, int8: bool = False) -> Path:
+    """The .onnx an engine row runs: given, or exported once from the preset / checkpoint;
+    ``int8``: calibrated for precision int8, on synthetic pairs (a row measures time and memory,
+    which the scales do not change)."""
     if model.onnx is not None:
         return model.onnx
     from icvp_infer.export import ICVP, ICVPConfig, export_onnx, load_checkpoint
+    from icvp_infer.export.onnx_export import synthetic_pair
 
-    key = hashlib.sha1(f"{model.label}{model.config}{model.checkpoint}{max_disp}{fp16}".encode()).hexdigest()[:12]
+    key = hashlib.sha1(f"{model.label}{model.config}{model.checkpoint}{max_disp}{fp16}{int8}".encode()).hexdigest()[:12]
     path = cache / f"{key}.onnx"
     if not path.exists():
         if model.checkpoint is not None:
             net = load_checkpoint(model.checkpoint, max_disp=max_disp)
         else:
             net = ICVP(ICVPConfig(**model.config), max_disp).eval()
-        export_onnx(net, path, fp16=fp16, verify=False, trained=model.checkpoint is not None)
+        rng = np.random.default_rng(0)
+        calibration = [tuple(view[0].transpose(1, 2, 0) for view in synthetic_pair(rng, 192, 384)) for _ in range(2)]
+        export_onnx(net, path, fp16=fp16, verify=False, trained=model.checkpoint is not None,
+                    int8_calibration=calibration if int8 else None, int8_source="2 synthetic pairs (icvp-bench)")
     return path
 
 
@@ -233,7 +239,8 @@ def measure(model: Model, backend: str, resolution: str, settings: Settings, cac
                 cmd += ["--config", json.dumps(model.config)]
                 row.model_sha256 = "random-init"
         else:
-            onnx_path = export_for_engine(model, settings.max_disp, settings.fp16, cache)
+            onnx_path = export_for_engine(model, settings.max_disp, settings.fp16, cache,
+                                          int8=BACKENDS[backend].precision == "int8")
             cmd += ["--onnx", str(onnx_path)]
             row.model_sha256 = sha256_file(onnx_path)
     except Exception as exc:

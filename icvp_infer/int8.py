@@ -61,8 +61,9 @@ class Int8Table:
 def quantize_top_level(model, table: Int8Table) -> int:
     """Put FakeQuantize ops with ``table``'s ranges on the inputs and weights of its convolutions
     in the OpenVINO ``model`` (in place): activations on 256 levels over [-128, 127] x scale,
-    weights on 255 over [-127, 127] x scale. Returns how many convolutions were quantized; ModelError where one is not in the model
-    (OpenVINO names a conv with a bias ``NAME/WithoutBiases``)."""
+    weights on 255 over [-127, 127] x scale. Returns how many convolutions were quantized;
+    ModelError where one is not in the model (OpenVINO names a conv with a bias
+    ``NAME/WithoutBiases``)."""
     import numpy as np
     import openvino.opset13 as ops
 

@@ -18,7 +18,7 @@ pytest.importorskip("torch")
 
 def test_tiny_bench_json(tmp_path):
     out = tmp_path / "results" / "out.json"  # its folder made once the rows are measured
-    backends = ["ort-cpu", "openvino-f32", "torch-cpu", "torch-authors", "ort-tensorrt"]
+    backends = ["ort-cpu", "openvino-f32", "openvino-int8", "torch-cpu", "torch-authors", "ort-tensorrt"]
     result = CliRunner().invoke(app, ["--variant", "tiny", *[a for b in backends for a in ("--backend", b)],
                                       "--resolution", "48x96", "--resolution", "144x240", "--runs", "1", "--warmup",
                                       "0", "--json", str(out), "--csv", str(tmp_path / "out.csv")])
@@ -30,7 +30,7 @@ def test_tiny_bench_json(tmp_path):
     if found := re.search(r"^cpu family\s*:\s*(\d+)", cpuinfo, re.M):  # x86 Linux: the generation named
         assert re.fullmatch(rf"family {found.group(1)} model \d+", data["environment"]["cpu_family_model"])
     rows = {(r["backend"], r["resolution"]): r for r in data["rows"]}
-    assert len(rows) == 10
+    assert len(rows) == 12
     for backend in backends[:-1]:
         small, large = rows[(backend, "48x96")], rows[(backend, "144x240")]
         for r in (small, large):
@@ -39,6 +39,8 @@ def test_tiny_bench_json(tmp_path):
             assert len(r["model_sha256"]) == 64 or r["model_sha256"] == "random-init"
         assert large["memory_mb"] > small["memory_mb"] > 0
     assert rows[("openvino-f32", "48x96")]["ran_on"] == "openvino (OpenVINO CPU), f32"
+    assert rows[("openvino-int8", "48x96")]["ran_on"] == "openvino (OpenVINO CPU), int8"  # a preset, calibrated
+    assert rows[("openvino-int8", "144x240")]["rule_mb"] == rows[("openvino-f32", "144x240")]["rule_mb"]
     from icvp_infer.memory import rule_for
 
     for backend, engine, precision in (("ort-cpu", "onnxruntime", "fp32"), ("openvino-f32", "openvino", "f32")):
@@ -47,7 +49,7 @@ def test_tiny_bench_json(tmp_path):
     assert rows[("torch-cpu", "144x240")]["rule_mb"] is None
     skipped = rows[("ort-tensorrt", "48x96")]
     assert skipped["status"] == "skipped" and "TensorrtExecutionProvider" in skipped["reason"]
-    assert (tmp_path / "out.csv").read_text().count("\n") == 11
+    assert (tmp_path / "out.csv").read_text().count("\n") == 13
 
 
 def test_bad_arguments():

@@ -179,10 +179,12 @@ def export_for_engine(model: Model, max_disp: int, fp16: bool, cache: Path, int8
             net = load_checkpoint(model.checkpoint, max_disp=max_disp)
         else:
             net = ICVP(ICVPConfig(**model.config), max_disp).eval()
-        rng = np.random.default_rng(0)
-        calibration = [tuple(view[0].transpose(1, 2, 0) for view in synthetic_pair(rng, 192, 384)) for _ in range(2)]
+        calibration = None
+        if int8:
+            rng = np.random.default_rng(0)
+            calibration = [tuple(v[0].transpose(1, 2, 0) for v in synthetic_pair(rng, 192, 384)) for _ in range(2)]
         export_onnx(net, path, fp16=fp16, verify=False, trained=model.checkpoint is not None,
-                    int8_calibration=calibration if int8 else None, int8_source="2 synthetic pairs (icvp-bench)")
+                    int8_calibration=calibration, int8_source="2 synthetic pairs (icvp-bench)")
     return path
 
 

@@ -1,6 +1,7 @@
 """Calibrating an exported graph for precision ``int8`` (``icvp_infer.int8``): the int8 scales of
 the 3D network's top-level convolutions, found by ONNX Runtime's static quantizer on calibration
-pairs, written into the graph's metadata. The graph's nodes and weights are left as they are."""
+pairs, for the graph's metadata (``export_onnx`` writes them). The graph's nodes and weights are
+left as they are."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from icvp_infer.int8 import Int8Conv, Int8Table
-from icvp_infer.metadata import CONFIG, INT8_TOP, PAD_MULTIPLE
+from icvp_infer.metadata import CONFIG, PAD_MULTIPLE
 
 #: The largest calibration crop (H, W): the scales are ranges of activations, which a crop of a
 #: pair shows at a fraction of the time its whole size would take.
@@ -78,18 +79,6 @@ def calibrate(path: Path, pairs: Sequence[tuple[np.ndarray, np.ndarray]], source
         raise ValueError(f"ONNX Runtime's quantizer left {len(missing)} top-level conv(s) as they were, e.g. "
                          f"{missing[0]}")
     return Int8Table(convs, f"{source}; {len(inputs)} pair{'s' if len(inputs) != 1 else ''}")
-
-
-def write_table(path: Path, table: Int8Table) -> None:
-    """Add ``table`` to the graph's metadata at ``path`` (in place), replacing any earlier one."""
-    import onnx
-
-    model = onnx.load(str(path))
-    kept = [(p.key, p.value) for p in model.metadata_props if p.key != INT8_TOP]
-    del model.metadata_props[:]
-    for key, value in [*kept, (INT8_TOP, table.to_json())]:
-        model.metadata_props.add(key=key, value=value)
-    onnx.save(model, str(path))
 
 
 def moved_share(path: Path, pairs: Sequence[tuple[np.ndarray, np.ndarray]]) -> float:

@@ -396,14 +396,15 @@ CONFIDENCE_TOLERANCE = 1e-3
 CONFIDENCE_MEAN_BOUND = 0.05
 
 
-def _calibrate_int8(path: Path, pairs: Sequence[tuple[np.ndarray, np.ndarray]], source: str) -> str:
-    """Calibrate the graph at ``path`` for precision int8 (``export.int8``), check it on the
-    pairs, and say so in a line."""
-    from .int8 import INT8_MOVED_LIMIT, calibrate, moved_share, write_table
+def _calibrate_int8(path: Path, pairs: Sequence[tuple[np.ndarray, np.ndarray]], source: str,
+                    props: dict[str, str]) -> str:
+    """Calibrate the graph at ``path`` (whose metadata is ``props``) for precision int8
+    (``export.int8``), add the scales to its metadata, check it on the pairs, and say so in a line."""
+    from .int8 import INT8_MOVED_LIMIT, calibrate, moved_share
 
     try:
         table = calibrate(path, pairs, source)
-        write_table(path, table)
+        _write_metadata(path, {**props, meta.INT8_TOP: table.to_json()})
         moved = moved_share(path, pairs[:INT8_CHECKED_PAIRS])
     except (ValueError, RuntimeError) as exc:
         raise ExportError(f"int8 calibration failed: {one_line(exc)}") from exc
@@ -546,14 +547,15 @@ def export_onnx(model: ICVP, output: str | os.PathLike[str], *, opset: int = DEF
                 _to_fp16(tmp_path)
             if float16_weights:
                 _store_float16_weights(tmp_path)
-            _write_metadata(tmp_path, _metadata(model, trained, source_sha256, precision, weights, extra_metadata))
+            props = _metadata(model, trained, source_sha256, precision, weights, extra_metadata)
+            _write_metadata(tmp_path, props)
         except ExportError:
             raise
         except Exception as exc:
             raise ExportError(f"export failed: {type(exc).__name__}: {one_line(exc)}") from exc
         report.export_seconds = time.time() - start
         if int8_calibration is not None:
-            report.int8 = _calibrate_int8(tmp_path, int8_calibration, int8_source)
+            report.int8 = _calibrate_int8(tmp_path, int8_calibration, int8_source, props)
         if verify:
             report.checks = verify_onnx(tmp_path, model, tolerance, validation_sizes(model), fp16=fp16)
         os.replace(tmp_path, output)

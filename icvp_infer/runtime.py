@@ -196,9 +196,8 @@ class StereoMatcher:
             if not self.on_cpu:
                 return None
             engine, precision = self.engine, self.precision
-        else:
-            engine = "onnxruntime" if key == "onnxruntime" else "openvino"
-            precision = self.info.precision if engine == "onnxruntime" else "bf16" if "bf16" in key else "f32"
+        else:  # the key names the engine's rules; the graph's own precision scales ONNX Runtime's fp16 rule
+            engine, precision = ("onnxruntime" if key == "onnxruntime" else "openvino"), self.info.precision
         rule = rule_for(self.info.variant, engine, precision, key=key)
         return with_confidence(rule, engine) if rule is not None and self.confidence else rule
 

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from .geometry import Calibration, CalibrationError, calibration_entries
-from .io import ImageError, read_disparity
+from .io import ImageError, opencv_decode, read_disparity
 
 DATASETS = ("sceneflow", "kitti2015", "kitti2012", "middlebury", "eth3d", "folder")
 
@@ -98,10 +98,7 @@ def _existing(path: Path) -> Path | None:
 def _mask_png(path: Path) -> np.ndarray:
     import cv2
 
-    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if m is None:
-        raise ImageError(f"cannot read mask {path}")
-    return m == 255
+    return opencv_decode(path, cv2.IMREAD_GRAYSCALE) == 255
 
 
 def _kitti(root: Path, left: str, right: str, occ: str, noc: str) -> Iterator[Sample]:

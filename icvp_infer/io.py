@@ -43,20 +43,43 @@ def decode_image(path: str | os.PathLike[str]) -> np.ndarray:
     """
     import cv2
 
+    # the file's depth and grey or colour kept, alpha dropped, EXIF orientation applied (which
+    # IMREAD_UNCHANGED would ignore)
+    img = opencv_decode(path, cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR)
+    if img.ndim == 3 and img.shape[2] == 3:
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return img
+
+
+def opencv_decode(path: str | os.PathLike[str], flags: int) -> np.ndarray:
+    """``cv2.imdecode(file's bytes, flags)``: the array as OpenCV gives it (BGR order). The file
+    is read by numpy, so any path the OS takes works. ImageError for a missing or empty file, one
+    OpenCV cannot decode, and one it refuses outright (a header of more pixels than its limit):
+    ``cv2.error`` is not a Python error type, so a batch would stop on it instead of going on."""
+    import cv2
+
     path = Path(path)
     if not path.is_file():
         raise ImageError(f"image not found: {path}")
     data = np.fromfile(str(path), dtype=np.uint8)
     if not data.size:  # left by a crashed or unfinished copy
         raise ImageError(f"cannot decode image: {path} is empty (0 bytes)")
-    # the file's depth and grey or colour kept, alpha dropped, EXIF orientation applied (which
-    # IMREAD_UNCHANGED would ignore)
-    img = cv2.imdecode(data, cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR)
+    try:
+        img = cv2.imdecode(data, flags)
+    except cv2.error as exc:
+        raise ImageError(f"cannot decode image: {path}: {opencv_refusal(exc)}") from None
     if img is None:
         raise ImageError(f"cannot decode image: {path}")
-    if img.ndim == 3 and img.shape[2] == 3:
-        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     return img
+
+
+def opencv_refusal(exc: Exception) -> str:
+    """A ``cv2.error`` in a few words: its failed condition, without OpenCV's file and line."""
+    condition = str(getattr(exc, "err", "") or "").strip() or one_line(exc)
+    if "CV_IO_MAX_IMAGE_PIXELS" in condition:
+        return ("its header declares more pixels than OpenCV decodes (2^30 unless the environment variable "
+                "OPENCV_IO_MAX_IMAGE_PIXELS raises it)")
+    return f"OpenCV refused it ({condition})"
 
 
 def split_side_by_side(img: np.ndarray, name: str | os.PathLike[str] = "the image") -> tuple[np.ndarray, np.ndarray]:
@@ -293,7 +316,10 @@ def write_encoded(path: str | os.PathLike[str], image: np.ndarray, suffix: str) 
     import cv2
 
     def write(tmp: Path) -> None:
-        ok, buf = cv2.imencode(suffix, image)
+        try:
+            ok, buf = cv2.imencode(suffix, image)
+        except cv2.error as exc:  # e.g. a side over JPEG's 65,535 px
+            raise ImageError(f"cannot encode {path}: {opencv_refusal(exc)}") from None
         if not ok:
             raise ImageError(f"cannot encode {path}")
         tmp.write_bytes(buf.tobytes())
@@ -305,8 +331,8 @@ def read_png16(path: str | os.PathLike[str]) -> np.ndarray:
     """KITTI-style 16-bit PNG -> (H, W) float32 disparity, ``inf`` where the file has 0."""
     import cv2
 
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None or raw.dtype != np.uint16 or raw.ndim != 2:
+    raw = opencv_decode(path, cv2.IMREAD_UNCHANGED)
+    if raw.dtype != np.uint16 or raw.ndim != 2:
         raise ImageError(f"not a 16-bit single-channel disparity PNG: {path}")
     disp = raw.astype(np.float32) / 256.0
     disp[raw == 0] = np.inf

@@ -103,3 +103,18 @@ def write_rgb(path: Path, rgb: np.ndarray) -> Path:
 
     cv2.imwrite(str(path), np.ascontiguousarray(rgb[:, :, ::-1]))
     return path
+
+
+def write_png_declaring(path: Path, width: int, height: int, dtype=np.uint8) -> Path:
+    """A valid 8x8 PNG whose header (IHDR, its CRC mended) declares ``width`` x ``height``: a
+    file of a few bytes that OpenCV refuses before decoding when that is over its pixel limit."""
+    import struct
+    import zlib
+
+    import cv2
+
+    data = bytearray(cv2.imencode(".png", np.zeros((8, 8), dtype))[1].tobytes())
+    struct.pack_into(">II", data, 16, width, height)  # after the signature (8), IHDR's length and type (8)
+    struct.pack_into(">I", data, 29, zlib.crc32(bytes(data[12:29])))  # over IHDR's type and 13 bytes of data
+    path.write_bytes(bytes(data))
+    return path

@@ -16,7 +16,7 @@ from icvp_infer.cli.evaluate import app
 from icvp_infer.datasets import iter_dataset
 from icvp_infer.evaluation import fill_holes
 
-from .conftest import FIXTURES
+from .conftest import FIXTURES, write_png_declaring
 
 MIDDLEBURY = Path(__file__).resolve().parents[2] / "shared" / "data" / "middlebury2014_motorcycle_q"
 
@@ -125,19 +125,22 @@ def test_reader_folder(tmp_path, ext):
 
 
 def test_a_bad_ground_truth_fails_its_pair_and_the_others_go_on(tmp_path):
-    """Listing reads no disparity file; a truncated, a wrong-size and an 8-bit ground truth each
-    fail their own pair, by name, and the good pair is scored (exit 1)."""
-    for scene in ("good", "truncated", "small", "eightbit"):
+    """Listing reads no disparity file; a truncated, a wrong-size, an 8-bit ground truth and one
+    whose header OpenCV refuses (cv2.error) each fail their own pair, by name, and the good pair is
+    scored (exit 1)."""
+    for scene in ("good", "truncated", "small", "eightbit", "huge"):
         _pair(tmp_path / scene, ("left.png", "right.png"))
     sio.write_pfm(tmp_path / "good/disp.pfm", _gt())
     (tmp_path / "truncated/disp.pfm").write_bytes(b"Pf\n30 20\n-1\n")
     sio.write_pfm(tmp_path / "small/disp.pfm", _gt()[:10])
     cv2.imwrite(str(tmp_path / "eightbit/disp.png"), np.full((20, 30), 5, np.uint8))
+    write_png_declaring(tmp_path / "huge/disp.png", 40000, 40000, np.uint16)
     r = runner.invoke(app, ["--dataset", "folder", "--root", str(tmp_path), "--baseline", "sgbm", "--only-baseline",
                             "--json", str(tmp_path / "results" / "r.json")])  # a folder the run makes
     assert r.exit_code == 1 and "Traceback" not in r.output
     failed = sorted(line.split(": ")[2] for line in r.output.splitlines() if "failed:" in line)
-    assert failed == ["eightbit", "eightbit", "small", "small", "truncated", "truncated"]  # raw and hole-filled
+    assert failed == ["eightbit", "eightbit", "huge", "huge", "small", "small", "truncated", "truncated"]  # raw, filled
+    assert "huge/disp.png: its header declares more pixels than OpenCV decodes" in r.output
     assert "ground truth is 30x10, the images 30x20" in r.output
     scored = json.loads((tmp_path / "results" / "r.json").read_text())["SGBM raw"]["pairs"]
     assert [p["name"] for p in scored] == ["good"]

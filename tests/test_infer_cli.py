@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 
 from icvp_infer import io as sio
 
-from .conftest import FIXTURES, LEFT, RIGHT, write_rgb
+from .conftest import FIXTURES, LEFT, RIGHT, write_png_declaring, write_rgb
 from .conftest import invoke_infer as invoke
 
 runner = CliRunner()
@@ -97,6 +97,20 @@ def test_batch_skips_corrupt_pair_and_exits_nonzero(tmp_path, model, reference_p
     assert sorted(p.name for p in out.iterdir()) == ["a.png", "c.png"]
     assert sorted(p.name for p in (tmp_path / "col").iterdir()) == ["a.png", "c.png"]
     assert sio.read_disparity(out / "a.png").shape == (96, 144)
+
+
+def test_a_batch_goes_on_past_an_image_opencv_refuses_to_decode(tmp_path, model, reference_pair):
+    """A header declaring 40000x40000 px (over OpenCV's 2^30 limit) raises cv2.error, not a
+    Python error type: it fails its pair in one line, and the pairs after it are written."""
+    left_dir, right_dir = make_batch(tmp_path, reference_pair, corrupt=False)
+    write_png_declaring(left_dir / "b.png", 40000, 40000)
+    out = tmp_path / "out"
+    r = invoke(left_dir, right_dir, "-o", out, "--model", model)
+    assert r.exit_code == 1 and "Traceback" not in r.output and "OpenCV(" not in r.output, r.output
+    assert (f"failed: {left_dir / 'b.png'}: cannot decode image: {left_dir / 'b.png'}: its header declares more "
+            "pixels than OpenCV decodes" in r.output), r.output
+    assert "2 of 3 pairs" in r.output
+    assert sorted(p.name for p in out.iterdir()) == ["a.pfm", "c.pfm"]
 
 
 @pytest.mark.parametrize("verbose", [True, False])
@@ -249,6 +263,7 @@ def test_folders_with_names_differing_in_extension_or_case_say_so(tmp_path, mode
 
 @pytest.mark.parametrize("case, message", [
     ("corrupt", "cannot decode image"),
+    ("over_opencvs_limit", "bad.png: its header declares more pixels than OpenCV decodes"),
     ("size", "left and right differ in size: 144x96 vs 100x96"),
     ("calibration", "calibration is for 640x480 images, the pair is 144x96"),
     ("rig", "the rig is calibrated for 160x120 images, the left image is 144x96"),
@@ -265,6 +280,8 @@ def test_a_single_pairs_images_and_calibration_fail_before_the_model_loads(tmp_p
     if case == "corrupt":
         (tmp_path / "bad.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")
         args = [LEFT, tmp_path / "bad.png"]
+    elif case == "over_opencvs_limit":
+        args = [write_png_declaring(tmp_path / "bad.png", 40000, 40000), RIGHT]
     elif case == "size":
         args = [LEFT, write_rgb(tmp_path / "small.png", reference_pair[1][:, :100])]
     elif case == "calibration":

@@ -20,7 +20,7 @@ import numpy as np
 
 from .backends import open_engine, resolve_backend
 from .errors import InputError, MemoryLimitError, ModelError, ProviderUnavailableError, UsageError, one_line
-from .io import decode_image, rgb_layout, to_rgb_float
+from .io import decode_image, rgb_layout, same_colour_kind, to_rgb_float
 from .limits import available_mb, usable_cpus
 from .memory import MemoryRule, rule_for, with_confidence
 from .metadata import CONFIDENCE, DISPARITY, ModelInfo
@@ -297,7 +297,8 @@ class StereoMatcher:
         ``min_confidence`` (0..1, a graph with the confidence output): pixels whose confidence
         is below it become invalid. A pair smaller than ``min_size`` on a side, as matched,
         raises InputError. These checks, and the memory check, come before the images are
-        converted to float32."""
+        converted to float32. A grey view beside a colour one is matched with both in grey
+        (``io.same_colour_kind``)."""
         check_match_options(scale, size, lr_check, min_confidence)
         if min_confidence is not None:
             self.check_confidence("min_confidence")
@@ -308,7 +309,7 @@ class StereoMatcher:
         resized = f" resized to {target[1]}x{target[0]}" if target != (h, w) else ""
         self.check_size(*target, f"a {w}x{h} pair{resized}")
         target = self._fit_memory(h, w, target, 2 if lr_check is not None else 1)
-        left, right = to_rgb_float(left), to_rgb_float(right)
+        left, right = same_colour_kind(to_rgb_float(left), to_rgb_float(right))
         if target != (h, w):
             left, right = _resize(left, target), _resize(right, target)
         pad = Padding(*target, self.info.pad_multiple)

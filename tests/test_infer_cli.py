@@ -99,6 +99,17 @@ def test_batch_skips_corrupt_pair_and_exits_nonzero(tmp_path, model, reference_p
     assert sio.read_disparity(out / "a.png").shape == (96, 144)
 
 
+def test_a_grey_and_a_colour_view_are_matched_in_grey_with_one_warning(tmp_path, model, reference_pair):
+    import cv2
+
+    left_dir, right_dir = make_batch(tmp_path, reference_pair, corrupt=False)
+    for name in ("a.png", "b.png"):  # a mono left camera: the left images grey
+        cv2.imwrite(str(left_dir / name), cv2.cvtColor(reference_pair[0], cv2.COLOR_RGB2GRAY))
+    r = invoke(left_dir, right_dir, "-o", tmp_path / "out", "--model", model)
+    assert r.exit_code == 0 and "3 of 3 pairs" in r.output, r.output
+    assert r.output.count("warning: the left view is grey and the other colour: both are matched in grey") == 1
+
+
 def test_a_batch_goes_on_past_an_image_opencv_refuses_to_decode(tmp_path, model, reference_pair):
     """A header declaring 40000x40000 px (over OpenCV's 2^30 limit) raises cv2.error, not a
     Python error type: it fails its pair in one line, and the pairs after it are written."""

@@ -81,6 +81,26 @@ def test_grey_rgba_uint16_inputs(matcher, reference_pair):
     assert np.abs(matcher.predict(*u16) - matcher.predict(left, right)).max() < 1e-3
 
 
+@pytest.mark.parametrize("grey_side", ["left", "right"])
+def test_a_grey_view_beside_a_colour_one_is_matched_in_grey(matcher, reference_pair, grey_side):
+    """One grey and one colour view (a mono and a colour camera): the colour one is matched as
+    its luma, with a warning; a grey view stored as three equal channels counts as grey."""
+    import warnings
+
+    left, right = reference_pair
+    luma = lambda x: (x.astype(np.float32) @ sio.LUMA_WEIGHTS).round().astype(np.uint8)  # noqa: E731
+    grey_left, grey_right = luma(left), luma(right)
+    mixed = (grey_left, right) if grey_side == "left" else (left, np.repeat(grey_right[:, :, None], 3, 2))
+    with pytest.warns(RuntimeWarning, match=f"the {grey_side} view is grey and the other colour: both are matched"):
+        disp = matcher.predict(*mixed)
+    as_grey = (grey_left, right.astype(np.float32) @ sio.LUMA_WEIGHTS) if grey_side == "left" else \
+        (left.astype(np.float32) @ sio.LUMA_WEIGHTS, grey_right)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # both grey, and both colour: no warning
+        assert np.array_equal(disp, matcher.predict(*as_grey))
+        assert np.abs(disp - matcher.predict(left, right)).mean() > 0.01  # nor is it the colour pair's result
+
+
 def test_resize_rescales_disparity(matcher, reference_pair):
     import cv2
 

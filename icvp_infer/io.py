@@ -164,36 +164,6 @@ def to_rgb_float(img: np.ndarray) -> np.ndarray:
     raise ImageError(f"unsupported image dtype {img.dtype}")
 
 
-#: Weights of R, G, B in a grey view's value (BT.601 luma, as OpenCV's RGB2GRAY and most camera
-#: pipelines and image writers make grey from colour).
-LUMA_WEIGHTS = np.array([0.299, 0.587, 0.114], np.float32)
-
-
-def is_grey_rgb(img: np.ndarray) -> bool:
-    """An (H, W, 3) image whose three channels are equal: a grey view, stored grey (``rgb_layout``
-    repeats it) or as RGB."""
-    return bool(np.array_equal(img[:, :, 0], img[:, :, 1]) and np.array_equal(img[:, :, 0], img[:, :, 2]))
-
-
-def same_colour_kind(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(H, W, 3) float32 RGB 0..255 views (``to_rgb_float``'s) -> the pair the network should
-    match: where one view is grey and the other colour (a mono and a colour camera, or one view
-    converted by mistake), the colour one becomes grey too, its luma (``LUMA_WEIGHTS``) repeated
-    to 3 channels, with a warning. A grey view beside a colour one is matched far worse: on
-    generated scenes EPE 16.3 px, against 11.8 with both grey and 11.2 with both colour
-    (benchmarks/README.md, "A grey and a colour view"). Other pairs come back as they are."""
-    grey_left, grey_right = is_grey_rgb(left), is_grey_rgb(right)
-    if grey_left == grey_right:
-        return left, right
-    warnings.warn(f"the {'left' if grey_left else 'right'} view is grey and the other colour: both are matched in "
-                  "grey (a grey view beside a colour one matches far worse)", RuntimeWarning, stacklevel=3)
-
-    def grey(img: np.ndarray) -> np.ndarray:
-        return np.repeat((img @ LUMA_WEIGHTS)[:, :, None], 3, axis=2)
-
-    return (left, grey(right)) if grey_left else (grey(left), right)
-
-
 def sha256_file(path: str | os.PathLike[str]) -> str:
     """Hex sha256 of a file (model provenance in metadata and benchmark records)."""
     import hashlib

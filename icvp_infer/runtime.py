@@ -20,11 +20,12 @@ import numpy as np
 
 from .backends import open_engine, resolve_backend
 from .errors import InputError, MemoryLimitError, ModelError, ProviderUnavailableError, UsageError, one_line
-from .io import decode_image, rgb_layout, same_colour_kind, to_rgb_float
+from .io import decode_image, rgb_layout, to_rgb_float
 from .limits import available_mb, usable_cpus
 from .memory import MemoryRule, rule_for, with_confidence
 from .metadata import CONFIDENCE, DISPARITY, ModelInfo
 from .models import resolve_model
+from .views import same_colour_kind, views_look_swapped
 
 __all__ = ["SCALE_RANGE", "InputError", "ModelError", "Padding", "Prediction", "ProviderUnavailableError",
            "StereoMatcher", "check_match_options", "left_right_consistent"]
@@ -134,6 +135,7 @@ class StereoMatcher:
                           "faster than its float32 export (ONNX Runtime: slower, with more memory)",
                           RuntimeWarning, stacklevel=2)
         self.memory_rule = self.memory_rule_on()
+        self._swap_checked = False  # a pair has given the swap check a verdict (``match``)
 
     @property
     def precision(self) -> str:
@@ -298,7 +300,9 @@ class StereoMatcher:
         is below it become invalid. A pair smaller than ``min_size`` on a side, as matched,
         raises InputError. These checks, and the memory check, come before the images are
         converted to float32. A grey view beside a colour one is matched with both in grey
-        (``io.same_colour_kind``)."""
+        (``views.same_colour_kind``). Until a pair gives it a verdict, each pair is also checked
+        for views given the wrong way round (``views.views_look_swapped``, 11-24 ms), with a
+        warning where they look so."""
         check_match_options(scale, size, lr_check, min_confidence)
         if min_confidence is not None:
             self.check_confidence("min_confidence")
@@ -312,6 +316,8 @@ class StereoMatcher:
         left, right = same_colour_kind(to_rgb_float(left), to_rgb_float(right))
         if target != (h, w):
             left, right = _resize(left, target), _resize(right, target)
+        if not self._swap_checked:
+            self._check_not_swapped(left, right)
         pad = Padding(*target, self.info.pad_multiple)
         if lr_check is None:
             out = {name: pad.unpad(v) for name, v in self._run(pad.pad(left)[None], pad.pad(right)[None]).items()}
@@ -337,6 +343,17 @@ class StereoMatcher:
         disp = disp.astype(np.float32)
         disp[~valid] = np.inf
         return Prediction(disp, valid, confidence)
+
+    def _check_not_swapped(self, left: np.ndarray, right: np.ndarray) -> None:
+        """Warn once where the views, as matched, look given right view first."""
+        swapped = views_look_swapped(left, right, self.max_disp)
+        if swapped is None:
+            return
+        self._swap_checked = True
+        if swapped:
+            warnings.warn("the views look swapped: most of the pair matches at negative disparities, which a "
+                          "rectified left-right pair never has; give the left camera's image as the left view",
+                          RuntimeWarning, stacklevel=3)
 
     @staticmethod
     def _target_size(h: int, w: int, scale: float | None, size: tuple[int, int] | None) -> tuple[int, int]:

@@ -11,6 +11,7 @@ import pytest
 from icvp_infer import InputError, ModelError, ProviderUnavailableError, StereoMatcher, left_right_consistent
 from icvp_infer import io as sio
 from icvp_infer.runtime import Padding
+from icvp_infer.views import LUMA_WEIGHTS
 
 from .conftest import FIXTURES, write_rgb
 
@@ -88,13 +89,13 @@ def test_a_grey_view_beside_a_colour_one_is_matched_in_grey(matcher, reference_p
     import warnings
 
     left, right = reference_pair
-    luma = lambda x: (x.astype(np.float32) @ sio.LUMA_WEIGHTS).round().astype(np.uint8)  # noqa: E731
+    luma = lambda x: (x.astype(np.float32) @ LUMA_WEIGHTS).round().astype(np.uint8)  # noqa: E731
     grey_left, grey_right = luma(left), luma(right)
     mixed = (grey_left, right) if grey_side == "left" else (left, np.repeat(grey_right[:, :, None], 3, 2))
     with pytest.warns(RuntimeWarning, match=f"the {grey_side} view is grey and the other colour: both are matched"):
         disp = matcher.predict(*mixed)
-    as_grey = (grey_left, right.astype(np.float32) @ sio.LUMA_WEIGHTS) if grey_side == "left" else \
-        (left.astype(np.float32) @ sio.LUMA_WEIGHTS, grey_right)
+    as_grey = (grey_left, right.astype(np.float32) @ LUMA_WEIGHTS) if grey_side == "left" else \
+        (left.astype(np.float32) @ LUMA_WEIGHTS, grey_right)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # both grey, and both colour: no warning
         assert np.array_equal(disp, matcher.predict(*as_grey))

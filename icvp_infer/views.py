@@ -1,0 +1,100 @@
+"""Checks of a pair of views before the network matches them: one grey view beside a colour one
+(both are then matched in grey), and left and right given the wrong way round (a warning).
+
+Both take the views as ``io.to_rgb_float`` gives them: (H, W, 3) float32 RGB in 0..255.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+#: Weights of R, G, B in a grey view's value (BT.601 luma, as OpenCV's RGB2GRAY and most camera
+#: pipelines and image writers make grey from colour).
+LUMA_WEIGHTS = np.array([0.299, 0.587, 0.114], np.float32)
+
+#: Width (px) the swap check shrinks a pair to: 11-24 ms on 2 cores, whatever the input size.
+SWAP_CHECK_WIDTH = 320
+#: Share of the swap check's matches at negative disparity from which the views look swapped. On
+#: 54 generated scenes (384x768 to 1080x1920) a pair as given reached at most 0.24, and swapped
+#: all but one reached 0.88 or more (the one 0.68); on the seven real pairs at most 0.006 as
+#: given and 1.0 swapped (benchmarks/README.md, "Views given the wrong way round").
+SWAPPED_SHARE = 0.8
+#: Share of the swap check's pixels that must find a match for a verdict: blank, textureless or
+#: very dark pairs give none.
+SWAP_CHECK_MIN_MATCHED = 0.1
+#: Mean horizontal gradient (3x3 Sobel of the shrunk grey view, about 8 per grey level a pixel)
+#: over a match's block below which the match is not counted: a block without texture costs the
+#: same at every disparity, and SGBM then takes the first one, the most negative.
+SWAP_CHECK_MIN_GRADIENT = 8.0
+
+
+def luma(img: np.ndarray) -> np.ndarray:
+    """(H, W, 3) RGB -> (H, W) float32 grey in the same range (``LUMA_WEIGHTS``)."""
+    return img @ LUMA_WEIGHTS
+
+
+def is_grey_rgb(img: np.ndarray) -> bool:
+    """An (H, W, 3) image whose three channels are equal: a grey view, stored grey (``rgb_layout``
+    repeats it) or as RGB."""
+    return bool(np.array_equal(img[:, :, 0], img[:, :, 1]) and np.array_equal(img[:, :, 0], img[:, :, 2]))
+
+
+def same_colour_kind(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The pair the network should match: where one view is grey and the other colour (a mono
+    and a colour camera, or one view converted by mistake), the colour one becomes grey too, its
+    luma repeated to 3 channels, with a warning. A grey view beside a colour one is matched far
+    worse: on generated scenes EPE 16.3 px, against 11.8 with both grey and 11.2 with both colour
+    (benchmarks/README.md, "A grey and a colour view"). Other pairs come back as they are."""
+    grey_left, grey_right = is_grey_rgb(left), is_grey_rgb(right)
+    if grey_left == grey_right:
+        return left, right
+    warnings.warn(f"the {'left' if grey_left else 'right'} view is grey and the other colour: both are matched in "
+                  "grey (a grey view beside a colour one matches far worse)", RuntimeWarning, stacklevel=3)
+
+    def grey(img: np.ndarray) -> np.ndarray:
+        return np.repeat(luma(img)[:, :, None], 3, axis=2)
+
+    return (left, grey(right)) if grey_left else (grey(left), right)
+
+
+def negative_disparity_share(left: np.ndarray, right: np.ndarray, max_disp: int) -> tuple[float, float] | None:
+    """OpenCV SGBM on the pair in grey, shrunk to ``SWAP_CHECK_WIDTH``, searching disparities on
+    both sides of zero (+-``max_disp`` px of the input, at most a quarter of the shrunk width) ->
+    (share of its matches at negative disparity, share of the searchable pixels it matched),
+    counting only the matches of textured blocks (``SWAP_CHECK_MIN_GRADIENT``).
+    A rectified pair as given has its disparities at 0 and above, so a share near 1 means the
+    right view was given as the left one. None for a pair too narrow to search 16 px each way."""
+    import cv2
+
+    height, width = left.shape[:2]
+    factor = max(1.0, width / SWAP_CHECK_WIDTH)
+    size = (max(1, round(width / factor)), max(1, round(height / factor)))
+    small = [cv2.resize(np.clip(luma(x), 0, 255).astype(np.uint8), size, interpolation=cv2.INTER_AREA)
+             for x in (left, right)]
+    search = min(int(np.ceil(max_disp / factor / 16)) * 16, size[0] // 64 * 16)  # SGBM's ranges are multiples of 16
+    if search < 16:
+        return None
+    block = 5
+    sgbm = cv2.StereoSGBM_create(minDisparity=-search, numDisparities=2 * search, blockSize=block,
+                                 P1=8 * block**2, P2=32 * block**2, uniquenessRatio=15, disp12MaxDiff=1,
+                                 speckleWindowSize=50, speckleRange=1)
+    disp = sgbm.compute(*small)[:, search:-search].astype(np.float32) / 16  # the columns both signs can reach
+    # where a block has no texture every disparity costs the same and SGBM takes the first, -search
+    gradient = np.abs(cv2.Sobel(small[0], cv2.CV_32F, 1, 0, ksize=3))
+    textured = (cv2.boxFilter(gradient, -1, (block, block)) >= SWAP_CHECK_MIN_GRADIENT)[:, search:-search]
+    matched = textured & (disp > -search - 0.5)  # SGBM's value for no match is -search - 1
+    negative, positive = int((matched & (disp < -0.5)).sum()), int((matched & (disp > 0.5)).sum())
+    matched = negative + positive
+    return negative / max(1, matched), matched / disp.size
+
+
+def views_look_swapped(left: np.ndarray, right: np.ndarray, max_disp: int) -> bool | None:
+    """Whether the pair looks given right view first (``negative_disparity_share`` at least
+    ``SWAPPED_SHARE``); None without a verdict (fewer than ``SWAP_CHECK_MIN_MATCHED`` matched, or
+    too narrow)."""
+    shares = negative_disparity_share(left, right, max_disp)
+    if shares is None or shares[1] < SWAP_CHECK_MIN_MATCHED:
+        return None
+    return shares[0] >= SWAPPED_SHARE

@@ -1,0 +1,69 @@
+"""The checks of a pair before matching (icvp_infer.views): left and right given the wrong way
+round. The grey-beside-colour check is tested through the matcher in test_runtime."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from icvp_infer import StereoMatcher
+from icvp_infer.io import read_image
+from icvp_infer.views import SWAPPED_SHARE, negative_disparity_share, views_look_swapped
+
+from .conftest import LEFT, RIGHT
+from .conftest import invoke_infer as invoke
+
+SWAP_WARNING = "the views look swapped: most of the pair matches at negative disparities"
+
+
+@pytest.fixture(scope="module")
+def views():
+    return read_image(LEFT), read_image(RIGHT)
+
+
+def test_a_swapped_pair_matches_at_negative_disparities(views):
+    left, right = views
+    given, swapped = negative_disparity_share(left, right, 96), negative_disparity_share(right, left, 96)
+    assert given[0] < 0.05 and swapped[0] > 0.95 and min(given[1], swapped[1]) > 0.5
+    assert views_look_swapped(left, right, 96) is False and views_look_swapped(right, left, 96) is True
+    assert SWAPPED_SHARE > 0.5
+
+
+def test_pairs_without_texture_or_width_get_no_verdict(views):
+    blank, grey = np.zeros((96, 144, 3), np.float32), np.full((96, 144, 3), 128, np.float32)
+    assert negative_disparity_share(blank, blank, 96) == (0.0, 0.0)
+    assert views_look_swapped(blank, blank, 96) is None and views_look_swapped(grey, blank, 96) is None
+    left, right = views
+    assert negative_disparity_share(left[:, :60], right[:, :60], 96) is None  # under 16 px each way
+
+
+def test_the_matcher_warns_once_on_swapped_views_and_not_on_a_warm_up(reference_onnx, views):
+    left, right = views
+    matcher = StereoMatcher(reference_onnx["general"], providers=["cpu"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        matcher.warm_up(96, 144)  # a blank pair: no verdict, so the next pair is still checked
+        as_given = StereoMatcher(reference_onnx["general"], providers=["cpu"])
+        as_given.predict(left, right)
+        as_given.predict(right, left)  # checked once a pair gave a verdict: no warning now
+    with pytest.warns(RuntimeWarning, match=SWAP_WARNING):
+        matcher.predict(right, left)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        matcher.predict(right, left)
+
+
+def test_a_batch_of_swapped_folders_says_so_once(tmp_path, model):
+    import shutil
+
+    for side, image in (("L", RIGHT), ("R", LEFT)):  # the right camera's folder given as LEFT
+        (tmp_path / side).mkdir()
+        for name in ("a.png", "b.png"):
+            shutil.copy(image, tmp_path / side / name)
+    r = invoke(tmp_path / "L", tmp_path / "R", "-o", tmp_path / "out", "--model", model)
+    assert r.exit_code == 0 and "2 of 2 pairs" in r.output, r.output
+    assert r.output.count(f"warning: {SWAP_WARNING}") == 1
+    r = invoke(tmp_path / "R", tmp_path / "L", "-o", tmp_path / "out2", "--model", model)
+    assert r.exit_code == 0 and SWAP_WARNING not in r.output

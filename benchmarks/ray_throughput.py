@@ -25,17 +25,18 @@ import numpy as np
 
 from icvp_infer.batch import parse_size
 from icvp_infer.errors import UsageError
+from icvp_infer.synthetic import textured_pair
 
 
 def make_pairs(folder: Path, count: int, h: int, w: int, shift: int = 12) -> None:
+    """``count`` pairs of (H, W) ``synthetic.textured_pair`` textures, of disparity ``shift`` px,
+    as PNG files ``L/NNNN.png`` and ``R/NNNN.png`` under ``folder``."""
     rng = np.random.default_rng(0)
     for side in ("L", "R"):
         (folder / side).mkdir(parents=True)
     for i in range(count):
-        coarse = rng.random((h // 8 + 2, (w + shift) // 8 + 2, 3)).astype(np.float32)
-        tex = (cv2.resize(coarse, (w + shift, h), interpolation=cv2.INTER_CUBIC) * 255).clip(0, 255).astype(np.uint8)
-        cv2.imwrite(str(folder / "L" / f"{i:04d}.png"), tex[:, shift:])
-        cv2.imwrite(str(folder / "R" / f"{i:04d}.png"), tex[:, :w])
+        for side, view in zip(("L", "R"), textured_pair(rng, h, w, shift, cell=8, noise=0)):
+            cv2.imwrite(str(folder / side / f"{i:04d}.png"), view.astype(np.uint8)[:, :, ::-1])
 
 
 def run(folder: Path, out: str, extra: list[str], model: str | None) -> dict:

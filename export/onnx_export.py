@@ -28,6 +28,7 @@ from icvp_infer.config import MAX_DISP_MULTIPLE, GraphOptions
 from icvp_infer.errors import MemoryLimitError, one_line
 from icvp_infer.io import sha256_file  # noqa: F401  (re-exported by icvp_infer.export)
 from icvp_infer.limits import available_mb
+from icvp_infer.synthetic import textured_pair
 
 from .checkpoint import float16_state_dict
 from .model import ICVP
@@ -370,22 +371,15 @@ def validation_sizes(model: ICVP) -> list[tuple[int, int]]:
 
 
 def synthetic_pair(rng: np.random.Generator, h: int, w: int, shift: int = 6) -> tuple[np.ndarray, np.ndarray]:
-    """A smooth random texture and its copy shifted left by ``shift`` px: (1, 3, H, W)
-    float32 0..255 each. Image-like inputs keep the soft-argmax away from the near-ties
-    that pure noise produces, where float rounding alone moves the output."""
-    import cv2
-
-    coarse = rng.random((h // 6 + 2, (w + shift) // 6 + 2, 3)).astype(np.float32)
-    tex = cv2.resize(coarse, (w + shift, h), interpolation=cv2.INTER_CUBIC)
-    tex = np.clip(tex * 255 + rng.normal(0, 8, tex.shape), 0, 255).astype(np.float32)
-    left = tex[:, shift:].transpose(2, 0, 1)[None]
-    right = tex[:, :w].transpose(2, 0, 1)[None]
-    return np.ascontiguousarray(left), np.ascontiguousarray(right)
+    """``synthetic.textured_pair`` of disparity ``shift`` px as the network's inputs: (1, 3, H, W)
+    float32 RGB 0..255 each."""
+    return tuple(np.ascontiguousarray(view.transpose(2, 0, 1)[None]) for view in textured_pair(rng, h, w, shift))
 
 
-#: Mean |diff| bound of the bf16 OpenVINO check, as a fraction of the max disparity (1.92 px
-#: at 192). bf16 keeps 8 mantissa bits (fp16: 11): on image-like pairs the bundled model moves
-#: by 0.2 px mean, random weights with perturbed BatchNorm statistics by up to 0.9 px.
+#: Mean |diff| bound of the bf16 (and int8) OpenVINO checks, as a fraction of the max disparity
+#: (1.92 px at 192). bf16 keeps 8 mantissa bits (fp16: 11). On the check's pairs the bundled
+#: model moves by 0.012 px mean under bf16 and 0.008 under int8; random-weight presets by
+#: 0.09-0.22 px under bf16, with perturbed BatchNorm statistics too (AMD EPYC Zen 5, AVX512-BF16).
 BF16_MEAN_FRACTION = 0.01
 #: Bounds of the confidence output (a probability): max |diff| of fp32 engines (or twice the
 #: network's float32 noise floor), and mean |diff| of half-width runs. A ratio of sums of

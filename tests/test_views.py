@@ -67,3 +67,19 @@ def test_a_batch_of_swapped_folders_says_so_once(tmp_path, model):
     assert r.output.count(f"warning: {SWAP_WARNING}") == 1
     r = invoke(tmp_path / "R", tmp_path / "L", "-o", tmp_path / "out2", "--model", model)
     assert r.exit_code == 0 and SWAP_WARNING not in r.output
+
+
+@pytest.mark.parametrize("disparity", [6, 12])
+def test_the_synthetic_pairs_of_the_checks_and_benchmarks_are_given_left_view_first(tmp_path, disparity):
+    """``synthetic.textured_pair`` (the export's validation pairs) and the benchmarks' pair files
+    have left pixel x at right pixel x - disparity: they were once given right view first."""
+    from icvp_infer.benchmarks.ray_throughput import make_pairs
+    from icvp_infer.synthetic import textured_pair
+
+    left, right = textured_pair(np.random.default_rng(0), 96, 160, disparity)
+    assert left.shape == right.shape == (96, 160, 3) and left.dtype == np.float32
+    assert np.array_equal(left[:, disparity:], right[:, :-disparity])
+    assert views_look_swapped(left, right, 96) is False and views_look_swapped(right, left, 96) is True
+    make_pairs(tmp_path, 1, 96, 160, shift=disparity)
+    files = read_image(tmp_path / "L" / "0000.png"), read_image(tmp_path / "R" / "0000.png")
+    assert np.array_equal(files[0][:, disparity:], files[1][:, :-disparity])

@@ -37,8 +37,11 @@ def luma(img: np.ndarray) -> np.ndarray:
 
 def is_grey_rgb(img: np.ndarray) -> bool:
     """An (H, W, 3) image whose three channels are equal: a grey view, stored grey (``rgb_layout``
-    repeats it) or as RGB."""
-    return bool(np.array_equal(img[:, :, 0], img[:, :, 1]) and np.array_equal(img[:, :, 0], img[:, :, 2]))
+    repeats it) or as RGB. Every 8th row first, so a colour view is told in a fraction of a ms."""
+    def equal_channels(part: np.ndarray) -> bool:
+        return bool(np.array_equal(part[:, :, 0], part[:, :, 1]) and np.array_equal(part[:, :, 0], part[:, :, 2]))
+
+    return equal_channels(img[::8]) and equal_channels(img)
 
 
 def same_colour_kind(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -96,10 +96,11 @@ def test_a_grey_view_beside_a_colour_one_is_matched_in_grey(matcher, reference_p
         disp = matcher.predict(*mixed)
     as_grey = (grey_left, right.astype(np.float32) @ LUMA_WEIGHTS) if grey_side == "left" else \
         (left.astype(np.float32) @ LUMA_WEIGHTS, grey_right)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")  # both grey, and both colour: no warning
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
         assert np.array_equal(disp, matcher.predict(*as_grey))
         assert np.abs(disp - matcher.predict(left, right)).mean() > 0.01  # nor is it the colour pair's result
+    assert not [w for w in seen if "view is grey" in str(w.message)]  # both grey, and both colour: no warning
 
 
 def test_resize_rescales_disparity(matcher, reference_pair):

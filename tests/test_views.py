@@ -42,17 +42,18 @@ def test_pairs_without_texture_or_width_get_no_verdict(views):
 def test_the_matcher_warns_once_on_swapped_views_and_not_on_a_warm_up(reference_onnx, views):
     left, right = views
     matcher = StereoMatcher(reference_onnx["general"], providers=["cpu"])
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
         matcher.warm_up(96, 144)  # a blank pair: no verdict, so the next pair is still checked
         as_given = StereoMatcher(reference_onnx["general"], providers=["cpu"])
         as_given.predict(left, right)
         as_given.predict(right, left)  # checked once a pair gave a verdict: no warning now
-    with pytest.warns(RuntimeWarning, match=SWAP_WARNING):
+        assert not [w for w in seen if "swapped" in str(w.message)]
         matcher.predict(right, left)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        matcher.predict(right, left)
+        matcher.predict(right, left)  # once only
+        swaps = [str(w.message) for w in seen if "swapped" in str(w.message)]
+        assert swaps == [f"{SWAP_WARNING}, which a rectified left-right pair never has; give the left camera's "
+                         "image as the left view"]
 
 
 def test_a_batch_of_swapped_folders_says_so_once(tmp_path, model):

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import PAIR_ERRORS, ImageError, InputError, OutputStorageError, UsageError, one_line
+from .errors import ImageError, InputError, OutputStorageError, UsageError, one_line, pair_failure
 from .geometry import DEPTH_FORMATS, POINTS_FRAMES, Calibration, CalibrationError, write_depth, write_ply
 from .io import (
     CONFIDENCE_FORMATS,
@@ -630,8 +630,8 @@ def run_batch(matcher: StereoMatcher, jobs: list[Job], options: PairOptions, *, 
             if failure is None:
                 try:
                     pred, seconds = match_prepared(matcher, pair, options)  # meanwhile the helper writes and reads
-                except PAIR_ERRORS as exc:
-                    failure = one_line(exc)
+                except Exception as exc:  # the pair fails alone, a bug too (Ctrl-C and SIGTERM are not Exceptions)
+                    failure = pair_failure(exc)
             if alone:
                 pipeline.read_ahead(index + 1)
             pipeline.finish_writing()
@@ -699,8 +699,8 @@ class BatchPipeline:
         """Job ``index``'s read pair, or why it could not be read (one line)."""
         try:
             return self.reads.pop(index).result()  # read_ahead started it
-        except PAIR_ERRORS as exc:
-            return one_line(exc)
+        except Exception as exc:
+            return pair_failure(exc)
 
     def write(self, pair: PreparedPair, pred: Prediction, seconds: float) -> None:
         """Start writing ``pair``'s outputs (after ``finish_writing``)."""
@@ -715,9 +715,9 @@ class BatchPipeline:
         label, seconds, future = self.writing
         try:
             future.result()
-        except PAIR_ERRORS as exc:
+        except Exception as exc:
             self.writing = None
-            self.report.failures.append(f"{label}: {one_line(exc)}")
+            self.report.failures.append(f"{label}: {pair_failure(exc)}")
             if isinstance(exc, OutputStorageError):
                 self.report.stop(one_line(exc))
             return

@@ -28,7 +28,7 @@ from .batch import (
     process_pair,
     read_pair,
 )
-from .errors import PAIR_ERRORS, InputError, OutputStorageError, UsageError, one_line, unforeseen
+from .errors import PAIR_ERRORS, InputError, OutputStorageError, UsageError, one_line, pair_failure
 from .memory import CPU_ENGINE_KEYS, engine_key
 from .runtime import StereoMatcher
 from .video import NOT_SHARED_OUT
@@ -359,7 +359,7 @@ def _pairs_done(ray, pool: list, todo: list[Job]) -> Iterator[tuple[Job, str, fl
             try:
                 node, seconds, error, stop = ray.get(ref)
             except ray.exceptions.RayTaskError as exc:  # the pair raised what no pair should; the worker lives
-                yield job, "", None, f"internal error: {unforeseen(exc.cause)[:200]}", False
+                yield job, "", None, pair_failure(exc.cause)[:200], False
             except ray.exceptions.RayError as exc:  # the worker died (killed, out of memory)
                 last_error = f"worker failed: {one_line(exc)[:200]}"
                 yield job, "", None, last_error, False

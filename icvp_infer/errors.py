@@ -53,6 +53,13 @@ def one_line(exc: BaseException) -> str:
     return text[0]
 
 
+def pair_failure(exc: Exception) -> str:
+    """Why one pair of a batch or an evaluation failed, in one line: a foreseen error
+    (``PAIR_ERRORS``) as its message, any other (a bug) as ``internal error: TYPE: message``. Either
+    fails that pair alone: the local batch, the Ray batch and ``icvp-eval`` go on past it."""
+    return one_line(exc) if isinstance(exc, PAIR_ERRORS) else f"internal error: {unforeseen(exc)}"
+
+
 def unforeseen(exc: BaseException) -> str:
     """The one line of an exception no handler expected (a bug): its type, then its message,
     as ``KeyError: 'right'``."""

@@ -18,7 +18,7 @@ import numpy as np
 
 from . import metrics
 from .datasets import Sample, iter_dataset
-from .errors import PAIR_ERRORS, InputError, one_line
+from .errors import InputError, one_line, pair_failure
 from .io import atomic_write, read_image, write_disparity
 
 if TYPE_CHECKING:
@@ -177,8 +177,8 @@ def evaluate(matcher: Matcher, samples: Iterable[Sample], *, max_disp: float | N
                 start = time.perf_counter()
                 pred = matcher(left, right, largest_disparity(gt) if gt is not None else None)
                 seconds = time.perf_counter() - start
-            except PAIR_ERRORS as exc:
-                result.failed.append(Failure(sample.name, one_line(exc)))
+            except Exception as exc:  # the pair fails alone, a bug too
+                result.failed.append(Failure(sample.name, pair_failure(exc)))
                 continue
             scored = gt is not None
             if scored:

@@ -172,6 +172,37 @@ def test_failures_are_reported_in_the_jobs_order_and_the_batch_goes_on(tmp_path)
     assert not jobs[3].outputs.disparity.exists()
 
 
+def test_a_bug_fails_its_pair_alone_as_on_ray(tmp_path, monkeypatch):
+    """An exception no check foresaw (a bug: KeyError, TypeError) in a pair's read (1), match (2)
+    or write (4) fails that pair as ``internal error: TYPE: message``, the Ray batch's words, and
+    the batch goes on."""
+    jobs = folders(tmp_path, 6)
+    real_read, real_write = batch.prepare_pair, batch.write_outputs
+
+    def read(job, options):
+        if job is jobs[1]:
+            raise TypeError("unsupported operand")
+        return real_read(job, options)
+
+    def write(pair, *args):
+        if pair.job is jobs[4]:
+            raise AttributeError("'NoneType' object has no attribute 'shape'")
+        real_write(pair, *args)
+
+    def before_match(k):
+        if k == 2:
+            raise KeyError("right")
+
+    monkeypatch.setattr(batch, "prepare_pair", read)
+    monkeypatch.setattr(batch, "write_outputs", write)
+    report = run_batch(FakeMatcher(before_match), jobs, PairOptions())
+    assert report.written == labels(jobs, (0, 3, 5)) and not report.not_run and not report.stopped
+    assert report.failures == [f"{jobs[1].pair.label}: internal error: TypeError: unsupported operand",
+                               f"{jobs[2].pair.label}: internal error: KeyError: 'right'",
+                               f"{jobs[4].pair.label}: internal error: AttributeError: 'NoneType' object has no "
+                               "attribute 'shape'"]
+
+
 def test_skipped_pairs_are_not_read(tmp_path, monkeypatch):
     jobs = folders(tmp_path, 4)
     for k in (0, 2):

@@ -14,7 +14,7 @@ from icvp_infer import io as sio
 from icvp_infer import metrics
 from icvp_infer.cli.evaluate import app
 from icvp_infer.datasets import iter_dataset
-from icvp_infer.evaluation import fill_holes
+from icvp_infer.evaluation import evaluate, fill_holes
 
 from .conftest import FIXTURES, write_png_declaring
 
@@ -345,7 +345,7 @@ def test_eval_runs_the_network_as_icvp_infer_does(tmp_path, reference_onnx):
 def test_a_matcher_gets_the_pairs_largest_disparity_never_its_ground_truth(tmp_path):
     """SGBM's oracle range needs only the largest ground-truth disparity: that is all a matcher
     is given (None for a pair without ground truth), so no method can peek at the answer."""
-    from icvp_infer.evaluation import evaluate, largest_disparity, tightest_range
+    from icvp_infer.evaluation import largest_disparity, tightest_range
 
     _kitti_split(tmp_path, ("000000",), ("000001",))
     seen = []
@@ -390,3 +390,22 @@ def test_the_next_pair_is_read_while_one_is_matched_and_failures_keep_their_plac
     result = evaluation.evaluate(matcher, samples)
     assert [p.name for p in result.pairs] == ["a", "b", "d"] and matched == ["a", "b", "d"]
     assert [(f.name, f.error) for f in result.failed] == [("c", "ground truth is 30x10, the images 30x20")]
+
+
+def test_a_bug_in_one_pairs_match_fails_that_pair_alone(tmp_path):
+    """An exception no check foresaw fails its pair as ``internal error: TYPE: message`` (as the
+    batches report it) and the other pairs are scored."""
+    for scene in ("a", "b", "c"):
+        _pair(tmp_path / scene, ("left.png", "right.png"))
+        sio.write_pfm(tmp_path / scene / "disp.pfm", _gt())
+    samples = list(iter_dataset("folder", tmp_path))
+    calls = iter(range(3))
+
+    def matcher(left, right, top):
+        if next(calls) == 1:
+            raise KeyError("right")
+        return np.full(left.shape[:2], 12.5, np.float32)
+
+    result = evaluate(matcher, samples)
+    assert [p.name for p in result.pairs] == ["a", "c"]
+    assert [(f.name, f.error) for f in result.failed] == [("b", "internal error: KeyError: 'right'")]

@@ -76,6 +76,10 @@ def main(
         "--side-by-side", help="Each LEFT image holds both views side by side at full resolution (left view in "
                                "the left half), as stereo cameras such as ZED deliver them; no RIGHT.",
         rich_help_panel=INPUTS_PANEL)] = False,
+    right_half_first: Annotated[bool, typer.Option(
+        "--right-half-first", help="With --side-by-side: the left half holds the right view (a camera that puts the "
+                                   "right view first; icvp-infer warns when views look swapped).",
+        rich_help_panel=INPUTS_PANEL)] = False,
     model: Annotated[Path | None, typer.Option(
         help="ICVP .onnx graph. Default: $ICVP_MODEL, else the bundled default model (trained on synthetic "
              "scenes; demonstration grade).",
@@ -262,6 +266,8 @@ def main(
     try:  # every input and output is checked before the model is loaded
         if side_by_side and right is not None:
             raise UsageError(f"--side-by-side reads both views from {left}: give no RIGHT (got {right})")
+        if right_half_first and not side_by_side:
+            raise UsageError("--right-half-first is for --side-by-side images; for two inputs, swap LEFT and RIGHT")
         if not side_by_side and right is None:
             raise UsageError("RIGHT is missing: give the right image, folder or glob (or --side-by-side for images "
                              "that hold both views)")
@@ -300,7 +306,8 @@ def main(
                               min_confidence=min_confidence,
                               color_range=parse_range(color_range) if color_range else None,
                               calibration=calibration, max_depth=max_depth, rectification=rig,
-                              points_frame=ply_frame.value if ply_frame else PairOptions.points_frame)
+                              points_frame=ply_frame.value if ply_frame else PairOptions.points_frame,
+                              right_half_first=right_half_first)
         if engine != Engine.ray and (workers is not None or ray_address is not None):
             raise UsageError("--workers and --ray-address need --engine ray")
         if is_video(left) and (engine == Engine.ray or shard is not None):

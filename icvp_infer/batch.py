@@ -120,6 +120,7 @@ class PairOptions:
     rectification: StereoRig | None = None  # rectify each pair first; its calibration is then the rig's
     points_frame: str = "rectified"  # of the point cloud: "rectified" (the rectified left view's) or, with a rig,
     # "camera" (the first camera's own, ``points @ rig.rectified_rotation``, for extrinsics calibrated to it)
+    right_half_first: bool = False  # side-by-side images and frames hold the right view in their left half
 
     def __post_init__(self) -> None:
         """Options that would fail every pair fail here, before a batch starts."""
@@ -506,7 +507,7 @@ def prepare_pair(job: Job, options: PairOptions) -> PreparedPair:
     if rig is not None and job.calibration is not None:
         raise UsageError(f"{job.pair.label} has a calibration of its own, and the rig calibrates its rectified views: "
                          "give one of them")
-    left, right = read_pair(job.pair)
+    left, right = read_pair(job.pair, options.right_half_first)
     check_same_size(left, right)
     if rig is not None:
         left, right = rig.rectify(left, right)
@@ -566,14 +567,16 @@ def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions, pair: P
     return seconds
 
 
-def read_pair(pair: Pair) -> tuple[np.ndarray, np.ndarray]:
-    """The pair's two views as stored (``decode_image``; a video's frames as RGB uint8): two
-    files or frames, or the halves of one side-by-side image or frame (``Pair.right`` None)."""
+def read_pair(pair: Pair, right_half_first: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """The pair's (left, right) views as stored (``decode_image``; a video's frames as RGB
+    uint8): two files or frames, or the halves of one side-by-side image or frame (``Pair.right``
+    None), the left view in the left half unless ``right_half_first``."""
     def read(path: Path) -> np.ndarray:
         return decode_image(path) if pair.frame is None else read_frame(path, pair.frame)
 
     if pair.right is None:
-        return split_side_by_side(read(pair.left), pair.label)
+        first, second = split_side_by_side(read(pair.left), pair.label)
+        return (second, first) if right_half_first else (first, second)
     return read(pair.left), read(pair.right)
 
 

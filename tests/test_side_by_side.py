@@ -35,6 +35,20 @@ def test_a_side_by_side_image_gives_the_disparity_of_its_two_halves(tmp_path, mo
     assert r.exit_code == 0 and np.array_equal(sio.read_pfm(tmp_path / "frame.pfm"), fixture_disparity), r.output
 
 
+def test_a_camera_that_puts_the_right_view_first_is_warned_about_and_read_with_right_half_first(
+        tmp_path, model, fixture_disparity):
+    sbs = write_rgb(tmp_path / "frame.png", side_by_side(read_rgb(RIGHT), read_rgb(LEFT)))
+    r = invoke(sbs, "--side-by-side", "-o", tmp_path / "as_given.pfm", "--model", model)
+    assert r.exit_code == 0 and "warning: the views look swapped" in r.output, r.output
+    r = invoke(sbs, "--side-by-side", "--right-half-first", "-o", tmp_path / "d.pfm", "--model", model,
+               "--color", tmp_path / "c.png")
+    assert r.exit_code == 0 and "swapped" not in r.output.replace(str(tmp_path), ""), r.output
+    assert np.array_equal(sio.read_pfm(tmp_path / "d.pfm"), fixture_disparity)
+    r = invoke(LEFT, RIGHT, "--right-half-first", "-o", tmp_path / "x.pfm", "--model", model)
+    assert r.exit_code == 2 and "--right-half-first is for --side-by-side images; for two inputs, swap LEFT and RIGHT" \
+        in r.output and not (tmp_path / "x.pfm").exists()
+
+
 def test_a_side_by_side_rig_is_rectified_after_the_split(tmp_path, model):
     from .test_rectification import make_rig, write_rig
 

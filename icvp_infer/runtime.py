@@ -20,12 +20,12 @@ import numpy as np
 
 from .backends import open_engine, resolve_backend
 from .errors import InputError, MemoryLimitError, ModelError, ProviderUnavailableError, UsageError, one_line
-from .io import decode_image, rgb_layout, to_rgb_float
+from .io import decode_image, rgb_layout
 from .limits import available_mb, usable_cpus
 from .memory import MemoryRule, rule_for, with_confidence
 from .metadata import CONFIDENCE, DISPARITY, ModelInfo
 from .models import resolve_model
-from .views import same_colour_kind, views_look_swapped
+from .views import same_colour_kind, to_float_pair, views_look_swapped
 
 __all__ = ["SCALE_RANGE", "InputError", "ModelError", "Padding", "Prediction", "ProviderUnavailableError",
            "StereoMatcher", "check_match_options", "left_right_consistent"]
@@ -299,8 +299,9 @@ class StereoMatcher:
         ``min_confidence`` (0..1, a graph with the confidence output): pixels whose confidence
         is below it become invalid. A pair smaller than ``min_size`` on a side, as matched,
         raises InputError. These checks, and the memory check, come before the images are
-        converted to float32. A grey view beside a colour one is matched with both in grey
-        (``views.same_colour_kind``). Until a pair gives it a verdict, each pair is also checked
+        converted to float32. A 10-, 12- or 14-bit camera's 16-bit views are scaled by their bit
+        depth (``views.to_float_pair``); a grey view beside a colour one is matched with both in
+        grey (``views.same_colour_kind``). Until a pair gives it a verdict, each pair is also checked
         for views given the wrong way round (``views.views_look_swapped``, 11-24 ms), with a
         warning where they look so."""
         check_match_options(scale, size, lr_check, min_confidence)
@@ -313,7 +314,7 @@ class StereoMatcher:
         resized = f" resized to {target[1]}x{target[0]}" if target != (h, w) else ""
         self.check_size(*target, f"a {w}x{h} pair{resized}")
         target = self._fit_memory(h, w, target, 2 if lr_check is not None else 1)
-        left, right = same_colour_kind(to_rgb_float(left), to_rgb_float(right))
+        left, right = same_colour_kind(*to_float_pair(left, right))
         if target != (h, w):
             left, right = _resize(left, target), _resize(right, target)
         if not self._swap_checked:

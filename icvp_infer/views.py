@@ -1,7 +1,9 @@
-"""Checks of a pair of views before the network matches them: one grey view beside a colour one
-(both are then matched in grey), and left and right given the wrong way round (a warning).
+"""Checks of a pair of views before the network matches them: a 10-, 12- or 14-bit camera's views
+in 16-bit files (scaled by their bit depth), one grey view beside a colour one (both are then
+matched in grey), and left and right given the wrong way round (a warning).
 
-Both take the views as ``io.to_rgb_float`` gives them: (H, W, 3) float32 RGB in 0..255.
+Apart from ``to_float_pair``, they take the views as ``io.to_rgb_float`` gives them: (H, W, 3)
+float32 RGB in 0..255.
 """
 
 from __future__ import annotations
@@ -9,6 +11,12 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
+
+from .io import to_rgb_float
+
+#: Bit depths of cameras whose values 16-bit files hold as they are (Mono8 to Mono14, Bayer12 ...):
+#: a 16-bit pair whose values all fit the smallest of these is scaled by it, not by 16 bits.
+CAMERA_BITS = (8, 10, 12, 14)
 
 #: Weights of R, G, B in a grey view's value (BT.601 luma, as OpenCV's RGB2GRAY and most camera
 #: pipelines and image writers make grey from colour).
@@ -28,6 +36,36 @@ SWAP_CHECK_MIN_MATCHED = 0.1
 #: over a match's block below which the match is not counted: a block without texture costs the
 #: same at every disparity, and SGBM then takes the first one, the most negative.
 SWAP_CHECK_MIN_GRADIENT = 8.0
+
+
+def camera_bits(left: np.ndarray, right: np.ndarray) -> int | None:
+    """The bit depth (``CAMERA_BITS``) that a uint16 pair's values all fit, or None: another type,
+    values beyond 14 bits, or all zero."""
+    if left.dtype != np.uint16 or right.dtype != np.uint16:
+        return None
+    top = max(int(left.max()), int(right.max()))
+    return next((bits for bits in CAMERA_BITS if 0 < top < 2**bits), None)
+
+
+def to_float_pair(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Both stored views (a layout and type ``io.to_rgb_float`` takes) as (H, W, 3) float32 RGB
+    0..255. A uint16 pair whose values all fit 10, 12 or 14 bits (or 8) is a camera of that depth
+    stored in 16-bit files: it is scaled by 255 / (2^bits - 1), not by 255 / 65535, with a
+    warning. Taken as 16-bit it is dark, and matched far worse: on generated scenes EPE 18.8 px
+    for 12-bit values, 22.4 for 10-bit, against 11.2 at full range (benchmarks/README.md,
+    "A 12-bit camera's 16-bit files")."""
+    bits = camera_bits(left, right)
+    left, right = to_rgb_float(left), to_rgb_float(right)  # uint16: / 257, new arrays
+    if bits is not None:
+        article = "an" if bits == 8 else "a"
+        warnings.warn(f"16-bit views with values below 2^{bits}: taken as {article} {bits}-bit camera's, "
+                      f"0..{2**bits - 1} (a 16-bit pair is scaled by its bit depth when its values fit 8, 10, 12 or "
+                      "14 bits)",
+                      RuntimeWarning, stacklevel=3)
+        gain = np.float32(65535 / (2**bits - 1))
+        left *= gain
+        right *= gain
+    return left, right
 
 
 def luma(img: np.ndarray) -> np.ndarray:

@@ -103,6 +103,24 @@ def test_a_grey_view_beside_a_colour_one_is_matched_in_grey(matcher, reference_p
     assert not [w for w in seen if "view is grey" in str(w.message)]  # both grey, and both colour: no warning
 
 
+def test_a_12_bit_cameras_16_bit_views_are_scaled_by_their_bit_depth(matcher, reference_pair):
+    """A uint16 pair whose values all fit 12 bits is matched as 0..4095, with a warning; a pair
+    that uses the 16 bits, or whose views are not both uint16, as before."""
+    import warnings
+
+    twelve = [np.round(x / 255 * 4095).astype(np.uint16) for x in reference_pair]
+    with pytest.warns(RuntimeWarning, match="16-bit views with values below 2\\^12: taken as a 12-bit camera's"):
+        disp = matcher.predict(*twelve)
+    scaled = [(x.astype(np.float32) / 257.0) * np.float32(65535 / 4095) for x in twelve]  # as the runtime scales
+    full = [x.astype(np.uint16) * 257 for x in reference_pair]
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        assert np.array_equal(disp, matcher.predict(*scaled))
+        assert np.abs(disp - matcher.predict(*full)).mean() < 0.05  # the same scene at 8 against 12 bits
+        matcher.predict(twelve[0], full[1])  # the pair's values do not all fit 12 bits
+    assert not [w for w in seen if "16-bit views" in str(w.message)]
+
+
 def test_resize_rescales_disparity(matcher, reference_pair):
     import cv2
 

@@ -409,3 +409,18 @@ def test_a_bug_in_one_pairs_match_fails_that_pair_alone(tmp_path):
     result = evaluate(matcher, samples)
     assert [p.name for p in result.pairs] == ["a", "c"]
     assert [(f.name, f.error) for f in result.failed] == [("b", "internal error: KeyError: 'right'")]
+
+
+def test_a_12_bit_cameras_16_bit_files_are_read_at_their_bit_depth_for_both_matchers(tmp_path):
+    """``read_sample`` gives SGBM and the network the same views: a pair of 16-bit files with
+    12-bit values scaled by 255 / 4095, as ``StereoMatcher`` scales them."""
+    from icvp_infer.evaluation import read_sample
+
+    img = (np.random.default_rng(0).random((20, 30, 3)) * 4095).astype(np.uint16)
+    for name in ("left.png", "right.png"):
+        (tmp_path / "a").mkdir(exist_ok=True)
+        cv2.imwrite(str(tmp_path / "a" / name), img)
+    with pytest.warns(RuntimeWarning, match="taken as a 12-bit camera's"):
+        left, right, gt, _ = read_sample(next(iter_dataset("folder", tmp_path)))
+    assert gt is None and left.dtype == np.float32
+    np.testing.assert_allclose(left, img[:, :, ::-1] * (255 / 4095), rtol=1e-5, atol=1e-3)

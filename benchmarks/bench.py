@@ -26,6 +26,7 @@ from icvp_infer.config import PAD_MULTIPLE, PRESETS, get_preset
 from icvp_infer.errors import one_line
 from icvp_infer.io import sha256_file
 from icvp_infer.limits import cpu_family_model, cpu_model_and_flags
+from icvp_infer.synthetic import textured_pair
 
 from .worker import BACKENDS
 
@@ -170,7 +171,6 @@ def export_for_engine(model: Model, max_disp: int, fp16: bool, cache: Path, int8
     if model.onnx is not None:
         return model.onnx
     from icvp_infer.export import ICVP, ICVPConfig, export_onnx, load_checkpoint
-    from icvp_infer.export.onnx_export import synthetic_pair
 
     key = hashlib.sha1(f"{model.label}{model.config}{model.checkpoint}{max_disp}{fp16}{int8}".encode()).hexdigest()[:12]
     path = cache / f"{key}.onnx"
@@ -182,7 +182,7 @@ def export_for_engine(model: Model, max_disp: int, fp16: bool, cache: Path, int8
         calibration = None
         if int8:
             rng = np.random.default_rng(0)
-            calibration = [tuple(v[0].transpose(1, 2, 0) for v in synthetic_pair(rng, 192, 384)) for _ in range(2)]
+            calibration = [textured_pair(rng, 192, 384) for _ in range(2)]
         export_onnx(net, path, fp16=fp16, verify=False, trained=model.checkpoint is not None,
                     int8_calibration=calibration, int8_source="2 synthetic pairs (icvp-bench)")
     return path

@@ -25,9 +25,9 @@ import numpy as np
 
 from icvp_infer import StereoMatcher
 from icvp_infer.datasets import iter_dataset
-from icvp_infer.io import read_image
 from icvp_infer.metrics import bad_pixel_rate, epe, valid_gt
 from icvp_infer.rectification import StereoRig
+from icvp_infer.views import read_views
 
 REPO = Path(__file__).resolve().parents[1]
 ROOTS = (REPO.parent / "shared" / "data", REPO / "data")
@@ -68,7 +68,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|")
     rows = []
     for sample in sorted(samples, key=lambda s: s.name):
-        left, right, gt = read_image(sample.left), read_image(sample.right), sample.read_gt()
+        (left, right), gt = read_views(sample.left, sample.right), sample.read_gt()
         height, width = gt.shape
         row, milliseconds = [scores(matcher.predict(left, right), gt)], {}
         for fisheye in (False, True):

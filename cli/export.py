@@ -126,8 +126,8 @@ def calibration_pairs(left: str, right: str) -> list[tuple[np.ndarray, np.ndarra
     and ``right`` (folders or globs), spread over them; exits with a one-line error where there
     are none or one cannot be read."""
     from icvp_infer.errors import ImageError, InputError, UsageError
-    from icvp_infer.io import read_image
     from icvp_infer.pairing import find_pairs
+    from icvp_infer.views import read_views
 
     try:
         pairs, _ = find_pairs(left, right)
@@ -139,7 +139,7 @@ def calibration_pairs(left: str, right: str) -> list[tuple[np.ndarray, np.ndarra
     views = []
     for pair in chosen:
         try:
-            views.append((read_image(pair.left), read_image(pair.right)))
+            views.append(read_views(pair.left, pair.right))  # as the runtime will see them
         except (ImageError, OSError) as exc:
             fail(PROG, f"--int8-calibration: {one_line(exc)}")
     return views

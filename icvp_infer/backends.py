@@ -317,8 +317,6 @@ class OpenVinoEngine:
         self.precision = openvino_precision(precision, table is not None)
         if self.precision == "int8":
             quantize_top_level(self.model, table)
-        #: Whether the top level runs in int8; precision then stays int8 (the hint is f32).
-        self.int8_top = self.precision == "int8"
         self.config = {"INFERENCE_PRECISION_HINT": "f32" if self.int8_top else self.precision,
                        "PERFORMANCE_HINT": "LATENCY"}
         if self.precision == "bf16" and not cpu_has_native_bf16():
@@ -357,6 +355,11 @@ class OpenVinoEngine:
         facts = [self.graph_digest, sorted(self.outputs_kept or ()), list(shape), sorted(self.config.items()),
                  ov.get_version(), cpu_identity(), self.int8_top]
         return hashlib.sha256(json.dumps(facts, default=str).encode()).hexdigest()[:40]
+
+    @property
+    def int8_top(self) -> bool:
+        """Whether the top level runs in int8: compiled with the f32 hint, ``precision`` stays int8."""
+        return self.precision == "int8"
 
     def _compile(self, shape: tuple[int, ...]):
         """The model compiled for ``shape``: from the cache where it holds it (a file that does

@@ -19,8 +19,8 @@ import numpy as np
 from . import metrics
 from .datasets import Sample, iter_dataset
 from .errors import InputError, one_line, pair_failure
-from .io import atomic_write, decode_image, write_disparity
-from .views import to_float_pair
+from .io import atomic_write, write_disparity
+from .views import read_views
 
 if TYPE_CHECKING:
     from .runtime import StereoMatcher
@@ -197,10 +197,10 @@ def evaluate(matcher: Matcher, samples: Iterable[Sample], *, max_disp: float | N
 
 def read_sample(sample: Sample) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
     """A sample's views ((H, W, 3) RGB float32 0..255; a 10-14-bit camera's 16-bit files scaled by
-    their bit depth, ``views.to_float_pair``), its ground truth ((H, W) px, inf where unknown) and
+    their bit depth, ``views.read_views``), its ground truth ((H, W) px, inf where unknown) and
     non-occluded mask ((H, W) bool), both None without ground truth. InputError where the ground
     truth or the mask is of another size than the views."""
-    left, right = to_float_pair(decode_image(sample.left), decode_image(sample.right))
+    left, right = read_views(sample.left, sample.right)
     if sample.gt_path is None:
         return left, right, None, None
     gt, noc_mask = sample.read_gt(), sample.read_noc_mask()

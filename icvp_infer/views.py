@@ -8,11 +8,12 @@ float32 RGB in 0..255.
 
 from __future__ import annotations
 
+import os
 import warnings
 
 import numpy as np
 
-from .io import to_rgb_float
+from .io import decode_image, to_rgb_float
 
 #: Bit depths of cameras whose values 16-bit files hold as they are (Mono8 to Mono14, Bayer12 ...):
 #: a 16-bit pair whose values all fit the smallest of these is scaled by it, not by 16 bits.
@@ -66,6 +67,11 @@ def to_float_pair(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.n
         left *= gain
         right *= gain
     return left, right
+
+
+def read_views(left: str | os.PathLike[str], right: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Two image files as the network's views: ``io.decode_image``, then ``to_float_pair``."""
+    return to_float_pair(decode_image(left), decode_image(right))
 
 
 def luma(img: np.ndarray) -> np.ndarray:

@@ -32,8 +32,9 @@ from icvp_infer import metadata as meta
 from icvp_infer.backends import PRECISIONS
 from icvp_infer.datasets import Sample, iter_dataset
 from icvp_infer.evaluation import SGBMSettings, evaluate, fill_holes, sgbm_matcher
-from icvp_infer.io import colorize, read_image
+from icvp_infer.io import colorize
 from icvp_infer.models import bundled_model
+from icvp_infer.views import read_views
 
 REPO = Path(__file__).resolve().parents[1]
 PAIR_ROOTS = (REPO.parent / "shared" / "data", REPO / "data")
@@ -96,7 +97,7 @@ def pairs_picture(model: StereoMatcher, samples: list[Sample], path: Path, row_h
     """One row per pair: left image | model | ground truth, each ``row_height`` px high (PNG)."""
     rows = []
     for sample in samples:
-        left, right, gt = read_image(sample.left), read_image(sample.right), sample.read_gt()
+        (left, right), gt = read_views(sample.left, sample.right), sample.read_gt()
         vmax = float(np.max(gt[np.isfinite(gt)]))
         panels = [cv2.cvtColor(left.astype(np.uint8), cv2.COLOR_RGB2BGR), colorize(model.predict(left, right), 0, vmax),
                   colorize(gt, 0, vmax)]

@@ -53,6 +53,19 @@ def max_memory_option(text: str | None) -> float | str | None:
         raise UsageError(f"--{exc}") from None
 
 
+def scale_value(text: str) -> float | str:
+    """--scale's value: ``auto`` (``runtime.AUTO``) or a factor within ``SCALE_RANGE``."""
+    from icvp_infer.runtime import AUTO, SCALE_RANGE
+
+    if text.strip().lower() == AUTO:
+        return AUTO
+    try:
+        return number(*SCALE_RANGE)(text)
+    except typer.BadParameter:
+        raise typer.BadParameter(f"expected auto or a number from {SCALE_RANGE[0]:g} to {SCALE_RANGE[1]:g}, "
+                                 f"got {text!r}") from None
+
+
 def warnings_as_lines(program: str) -> None:
     """Show Python warnings as ``PROGRAM: warning: MESSAGE`` on stderr, without the source line."""
     warnings.showwarning = lambda message, *_, **__: typer.echo(f"{program}: warning: {message}", err=True)

@@ -29,6 +29,7 @@ from .common import (
     number,
     progress,
     run_app,
+    scale_value,
     version_option,
     warnings_as_lines,
 )
@@ -71,9 +72,10 @@ def main(
         parser=number(0.0, 1.0), metavar="C",
         help="Pixels whose confidence is below C are holes, as with --lr-check (a model with the confidence "
              "output).")] = None,
-    scale: Annotated[float | None, typer.Option(
-        parser=number(*SCALE_RANGE), metavar="FLOAT",
-        help=f"Resize pairs by this factor ({SCALE_RANGE[0]:g} to {SCALE_RANGE[1]:g}) before matching.")] = None,
+    scale: Annotated[str | None, typer.Option(
+        parser=scale_value, metavar="auto|FLOAT",
+        help=f"Resize pairs by this factor ({SCALE_RANGE[0]:g} to {SCALE_RANGE[1]:g}) before matching; auto: the "
+             "largest of 1, 0.75, 0.5, 0.375, 0.25 each pair's disparities fit (as icvp-infer's).")] = None,
     max_memory: MaxMemoryOption = None,
     json_path: Annotated[Path | None, typer.Option("--json", help="Write per-pair and mean metrics.")] = None,
     submission: Annotated[Submission | None, typer.Option(help="Also write predictions in this layout.")] = None,

@@ -36,6 +36,7 @@ from .common import (
     number,
     progress,
     run_app,
+    scale_value,
     version_option,
     warnings_as_lines,
 )
@@ -91,10 +92,12 @@ def main(
         rich_help_panel=ENGINE_PANEL)]
     = False,
     threads: ThreadsOption = None,
-    scale: Annotated[float | None, typer.Option(
-        parser=number(*SCALE_RANGE), metavar="FLOAT",
+    scale: Annotated[str | None, typer.Option(
+        parser=scale_value, metavar="auto|FLOAT",
         help=f"Resize the pair by this factor ({SCALE_RANGE[0]:g} to {SCALE_RANGE[1]:g}) before matching (for "
-             "disparities beyond the model's max); output comes back at input size, values rescaled.",
+             "disparities beyond the model's max); output comes back at input size, values rescaled. auto: each "
+             "pair at the largest of 1, 0.75, 0.5, 0.375, 0.25 its disparities fit, from a quarter-size match "
+             "first (about 1/16 more time).",
         rich_help_panel=MATCHING_PANEL)] = None,
     size: Annotated[str | None, typer.Option(metavar="HxW", help="Resize the pair to HxW before matching.",
         rich_help_panel=MATCHING_PANEL)] = None,

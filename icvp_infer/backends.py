@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import importlib.util
 import json
+import math
 import os
 import threading
 import warnings
@@ -46,11 +47,14 @@ OPENVINO = "openvino"
 #: (AVX512-BF16 or AMX), else int8 where the graph is calibrated for it, else f32. ``int8``: f32
 #: with the 3D network's top level in int8 (``icvp_infer.int8``).
 PRECISIONS = ("auto", "f32", "bf16", "int8")
-#: Compiled OpenVINO models kept per input shape (B, 3, H, W): a new shape compiles once (1-3 s
+#: Compiled OpenVINO models are kept per input shape (B, 3, H, W): a new shape compiles once (1-3 s
 #: for the presets at 576x960), a batch or video of same-size pairs never recompiles. Each
-#: compiled model holds its own activation memory, so only the latest is kept: the memory rule
-#: (``icvp_infer.memory``) then holds, and going back to an earlier size compiles again.
-OPENVINO_CACHED_SHAPES = 1
+#: compiled model holds its own activation memory, so besides the latest one the engine keeps
+#: only one whose shape has at most 1/``OPENVINO_SMALL_SHAPE_RATIO`` of its pixels, or one with
+#: at least that many times its pixels that it is that small beside (``scale="auto"``'s probe at a
+#: quarter size, 1/16, beside its match): the memory rule (``icvp_infer.memory``) then holds within
+#: that share, and going back to any other earlier size compiles again.
+OPENVINO_SMALL_SHAPE_RATIO = 8
 #: Where TensorRT keeps the engines it builds for a graph and input shape, and its timing cache,
 #: so that a process after the first starts in seconds instead of rebuilding for minutes: this
 #: variable's folder, else ~/.cache/icvp-infer/tensorrt ($XDG_CACHE_HOME where set).
@@ -338,8 +342,9 @@ class OpenVinoEngine:
         if shape in self._compiled:
             self._compiled[shape] = self._compiled.pop(shape)  # most recently used last
             return self._compiled[shape]
-        while len(self._compiled) >= OPENVINO_CACHED_SHAPES:
-            self._compiled.pop(next(iter(self._compiled)))
+        self._compiled = {kept: request for kept, request in list(self._compiled.items())[-1:]
+                          if max(pixels(kept), pixels(shape)) >= OPENVINO_SMALL_SHAPE_RATIO
+                          * min(pixels(kept), pixels(shape))}
         with _openvino_errors():
             compiled = self._compile(shape)
         if not self.int8_top:
@@ -398,6 +403,11 @@ class OpenVinoEngine:
             with _openvino_errors():
                 request.infer({"left": left, "right": right})
             return {name: np.array(request.get_tensor(name).data, copy=True) for name in self.fetched}
+
+
+def pixels(shape: Sequence[int]) -> int:
+    """Input pixels of an (N, C, H, W) shape, the batch included."""
+    return shape[0] * math.prod(shape[2:])
 
 
 def openvino_message(exc: BaseException) -> str:

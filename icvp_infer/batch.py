@@ -110,7 +110,7 @@ class PairOptions:
     their pixels whatever ``scale`` or ``size`` the network ran at). With ``rectification``
     each pair is rectified first, and every output is of the rectified left view."""
 
-    scale: float | None = None
+    scale: float | str | None = None  # a factor, or "auto" (``StereoMatcher.match``)
     size: tuple[int, int] | None = None
     lr_check: float | None = None
     min_confidence: float | None = None  # 0..1; needs a graph with the confidence output

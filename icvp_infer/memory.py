@@ -78,6 +78,14 @@ def with_confidence(rule: MemoryRule, engine: str) -> MemoryRule:
     return MemoryRule(rule.base_mb + fixed, rule.mb_per_mpx + per_mpx, rule.mb_per_mpx_disp)
 
 
+#: ``scale="auto"`` on OpenVINO keeps the compiled model of its probe (the pair at a quarter of
+#: its size) beside the match's (``backends.OPENVINO_SMALL_SHAPE_RATIO``): it holds the rule's
+#: variable part at the probe's size and this many MB more of its own. The bundled ``small``
+#: model, bf16, 2-core AMD EPYC Zen 5: peak 109 / 158 MB above scale 1's at 540x960 / 1080x1920,
+#: 87 / 83 MB beyond the probe's term. ONNX Runtime keeps no model per shape: nothing is held.
+AUTO_PROBE_MB = {"openvino": 90.0}
+
+
 #: An fp16 graph on ONNX Runtime CPU holds both widths around the casts to its float32 layers:
 #: the bundled ``small`` model's peak above the loaded model was 1.41x its float32 graph's at
 #: 288x576 and 540x960 (406 / 1266 against 288 / 899 MB; 2-core AMD EPYC, one run each), so the

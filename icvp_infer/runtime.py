@@ -18,20 +18,29 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .backends import open_engine, resolve_backend
+from .backends import OPENVINO, open_engine, resolve_backend
 from .errors import InputError, MemoryLimitError, ModelError, ProviderUnavailableError, UsageError, one_line
 from .io import decode_image, rgb_layout
 from .limits import available_mb, usable_cpus
-from .memory import MemoryRule, rule_for, with_confidence
+from .memory import AUTO_PROBE_MB, MemoryRule, rule_for, with_confidence
 from .metadata import CONFIDENCE, DISPARITY, ModelInfo
 from .models import resolve_model
 from .views import same_colour_kind, to_float_pair, views_look_swapped
 
-__all__ = ["SCALE_RANGE", "InputError", "ModelError", "Padding", "Prediction", "ProviderUnavailableError",
+__all__ = ["AUTO", "SCALE_RANGE", "InputError", "ModelError", "Padding", "Prediction", "ProviderUnavailableError",
            "StereoMatcher", "check_match_options", "left_right_consistent"]
 
 #: Resize factors ``match`` accepts (and so the CLIs' ``--scale``).
 SCALE_RANGE = (0.05, 8.0)
+#: ``match(scale=AUTO)``: the pair is first matched at the smallest of ``AUTO_SCALES`` (a
+#: quarter of its size, where the model reaches 4x its max disparity, for 1/16 of the pixels),
+#: and then at the largest of them where the ``AUTO_PERCENTILE`` th percentile of that probe's
+#: disparities is within ``AUTO_FIT`` of the max disparity. Chosen on generated scenes, before any
+#: real pair (benchmarks/README.md, "Disparities beyond the model's reach").
+AUTO = "auto"
+AUTO_SCALES = (1.0, 0.75, 0.5, 0.375, 0.25)
+AUTO_PERCENTILE = 99.0
+AUTO_FIT = 0.8
 
 
 @dataclass(frozen=True)
@@ -68,6 +77,8 @@ class Prediction:
     disparity: np.ndarray
     valid: np.ndarray
     confidence: np.ndarray | None = None
+    #: Width the network matched at over the input's (1: as given; what ``scale="auto"`` chose).
+    scale: float = 1.0
 
 
 class StereoMatcher:
@@ -218,29 +229,48 @@ class StereoMatcher:
         downscaling by ``max_memory``), here or with ``key`` on another machine's CPU engine
         (``memory_rule_on``); None without a rule (GPU providers)."""
         target = self._target_size(height, width, scale, size)
-        return self.estimate_memory_mb(*target, 2 if lr_check is not None else 1, key=key)
+        need = self.estimate_memory_mb(*target, 2 if lr_check is not None else 1, key=key)
+        return need + self._probe_held_mb(height, width, key) if need is not None and scale == AUTO else need
+
+    def _probe_held_mb(self, height: int, width: int, key: str | None = None) -> float:
+        """MB that ``scale="auto"``'s probe of an (H, W) pair holds while the pair is matched
+        (``memory.AUTO_PROBE_MB``), here or with ``key`` on another machine's CPU engine."""
+        engine = self.engine if key is None else ("onnxruntime" if key == "onnxruntime" else OPENVINO)
+        probe_scale = self._auto_probe_scale(height, width)
+        if engine not in AUTO_PROBE_MB or probe_scale == 1.0:
+            return 0.0
+        probe = self.estimate_memory_mb(*self._target_size(height, width, probe_scale, None), key=key)
+        if probe is None:
+            return 0.0
+        return probe - (self.memory_rule if key is None else self.memory_rule_on(key)).base_mb + AUTO_PROBE_MB[engine]
 
     def memory_budget_mb(self) -> float | None:
         """MB a match may take: ``max_memory`` where it is a number, else what is available now
         (``limits.available_mb``; None where that cannot be read)."""
         return self.max_memory if isinstance(self.max_memory, (int, float)) else available_mb()
 
-    def _fit_memory(self, h: int, w: int, target: tuple[int, int], batch: int) -> tuple[int, int]:
+    def _fit_memory(self, h: int, w: int, target: tuple[int, int], batch: int,
+                    held_mb: float = 0.0) -> tuple[int, int]:
         """``target`` if its estimated peak fits the budget, else a smaller size that does
-        (``max_memory`` given) or ``MemoryLimitError`` with the scale to use."""
-        need = self.estimate_memory_mb(*target, batch)
+        (``max_memory`` given) or ``MemoryLimitError`` with the scale to use. ``held_mb``: held
+        beside the match (``scale="auto"``'s probe), counted in its need."""
+        def estimate(size: tuple[int, int]) -> float | None:
+            need = self.estimate_memory_mb(*size, batch)
+            return need + held_mb if need is not None else None
+
+        need = estimate(target)
         auto = self.max_memory is not None
         budget = self.memory_budget_mb()
         if need is None or budget is None or need <= budget:
             return target
-        fixed = self.memory_rule.base_mb
+        fixed = self.memory_rule.base_mb + held_mb
         ratio = math.sqrt(max(budget - fixed, 0.0) / max(need - fixed, 1e-9))
         fitted = None
         while fitted is None:
             candidate = int(target[0] * ratio), int(target[1] * ratio)
             if min(candidate) < self.min_size:
                 break
-            if self.estimate_memory_mb(*candidate, batch) <= budget:
+            if estimate(candidate) <= budget:
                 fitted = candidate
             ratio *= 0.95
         where = f"{budget:.0f} MB " + ("allowed" if isinstance(self.max_memory, (int, float)) else "available")
@@ -261,7 +291,7 @@ class StereoMatcher:
                       stacklevel=3)
         return fitted
 
-    def warm_up(self, height: int, width: int, *, scale: float | None = None, size: tuple[int, int] | None = None,
+    def warm_up(self, height: int, width: int, *, scale: float | str | None = None, size: tuple[int, int] | None = None,
                 lr_check: float | None = None) -> float:
         """Match one blank (H, W) pair with these ``match`` options, so that the first real pair
         of that size runs at full speed (a camera's first frame): OpenVINO compiles the graph
@@ -289,13 +319,15 @@ class StereoMatcher:
         return self.match(decode_image(left), decode_image(right), scale=scale, size=size, lr_check=lr_check,
                           min_confidence=min_confidence)
 
-    def match(self, left: np.ndarray, right: np.ndarray, *, scale: float | None = None,
+    def match(self, left: np.ndarray, right: np.ndarray, *, scale: float | str | None = None,
               size: tuple[int, int] | None = None, lr_check: float | None = None,
               min_confidence: float | None = None) -> Prediction:
         """Full pipeline. ``scale`` or ``size=(H, W)`` resize the pair before matching (for
         disparities beyond ``max_disp``); the result comes back at the input resolution with
-        values multiplied by the width ratio. ``lr_check``: max left-right disagreement in
-        px; pixels beyond it (or matched outside the right image) become invalid.
+        values multiplied by the width ratio. ``scale="auto"`` picks the scale from the pair matched
+        at a quarter of its size first (``AUTO``; about 5 % more time where the pair fits, which is
+        then matched as given; ``Prediction.scale`` says which). ``lr_check``: max left-right
+        disagreement in px; pixels beyond it (or matched outside the right image) become invalid.
         ``min_confidence`` (0..1, a graph with the confidence output): pixels whose confidence
         is below it become invalid. A pair smaller than ``min_size`` on a side, as matched,
         raises InputError. These checks, and the memory check, come before the images are
@@ -310,11 +342,46 @@ class StereoMatcher:
         left, right = rgb_layout(left), rgb_layout(right)  # their own type until the size checks pass
         check_same_size(left, right)
         h, w = left.shape[:2]
-        target = self._target_size(h, w, scale, size)
+        batch = 2 if lr_check is not None else 1
+        probe_scale = self._auto_probe_scale(h, w) if scale == AUTO else None
+        target = self._target_size(h, w, probe_scale if scale == AUTO else scale, size)
         resized = f" resized to {target[1]}x{target[0]}" if target != (h, w) else ""
         self.check_size(*target, f"a {w}x{h} pair{resized}")
-        target = self._fit_memory(h, w, target, 2 if lr_check is not None else 1)
+        target = self._fit_memory(h, w, target, 1 if scale == AUTO else batch)
         left, right = same_colour_kind(*to_float_pair(left, right))
+        probe = None  # scale="auto": the pair matched at probe_scale, kept where that is the scale chosen
+        if scale == AUTO:
+            if probe_scale < 1:
+                probe = self._matched(left, right, target, None)
+            chosen = 1.0 if probe is None else self.fitting_scale(probe[0])
+            if chosen != probe_scale or lr_check is not None:
+                held = self._probe_held_mb(h, w) if probe is not None else 0.0
+                target = self._fit_memory(h, w, self._target_size(h, w, chosen, None), batch, held)
+                probe = None
+        disp, valid, confidence = probe or self._matched(left, right, target, lr_check)
+        if min_confidence is not None:
+            valid &= confidence >= min_confidence
+        disp[~valid] = np.inf
+        return Prediction(disp, valid, confidence, target[1] / w)
+
+    def fitting_scale(self, probe: np.ndarray) -> float:
+        """The largest of ``AUTO_SCALES`` at which a pair whose disparity at a smaller size,
+        ``probe`` ((H, W) px of the input), has its ``AUTO_PERCENTILE`` th percentile within
+        ``AUTO_FIT`` x ``max_disp``; the smallest where none does."""
+        reach = float(np.percentile(probe[np.isfinite(probe)], AUTO_PERCENTILE)) if np.isfinite(probe).any() else 0.0
+        return next((s for s in AUTO_SCALES if s * reach <= AUTO_FIT * self.max_disp), AUTO_SCALES[-1])
+
+    def _auto_probe_scale(self, h: int, w: int) -> float:
+        """The smallest of ``AUTO_SCALES`` at which an (H, W) pair is still ``min_size`` (1: none)."""
+        return next((s for s in reversed(AUTO_SCALES) if min(self._target_size(h, w, s, None)) >= self.min_size),
+                    1.0)
+
+    def _matched(self, left: np.ndarray, right: np.ndarray, target: tuple[int, int],
+                 lr_check: float | None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """(H, W, 3) float32 views matched at ``target`` (H', W') -> disparity (H, W) float32 px
+        of the input, valid (H, W) bool (the left-right check's), confidence (H, W) float32 or
+        None, all at the input's size."""
+        h, w = left.shape[:2]
         if target != (h, w):
             left, right = _resize(left, target), _resize(right, target)
         if not self._swap_checked:
@@ -339,11 +406,7 @@ class StereoMatcher:
             confidence = _resize(confidence, (h, w)) if confidence is not None else None
         if confidence is not None:
             confidence = np.clip(confidence, 0.0, 1.0).astype(np.float32)  # resizing and float rounding stay inside
-        if min_confidence is not None:
-            valid &= confidence >= min_confidence
-        disp = disp.astype(np.float32)
-        disp[~valid] = np.inf
-        return Prediction(disp, valid, confidence)
+        return disp.astype(np.float32), valid, confidence
 
     def _check_not_swapped(self, left: np.ndarray, right: np.ndarray) -> None:
         """Warn once where the views, as matched, look given right view first."""
@@ -354,10 +417,13 @@ class StereoMatcher:
         if swapped:
             warnings.warn("the views look swapped: most of the pair matches at negative disparities, which a "
                           "rectified left-right pair never has; give the left camera's image as the left view",
-                          RuntimeWarning, stacklevel=3)
+                          RuntimeWarning, stacklevel=4)
 
     @staticmethod
-    def _target_size(h: int, w: int, scale: float | None, size: tuple[int, int] | None) -> tuple[int, int]:
+    def _target_size(h: int, w: int, scale: float | str | None, size: tuple[int, int] | None) -> tuple[int, int]:
+        """The (H, W) an (H, W) pair is matched at; ``scale="auto"``: the largest it may be."""
+        if scale == AUTO:
+            return h, w
         if size is not None:
             return int(size[0]), int(size[1])
         if scale is not None:
@@ -372,10 +438,10 @@ def check_same_size(left: np.ndarray, right: np.ndarray) -> None:
                          f"vs {right.shape[1]}x{right.shape[0]}")
 
 
-def check_match_options(scale: float | None = None, size: tuple[int, int] | None = None,
+def check_match_options(scale: float | str | None = None, size: tuple[int, int] | None = None,
                         lr_check: float | None = None, min_confidence: float | None = None) -> None:
     """TypeError or InputError for ``match`` options that fail whatever the pair: a scale
-    outside ``SCALE_RANGE``, a size that is not two positive whole numbers, both, a negative
+    outside ``SCALE_RANGE`` (or ``AUTO``), a size that is not two positive whole numbers, both, a negative
     or non-finite ``lr_check``, a ``min_confidence`` outside 0..1. ``batch.PairOptions``
     checks with it before a batch starts."""
     if lr_check is not None and not isinstance(lr_check, numbers.Real):
@@ -394,9 +460,9 @@ def check_match_options(scale: float | None = None, size: tuple[int, int] | None
             raise TypeError(f"size must be (height, width) in whole px, got {size!r}")
         if size[0] <= 0 or size[1] <= 0:
             raise InputError(f"size must be positive, got {size}")
-    if scale is not None:
+    if scale is not None and scale != AUTO:
         if not isinstance(scale, numbers.Real):
-            raise TypeError(f"scale must be a number, got {scale!r}")
+            raise TypeError(f"scale must be a number or 'auto', got {scale!r}")
         if not SCALE_RANGE[0] <= scale <= SCALE_RANGE[1]:
             raise InputError(f"scale must be from {SCALE_RANGE[0]:g} to {SCALE_RANGE[1]:g}, got {scale}")
 

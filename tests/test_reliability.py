@@ -537,8 +537,9 @@ def test_bad_options_fail_before_anything_is_written(tmp_path, model, args, mess
 
 
 @pytest.mark.parametrize("args,message", [
-    (["--scale", "nan"], "Invalid value for '--scale': expected a number from 0.05 to 8, got 'nan'"),
-    (["--scale", "0.01"], "Invalid value for '--scale': expected a number from 0.05 to 8, got '0.01'"),
+    (["--scale", "nan"], "Invalid value for '--scale': expected auto or a number from 0.05 to 8, got 'nan'"),
+    (["--scale", "0.01"], "Invalid value for '--scale': expected auto or a number from 0.05 to 8, got '0.01'"),
+    (["--scale", "half"], "Invalid value for '--scale': expected auto or a number from 0.05 to 8, got 'half'"),
     (["--lr-check", "inf"], "Invalid value for '--lr-check': expected a number of at least 0, got 'inf'"),
     (["--max-depth", "0"], "Invalid value for '--max-depth': expected a number above 0, got '0'"),
 ])
@@ -713,7 +714,7 @@ def test_available_memory_on_windows(monkeypatch):
     ({"size": "96x144"}, "size must be (height, width) in whole px, got '96x144'"),
     ({"size": 96}, "size must be (height, width) in whole px, got 96"),
     ({"size": (96.0, 144)}, "size must be (height, width) in whole px"),
-    ({"scale": "0.5"}, "scale must be a number, got '0.5'"),
+    ({"scale": "0.5"}, "scale must be a number or 'auto', got '0.5'"),
     ({"lr_check": "1"}, "lr_check must be a number of px, got '1'"),
 ])
 def test_match_options_of_the_wrong_type_are_named(reference_onnx, kwargs, message):
@@ -725,7 +726,7 @@ def test_match_options_of_the_wrong_type_are_named(reference_onnx, kwargs, messa
 
 
 @pytest.mark.parametrize("kwargs,error,message", [
-    ({"scale": "0.5"}, TypeError, "scale must be a number, got '0.5'"),
+    ({"scale": "0.5"}, TypeError, "scale must be a number or 'auto', got '0.5'"),
     ({"scale": 0.01}, InputError, "scale must be from 0.05 to 8, got 0.01"),
     ({"scale": 0.5, "size": (96, 96)}, InputError, "give either scale or size, not both"),
     ({"lr_check": float("nan")}, InputError, "lr_check must be a threshold of at least 0 px, got nan"),

@@ -1,0 +1,124 @@
+"""``scale="auto"`` (``--scale auto``): a pair whose disparities go beyond the model's max is
+matched smaller, found from a quarter-size match first; a pair that fits is matched as given."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from icvp_infer import StereoMatcher
+from icvp_infer.batch import PairOptions
+from icvp_infer.errors import InputError
+from icvp_infer.io import read_disparity
+from icvp_infer.models import bundled_model
+from icvp_infer.runtime import AUTO_SCALES, check_match_options
+from icvp_infer.synthetic import textured_pair
+
+from .conftest import invoke_infer, write_rgb
+
+
+@pytest.fixture(scope="module")
+def bundled() -> StereoMatcher:
+    return StereoMatcher(bundled_model(), providers=["openvino"], precision="f32")
+
+
+def shifted_pair(disparity: int, height: int = 192, width: int = 768) -> tuple[np.ndarray, np.ndarray]:
+    """A textured pair at one disparity (px), cells large enough to match at a quarter size."""
+    return textured_pair(np.random.default_rng(5), height, width, disparity, cell=12)
+
+
+def seen_part(disp: np.ndarray, disparity: int) -> np.ndarray:
+    """The columns whose match is inside the right view, and off the right border's padding."""
+    return disp[:, disparity + 8:-8]
+
+
+def test_a_pair_that_fits_is_matched_as_given(bundled):
+    left, right = shifted_pair(40)
+    auto = bundled.match(left, right, scale="auto")
+    assert auto.scale == 1.0
+    assert np.array_equal(auto.disparity, bundled.match(left, right).disparity)
+    assert abs(np.median(seen_part(auto.disparity, 40)) - 40) < 1
+
+
+def test_a_pair_beyond_the_reach_is_matched_smaller(bundled):
+    """300 px is beyond the model's 192: as given, the model answers far less; auto matches at
+    0.5 (150 px there) and recovers it."""
+    assert bundled.max_disp == 192
+    left, right = shifted_pair(300)
+    as_given = bundled.match(left, right)
+    assert as_given.scale == 1.0
+    assert abs(np.median(seen_part(as_given.disparity, 300)) - 300) > 50
+    auto = bundled.match(left, right, scale="auto")
+    assert auto.scale == 0.5
+    assert auto.disparity.shape == left.shape[:2]
+    assert abs(np.median(seen_part(auto.disparity, 300)) - 300) < 3
+    halved = bundled.match(left, right, scale=0.5)
+    assert np.array_equal(auto.disparity, halved.disparity)
+
+
+def test_the_probe_and_the_match_stay_compiled(bundled):
+    """OpenVINO keeps the quarter-size probe's compiled model beside the match's, so a stream of
+    ``auto`` pairs compiles each once; a third size drops both but the latest."""
+    left, right = shifted_pair(40)
+    bundled.match(left, right, scale="auto")
+    shapes = list(bundled._engine._compiled)
+    assert [s[2:] for s in shapes] == [(48, 192), (192, 768)]
+    bundled.match(left, right, scale="auto")
+    assert list(bundled._engine._compiled) == shapes
+    bundled.match(left[:, :384], right[:, :384])
+    assert [s[2:] for s in bundled._engine._compiled] == [(192, 384)]
+
+
+def test_scale_choice_and_a_small_pair(bundled):
+    """The scale is the largest of ``AUTO_SCALES`` the probe's disparities fit; a pair too
+    small to probe at a quarter of its size is probed at the smallest scale that keeps it
+    ``min_size``, and one too small for any is matched as given."""
+    probe = np.full((8, 8), 100.0, np.float32)
+    assert bundled.fitting_scale(probe) == 1.0
+    assert bundled.fitting_scale(probe * 2) == 0.75
+    assert bundled.fitting_scale(probe * 3) == 0.5
+    assert bundled.fitting_scale(probe * 100) == AUTO_SCALES[-1]
+    assert bundled._auto_probe_scale(96, 400) == 0.5
+    assert bundled._auto_probe_scale(60, 400) == 1.0
+    left, right = shifted_pair(20, 60, 400)
+    assert bundled.match(left, right, scale="auto").scale == 1.0
+
+
+def test_auto_with_the_left_right_check(bundled):
+    left, right = shifted_pair(300)
+    checked = bundled.match(left, right, scale="auto", lr_check=1.0)
+    assert checked.scale == 0.5
+    assert np.array_equal(checked.valid, bundled.match(left, right, scale=0.5, lr_check=1.0).valid)
+
+
+def test_auto_is_the_only_word_scale_takes():
+    check_match_options(scale="auto")
+    assert PairOptions(scale="auto").scale == "auto"
+    with pytest.raises(TypeError, match="a number or 'auto'"):
+        check_match_options(scale="half")
+    with pytest.raises(InputError, match="either scale or size"):
+        check_match_options(scale="auto", size=(96, 96))
+
+
+def test_cli_scale_auto(tmp_path):
+    left, right = shifted_pair(300)
+    write_rgb(tmp_path / "l.png", left.round().astype(np.uint8))
+    write_rgb(tmp_path / "r.png", right.round().astype(np.uint8))
+    result = invoke_infer(tmp_path / "l.png", tmp_path / "r.png", "-o", tmp_path / "d.pfm", "--scale", "auto",
+                          "--precision", "f32")
+    assert result.exit_code == 0, result.output
+    disp = read_disparity(tmp_path / "d.pfm")
+    assert abs(np.median(seen_part(disp, 300)) - 300) < 3
+
+
+def test_the_memory_check_counts_the_probe_openvino_keeps(bundled):
+    """OpenVINO keeps the probe's compiled model while the pair is matched: its term of the
+    rule plus ``AUTO_PROBE_MB``; ONNX Runtime keeps none."""
+    from icvp_infer.memory import AUTO_PROBE_MB
+
+    plain = bundled.pair_memory_mb(540, 960)
+    probe = bundled.pair_memory_mb(540, 960, scale=0.25) - bundled.memory_rule.base_mb
+    assert bundled.pair_memory_mb(540, 960, scale="auto") == pytest.approx(plain + probe + AUTO_PROBE_MB["openvino"])
+    ort = StereoMatcher(bundled_model(), providers=["cpu"])
+    assert ort.pair_memory_mb(540, 960, scale="auto") == ort.pair_memory_mb(540, 960)
+    assert bundled.pair_memory_mb(60, 400, scale="auto") == bundled.pair_memory_mb(60, 400)  # nothing to probe

@@ -419,10 +419,11 @@ def test_bf16_training_keeps_the_regression_in_float32(monkeypatch, tmp_path, ca
     assert float((predictions[True] - reference).abs().mean()) < 0.25
 
     monkeypatch.setattr(train, "native_bf16", lambda device: False)  # as on a CPU without avx512_bf16 / AMX
-    # a few seconds: on a Zen 5 CPU some passes at this tiny size have non-finite bf16 gradients (3D
-    # convolutions over 2x2x4 volumes, training/README.md, Model v21), and those passes are skipped
-    ck = _train(monkeypatch, "--out", str(tmp_path / "bf16"), "--bf16", "--minutes", "0.05")
-    assert ck["step"] >= 1 and ck["train_args"]["bf16"] == "True"
+    # until one step is applied: on a Zen 5 CPU some passes at this tiny size have non-finite bf16
+    # gradients (3D convolutions over 2x2x4 volumes, training/README.md, Model v21) and are skipped,
+    # so a time limit of a few seconds had sometimes ended before any step
+    ck = _train(monkeypatch, "--out", str(tmp_path / "bf16"), "--bf16", "--minutes", "3", "--max-steps", "1")
+    assert ck["step"] == 1 and ck["train_args"]["bf16"] == "True"
     assert "--bf16 is emulated" in capsys.readouterr().err
     assert all(v.dtype != torch.bfloat16 for v in ck["model_state_dict"].values())
 

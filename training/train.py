@@ -270,6 +270,8 @@ def main() -> None:
                    help="network configuration (default: that of the checkpoint the run starts from, "
                         "OUT/last.pt with --resume or --init, else tiny)")
     p.add_argument("--minutes", type=float, default=60.0)
+    p.add_argument("--max-steps", type=int, default=0,
+                   help="also stop once this many steps are applied in this run (0: no limit; a smoke test's)")
     p.add_argument("--resume", action="store_true")
     p.add_argument("--batch", type=int, default=2)
     p.add_argument("--height", type=int, default=192)
@@ -395,7 +397,8 @@ def main() -> None:
     signal.signal(signal.SIGINT, stop)
     non_finite = 0  # passes in a row whose gradient was not finite (skipped)
     with log_path.open("a") as log:
-        while time.time() - start < budget and not stop_requested:
+        while time.time() - start < budget and not stop_requested and \
+                not (args.max_steps and step - first_step >= args.max_steps):
             elapsed = elapsed_before + time.time() - start
             frac = (time.time() - start) / budget  # a resumed run restarts the schedule (warm restart)
             lr = args.lr * 0.5 ** sum(frac > m for m in (0.6, 0.75, 0.85, 0.93))

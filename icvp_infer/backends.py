@@ -10,7 +10,6 @@ from __future__ import annotations
 import hashlib
 import importlib.util
 import json
-import math
 import os
 import threading
 import warnings
@@ -47,14 +46,14 @@ OPENVINO = "openvino"
 #: (AVX512-BF16 or AMX), else int8 where the graph is calibrated for it, else f32. ``int8``: f32
 #: with the 3D network's top level in int8 (``icvp_infer.int8``).
 PRECISIONS = ("auto", "f32", "bf16", "int8")
-#: Compiled OpenVINO models are kept per input shape (B, 3, H, W): a new shape compiles once (1-3 s
+#: Compiled OpenVINO models kept per input shape (B, 3, H, W): a new shape compiles once (1-3 s
 #: for the presets at 576x960), a batch or video of same-size pairs never recompiles. Each
-#: compiled model holds its own activation memory, so besides the latest one the engine keeps
-#: only one whose shape has at most 1/``OPENVINO_SMALL_SHAPE_RATIO`` of its pixels, or one with
-#: at least that many times its pixels that it is that small beside (``scale="auto"``'s probe at a
-#: quarter size, 1/16, beside its match): the memory rule (``icvp_infer.memory``) then holds within
-#: that share, and going back to any other earlier size compiles again.
-OPENVINO_SMALL_SHAPE_RATIO = 8
+#: compiled model holds its own activation memory, so only the latest is kept: the memory rule
+#: (``icvp_infer.memory``) then holds, and going back to an earlier size compiles again. Besides
+#: it, ``scale="auto"``'s probe (the pair at a quarter of its size) keeps its own in a slot of its
+#: own, which the memory check counts (``memory.AUTO_PROBE_MB``), so that a stream of ``auto``
+#: pairs never recompiles the probe and the match in turn.
+OPENVINO_CACHED_SHAPES = 1
 #: Where TensorRT keeps the engines it builds for a graph and input shape, and its timing cache,
 #: so that a process after the first starts in seconds instead of rebuilding for minutes: this
 #: variable's folder, else ~/.cache/icvp-infer/tensorrt ($XDG_CACHE_HOME where set).
@@ -279,9 +278,13 @@ class OrtEngine:
         self.providers: list[str] = self.session.get_providers()
         self.precision = self.props.get("icvp.precision", "fp32")
 
-    def run(self, left: np.ndarray, right: np.ndarray) -> dict[str, np.ndarray]:
-        """(N, 3, H, W) float32 RGB pair -> {output name: (N, 1, H, W) float32} of ``fetched``."""
+    def run(self, left: np.ndarray, right: np.ndarray, probe: bool = False) -> dict[str, np.ndarray]:
+        """(N, 3, H, W) float32 RGB pair -> {output name: (N, 1, H, W) float32} of ``fetched``
+        (``probe``, ``scale="auto"``'s: the same; ONNX Runtime keeps nothing per shape)."""
         return dict(zip(self.fetched, self.session.run(self.fetched, {"left": left, "right": right})))
+
+    def release_probe(self) -> None:
+        """Nothing to drop (``OpenVinoEngine.release_probe``)."""
 
 
 class OpenVinoEngine:
@@ -335,22 +338,28 @@ class OpenVinoEngine:
                                 "OpenVINO compiles the graph anew in every process", OPENVINO_CACHE_ENV,
                                 quiet_by_default=True)
         self.graph_digest = sha256_file(path) if self.cache is not None else None  # of the file read above
-        self._compiled: dict[tuple[int, ...], object] = {}
+        self._compiled: dict[tuple[int, ...], object] = {}  # infer requests by shape, most recently used last
+        self._probe: dict[tuple[int, ...], object] = {}  # scale="auto"'s probe's (OPENVINO_CACHED_SHAPES)
         self._lock = threading.Lock()  # an infer request runs one inference at a time
 
-    def _request(self, shape: tuple[int, ...]):
-        if shape in self._compiled:
-            self._compiled[shape] = self._compiled.pop(shape)  # most recently used last
-            return self._compiled[shape]
-        self._compiled = {kept: request for kept, request in list(self._compiled.items())[-1:]
-                          if max(pixels(kept), pixels(shape)) >= OPENVINO_SMALL_SHAPE_RATIO
-                          * min(pixels(kept), pixels(shape))}
+    def _request(self, shape: tuple[int, ...], probe: bool = False):
+        kept = self._probe if probe else self._compiled
+        if shape in kept:
+            kept[shape] = kept.pop(shape)  # most recently used last
+            return kept[shape]
+        while len(kept) >= OPENVINO_CACHED_SHAPES:
+            kept.pop(next(iter(kept)))
         with _openvino_errors():
             compiled = self._compile(shape)
         if not self.int8_top:
             self.precision = compiled.get_property("INFERENCE_PRECISION_HINT").get_type_name()  # what runs
-        self._compiled[shape] = compiled.create_infer_request()
-        return self._compiled[shape]
+        kept[shape] = compiled.create_infer_request()
+        return kept[shape]
+
+    def release_probe(self) -> None:
+        """Drop the probe's compiled model (a match without ``scale="auto"`` does not count it)."""
+        with self._lock:
+            self._probe.clear()
 
     def cache_key(self, shape: tuple[int, ...]) -> str:
         """What a compiled model depends on, hashed: the graph file and the outputs kept, the
@@ -394,20 +403,16 @@ class OpenVinoEngine:
                 prune_cache(self.cache, OPENVINO_CACHE_MB)
         return compiled
 
-    def run(self, left: np.ndarray, right: np.ndarray) -> dict[str, np.ndarray]:
+    def run(self, left: np.ndarray, right: np.ndarray, probe: bool = False) -> dict[str, np.ndarray]:
         """(N, 3, H, W) float32 RGB pair -> {output name: (N, 1, H, W) float32} of ``fetched``.
+        ``probe``: ``scale="auto"``'s probe, compiled in a slot of its own (``OPENVINO_CACHED_SHAPES``).
         Thread-safe: calls from several threads run one after another (two at once had
         failed with "Infer Request is busy")."""
         with self._lock:
-            request = self._request(tuple(left.shape))
+            request = self._request(tuple(left.shape), probe)
             with _openvino_errors():
                 request.infer({"left": left, "right": right})
             return {name: np.array(request.get_tensor(name).data, copy=True) for name in self.fetched}
-
-
-def pixels(shape: Sequence[int]) -> int:
-    """Input pixels of an (N, C, H, W) shape, the batch included."""
-    return shape[0] * math.prod(shape[2:])
 
 
 def openvino_message(exc: BaseException) -> str:

@@ -79,7 +79,7 @@ def with_confidence(rule: MemoryRule, engine: str) -> MemoryRule:
 
 
 #: ``scale="auto"`` on OpenVINO keeps the compiled model of its probe (the pair at a quarter of
-#: its size) beside the match's (``backends.OPENVINO_SMALL_SHAPE_RATIO``): it holds the rule's
+#: its size) beside the match's (``backends.OPENVINO_CACHED_SHAPES``): it holds the rule's
 #: variable part at the probe's size and this many MB more of its own. The bundled ``small``
 #: model, bf16, 2-core AMD EPYC Zen 5: peak 109 / 158 MB above scale 1's at 540x960 / 1080x1920,
 #: 87 / 83 MB beyond the probe's term. ONNX Runtime keeps no model per shape: nothing is held.

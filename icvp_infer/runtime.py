@@ -186,12 +186,12 @@ class StereoMatcher:
         if not self.confidence:
             raise UsageError(f"{what} needs the confidence: StereoMatcher(..., confidence=True)")
 
-    def _run(self, left: np.ndarray, right: np.ndarray) -> dict[str, np.ndarray]:
+    def _run(self, left: np.ndarray, right: np.ndarray, probe: bool = False) -> dict[str, np.ndarray]:
         """(B, H', W', 3) padded float32 RGB -> {output: (B, H', W')}: ``disparity``, and
-        ``confidence`` where asked for (``confidence=True``)."""
+        ``confidence`` where asked for (``confidence=True``). ``probe``: ``scale="auto"``'s."""
         try:
             out = self._engine.run(np.ascontiguousarray(left.transpose(0, 3, 1, 2)),
-                                   np.ascontiguousarray(right.transpose(0, 3, 1, 2)))
+                                   np.ascontiguousarray(right.transpose(0, 3, 1, 2)), probe)
         except Exception as exc:  # engines raise their own types; allocation failures become MemoryError
             message = one_line(exc)
             if isinstance(exc, MemoryError) or "alloc" in message.lower():
@@ -350,9 +350,11 @@ class StereoMatcher:
         target = self._fit_memory(h, w, target, 1 if scale == AUTO else batch)
         left, right = same_colour_kind(*to_float_pair(left, right))
         probe = None  # scale="auto": the pair matched at probe_scale, kept where that is the scale chosen
-        if scale == AUTO:
+        if scale != AUTO:
+            self._engine.release_probe()  # held only while auto matches count it
+        else:
             if probe_scale < 1:
-                probe = self._matched(left, right, target, None)
+                probe = self._matched(left, right, target, None, probe=True)
             chosen = 1.0 if probe is None else self.fitting_scale(probe[0])
             if chosen != probe_scale or lr_check is not None:
                 held = self._probe_held_mb(h, w) if probe is not None else 0.0
@@ -376,11 +378,11 @@ class StereoMatcher:
         return next((s for s in reversed(AUTO_SCALES) if min(self._target_size(h, w, s, None)) >= self.min_size),
                     1.0)
 
-    def _matched(self, left: np.ndarray, right: np.ndarray, target: tuple[int, int],
-                 lr_check: float | None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    def _matched(self, left: np.ndarray, right: np.ndarray, target: tuple[int, int], lr_check: float | None,
+                 probe: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """(H, W, 3) float32 views matched at ``target`` (H', W') -> disparity (H, W) float32 px
         of the input, valid (H, W) bool (the left-right check's), confidence (H, W) float32 or
-        None, all at the input's size."""
+        None, all at the input's size. ``probe``: ``scale="auto"``'s (``_run``)."""
         h, w = left.shape[:2]
         if target != (h, w):
             left, right = _resize(left, target), _resize(right, target)
@@ -388,7 +390,8 @@ class StereoMatcher:
             self._check_not_swapped(left, right)
         pad = Padding(*target, self.info.pad_multiple)
         if lr_check is None:
-            out = {name: pad.unpad(v) for name, v in self._run(pad.pad(left)[None], pad.pad(right)[None]).items()}
+            ran = self._run(pad.pad(left)[None], pad.pad(right)[None], probe)
+            out = {name: pad.unpad(v) for name, v in ran.items()}
             disp = out[DISPARITY][0]
             valid = np.ones(disp.shape, bool)
         else:

@@ -56,17 +56,21 @@ def test_a_pair_beyond_the_reach_is_matched_smaller(bundled):
     assert np.array_equal(auto.disparity, halved.disparity)
 
 
-def test_the_probe_and_the_match_stay_compiled(bundled):
-    """OpenVINO keeps the quarter-size probe's compiled model beside the match's, so a stream of
-    ``auto`` pairs compiles each once; a third size drops both but the latest."""
-    left, right = shifted_pair(40)
-    bundled.match(left, right, scale="auto")
-    shapes = list(bundled._engine._compiled)
-    assert [s[2:] for s in shapes] == [(48, 192), (192, 768)]
-    bundled.match(left, right, scale="auto")
-    assert list(bundled._engine._compiled) == shapes
+@pytest.mark.parametrize("disparity,scale", [(40, 1.0), (300, 0.5)])
+def test_the_probe_and_the_match_stay_compiled(bundled, disparity, scale):
+    """OpenVINO keeps the quarter-size probe's compiled model in a slot of its own beside the
+    match's, so a stream of ``auto`` pairs compiles each once, whichever scale it picks; a
+    match without ``auto`` drops the probe's (the memory check no longer counts it)."""
+    left, right = shifted_pair(disparity)
+    assert bundled.match(left, right, scale="auto").scale == scale
+    engine = bundled._engine
+    requests = [*engine._probe.values(), *engine._compiled.values()]
+    assert [s[2:] for s in engine._probe] == [(48, 192)]
+    assert [s[2:] for s in engine._compiled] == [(192, 768) if scale == 1 else (96, 384)]
+    assert bundled.match(left, right, scale="auto").scale == scale
+    assert [*engine._probe.values(), *engine._compiled.values()] == requests  # nothing compiled anew
     bundled.match(left[:, :384], right[:, :384])
-    assert [s[2:] for s in bundled._engine._compiled] == [(192, 384)]
+    assert engine._probe == {} and [s[2:] for s in engine._compiled] == [(192, 384)]
 
 
 def test_scale_choice_and_a_small_pair(bundled):

@@ -414,11 +414,12 @@ def main(
             typer.echo(f"{PROG}: the outputs of {left} exist, left as they are (--skip-existing)", err=True)
             return
         try:
-            seconds = process_pair(matcher, jobs[0], options, prepared)
+            seconds, matched_scale = process_pair(matcher, jobs[0], options, prepared)
         except PAIR_ERRORS as exc:
             fail(PROG, one_line(exc))
         if verbose:
-            typer.echo(f"{left}: {seconds:.3f} s -> {jobs[0].outputs.disparity}", err=True)
+            at = f" at scale {matched_scale:.2f}" if matched_scale != 1 else ""
+            typer.echo(f"{left}: {seconds:.3f} s{at} -> {jobs[0].outputs.disparity}", err=True)
         return
 
     tracked = progress(PROG, "matching", verbose)

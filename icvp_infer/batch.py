@@ -159,11 +159,18 @@ class BatchReport:
     not_run: list[str] = field(default_factory=list)  # left images never tried once the batch stopped
     stopped: str = ""  # why the batch stopped early (a full or read-only output filesystem)
     seconds: list[float] = field(default_factory=list)  # matching time of each written pair, in order
+    scales: list[float] = field(default_factory=list)  # the width each was matched at over its own (Prediction.scale)
     nodes: dict[str, int] = field(default_factory=dict)  # pairs written per Ray node (engine ray)
 
     @property
     def ok(self) -> bool:
         return not (self.failures or self.not_run)
+
+    def add_written(self, label: str, seconds: float, scale: float) -> None:
+        """A pair whose outputs are all written: matched in ``seconds`` at ``scale``."""
+        self.written.append(label)
+        self.seconds.append(seconds)
+        self.scales.append(scale)
 
     def stop(self, reason: str) -> None:
         """Try no further pair: each later one would fail for the same ``reason``."""
@@ -180,13 +187,18 @@ class BatchReport:
 
     def to_dict(self) -> dict:
         """The outcome as plain data (``icvp-infer --report``): left image paths by outcome,
-        each written one with its matching seconds, failures as "PATH: reason"."""
-        return {"written": [{"left": left, "seconds": round(t, 4)} for left, t in zip(self.written, self.seconds)],
+        each written one with its matching seconds and scale, failures as "PATH: reason"."""
+        return {"written": [{"left": left, "seconds": round(t, 4), "scale": round(scale, 4)}
+                            for left, t, scale in zip(self.written, self.seconds, self.scales)],
                 "skipped": self.skipped, "failures": self.failures, "not_run": self.not_run, "stopped": self.stopped,
                 "nodes": self.nodes}
 
     def summary(self, output: Path) -> str:
         mean = f", {sum(self.seconds) / len(self.seconds):.3f} s/pair" if self.seconds else ""
+        smaller = [scale for scale in self.scales if scale < 1]
+        if smaller:
+            scales = f"{min(smaller):.2f}" + (f" to {max(smaller):.2f}" if max(smaller) > min(smaller) + 0.005 else "")
+            mean += f", {len(smaller)} matched smaller (scale {scales})"
         skipped = f", {len(self.skipped)} already there" if self.skipped else ""
         total = len(self.written) + len(self.skipped) + len(self.failures) + len(self.not_run)
         nodes = f", on {len(self.nodes)} Ray node{'s' if len(self.nodes) > 1 else ''}" if self.nodes else ""
@@ -556,15 +568,15 @@ def write_outputs(pair: PreparedPair, pred: Prediction, options: PairOptions, ma
 
 
 def process_pair(matcher: StereoMatcher, job: Job, options: PairOptions, pair: PreparedPair | None = None,
-                 matching: AbstractContextManager | None = None) -> float:
+                 matching: AbstractContextManager | None = None) -> tuple[float, float]:
     """Read (unless ``pair`` holds the job's views read already), match and write one pair (each
-    file atomically); returns the matching seconds. ``matching`` is held while the network
-    runs (a lock, where several threads share ``matcher``)."""
+    file atomically); returns the matching seconds and the scale matched at (``Prediction.scale``).
+    ``matching`` is held while the network runs (a lock, where several threads share ``matcher``)."""
     pair = pair if pair is not None else prepare_pair(job, options)  # match checks the rest, then converts
     with matching or nullcontext():
         pred, seconds = match_prepared(matcher, pair, options)
     write_outputs(pair, pred, options, matcher.max_disp)
-    return seconds
+    return seconds, pred.scale
 
 
 def read_pair(pair: Pair, right_half_first: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -680,7 +692,7 @@ class BatchPipeline:
                  report: BatchReport) -> None:
         self.jobs, self.runs, self.options, self.report, self.max_disp = jobs, runs, options, report, matcher.max_disp
         self.reads: dict[int, Future] = {}  # job index -> its PreparedPair
-        self.writing: tuple[str, float, Future] | None = None  # label, matching seconds, the write
+        self.writing: tuple[str, float, float, Future] | None = None  # label, matching seconds, scale, the write
 
     def __enter__(self) -> BatchPipeline:
         self.helper = ThreadPoolExecutor(max_workers=1, thread_name_prefix="icvp-batch-io")
@@ -708,14 +720,14 @@ class BatchPipeline:
     def write(self, pair: PreparedPair, pred: Prediction, seconds: float) -> None:
         """Start writing ``pair``'s outputs (after ``finish_writing``)."""
         future = self.helper.submit(write_outputs, pair, pred, self.options, self.max_disp)
-        self.writing = (pair.job.pair.label, seconds, future)
+        self.writing = (pair.job.pair.label, seconds, pred.scale, future)
 
     def finish_writing(self) -> None:
         """Wait for the write under way, if any, and record its outcome in the report. A wait
         that is interrupted (Ctrl-C) leaves the write to the next call (``__exit__``'s)."""
         if self.writing is None:
             return
-        label, seconds, future = self.writing
+        label, seconds, scale, future = self.writing
         try:
             future.result()
         except Exception as exc:
@@ -725,8 +737,7 @@ class BatchPipeline:
                 self.report.stop(one_line(exc))
             return
         self.writing = None
-        self.report.seconds.append(seconds)
-        self.report.written.append(label)
+        self.report.add_written(label, seconds, scale)
 
 
 def check_color_video(path: Path, left: str, jobs: list[Job]) -> None:

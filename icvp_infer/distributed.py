@@ -227,9 +227,9 @@ class _PairWorker:
     def describe(self) -> str:
         return self.matcher.describe()
 
-    def process(self, job: Job) -> tuple[str, float | None, str, bool]:
-        """(node id, seconds or None, error, whether the batch should stop); the worker survives
-        a failing pair."""
+    def process(self, job: Job) -> tuple[str, tuple[float, float] | None, str, bool]:
+        """(node id, (seconds, scale) or None, error, whether the batch should stop); the worker
+        survives a failing pair."""
         import ray
 
         node = ray.get_runtime_context().get_node_id()
@@ -301,16 +301,15 @@ def _run(ray, model_path, jobs, options, ray_options, skip_existing, report, pro
     kwargs["confidence"] = kwargs.get("confidence", False) or needs_confidence(jobs, options)
     pool = [actor.remote(model_path, kwargs, options) for _ in range(workers)]
     try:
-        for job, node, seconds, error, stop in progress(_counted(_pairs_done(ray, pool, todo), len(todo))):
+        for job, node, matched, error, stop in progress(_counted(_pairs_done(ray, pool, todo), len(todo))):
             if error == NOT_RUN:
                 report.not_run.append(job.pair.label)
-            elif seconds is None:
+            elif matched is None:
                 report.failures.append(f"{job.pair.label}: {error}")
                 if stop:
                     report.stop(error)
             else:
-                report.seconds.append(seconds)
-                report.written.append(job.pair.label)
+                report.add_written(job.pair.label, *matched)
                 report.nodes[node] = report.nodes.get(node, 0) + 1
     finally:
         for worker in pool:  # those still waiting for resources, too
@@ -322,8 +321,8 @@ def _run(ray, model_path, jobs, options, ray_options, skip_existing, report, pro
 NOT_RUN = "not run"
 
 
-def _pairs_done(ray, pool: list, todo: list[Job]) -> Iterator[tuple[Job, str, float | None, str, bool]]:
-    """(job, node id, seconds or None, error, stop) as pairs finish. A worker takes pairs only
+def _pairs_done(ray, pool: list, todo: list[Job]) -> Iterator[tuple[Job, str, tuple[float, float] | None, str, bool]]:
+    """(job, node id, (seconds, scale) or None, error, stop) as pairs finish. A worker takes pairs only
     once it has started (loaded the model), ``PAIRS_PER_WORKER`` at a time: a worker that waits
     for resources holds no pair, and one that fails to start takes none; one that dies is asked
     again and takes pairs only if Ray restarted it. If no worker is left, the remaining pairs
@@ -357,7 +356,7 @@ def _pairs_done(ray, pool: list, todo: list[Job]) -> Iterator[tuple[Job, str, fl
             worker, job = running.pop(ref)
             held[worker] -= 1
             try:
-                node, seconds, error, stop = ray.get(ref)
+                node, matched, error, stop = ray.get(ref)
             except ray.exceptions.RayTaskError as exc:  # the pair raised what no pair should; the worker lives
                 yield job, "", None, pair_failure(exc.cause)[:200], False
             except ray.exceptions.RayError as exc:  # the worker died (killed, out of memory)
@@ -367,7 +366,7 @@ def _pairs_done(ray, pool: list, todo: list[Job]) -> Iterator[tuple[Job, str, fl
                     starting[worker.describe.remote()] = worker
                 continue
             else:
-                yield job, node, seconds, error, stop
+                yield job, node, matched, error, stop
                 stopped = stopped or stop
         while queue and stopped:
             yield queue.pop(), "", None, NOT_RUN, False

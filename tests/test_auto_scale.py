@@ -3,6 +3,8 @@ matched smaller, found from a quarter-size match first; a pair that fits is matc
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -126,3 +128,19 @@ def test_the_memory_check_counts_the_probe_openvino_keeps(bundled):
     ort = StereoMatcher(bundled_model(), providers=["cpu"])
     assert ort.pair_memory_mb(540, 960, scale="auto") == ort.pair_memory_mb(540, 960)
     assert bundled.pair_memory_mb(60, 400, scale="auto") == bundled.pair_memory_mb(60, 400)  # nothing to probe
+
+
+def test_a_batch_reports_the_scale_of_each_pair(tmp_path):
+    """``--scale auto`` on a folder batch: the report gives each written pair its scale, and the
+    summary counts those matched smaller."""
+    for side in ("left", "right"):
+        (tmp_path / side).mkdir()
+    for name, disparity in (("a", 40), ("b", 300)):
+        for side, view in zip(("left", "right"), shifted_pair(disparity)):
+            write_rgb(tmp_path / side / f"{name}.png", view.round().astype(np.uint8))
+    result = invoke_infer(tmp_path / "left", tmp_path / "right", "-o", tmp_path / "out", "--scale", "auto",
+                          "--precision", "f32", "--report", tmp_path / "run.json")
+    assert result.exit_code == 0, result.output
+    assert "2 of 2 pairs written" in result.output and "1 matched smaller (scale 0.50)" in result.output
+    written = json.loads((tmp_path / "run.json").read_text())["written"]
+    assert [(w["left"][-5:], w["scale"]) for w in written] == [("a.png", 1.0), ("b.png", 0.5)]

@@ -260,9 +260,9 @@ def test_an_interrupted_wait_for_a_write_leaves_it_to_be_recorded(tmp_path):
     report = BatchReport()
     with pytest.raises(KeyboardInterrupt), batch.BatchPipeline(FakeMatcher(), jobs, [True], PairOptions(),
                                                                report) as pipeline:
-        pipeline.writing = (jobs[0].pair.label, 0.5, Write())
+        pipeline.writing = (jobs[0].pair.label, 0.5, 1.0, Write())
         pipeline.finish_writing()
-    assert report.written == labels(jobs, [0]) and report.seconds == [0.5]
+    assert report.written == labels(jobs, [0]) and report.seconds == [0.5] and report.scales == [1.0]
 
 
 def test_a_single_pair_is_decoded_once(tmp_path, model, monkeypatch):

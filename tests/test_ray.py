@@ -355,7 +355,7 @@ class _FakeWorker:
             return _Ref(_FakeRay.exceptions.RayTaskError(KeyError("right")))
         if self.kind == "full":
             return _Ref((self.kind, None, "cannot write o/a.pfm: No space left on device", True))
-        return _Ref((self.kind, 0.5, "", False))
+        return _Ref((self.kind, (0.5, 1.0), "", False))
 
 
 @pytest.mark.parametrize("kinds,expected", [  # each worker holds PAIRS_PER_WORKER = 2 pairs at once

@@ -296,12 +296,18 @@ class StereoMatcher:
         """Match one blank (H, W) pair with these ``match`` options, so that the first real pair
         of that size runs at full speed (a camera's first frame): OpenVINO compiles the graph
         for each input shape and ONNX Runtime allocates on its first run, seconds either way.
-        The same checks as ``match`` (size, memory) apply. Returns the seconds it took."""
+        The same checks as ``match`` (size, memory) apply. With ``scale="auto"`` it compiles the
+        probe and the match as given (a blank pair's probe says nothing of the scale real pairs
+        will take). Returns the seconds it took."""
         if not all(isinstance(n, numbers.Integral) and n > 0 for n in (height, width)):
             raise InputError(f"warm_up needs a positive height and width in px, got {height!r}x{width!r}")
-        blank = np.zeros((int(height), int(width), 3), np.uint8)
+        h, w = int(height), int(width)
+        blank = np.zeros((h, w, 3), np.uint8)
         start = time.perf_counter()
-        self.match(blank, blank, scale=scale, size=size, lr_check=lr_check)
+        self.match(blank, blank, scale=None if scale == AUTO else scale, size=size, lr_check=lr_check)
+        if scale == AUTO and self._auto_probe_scale(h, w) < 1:  # the probe, kept as an auto match keeps it
+            self._matched(blank.astype(np.float32), blank.astype(np.float32),
+                          self._target_size(h, w, self._auto_probe_scale(h, w), None), None, probe=True)
         return time.perf_counter() - start
 
     def predict(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:

@@ -144,3 +144,14 @@ def test_a_batch_reports_the_scale_of_each_pair(tmp_path):
     assert "2 of 2 pairs written" in result.output and "1 matched smaller (scale 0.50)" in result.output
     written = json.loads((tmp_path / "run.json").read_text())["written"]
     assert [(w["left"][-5:], w["scale"]) for w in written] == [("a.png", 1.0), ("b.png", 0.5)]
+
+
+def test_warm_up_compiles_the_probe_and_the_match(bundled):
+    left, right = shifted_pair(40)
+    bundled.match(left[:, :384], right[:, :384])  # another size first: nothing of 192x768 compiled
+    bundled.warm_up(192, 768, scale="auto")
+    engine = bundled._engine
+    requests = [*engine._probe.values(), *engine._compiled.values()]
+    assert [s[2:] for s in [*engine._probe, *engine._compiled]] == [(48, 192), (192, 768)]
+    bundled.match(left, right, scale="auto")
+    assert [*engine._probe.values(), *engine._compiled.values()] == requests

@@ -17,7 +17,7 @@ import typer
 
 from icvp_infer.errors import one_line
 from icvp_infer.geometry import POINTS_FRAMES
-from icvp_infer.runtime import SCALE_RANGE
+from icvp_infer.runtime import AUTO, SCALE_RANGE
 
 if TYPE_CHECKING:
     from icvp_infer.rectification import StereoRig
@@ -123,7 +123,8 @@ def main(
              "order: .mp4, .mov, .m4v, .avi or .mkv).",
         rich_help_panel=VIEWS_PANEL)] = None,
     color_range: Annotated[str | None, typer.Option(
-        metavar="MIN:MAX", help="Colour range MIN:MAX in px (default 0:max disparity of the model).",
+        metavar="MIN:MAX", help="Colour range MIN:MAX in px (default 0 to the model's max disparity over the scale "
+                                "the pair was matched at; for a colour video, over --scale, or as given with auto).",
         rich_help_panel=VIEWS_PANEL)] = None,
     color_fps: Annotated[float | None, typer.Option(
         parser=number(0.0, above=True), metavar="FPS",
@@ -423,7 +424,8 @@ def main(
         return
 
     tracked = progress(PROG, "matching", verbose)
-    colors = options.colors(matcher.max_disp)  # of the colour video, which the matcher does not outlive on Ray
+    # of the colour video, which the matcher does not outlive on Ray: one range for every frame
+    colors = options.colors(matcher.max_disp, 1.0 if options.scale in (None, AUTO) else options.scale)
     report = BatchReport()  # filled in as the batch goes: an interrupted run still tells what it did
 
     def write_report() -> None:

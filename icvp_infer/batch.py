@@ -144,9 +144,10 @@ class PairOptions:
             raise InputError("points in the camera's frame need a rig (rectification): without one, the images are "
                              "rectified already, and their frame is the camera's")
 
-    def colors(self, max_disp: int) -> tuple[float, float]:
-        """The colour views' range (px): ``color_range``, or 0 to the model's ``max_disp``."""
-        return self.color_range or (0.0, float(max_disp))
+    def colors(self, max_disp: int, scale: float = 1.0) -> tuple[float, float]:
+        """The colour views' range (px): ``color_range``, or 0 to the largest disparity the model
+        gives at ``scale`` (a pair's ``Prediction.scale``): its ``max_disp`` / ``scale``."""
+        return self.color_range or (0.0, float(max_disp) / scale)
 
 
 @dataclass
@@ -551,7 +552,7 @@ def write_outputs(pair: PreparedPair, pred: Prediction, options: PairOptions, ma
     if out.mask is not None:
         write_mask(out.mask, pred.valid)
     if out.color is not None:
-        write_color(out.color, pred.disparity, *options.colors(max_disp))
+        write_color(out.color, pred.disparity, *options.colors(max_disp, pred.scale))
     if out.depth is not None:
         write_depth(out.depth, pair.calibration.depth(pred.disparity, options.max_depth))
     if out.ply is not None:

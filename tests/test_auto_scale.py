@@ -5,13 +5,14 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 
 from icvp_infer import StereoMatcher
 from icvp_infer.batch import PairOptions
 from icvp_infer.errors import InputError
-from icvp_infer.io import read_disparity
+from icvp_infer.io import colorize, read_disparity
 from icvp_infer.models import bundled_model
 from icvp_infer.runtime import AUTO_SCALES, check_match_options
 from icvp_infer.synthetic import textured_pair
@@ -111,10 +112,13 @@ def test_cli_scale_auto(tmp_path):
     write_rgb(tmp_path / "l.png", left.round().astype(np.uint8))
     write_rgb(tmp_path / "r.png", right.round().astype(np.uint8))
     result = invoke_infer(tmp_path / "l.png", tmp_path / "r.png", "-o", tmp_path / "d.pfm", "--scale", "auto",
-                          "--precision", "f32")
+                          "--precision", "f32", "--color", tmp_path / "c.png", "-v")
     assert result.exit_code == 0, result.output
+    assert " at scale 0.50 -> " in result.output
     disp = read_disparity(tmp_path / "d.pfm")
     assert abs(np.median(seen_part(disp, 300)) - 300) < 3
+    # the colour view's default range is what the model reaches at that scale, 0..384, not 0..192
+    assert np.array_equal(cv2.imread(str(tmp_path / "c.png")), colorize(disp, 0, 384))
 
 
 def test_the_memory_check_counts_the_probe_openvino_keeps(bundled):

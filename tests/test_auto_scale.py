@@ -159,3 +159,10 @@ def test_warm_up_compiles_the_probe_and_the_match(bundled):
     assert [s[2:] for s in [*engine._probe, *engine._compiled]] == [(48, 192), (192, 768)]
     bundled.match(left, right, scale="auto")
     assert [*engine._probe.values(), *engine._compiled.values()] == requests
+
+
+def test_auto_on_onnx_runtime():
+    left, right = shifted_pair(300)
+    auto = StereoMatcher(bundled_model(), providers=["cpu"]).match(left, right, scale="auto")
+    assert auto.scale == 0.5
+    assert abs(np.median(seen_part(auto.disparity, 300)) - 300) < 3

@@ -16,6 +16,7 @@ import typer
 
 from icvp_infer.backends import PRECISIONS
 from icvp_infer.errors import unforeseen
+from icvp_infer.runtime import AUTO, AUTO_SCALES, SCALE_RANGE
 
 #: --precision of icvp-infer and icvp-eval (OpenVINO's; ONNX Runtime runs the graph's own).
 Precision = enum.Enum("Precision", {p: p for p in PRECISIONS}, type=str)
@@ -53,10 +54,12 @@ def max_memory_option(text: str | None) -> float | str | None:
         raise UsageError(f"--{exc}") from None
 
 
+#: ``--scale auto``'s scales, for the options' help.
+AUTO_SCALES_TEXT = ", ".join(f"{scale:g}" for scale in AUTO_SCALES)
+
+
 def scale_value(text: str) -> float | str:
     """--scale's value: ``auto`` (``runtime.AUTO``) or a factor within ``SCALE_RANGE``."""
-    from icvp_infer.runtime import AUTO, SCALE_RANGE
-
     if text.strip().lower() == AUTO:
         return AUTO
     try:

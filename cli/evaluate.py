@@ -18,6 +18,7 @@ from icvp_infer.evaluation import SUBMISSION_LAYOUTS
 from icvp_infer.runtime import SCALE_RANGE
 
 from .common import (
+    AUTO_SCALES_TEXT,
     MaxMemoryOption,
     Precision,
     PrecisionOption,
@@ -75,7 +76,7 @@ def main(
     scale: Annotated[str | None, typer.Option(
         parser=scale_value, metavar="auto|FLOAT",
         help=f"Resize pairs by this factor ({SCALE_RANGE[0]:g} to {SCALE_RANGE[1]:g}) before matching; auto: the "
-             "largest of 1, 0.75, 0.5, 0.375, 0.25 each pair's disparities fit (as icvp-infer's).")] = None,
+             f"largest of {AUTO_SCALES_TEXT} each pair's disparities fit (as icvp-infer's).")] = None,
     max_memory: MaxMemoryOption = None,
     json_path: Annotated[Path | None, typer.Option("--json", help="Write per-pair and mean metrics.")] = None,
     submission: Annotated[Submission | None, typer.Option(help="Also write predictions in this layout.")] = None,

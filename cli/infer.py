@@ -23,6 +23,7 @@ if TYPE_CHECKING:
     from icvp_infer.rectification import StereoRig
 
 from .common import (
+    AUTO_SCALES_TEXT,
     ENGINE_HELP_PANEL,
     MaxMemoryOption,
     Precision,
@@ -96,7 +97,7 @@ def main(
         parser=scale_value, metavar="auto|FLOAT",
         help=f"Resize the pair by this factor ({SCALE_RANGE[0]:g} to {SCALE_RANGE[1]:g}) before matching (for "
              "disparities beyond the model's max); output comes back at input size, values rescaled. auto: each "
-             "pair at the largest of 1, 0.75, 0.5, 0.375, 0.25 its disparities fit, from a quarter-size match "
+             f"pair at the largest of {AUTO_SCALES_TEXT} its disparities fit, from a quarter-size match "
              "first (about 1/16 more time).",
         rich_help_panel=MATCHING_PANEL)] = None,
     size: Annotated[str | None, typer.Option(metavar="HxW", help="Resize the pair to HxW before matching.",

@@ -41,6 +41,12 @@ AUTO = "auto"
 AUTO_SCALES = (1.0, 0.75, 0.5, 0.375, 0.25)
 AUTO_PERCENTILE = 99.0
 AUTO_FIT = 0.8
+#: The reach check of ``match`` without ``scale`` or ``size``: the first pair whose disparity
+#: reaches this share of the max disparity somewhere is matched at a quarter of its size too, once
+#: per matcher, and where ``scale="auto"`` would match it smaller, a warning says so. On the 84
+#: generated scenes of the auto rule it warned for 19 of the 24 with disparities beyond the max
+#: and 4 of the 60 without (auto matched those 4 smaller, and better).
+REACH_CHECK_SHARE = 0.9
 
 
 @dataclass(frozen=True)
@@ -147,6 +153,7 @@ class StereoMatcher:
                           RuntimeWarning, stacklevel=2)
         self.memory_rule = self.memory_rule_on()
         self._swap_checked = False  # a pair has given the swap check a verdict (``match``)
+        self._reach_checked = False  # a pair has been probed for disparities beyond the max (``match``)
 
     @property
     def precision(self) -> str:
@@ -304,7 +311,11 @@ class StereoMatcher:
         h, w = int(height), int(width)
         blank = np.zeros((h, w, 3), np.uint8)
         start = time.perf_counter()
-        self.match(blank, blank, scale=None if scale == AUTO else scale, size=size, lr_check=lr_check)
+        reach_checked, self._reach_checked = self._reach_checked, True  # a blank pair says nothing of the reach
+        try:
+            self.match(blank, blank, scale=None if scale == AUTO else scale, size=size, lr_check=lr_check)
+        finally:
+            self._reach_checked = reach_checked
         if scale == AUTO and self._auto_probe_scale(h, w) < 1:  # the probe, kept as an auto match keeps it
             self._matched(blank.astype(np.float32), blank.astype(np.float32),
                           self._target_size(h, w, self._auto_probe_scale(h, w), None), None, probe=True)
@@ -341,7 +352,9 @@ class StereoMatcher:
         depth (``views.to_float_pair``); a grey view beside a colour one is matched with both in
         grey (``views.same_colour_kind``). Until a pair gives it a verdict, each pair is also checked
         for views given the wrong way round (``views.views_look_swapped``, 11-24 ms), with a
-        warning where they look so."""
+        warning where they look so. Without ``scale`` or ``size``, the first pair whose disparity
+        reaches ``REACH_CHECK_SHARE`` of the max is matched at a quarter of its size too, and
+        a warning says so where ``scale="auto"`` would match it smaller."""
         check_match_options(scale, size, lr_check, min_confidence)
         if min_confidence is not None:
             self.check_confidence("min_confidence")
@@ -367,6 +380,8 @@ class StereoMatcher:
                 target = self._fit_memory(h, w, self._target_size(h, w, chosen, None), batch, held)
                 probe = None
         disp, valid, confidence = probe or self._matched(left, right, target, lr_check)
+        if scale is None and size is None and not self._reach_checked:
+            self._check_reach(left, right, disp, target, batch)
         if min_confidence is not None:
             valid &= confidence >= min_confidence
         disp[~valid] = np.inf
@@ -416,6 +431,31 @@ class StereoMatcher:
         if confidence is not None:
             confidence = np.clip(confidence, 0.0, 1.0).astype(np.float32)  # resizing and float rounding stay inside
         return disp.astype(np.float32), valid, confidence
+
+    def _check_reach(self, left: np.ndarray, right: np.ndarray, disp: np.ndarray, target: tuple[int, int],
+                     batch: int) -> None:
+        """Warn once where a pair matched without a scale, ``disp`` (H, W) px, reaches
+        ``REACH_CHECK_SHARE`` of the max disparity and ``scale="auto"`` would match it smaller
+        (its probe, run here once per matcher, where the memory allows it beside the match at
+        ``target`` with ``batch`` pairs)."""
+        h, w = disp.shape
+        if not np.any(disp >= REACH_CHECK_SHARE * self.max_disp):
+            return
+        self._reach_checked = True
+        probe_scale = self._auto_probe_scale(h, w)
+        need, budget = self.estimate_memory_mb(*target, batch), self.memory_budget_mb()
+        if probe_scale == 1.0 or (need is not None and budget is not None
+                                  and need + self._probe_held_mb(h, w) > budget):
+            return
+        probe = self._matched(left, right, self._target_size(h, w, probe_scale, None), None, probe=True)[0]
+        self._engine.release_probe()
+        chosen = self.fitting_scale(probe)
+        if chosen < 1:
+            warnings.warn(f"this pair's disparities look beyond what the model matches well at its size (max "
+                          f"disparity {self.max_disp} px; matched at {probe_scale:g} of the size, "
+                          f"{100 - AUTO_PERCENTILE:g} % of them are above {np.percentile(probe, AUTO_PERCENTILE):.0f} "
+                          f"px): --scale auto would match it at {chosen:g}",
+                          RuntimeWarning, stacklevel=3)
 
     def _check_not_swapped(self, left: np.ndarray, right: np.ndarray) -> None:
         """Warn once where the views, as matched, look given right view first."""

@@ -4,6 +4,7 @@ matched smaller, found from a quarter-size match first; a pair that fits is matc
 from __future__ import annotations
 
 import json
+import warnings
 
 import cv2
 import numpy as np
@@ -48,7 +49,7 @@ def test_a_pair_beyond_the_reach_is_matched_smaller(bundled):
     0.5 (150 px there) and recovers it."""
     assert bundled.max_disp == 192
     left, right = shifted_pair(300)
-    as_given = bundled.match(left, right)
+    as_given = bundled.match(left, right, scale=1.0)
     assert as_given.scale == 1.0
     assert abs(np.median(seen_part(as_given.disparity, 300)) - 300) > 50
     auto = bundled.match(left, right, scale="auto")
@@ -72,7 +73,7 @@ def test_the_probe_and_the_match_stay_compiled(bundled, disparity, scale):
     assert [s[2:] for s in engine._compiled] == [(192, 768) if scale == 1 else (96, 384)]
     assert bundled.match(left, right, scale="auto").scale == scale
     assert [*engine._probe.values(), *engine._compiled.values()] == requests  # nothing compiled anew
-    bundled.match(left[:, :384], right[:, :384])
+    bundled.match(left[:, :384], right[:, :384], scale=1.0)
     assert engine._probe == {} and [s[2:] for s in engine._compiled] == [(192, 384)]
 
 
@@ -166,3 +167,29 @@ def test_auto_on_onnx_runtime():
     auto = StereoMatcher(bundled_model(), providers=["cpu"]).match(left, right, scale="auto")
     assert auto.scale == 0.5
     assert abs(np.median(seen_part(auto.disparity, 300)) - 300) < 3
+
+
+def test_a_pair_beyond_the_reach_is_warned_about_once():
+    """Without a scale, the first pair whose disparity reaches 0.9 of the max is probed at a
+    quarter of its size, once per matcher, and a warning names the scale auto would take; a pair
+    that fits, a warm-up and a given scale probe nothing."""
+    matcher = StereoMatcher(bundled_model(), providers=["openvino"], precision="f32")
+    near, far = shifted_pair(300), shifted_pair(40)
+    matcher.warm_up(192, 768)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        matcher.match(*far)
+        matcher.match(*near, scale=1.0)
+    assert not matcher._reach_checked
+    beyond = r"beyond what the model matches well .* --scale auto would match it at 0\.5"
+    with pytest.warns(RuntimeWarning, match=beyond):
+        as_given = matcher.match(*near)
+    assert matcher._reach_checked and matcher._engine._probe == {}  # the probe is not kept
+    assert np.array_equal(as_given.disparity, bundled_scale_one(near))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        matcher.match(*near)  # once per matcher
+
+
+def bundled_scale_one(pair: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    return StereoMatcher(bundled_model(), providers=["openvino"], precision="f32").match(*pair, scale=1.0).disparity

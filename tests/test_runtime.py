@@ -145,9 +145,11 @@ def test_warm_up_compiles_the_size_a_camera_will_send(reference_onnx, reference_
     assert warm.warm_up(h - 5, w - 7, lr_check=1.0) > 0
     padded = (2, 3, *Padding(h - 5, w - 7, warm.info.pad_multiple).padded)
     assert list(warm._engine._compiled) == [padded]
-    real = warm.match(left[:-5, :-7], right[:-5, :-7], lr_check=1.0)
+    with pytest.warns(RuntimeWarning, match="--scale auto would match it at 0.75"):  # max disparity 96 here
+        real = warm.match(left[:-5, :-7], right[:-5, :-7], lr_check=1.0)  # its reach check's probe is not kept
     assert list(warm._engine._compiled) == [padded]  # no second compilation
-    assert np.array_equal(real.disparity, cold.match(left[:-5, :-7], right[:-5, :-7], lr_check=1.0).disparity)
+    assert np.array_equal(real.disparity, cold.match(left[:-5, :-7], right[:-5, :-7], scale=1.0,
+                                                     lr_check=1.0).disparity)
     with pytest.raises(InputError, match="smaller than 48x48"):
         warm.warm_up(20, 640)
     with pytest.raises(InputError, match="warm_up needs a positive height and width in px, got 480.0x640"):

@@ -342,7 +342,7 @@ class StereoMatcher:
         """Full pipeline. ``scale`` or ``size=(H, W)`` resize the pair before matching (for
         disparities beyond ``max_disp``); the result comes back at the input resolution with
         values multiplied by the width ratio. ``scale="auto"`` picks the scale from the pair matched
-        at a quarter of its size first (``AUTO``; about 5 % more time where the pair fits, which is
+        at a quarter of its size first (``AUTO``; 5-7 % more time where the pair fits, which is
         then matched as given; ``Prediction.scale`` says which). ``lr_check``: max left-right
         disagreement in px; pixels beyond it (or matched outside the right image) become invalid.
         ``min_confidence`` (0..1, a graph with the confidence output): pixels whose confidence

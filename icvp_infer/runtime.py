@@ -243,10 +243,10 @@ class StereoMatcher:
         """MB that ``scale="auto"``'s probe of an (H, W) pair holds while the pair is matched
         (``memory.AUTO_PROBE_MB``), here or with ``key`` on another machine's CPU engine."""
         engine = self.engine if key is None else ("onnxruntime" if key == "onnxruntime" else OPENVINO)
-        probe_scale = self._auto_probe_scale(height, width)
-        if engine not in AUTO_PROBE_MB or probe_scale == 1.0:
+        size = self._probe_size(height, width)
+        if engine not in AUTO_PROBE_MB or size is None:
             return 0.0
-        probe = self.estimate_memory_mb(*self._target_size(height, width, probe_scale, None), key=key)
+        probe = self.estimate_memory_mb(*size, key=key)
         if probe is None:
             return 0.0
         return probe - (self.memory_rule if key is None else self.memory_rule_on(key)).base_mb + AUTO_PROBE_MB[engine]
@@ -308,17 +308,15 @@ class StereoMatcher:
         will take). Returns the seconds it took."""
         if not all(isinstance(n, numbers.Integral) and n > 0 for n in (height, width)):
             raise InputError(f"warm_up needs a positive height and width in px, got {height!r}x{width!r}")
+        check_match_options(scale, size, lr_check)
         h, w = int(height), int(width)
         blank = np.zeros((h, w, 3), np.uint8)
         start = time.perf_counter()
-        reach_checked, self._reach_checked = self._reach_checked, True  # a blank pair says nothing of the reach
-        try:
-            self.match(blank, blank, scale=None if scale == AUTO else scale, size=size, lr_check=lr_check)
-        finally:
-            self._reach_checked = reach_checked
-        if scale == AUTO and self._auto_probe_scale(h, w) < 1:  # the probe, kept as an auto match keeps it
-            self._matched(blank.astype(np.float32), blank.astype(np.float32),
-                          self._target_size(h, w, self._auto_probe_scale(h, w), None), None, probe=True)
+        # scale 1 is the size as given without match's reach check: a blank pair says nothing of it
+        as_given = 1.0 if size is None else None
+        self.match(blank, blank, scale=as_given if scale in (None, AUTO) else scale, size=size, lr_check=lr_check)
+        if scale == AUTO and (probe_size := self._probe_size(h, w)) is not None:  # kept as an auto match keeps it
+            self._matched(blank.astype(np.float32), blank.astype(np.float32), probe_size, None, probe=True)
         return time.perf_counter() - start
 
     def predict(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
@@ -362,22 +360,23 @@ class StereoMatcher:
         check_same_size(left, right)
         h, w = left.shape[:2]
         batch = 2 if lr_check is not None else 1
-        probe_scale = self._auto_probe_scale(h, w) if scale == AUTO else None
-        target = self._target_size(h, w, probe_scale if scale == AUTO else scale, size)
+        probe_size = self._probe_size(h, w) if scale == AUTO else None
+        target = probe_size or self._target_size(h, w, scale, size)
         resized = f" resized to {target[1]}x{target[0]}" if target != (h, w) else ""
         self.check_size(*target, f"a {w}x{h} pair{resized}")
-        target = self._fit_memory(h, w, target, 1 if scale == AUTO else batch)
+        target = self._fit_memory(h, w, target, 1 if probe_size else batch)
         left, right = same_colour_kind(*to_float_pair(left, right))
-        probe = None  # scale="auto": the pair matched at probe_scale, kept where that is the scale chosen
+        probe = None  # scale="auto": the pair matched at probe_size, kept where that is the size chosen
         if scale != AUTO:
             self._engine.release_probe()  # held only while auto matches count it
         else:
-            if probe_scale < 1:
-                probe = self._matched(left, right, target, None, probe=True)
-            chosen = 1.0 if probe is None else self.fitting_scale(probe[0])
-            if chosen != probe_scale or lr_check is not None:
+            chosen = 1.0
+            if probe_size is not None:
+                probe, chosen = self._probe(left, right, target)
+            chosen_size = self._target_size(h, w, chosen, None)
+            if chosen_size != probe_size or lr_check is not None:
                 held = self._probe_held_mb(h, w) if probe is not None else 0.0
-                target = self._fit_memory(h, w, self._target_size(h, w, chosen, None), batch, held)
+                target = self._fit_memory(h, w, chosen_size, batch, held)
                 probe = None
         disp, valid, confidence = probe or self._matched(left, right, target, lr_check)
         if scale is None and size is None and not self._reach_checked:
@@ -394,10 +393,18 @@ class StereoMatcher:
         reach = float(np.percentile(probe[np.isfinite(probe)], AUTO_PERCENTILE)) if np.isfinite(probe).any() else 0.0
         return next((s for s in AUTO_SCALES if s * reach <= AUTO_FIT * self.max_disp), AUTO_SCALES[-1])
 
-    def _auto_probe_scale(self, h: int, w: int) -> float:
-        """The smallest of ``AUTO_SCALES`` at which an (H, W) pair is still ``min_size`` (1: none)."""
-        return next((s for s in reversed(AUTO_SCALES) if min(self._target_size(h, w, s, None)) >= self.min_size),
-                    1.0)
+    def _probe_size(self, h: int, w: int) -> tuple[int, int] | None:
+        """(H, W) of ``scale="auto"``'s probe of an (H, W) pair: at the smallest of ``AUTO_SCALES``
+        that keeps it ``min_size``; None where only 1 does."""
+        sizes = [self._target_size(h, w, s, None) for s in reversed(AUTO_SCALES[1:])]
+        return next((size for size in sizes if min(size) >= self.min_size), None)
+
+    def _probe(self, left: np.ndarray, right: np.ndarray,
+               size: tuple[int, int]) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray | None], float]:
+        """``scale="auto"``'s probe: the (H, W, 3) float32 views matched at ``size`` (``_matched``,
+        in the probe's slot) and the scale ``fitting_scale`` takes from it."""
+        result = self._matched(left, right, size, None, probe=True)
+        return result, self.fitting_scale(result[0])
 
     def _matched(self, left: np.ndarray, right: np.ndarray, target: tuple[int, int], lr_check: float | None,
                  probe: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -442,17 +449,15 @@ class StereoMatcher:
         if not np.any(disp >= REACH_CHECK_SHARE * self.max_disp):
             return
         self._reach_checked = True
-        probe_scale = self._auto_probe_scale(h, w)
+        size = self._probe_size(h, w)
         need, budget = self.estimate_memory_mb(*target, batch), self.memory_budget_mb()
-        if probe_scale == 1.0 or (need is not None and budget is not None
-                                  and need + self._probe_held_mb(h, w) > budget):
+        if size is None or (need is not None and budget is not None and need + self._probe_held_mb(h, w) > budget):
             return
-        probe = self._matched(left, right, self._target_size(h, w, probe_scale, None), None, probe=True)[0]
+        (probe, _, _), chosen = self._probe(left, right, size)
         self._engine.release_probe()
-        chosen = self.fitting_scale(probe)
         if chosen < 1:
             warnings.warn(f"this pair's disparities look beyond what the model matches well at its size (max "
-                          f"disparity {self.max_disp} px; matched at {probe_scale:g} of the size, "
+                          f"disparity {self.max_disp} px; matched at {size[1] / w:.3g} of the size, "
                           f"{100 - AUTO_PERCENTILE:g} % of them are above {np.percentile(probe, AUTO_PERCENTILE):.0f} "
                           f"px): --scale auto would match it at {chosen:g}",
                           RuntimeWarning, stacklevel=3)

@@ -86,8 +86,8 @@ def test_scale_choice_and_a_small_pair(bundled):
     assert bundled.fitting_scale(probe * 2) == 0.75
     assert bundled.fitting_scale(probe * 3) == 0.5
     assert bundled.fitting_scale(probe * 100) == AUTO_SCALES[-1]
-    assert bundled._auto_probe_scale(96, 400) == 0.5
-    assert bundled._auto_probe_scale(60, 400) == 1.0
+    assert bundled._probe_size(96, 400) == (48, 200)  # at 0.5
+    assert bundled._probe_size(60, 400) is None
     left, right = shifted_pair(20, 60, 400)
     assert bundled.match(left, right, scale="auto").scale == 1.0
 

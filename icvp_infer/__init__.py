@@ -12,6 +12,7 @@ try:
 except PackageNotFoundError:  # a source tree that was never installed
     __version__ = "0+unknown"
 
+from .errors import PairWarning  # noqa: E402
 from .runtime import (  # noqa: E402
     InputError,
     ModelError,
@@ -21,5 +22,5 @@ from .runtime import (  # noqa: E402
     left_right_consistent,
 )
 
-__all__ = ["InputError", "ModelError", "Prediction", "ProviderUnavailableError", "StereoMatcher",
+__all__ = ["InputError", "ModelError", "PairWarning", "Prediction", "ProviderUnavailableError", "StereoMatcher",
            "__version__", "left_right_consistent"]

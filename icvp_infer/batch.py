@@ -12,15 +12,16 @@ import numbers
 import os
 import re
 import time
+import warnings
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
-from contextlib import AbstractContextManager, nullcontext
+from contextlib import AbstractContextManager, contextmanager, nullcontext
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from .errors import ImageError, InputError, OutputStorageError, UsageError, one_line, pair_failure
+from .errors import ImageError, InputError, OutputStorageError, PairWarning, UsageError, one_line, pair_failure
 from .geometry import DEPTH_FORMATS, POINTS_FRAMES, Calibration, CalibrationError, write_depth, write_ply
 from .io import (
     CONFIDENCE_FORMATS,
@@ -162,6 +163,8 @@ class BatchReport:
     seconds: list[float] = field(default_factory=list)  # matching time of each written pair, in order
     scales: list[float] = field(default_factory=list)  # the width each was matched at over its own (Prediction.scale)
     nodes: dict[str, int] = field(default_factory=dict)  # pairs written per Ray node (engine ray)
+    warnings: list[str] = field(default_factory=list)  # "PATH: message" of each PairWarning, once per message
+    _warned: set[str] = field(default_factory=set, init=False, repr=False)  # the messages in ``warnings``
 
     @property
     def ok(self) -> bool:
@@ -172,6 +175,15 @@ class BatchReport:
         self.written.append(label)
         self.seconds.append(seconds)
         self.scales.append(scale)
+
+    def warn(self, label: str, messages: Iterable[str]) -> None:
+        """The ``PairWarning`` s one pair gave (``pair_warnings``): each message not given for an
+        earlier pair of the batch is shown as a ``PairWarning``, ``LABEL: message``, and kept."""
+        for message in messages:
+            if message not in self._warned:
+                self._warned.add(message)
+                self.warnings.append(f"{label}: {message}")
+                warnings.warn(f"{label}: {message}", PairWarning, stacklevel=2)
 
     def stop(self, reason: str) -> None:
         """Try no further pair: each later one would fail for the same ``reason``."""
@@ -188,11 +200,11 @@ class BatchReport:
 
     def to_dict(self) -> dict:
         """The outcome as plain data (``icvp-infer --report``): left image paths by outcome,
-        each written one with its matching seconds and scale, failures as "PATH: reason"."""
+        each written one with its matching seconds and scale, failures and warnings as "PATH: reason"."""
         return {"written": [{"left": left, "seconds": round(t, 4), "scale": round(scale, 4)}
                             for left, t, scale in zip(self.written, self.seconds, self.scales)],
                 "skipped": self.skipped, "failures": self.failures, "not_run": self.not_run, "stopped": self.stopped,
-                "nodes": self.nodes}
+                "nodes": self.nodes, "warnings": self.warnings}
 
     def summary(self, output: Path) -> str:
         mean = f", {sum(self.seconds) / len(self.seconds):.3f} s/pair" if self.seconds else ""
@@ -544,6 +556,26 @@ def match_prepared(matcher: StereoMatcher, pair: PreparedPair, options: PairOpti
     return pred, seconds
 
 
+@contextmanager
+def pair_warnings(into: list[str]) -> Iterator[None]:
+    """Record the messages of the ``PairWarning`` s given inside the block in ``into``, in order,
+    instead of showing them, so that a batch can name the pair (``BatchReport.warn``); other
+    warnings are shown as usual when the block ends. Python's warning filters are one state per
+    process: blocks must not overlap (a batch's matches run one at a time), and a warning another
+    thread gives meanwhile is caught too, so only the matching thread gives ``PairWarning`` s."""
+    caught: list[warnings.WarningMessage] = []
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            yield
+    finally:  # a pair that fails keeps its warnings too
+        for warning in caught:
+            if issubclass(warning.category, PairWarning):
+                into.append(str(warning.message))
+            else:
+                warnings.warn_explicit(warning.message, warning.category, warning.filename, warning.lineno,
+                                       source=warning.source)
+
+
 def write_outputs(pair: PreparedPair, pred: Prediction, options: PairOptions, max_disp: int) -> None:
     """Every output of the pair's job, each file atomically; ``max_disp``: the model's, for the
     colour view's default range."""
@@ -556,7 +588,7 @@ def write_outputs(pair: PreparedPair, pred: Prediction, options: PairOptions, ma
     if out.depth is not None:
         write_depth(out.depth, pair.calibration.depth(pred.disparity, options.max_depth))
     if out.ply is not None:
-        points, colours = pair.calibration.points(pred.disparity, to_rgb_float(left), options.max_depth)
+        points, colours = pair.calibration.points(pred.disparity, to_rgb_float(left, warn=False), options.max_depth)
         if options.points_frame == "camera":
             points = points @ options.rectification.rectified_rotation.astype(points.dtype)
         write_ply(out.ply, points, colours)
@@ -644,10 +676,13 @@ def run_batch(matcher: StereoMatcher, jobs: list[Job], options: PairOptions, *, 
                 pipeline.read_ahead(index + 1)
             failure = pair if isinstance(pair, str) else None
             if failure is None:
+                given: list[str] = []
                 try:
-                    pred, seconds = match_prepared(matcher, pair, options)  # meanwhile the helper writes and reads
+                    with pair_warnings(given):  # meanwhile the helper writes and reads
+                        pred, seconds = match_prepared(matcher, pair, options)
                 except Exception as exc:  # the pair fails alone, a bug too (Ctrl-C and SIGTERM are not Exceptions)
                     failure = pair_failure(exc)
+                report.warn(job.pair.label, given)
             if alone:
                 pipeline.read_ahead(index + 1)
             pipeline.finish_writing()

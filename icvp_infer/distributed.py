@@ -14,8 +14,10 @@ import os
 import socket
 import warnings
 from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from types import ModuleType
+from typing import NamedTuple
 
 from .backends import OPENVINO, openvino_precision, resolve_backend
 from .batch import (
@@ -24,6 +26,7 @@ from .batch import (
     PairOptions,
     done,
     needs_confidence,
+    pair_warnings,
     pipeline_mb,
     process_pair,
     read_pair,
@@ -227,16 +230,26 @@ class _PairWorker:
     def describe(self) -> str:
         return self.matcher.describe()
 
-    def process(self, job: Job) -> tuple[str, tuple[float, float] | None, str, bool]:
-        """(node id, (seconds, scale) or None, error, whether the batch should stop); the worker
-        survives a failing pair."""
+    def process(self, job: Job) -> tuple[str, tuple[float, float] | None, str, bool, tuple[str, ...]]:
+        """(node id, (seconds, scale) or None, error, whether the batch should stop, the messages of
+        the pair's ``PairWarning`` s, for the driver to show: Ray keeps a worker's output from it);
+        the worker survives a failing pair."""
         import ray
 
         node = ray.get_runtime_context().get_node_id()
+        given: list[str] = []
         try:
-            return node, process_pair(self.matcher, job, self.options, matching=self.matching), "", False
+            matched = process_pair(self.matcher, job, self.options, matching=self._matching(given))
+            return node, matched, "", False, tuple(given)
         except PAIR_ERRORS as exc:
-            return node, None, one_line(exc), isinstance(exc, OutputStorageError)
+            return node, None, one_line(exc), isinstance(exc, OutputStorageError), tuple(given)
+
+    @contextmanager
+    def _matching(self, given: list[str]) -> Iterator[None]:
+        """The match's lock, and its warnings recorded in ``given`` (one block at a time, as
+        ``pair_warnings`` needs)."""
+        with self.matching, pair_warnings(given):
+            yield
 
 
 def run_batch_ray(model_path: str, jobs: list[Job], options: PairOptions, ray_options: RayOptions, *,
@@ -301,7 +314,7 @@ def _run(ray, model_path, jobs, options, ray_options, skip_existing, report, pro
     kwargs["confidence"] = kwargs.get("confidence", False) or needs_confidence(jobs, options)
     pool = [actor.remote(model_path, kwargs, options) for _ in range(workers)]
     try:
-        for job, node, matched, error, stop in progress(_counted(_pairs_done(ray, pool, todo), len(todo))):
+        for job, node, matched, error, stop, given in progress(_counted(_pairs_done(ray, pool, todo), len(todo))):
             if error == NOT_RUN:
                 report.not_run.append(job.pair.label)
             elif matched is None:
@@ -311,6 +324,7 @@ def _run(ray, model_path, jobs, options, ray_options, skip_existing, report, pro
             else:
                 report.add_written(job.pair.label, *matched)
                 report.nodes[node] = report.nodes.get(node, 0) + 1
+            report.warn(job.pair.label, given)
     finally:
         for worker in pool:  # those still waiting for resources, too
             ray.kill(worker)
@@ -321,14 +335,26 @@ def _run(ray, model_path, jobs, options, ray_options, skip_existing, report, pro
 NOT_RUN = "not run"
 
 
-def _pairs_done(ray, pool: list, todo: list[Job]) -> Iterator[tuple[Job, str, tuple[float, float] | None, str, bool]]:
-    """(job, node id, (seconds, scale) or None, error, stop) as pairs finish. A worker takes pairs only
-    once it has started (loaded the model), ``PAIRS_PER_WORKER`` at a time: a worker that waits
-    for resources holds no pair, and one that fails to start takes none; one that dies is asked
-    again and takes pairs only if Ray restarted it. If no worker is left, the remaining pairs
-    fail with the reason. A pair that raises what no pair should (a bug) fails as ``internal
-    error: TYPE: message`` and its worker goes on. After a pair that says stop (a full output
-    filesystem), no pair is handed out: those running finish and the rest come back as ``NOT_RUN``."""
+class PairDone(NamedTuple):
+    """A pair of a Ray batch that finished: as ``_PairWorker.process`` returns it, or failed
+    without a worker's answer (no node then)."""
+
+    job: Job
+    node: str = ""
+    matched: tuple[float, float] | None = None  # (seconds, scale); None: failed or not run
+    error: str = ""
+    stop: bool = False  # no pair should be handed out after it
+    warnings: tuple[str, ...] = ()  # the messages of its PairWarnings
+
+
+def _pairs_done(ray, pool: list, todo: list[Job]) -> Iterator[PairDone]:
+    """Pairs as they finish. A worker takes pairs only once it has started (loaded the model),
+    ``PAIRS_PER_WORKER`` at a time: a worker that waits for resources holds no pair, and one that
+    fails to start takes none; one that dies is asked again and takes pairs only if Ray restarted
+    it. If no worker is left, the remaining pairs fail with the reason. A pair that raises what no
+    pair should (a bug) fails as ``internal error: TYPE: message`` and its worker goes on. After a
+    pair that says stop (a full output filesystem), no pair is handed out: those running finish
+    and the rest come back as ``NOT_RUN``."""
     queue = list(reversed(todo))
     starting = {worker.describe.remote(): worker for worker in pool}
     running: dict = {}  # pair ref -> (worker, job)
@@ -339,7 +365,7 @@ def _pairs_done(ray, pool: list, todo: list[Job]) -> Iterator[tuple[Job, str, tu
     while queue or running:
         if not running and not starting:  # every worker failed to start or died
             while queue:
-                yield queue.pop(), "", None, f"no Ray worker could run it: {last_error}", False
+                yield PairDone(queue.pop(), error=f"no Ray worker could run it: {last_error}")
             return
         ready, _ = ray.wait([*starting, *running], num_returns=1)
         ref = ready[0]
@@ -356,20 +382,20 @@ def _pairs_done(ray, pool: list, todo: list[Job]) -> Iterator[tuple[Job, str, tu
             worker, job = running.pop(ref)
             held[worker] -= 1
             try:
-                node, matched, error, stop = ray.get(ref)
+                finished = PairDone(job, *ray.get(ref))
             except ray.exceptions.RayTaskError as exc:  # the pair raised what no pair should; the worker lives
-                yield job, "", None, pair_failure(exc.cause)[:200], False
+                yield PairDone(job, error=pair_failure(exc.cause)[:200])
             except ray.exceptions.RayError as exc:  # the worker died (killed, out of memory)
                 last_error = f"worker failed: {one_line(exc)[:200]}"
-                yield job, "", None, last_error, False
+                yield PairDone(job, error=last_error)
                 if worker not in starting.values():  # takes pairs again only if Ray restarted it
                     starting[worker.describe.remote()] = worker
                 continue
             else:
-                yield job, node, matched, error, stop
-                stopped = stopped or stop
+                yield finished
+                stopped = stopped or finished.stop
         while queue and stopped:
-            yield queue.pop(), "", None, NOT_RUN, False
+            yield PairDone(queue.pop(), error=NOT_RUN)
         while queue and held.get(worker, 0) < PAIRS_PER_WORKER and worker not in starting.values():
             job = queue.pop()
             running[worker.process.remote(job)] = (worker, job)

@@ -25,6 +25,12 @@ class MemoryLimitError(InputError):
     """A pair whose estimated peak memory does not fit what the process may use."""
 
 
+class PairWarning(RuntimeWarning):
+    """A warning about one pair's views or its match (views given the wrong way round,
+    disparities beyond the model's reach, a downscale to fit the memory, the views' bit depth,
+    colour or value range): a batch names the pair it is about (``batch.pair_warnings``)."""
+
+
 class ImageError(ValueError):
     """An image or disparity file that cannot be read or written."""
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ImageError, OutputStorageError, one_line
+from .errors import ImageError, OutputStorageError, PairWarning, one_line
 
 DISPARITY_FORMATS = (".pfm", ".png", ".npy")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
@@ -126,13 +126,14 @@ def rgb_layout(img: np.ndarray) -> np.ndarray:
     return img[:, :, :3]
 
 
-def to_rgb_float(img: np.ndarray) -> np.ndarray:
+def to_rgb_float(img: np.ndarray, warn: bool = True) -> np.ndarray:
     """An in-memory image (a layout ``rgb_layout`` takes), uint8, uint16, another integer type
     with values in 0..255, or float -> (H, W, 3) float32 RGB in 0..255.
 
     Float images are taken as 0..255, except that a float image whose values all lie in
     [0, 1] (a float TIFF, an image from a 0..1 pipeline; give or take a resize's overshoot) is
-    scaled by 255, with a warning. ImageError for a layout ``rgb_layout`` refuses, NaN or
+    scaled by 255, with a warning (a ``PairWarning``; none with ``warn`` False, for the outputs
+    of views that were matched, and warned of, already). ImageError for a layout ``rgb_layout`` refuses, NaN or
     infinite values, and values far outside 0..255 (a normalised image, 16-bit values in a
     wider integer type).
     """
@@ -147,8 +148,9 @@ def to_rgb_float(img: np.ndarray) -> np.ndarray:
             raise ImageError(f"image has {int((~np.isfinite(img)).sum())} NaN or infinite values")
         lo, hi = float(img.min()), float(img.max())
         if lo >= -FLOAT_RANGE_SLACK / 255 and 0.0 < hi <= 1.0 + FLOAT_RANGE_SLACK / 255:
-            warnings.warn("float image with values in [0, 1]: scaled by 255 (the model expects 0..255)",
-                          RuntimeWarning, stacklevel=2)
+            if warn:
+                warnings.warn("float image with values in [0, 1]: scaled by 255 (the model expects 0..255)",
+                              PairWarning, stacklevel=2)
             return img * 255.0
         normalised = lo < -FLOAT_RANGE_SLACK / 255 and hi < 16.0  # e.g. (x - mean) / std
         if normalised or lo < -FLOAT_RANGE_SLACK or hi > 255.0 + FLOAT_RANGE_SLACK:
@@ -423,7 +425,7 @@ def write_image(path: str | os.PathLike[str], image: np.ndarray) -> None:
         raise ImageError(f"image must be {', '.join(IMAGE_FORMATS)}: {path}")
     img = np.asarray(image)
     if img.dtype not in (np.uint8, np.uint16):
-        img = np.clip(np.round(to_rgb_float(img)), 0, 255).astype(np.uint8)
+        img = np.clip(np.round(to_rgb_float(img, warn=False)), 0, 255).astype(np.uint8)
     if img.dtype == np.uint16 and suffix in (".jpg", ".jpeg"):
         img = ((img.astype(np.uint32) + 128) // 257).astype(np.uint8)
     write_encoded(path, cv2.cvtColor(img, cv2.COLOR_RGB2BGR) if img.ndim == 3 else img, suffix)

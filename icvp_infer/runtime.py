@@ -19,7 +19,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from .backends import OPENVINO, open_engine, resolve_backend
-from .errors import InputError, MemoryLimitError, ModelError, ProviderUnavailableError, UsageError, one_line
+from .errors import (
+    InputError,
+    MemoryLimitError,
+    ModelError,
+    PairWarning,
+    ProviderUnavailableError,
+    UsageError,
+    one_line,
+)
 from .io import decode_image, rgb_layout
 from .limits import available_mb, usable_cpus
 from .memory import AUTO_PROBE_MB, MemoryRule, rule_for, with_confidence
@@ -294,7 +302,7 @@ class StereoMatcher:
             use = (f"--scale {suggested:.2f}" if suggested >= SCALE_RANGE[0]
                    else f"--size {fitted[0]}x{fitted[1]}")
             raise MemoryLimitError(message + f"; use {use} or less, or --max-memory auto")
-        warnings.warn(message + f": matching at {fitted[1]}x{fitted[0]} (scale {scale:.2f})", RuntimeWarning,
+        warnings.warn(message + f": matching at {fitted[1]}x{fitted[0]} (scale {scale:.2f})", PairWarning,
                       stacklevel=3)
         return fitted
 
@@ -460,7 +468,7 @@ class StereoMatcher:
                           f"disparity {self.max_disp} px; matched at {size[1] / w:.3g} of the size, "
                           f"{100 - AUTO_PERCENTILE:g} % of them are above {np.percentile(probe, AUTO_PERCENTILE):.0f} "
                           f"px): --scale auto would match it at {chosen:g}",
-                          RuntimeWarning, stacklevel=3)
+                          PairWarning, stacklevel=3)
 
     def _check_not_swapped(self, left: np.ndarray, right: np.ndarray) -> None:
         """Warn once where the views, as matched, look given right view first."""
@@ -471,7 +479,7 @@ class StereoMatcher:
         if swapped:
             warnings.warn("the views look swapped: most of the pair matches at negative disparities, which a "
                           "rectified left-right pair never has; give the left camera's image as the left view",
-                          RuntimeWarning, stacklevel=4)
+                          PairWarning, stacklevel=4)
 
     @staticmethod
     def _target_size(h: int, w: int, scale: float | str | None, size: tuple[int, int] | None) -> tuple[int, int]:

@@ -13,6 +13,7 @@ import warnings
 
 import numpy as np
 
+from .errors import PairWarning
 from .io import decode_image, to_rgb_float
 
 #: Bit depths of cameras whose values 16-bit files hold as they are (Mono8 to Mono14, Bayer12 ...):
@@ -62,7 +63,7 @@ def to_float_pair(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.n
         warnings.warn(f"16-bit views with values below 2^{bits}: taken as {article} {bits}-bit camera's, "
                       f"0..{2**bits - 1} (a 16-bit pair is scaled by its bit depth when its values fit 8, 10, 12 or "
                       "14 bits)",
-                      RuntimeWarning, stacklevel=3)
+                      PairWarning, stacklevel=3)
         gain = np.float32(65535 / (2**bits - 1))
         left *= gain
         right *= gain
@@ -98,7 +99,7 @@ def same_colour_kind(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, n
     if grey_left == grey_right:
         return left, right
     warnings.warn(f"the {'left' if grey_left else 'right'} view is grey and the other colour: both are matched in "
-                  "grey (a grey view beside a colour one matches far worse)", RuntimeWarning, stacklevel=3)
+                  "grey (a grey view beside a colour one matches far worse)", PairWarning, stacklevel=3)
 
     def grey(img: np.ndarray) -> np.ndarray:
         return np.repeat(luma(img)[:, :, None], 3, axis=2)

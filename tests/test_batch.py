@@ -278,3 +278,27 @@ def test_a_single_pair_is_decoded_once(tmp_path, model, monkeypatch):
     r = invoke_infer(LEFT, RIGHT, "-o", tmp_path / "d.pfm", "--model", model)
     assert r.exit_code == 0, r.output
     assert sorted(decoded) == sorted([LEFT, RIGHT]) and read_disparity(tmp_path / "d.pfm").shape == (96, 144)
+
+
+def test_a_pairs_warnings_are_recorded_and_named_once_per_batch():
+    """``pair_warnings`` takes a match's PairWarnings, a failing one's too, and lets any other
+    warning through as it is; ``BatchReport.warn`` shows each message once, named after the
+    first pair that gave it, and keeps it for the report."""
+    import warnings
+
+    from icvp_infer import PairWarning
+    from icvp_infer.batch import pair_warnings
+
+    given: list[str] = []
+    with pytest.warns(UserWarning, match="^not about a pair$") as other, pytest.raises(KeyError):
+        with pair_warnings(given):
+            warnings.warn("the views look swapped", PairWarning, stacklevel=1)
+            warnings.warn("not about a pair", UserWarning, stacklevel=1)
+            raise KeyError("the match failed")
+    assert given == ["the views look swapped"] and not [w for w in other if w.category is PairWarning]
+    report = BatchReport()
+    with pytest.warns(PairWarning) as shown:
+        report.warn("L/a.png", ["the views look swapped", "fitted to the memory"])
+        report.warn("L/b.png", ["the views look swapped", "grey"])
+    assert report.warnings == ["L/a.png: the views look swapped", "L/a.png: fitted to the memory", "L/b.png: grey"]
+    assert [str(w.message) for w in shown] == report.warnings == report.to_dict()["warnings"]

@@ -107,7 +107,8 @@ def test_a_grey_and_a_colour_view_are_matched_in_grey_with_one_warning(tmp_path,
         cv2.imwrite(str(left_dir / name), cv2.cvtColor(reference_pair[0], cv2.COLOR_RGB2GRAY))
     r = invoke(left_dir, right_dir, "-o", tmp_path / "out", "--model", model)
     assert r.exit_code == 0 and "3 of 3 pairs" in r.output, r.output
-    assert r.output.count("warning: the left view is grey and the other colour: both are matched in grey") == 1
+    grey = "the left view is grey and the other colour: both are matched in grey"
+    assert r.output.count(grey) == 1 and f"warning: {left_dir / 'a.png'}: {grey}" in r.output  # the first pair named
 
 
 def test_a_batch_goes_on_past_an_image_opencv_refuses_to_decode(tmp_path, model, reference_pair):

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from icvp_infer import PairWarning
 from icvp_infer import io as sio
 from icvp_infer.cli.infer import app
 
@@ -120,6 +121,25 @@ def test_ray_workers_split_side_by_side_images(tmp_path, model, local_ray, refer
         assert r.exit_code == 0 and "2 of 2 pairs written" in r.output, r.output
     for name in ("a.pfm", "b.pfm"):
         assert np.abs(sio.read_pfm(tmp_path / "local" / name) - sio.read_pfm(tmp_path / "ray" / name)).max() < 1e-3
+
+
+def test_ray_workers_warnings_reach_the_driver_named_after_their_pair(tmp_path, model, local_ray):
+    """Ray keeps a worker's output from the driver (``log_to_driver=False``): the swap warning of
+    swapped folders comes back with its pair, once for the batch, as the local loop gives it."""
+    import json
+
+    from .test_views import SWAP_WARNING, swapped_folders
+
+    left, right = swapped_folders(tmp_path)
+    r = runner.invoke(app, [str(left), str(right), "-o", str(tmp_path / "out"), "--model", model, "--provider", "cpu",
+                            "--engine", "ray", "--workers", "1", "--report", str(tmp_path / "report.json")])
+    assert r.exit_code == 0 and "2 of 2 pairs written" in r.output, r.output
+    # the worker holds both pairs at once: the one it matched first gives the verdict
+    named = [f"warning: {left / name}: {SWAP_WARNING}" in r.output for name in ("a.png", "b.png")]
+    assert r.output.count(SWAP_WARNING) == 1 and sum(named) == 1, r.output
+    given = json.loads((tmp_path / "report.json").read_text())["warnings"]
+    first = left / ("a.png" if named[0] else "b.png")
+    assert [w for w in given if SWAP_WARNING in w] == [w for w in given if w.startswith(f"{first}: the views")] != []
 
 
 def test_ray_plan_fills_the_cores_without_oversubscribing():
@@ -330,9 +350,10 @@ class _Ref:
 
 
 class _FakeWorker:
-    """'healthy'; 'pending' (never gets resources); 'broken' (fails to start); 'dies' (its
-    first pair kills it, and Ray does not restart it); 'full' (its first pair finds the output
-    disk full); 'buggy' (each pair raises an exception no pair should, and the worker lives)."""
+    """'healthy'; 'warns' (healthy, and each pair gives a PairWarning); 'pending' (never gets
+    resources); 'broken' (fails to start); 'dies' (its first pair kills it, and Ray does not
+    restart it); 'full' (its first pair finds the output disk full, with a PairWarning); 'buggy'
+    (each pair raises an exception no pair should, and the worker lives)."""
 
     def __init__(self, kind: str):
         self.kind, self.alive = kind, True
@@ -354,8 +375,8 @@ class _FakeWorker:
         if self.kind == "buggy":
             return _Ref(_FakeRay.exceptions.RayTaskError(KeyError("right")))
         if self.kind == "full":
-            return _Ref((self.kind, None, "cannot write o/a.pfm: No space left on device", True))
-        return _Ref((self.kind, (0.5, 1.0), "", False))
+            return _Ref((self.kind, None, "cannot write o/a.pfm: No space left on device", True, ("too big: fitted",)))
+        return _Ref((self.kind, (0.5, 1.0), "", False, ("the views look swapped",) if self.kind == "warns" else ()))
 
 
 @pytest.mark.parametrize("kinds,expected", [  # each worker holds PAIRS_PER_WORKER = 2 pairs at once
@@ -380,9 +401,9 @@ def test_pairs_go_only_to_workers_that_run(kinds, expected):
 
     jobs = [f"job{i}" for i in range(5)]
     results = list(_pairs_done(_FakeRay, [_FakeWorker(k) for k in kinds], jobs))
-    assert sorted(job for job, *_ in results) == jobs
-    assert Counter(node if seconds is not None else error for _, node, seconds, error, _ in results) == expected
-    assert [stop for *_, stop in results].count(True) == (2 if "full" in kinds else 0)
+    assert sorted(r.job for r in results) == jobs
+    assert Counter(r.node if r.matched is not None else r.error for r in results) == expected
+    assert [r.stop for r in results].count(True) == (2 if "full" in kinds else 0)
 
 
 def test_a_full_disk_stops_the_ray_batch(monkeypatch):
@@ -395,7 +416,7 @@ def test_a_full_disk_stops_the_ray_batch(monkeypatch):
     from icvp_infer.batch import BatchReport, Job, Outputs, PairOptions
     from icvp_infer.pairing import Pair
 
-    kinds = iter(["full", "healthy"])
+    kinds = iter(["full", "warns"])
 
     class Cluster(_FakeRay):
         cluster_resources = staticmethod(lambda: {"CPU": 2.0})
@@ -408,13 +429,17 @@ def test_a_full_disk_stops_the_ray_batch(monkeypatch):
             return type("Remote", (), {"options": staticmethod(lambda **kw: actor)})
 
     jobs = [Job(Pair(Path(f"L/{i}.png"), Path(f"R/{i}.png"), str(i)), Outputs(Path(f"o/{i}.pfm"))) for i in range(5)]
-    report = distributed._run(Cluster, "m.onnx", jobs, PairOptions(), distributed.RayOptions(workers=2), False,
-                              BatchReport(), iter)
+    with pytest.warns(PairWarning) as shown:
+        report = distributed._run(Cluster, "m.onnx", jobs, PairOptions(), distributed.RayOptions(workers=2), False,
+                                  BatchReport(), iter)
     assert report.failures == [f"L/{i}.png: cannot write o/a.pfm: No space left on device" for i in (0, 1)]
     assert report.written == ["L/2.png", "L/3.png"] and report.not_run == ["L/4.png"]
     assert not report.ok and report.stopped == "cannot write o/a.pfm: No space left on device"
     assert report.summary(Path("o")).endswith("; stopped (cannot write o/a.pfm: No space left on device), 1 pair "
                                               "not run: rerun with --skip-existing to resume")
+    # the workers' warnings come back with their pairs: each message once, named after its first pair
+    assert report.warnings == ["L/0.png: too big: fitted", "L/2.png: the views look swapped"]
+    assert [str(w.message) for w in shown] == report.warnings
 
 
 @pytest.mark.parametrize("worker_mb,reserved_mb,actors", [(5000.0, 5000.0, 1), (1e9, 8000.0, 1), (None, None, 2)])
@@ -476,7 +501,7 @@ def test_a_worker_reads_and_writes_one_pair_while_it_matches_another(tmp_path, l
         call.start()
     for call in calls:
         call.join()
-    assert all(r[1] is not None and r[2:] == ("", False) for r in results), results
+    assert all(r[1] is not None and r[2:] == ("", False, ()) for r in results), results
     assert max(most) == 1, "two matches ran at once"
     for k, job in enumerate(jobs):
         assert np.array_equal(read_disparity(job.outputs.disparity), np.full((8, 12), k, np.float32))

@@ -4,6 +4,7 @@ round. The grey-beside-colour check is tested through the matcher in test_runtim
 from __future__ import annotations
 
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -56,16 +57,28 @@ def test_the_matcher_warns_once_on_swapped_views_and_not_on_a_warm_up(reference_
                          "image as the left view"]
 
 
-def test_a_batch_of_swapped_folders_says_so_once(tmp_path, model):
+def swapped_folders(root: Path) -> tuple[Path, Path]:
+    """Folders L and R of two pairs, a.png and b.png, each the fixture pair with the right
+    camera's view in L."""
     import shutil
 
-    for side, image in (("L", RIGHT), ("R", LEFT)):  # the right camera's folder given as LEFT
-        (tmp_path / side).mkdir()
+    for side, image in (("L", RIGHT), ("R", LEFT)):
+        (root / side).mkdir()
         for name in ("a.png", "b.png"):
-            shutil.copy(image, tmp_path / side / name)
-    r = invoke(tmp_path / "L", tmp_path / "R", "-o", tmp_path / "out", "--model", model)
+            shutil.copy(image, root / side / name)
+    return root / "L", root / "R"
+
+
+def test_a_batch_of_swapped_folders_says_so_once_naming_the_pair(tmp_path, model):
+    """The warning names the pair it is about, on the command line and in the report."""
+    import json
+
+    left, right = swapped_folders(tmp_path)
+    r = invoke(left, right, "-o", tmp_path / "out", "--model", model, "--report", tmp_path / "report.json")
     assert r.exit_code == 0 and "2 of 2 pairs" in r.output, r.output
-    assert r.output.count(f"warning: {SWAP_WARNING}") == 1
+    assert r.output.count(f"warning: {left / 'a.png'}: {SWAP_WARNING}") == 1 and "b.png: the" not in r.output
+    given = [w for w in json.loads((tmp_path / "report.json").read_text())["warnings"] if SWAP_WARNING in w]
+    assert len(given) == 1 and given[0].startswith(f"{left / 'a.png'}: {SWAP_WARNING}")
     r = invoke(tmp_path / "R", tmp_path / "L", "-o", tmp_path / "out2", "--model", model)
     assert r.exit_code == 0 and SWAP_WARNING not in r.output
 

@@ -49,12 +49,17 @@ AUTO = "auto"
 AUTO_SCALES = (1.0, 0.75, 0.5, 0.375, 0.25)
 AUTO_PERCENTILE = 99.0
 AUTO_FIT = 0.8
-#: The reach check of ``match`` without ``scale`` or ``size``: the first pair whose disparity
-#: reaches this share of the max disparity somewhere is matched at a quarter of its size too, once
-#: per matcher, and where ``scale="auto"`` would match it smaller, a warning says so. On the 84
-#: generated scenes of the auto rule it warned for 19 of the 24 with disparities beyond the max
-#: and 4 of the 60 without (auto matched those 4 smaller, and better).
+#: The reach check of ``match`` without ``scale`` or ``size``: a pair whose disparity reaches
+#: this share of the max disparity somewhere is matched at a quarter of its size too, and where
+#: ``scale="auto"`` would match it smaller, a warning says so. On the 84 generated scenes of the
+#: auto rule it warned for 19 of the 24 with disparities beyond the max and 4 of the 60 without
+#: (auto matched those 4 smaller, and better).
 REACH_CHECK_SHARE = 0.9
+#: The reach check probes the first pair that reaches ``REACH_CHECK_SHARE``, then every this-many-th
+#: such pair, until it has warned once: a stream whose scene comes nearer later is still warned
+#: of, and one that reaches the share on every pair and fits pays about 1.3 % more time (a probe
+#: is 0.74 s at 540x960, its compiled model imported anew, against 1.9 s a pair; bf16, Zen 5).
+REACH_CHECK_EVERY = 30
 
 
 @dataclass(frozen=True)
@@ -161,7 +166,8 @@ class StereoMatcher:
                           RuntimeWarning, stacklevel=2)
         self.memory_rule = self.memory_rule_on()
         self._swap_checked = False  # a pair has given the swap check a verdict (``match``)
-        self._reach_checked = False  # a pair has been probed for disparities beyond the max (``match``)
+        # pairs reaching REACH_CHECK_SHARE to let by before the reach check probes again; None once it warned
+        self._reach_skips: int | None = 0
 
     @property
     def precision(self) -> str:
@@ -358,9 +364,10 @@ class StereoMatcher:
         depth (``views.to_float_pair``); a grey view beside a colour one is matched with both in
         grey (``views.same_colour_kind``). Until a pair gives it a verdict, each pair is also checked
         for views given the wrong way round (``views.views_look_swapped``, 11-24 ms), with a
-        warning where they look so. Without ``scale`` or ``size``, the first pair whose disparity
-        reaches ``REACH_CHECK_SHARE`` of the max is matched at a quarter of its size too, and
-        a warning says so where ``scale="auto"`` would match it smaller."""
+        warning where they look so. Without ``scale`` or ``size``, a pair whose disparity reaches
+        ``REACH_CHECK_SHARE`` of the max (the first, then one in ``REACH_CHECK_EVERY``, until it
+        has warned) is matched at a quarter of its size too, and a warning says so where
+        ``scale="auto"`` would match it smaller."""
         check_match_options(scale, size, lr_check, min_confidence)
         if min_confidence is not None:
             self.check_confidence("min_confidence")
@@ -387,7 +394,7 @@ class StereoMatcher:
                 target = self._fit_memory(h, w, chosen_size, batch, held)
                 probe = None
         disp, valid, confidence = probe or self._matched(left, right, target, lr_check)
-        if scale is None and size is None and not self._reach_checked:
+        if scale is None and size is None and self._reach_skips is not None:
             self._check_reach(left, right, disp, target, batch)
         if min_confidence is not None:
             valid &= confidence >= min_confidence
@@ -451,12 +458,15 @@ class StereoMatcher:
                      batch: int) -> None:
         """Warn once where a pair matched without a scale, ``disp`` (H, W) px, reaches
         ``REACH_CHECK_SHARE`` of the max disparity and ``scale="auto"`` would match it smaller
-        (its probe, run here once per matcher, where the memory allows it beside the match at
-        ``target`` with ``batch`` pairs)."""
+        (its probe, run here for one in ``REACH_CHECK_EVERY`` such pairs, the first included,
+        where the memory allows it beside the match at ``target`` with ``batch`` pairs)."""
         h, w = disp.shape
         if not np.any(disp >= REACH_CHECK_SHARE * self.max_disp):
             return
-        self._reach_checked = True
+        if self._reach_skips:
+            self._reach_skips -= 1
+            return
+        self._reach_skips = REACH_CHECK_EVERY - 1
         size = self._probe_size(h, w)
         need, budget = self.estimate_memory_mb(*target, batch), self.memory_budget_mb()
         if size is None or (need is not None and budget is not None and need + self._probe_held_mb(h, w) > budget):
@@ -464,6 +474,7 @@ class StereoMatcher:
         (probe, _, _), chosen = self._probe(left, right, size)
         self._engine.release_probe()
         if chosen < 1:
+            self._reach_skips = None
             warnings.warn(f"this pair's disparities look beyond what the model matches well at its size (max "
                           f"disparity {self.max_disp} px; matched at {size[1] / w:.3g} of the size, "
                           f"{100 - AUTO_PERCENTILE:g} % of them are above {np.percentile(probe, AUTO_PERCENTILE):.0f} "

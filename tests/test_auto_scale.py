@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from icvp_infer import StereoMatcher
+from icvp_infer import PairWarning, StereoMatcher
 from icvp_infer.batch import PairOptions
 from icvp_infer.errors import InputError
 from icvp_infer.io import colorize, read_disparity
@@ -171,7 +171,7 @@ def test_auto_on_onnx_runtime():
 
 def test_a_pair_beyond_the_reach_is_warned_about_once():
     """Without a scale, the first pair whose disparity reaches 0.9 of the max is probed at a
-    quarter of its size, once per matcher, and a warning names the scale auto would take; a pair
+    quarter of its size, and a warning names the scale auto would take, once per matcher; a pair
     that fits, a warm-up and a given scale probe nothing."""
     matcher = StereoMatcher(bundled_model(), providers=["openvino"], precision="f32")
     near, far = shifted_pair(300), shifted_pair(40)
@@ -180,15 +180,44 @@ def test_a_pair_beyond_the_reach_is_warned_about_once():
         warnings.simplefilter("error")
         matcher.match(*far)
         matcher.match(*near, scale=1.0)
-    assert not matcher._reach_checked
+    assert matcher._reach_skips == 0  # nothing probed yet
     beyond = r"beyond what the model matches well .* --scale auto would match it at 0\.5"
-    with pytest.warns(RuntimeWarning, match=beyond):
+    with pytest.warns(PairWarning, match=beyond):
         as_given = matcher.match(*near)
-    assert matcher._reach_checked and matcher._engine._probe == {}  # the probe is not kept
+    assert matcher._reach_skips is None and matcher._engine._probe == {}  # the probe is not kept
     assert np.array_equal(as_given.disparity, bundled_scale_one(near))
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         matcher.match(*near)  # once per matcher
+
+
+def test_the_reach_check_probes_again_until_it_warns(monkeypatch):
+    """A pair that reaches 0.9 of the max and fits (its probe says scale 1) leaves the check on:
+    it probes one in ``REACH_CHECK_EVERY`` such pairs, pairs that do not reach it uncounted,
+    so that a stream whose scene comes nearer later is warned of, and stops once it has warned."""
+    from icvp_infer import runtime
+
+    monkeypatch.setattr(runtime, "REACH_CHECK_EVERY", 3)
+    matcher = StereoMatcher(bundled_model(), providers=["openvino"], precision="f32")
+    near, far = shifted_pair(300), shifted_pair(40)
+    probes, probe = [], matcher._probe
+
+    def fits(left, right, size):  # the probe as it runs, its verdict that of a pair that fits
+        probes.append(size)
+        return probe(left, right, size)[0], 1.0
+
+    monkeypatch.setattr(matcher, "_probe", fits)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for pair in (near, far, near, near, far, near, near):
+            matcher.match(*pair)
+    assert probes == [(48, 192), (48, 192)]  # the 1st and the 4th of the five near pairs
+    monkeypatch.setattr(matcher, "_probe", probe)  # the next one due, the 7th near pair, warns
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        for _ in range(5):
+            matcher.match(*near)
+    assert [w.category for w in seen] == [PairWarning] and matcher._reach_skips is None
 
 
 def bundled_scale_one(pair: tuple[np.ndarray, np.ndarray]) -> np.ndarray:

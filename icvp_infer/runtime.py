@@ -33,7 +33,7 @@ from .limits import available_mb, usable_cpus
 from .memory import AUTO_PROBE_MB, MemoryRule, rule_for, with_confidence
 from .metadata import CONFIDENCE, DISPARITY, ModelInfo
 from .models import resolve_model
-from .views import same_colour_kind, to_float_pair, views_look_swapped
+from .views import same_colour_kind, to_float_pair, views_look_swapped, views_look_unrectified
 
 __all__ = ["AUTO", "SCALE_RANGE", "InputError", "ModelError", "Padding", "Prediction", "ProviderUnavailableError",
            "StereoMatcher", "check_match_options", "left_right_consistent"]
@@ -166,6 +166,7 @@ class StereoMatcher:
                           RuntimeWarning, stacklevel=2)
         self.memory_rule = self.memory_rule_on()
         self._swap_checked = False  # a pair has given the swap check a verdict (``match``)
+        self._rows_checked = False  # a pair has given the row check a verdict (``match``)
         # pairs reaching REACH_CHECK_SHARE to let by before the reach check probes again; None once it warned
         self._reach_skips: int | None = 0
 
@@ -362,9 +363,10 @@ class StereoMatcher:
         raises InputError. These checks, and the memory check, come before the images are
         converted to float32. A 10-, 12- or 14-bit camera's 16-bit views are scaled by their bit
         depth (``views.to_float_pair``); a grey view beside a colour one is matched with both in
-        grey (``views.same_colour_kind``). Until a pair gives it a verdict, each pair is also checked
-        for views given the wrong way round (``views.views_look_swapped``, 11-24 ms), with a
-        warning where they look so. Without ``scale`` or ``size``, a pair whose disparity reaches
+        grey (``views.same_colour_kind``). Until a pair gives each of them a verdict, each pair is
+        also checked for views given the wrong way round (``views.views_look_swapped``, 11-24 ms)
+        and for rows that disagree (``views.views_look_unrectified``, 25-200 ms), with a warning
+        where they look so. Without ``scale`` or ``size``, a pair whose disparity reaches
         ``REACH_CHECK_SHARE`` of the max (the first, then one in ``REACH_CHECK_EVERY``, until it
         has warned) is matched at a quarter of its size too, and a warning says so where
         ``scale="auto"`` would match it smaller."""
@@ -431,6 +433,8 @@ class StereoMatcher:
             left, right = _resize(left, target), _resize(right, target)
         if not self._swap_checked:
             self._check_not_swapped(left, right)
+        if not self._rows_checked and not probe:  # a probe's rows are closer, by its scale
+            self._check_rectified(left, right)
         pad = Padding(*target, self.info.pad_multiple)
         if lr_check is None:
             ran = self._run(pad.pad(left)[None], pad.pad(right)[None], probe)
@@ -491,6 +495,19 @@ class StereoMatcher:
             warnings.warn("the views look swapped: most of the pair matches at negative disparities, which a "
                           "rectified left-right pair never has; give the left camera's image as the left view",
                           PairWarning, stacklevel=4)
+
+    def _check_rectified(self, left: np.ndarray, right: np.ndarray) -> None:
+        """Warn once where the views' rows, as matched, look to disagree (not rectified)."""
+        verdict = views_look_unrectified(left, right)
+        if verdict is None:
+            return
+        self._rows_checked = True
+        unrectified, offset = verdict
+        if unrectified:
+            warnings.warn(f"the views' rows look {offset:.1f} px apart (features matched between them, the median over "
+                          "the image): the model matches along rows, and a pair whose rows disagree by more than about "
+                          "1 px is matched worse; rectify the views first (icvp-infer --rectify with the rig's "
+                          "calibration)", PairWarning, stacklevel=4)
 
     @staticmethod
     def _target_size(h: int, w: int, scale: float | str | None, size: tuple[int, int] | None) -> tuple[int, int]:

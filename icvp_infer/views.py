@@ -1,6 +1,7 @@
 """Checks of a pair of views before the network matches them: a 10-, 12- or 14-bit camera's views
 in 16-bit files (scaled by their bit depth), one grey view beside a colour one (both are then
-matched in grey), and left and right given the wrong way round (a warning).
+matched in grey), left and right given the wrong way round, and views whose rows disagree (not
+rectified; the last two warn).
 
 Apart from ``to_float_pair``, they take the views as ``io.to_rgb_float`` gives them: (H, W, 3)
 float32 RGB in 0..255.
@@ -38,6 +39,27 @@ SWAP_CHECK_MIN_MATCHED = 0.1
 #: over a match's block below which the match is not counted: a block without texture costs the
 #: same at every disparity, and SGBM then takes the first one, the most negative.
 SWAP_CHECK_MIN_GRADIENT = 8.0
+#: The row check (``row_misalignment``): the width (px) it shrinks a wider pair to (a 1080x1920 pair
+#: is checked as it is: 120-170 ms on 2 cores; 540x960 40-50 ms), the ORB features it takes from
+#: each view, and its tolerance in px of the pair as given (a match's row offset within it of a model
+#: counts as explained by the model).
+ROWS_CHECK_WIDTH = 2048
+ROWS_CHECK_FEATURES = 2000
+ROWS_TOLERANCE = 1.0
+#: Matches a verdict needs: at least this many explained by the fitted model, and at least this
+#: share of the candidate matches (blank, textureless or repetitive pairs give none).
+ROWS_MIN_INLIERS = 30
+ROWS_MIN_INLIER_SHARE = 0.5
+#: The views look unrectified where the fitted row offset, its median over the image, is at least
+#: ``ROWS_MISALIGNED_PX`` and the rectified model (no offset) explains less than
+#: ``ROWS_RECTIFIED_SHARE`` of the matches the fitted one does. On generated scenes a row offset of
+#: 1.68 px (the right view turned 0.5 degrees at 768 px wide) raised the bundled model's EPE by 17 %,
+#: 1 px by 5 %; with these values no generated pair as given warned (0 of 110 with a verdict, 384x768
+#: to 1080x1920), 94 % of those offset by 1.68 px or more did at 384x768 (72 % of those turned by
+#: 0.5 degrees) and 80 % at 1080x1920, and none of the seven real pairs as given did, all seven
+#: shifted by 2 px did (benchmarks/README.md, "Views whose rows disagree").
+ROWS_MISALIGNED_PX = 1.26
+ROWS_RECTIFIED_SHARE = 0.7
 
 
 def camera_bits(left: np.ndarray, right: np.ndarray) -> int | None:
@@ -146,3 +168,69 @@ def views_look_swapped(left: np.ndarray, right: np.ndarray, max_disp: int) -> bo
     if shares is None or shares[1] < SWAP_CHECK_MIN_MATCHED:
         return None
     return shares[0] >= SWAPPED_SHARE
+
+
+def row_misalignment(left: np.ndarray, right: np.ndarray) -> tuple[float, float] | None:
+    """How far the rows of the views disagree: ORB features of both (grey, shrunk to at most
+    ``ROWS_CHECK_WIDTH``), matched both ways with Lowe's ratio test, those that a stereo pair can
+    have kept (disparity from -16 px to half the width, row offset under 1/24 of it); a plane
+    ``dy = a + b x + c y`` fitted to their row offsets by RANSAC (``ROWS_TOLERANCE``, 200 draws,
+    fixed seed), then by least squares to its inliers. Returns (the median over the image of the
+    plane's offset, px of the views as given; the share of the plane's inliers that no offset
+    explains as well), or None without a verdict (``ROWS_MIN_INLIERS``, ``ROWS_MIN_INLIER_SHARE``).
+    The plane is a rectification's first-order error: a vertical shift, a turn, a scale."""
+    import cv2
+
+    height, width = left.shape[:2]
+    factor = max(1.0, width / ROWS_CHECK_WIDTH)
+    size = (max(1, round(width / factor)), max(1, round(height / factor)))
+    grey = [cv2.resize(np.clip(np.rint(luma(x)), 0, 255).astype(np.uint8), size, interpolation=cv2.INTER_AREA)
+            for x in (left, right)]
+    orb = cv2.ORB_create(nfeatures=ROWS_CHECK_FEATURES)
+    (points_l, desc_l), (points_r, desc_r) = (orb.detectAndCompute(g, None) for g in grey)
+    if desc_l is None or desc_r is None or min(len(points_l), len(points_r)) < ROWS_MIN_INLIERS:
+        return None
+    matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+    back = {m.queryIdx: m.trainIdx for m in matcher.match(desc_r, desc_l)}
+    pairs = [p for p in matcher.knnMatch(desc_l, desc_r, k=2) if len(p) == 2]
+    good = [m for m, second in pairs if m.distance < 0.8 * second.distance and back.get(m.trainIdx) == m.queryIdx]
+    if len(good) < ROWS_MIN_INLIERS:
+        return None
+    at = np.array([points_l[m.queryIdx].pt for m in good])
+    to = np.array([points_r[m.trainIdx].pt for m in good])
+    w, h = size
+    dx, dy = at[:, 0] - to[:, 0], to[:, 1] - at[:, 1]
+    stereo = (dx > -16) & (dx < w / 2) & (np.abs(dy) < w / 24)
+    if stereo.sum() < ROWS_MIN_INLIERS:
+        return None
+    terms = np.c_[np.ones(stereo.sum()), at[stereo, 0] - w / 2, at[stereo, 1] - h / 2]
+    dy = dy[stereo]
+    tolerance = ROWS_TOLERANCE / factor  # px of the shrunk copy
+    rng = np.random.default_rng(0)
+    best = np.zeros(len(dy), bool)
+    for _ in range(200):
+        pick = rng.choice(len(dy), 3, replace=False)
+        try:
+            plane = np.linalg.solve(terms[pick], dy[pick])
+        except np.linalg.LinAlgError:  # three points in a line
+            continue
+        inliers = np.abs(terms @ plane - dy) <= tolerance
+        if inliers.sum() > best.sum():
+            best = inliers
+    if best.sum() < ROWS_MIN_INLIERS or best.mean() < ROWS_MIN_INLIER_SHARE:
+        return None
+    plane = np.linalg.lstsq(terms[best], dy[best], rcond=None)[0]
+    grid_x, grid_y = np.meshgrid(np.linspace(-w / 2, w / 2, 33), np.linspace(-h / 2, h / 2, 17))
+    offset = float(np.median(np.abs(plane[0] + plane[1] * grid_x + plane[2] * grid_y))) * factor
+    unshifted = int((np.abs(dy) <= tolerance).sum())
+    return offset, unshifted / int(best.sum())
+
+
+def views_look_unrectified(left: np.ndarray, right: np.ndarray) -> tuple[bool, float] | None:
+    """(whether the views' rows look to disagree: by ``ROWS_MISALIGNED_PX`` or more, beyond what no
+    offset explains; the median row offset, px) from ``row_misalignment``; None without a verdict."""
+    found = row_misalignment(left, right)
+    if found is None:
+        return None
+    offset, unshifted = found
+    return offset >= ROWS_MISALIGNED_PX and unshifted < ROWS_RECTIFIED_SHARE, offset

@@ -97,3 +97,69 @@ def test_the_synthetic_pairs_of_the_checks_and_benchmarks_are_given_left_view_fi
     make_pairs(tmp_path, 1, 96, 160, shift=disparity)
     files = read_image(tmp_path / "L" / "0000.png"), read_image(tmp_path / "R" / "0000.png")
     assert np.array_equal(files[0][:, disparity:], files[1][:, :-disparity])
+
+
+ROWS_WARNING = "px apart (features matched between them, the median over the image)"
+
+
+def moved(img: np.ndarray, down: float = 0.0, degrees: float = 0.0) -> np.ndarray:
+    """``img`` shifted down by ``down`` px and turned by ``degrees`` about its centre (bilinear)."""
+    import cv2
+
+    h, w = img.shape[:2]
+    m = cv2.getRotationMatrix2D((w / 2 - 0.5, h / 2 - 0.5), degrees, 1.0)
+    m[1, 2] -= down
+    return cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+
+@pytest.mark.parametrize("down,degrees,offset,unrectified", [
+    (0, 0, 0.0, False), (0.5, 0, 0.5, False), (3, 0, 3.0, True), (0, 1.5, 2.5, True)])  # 1.5 deg: 96 px x sin
+def test_rows_that_disagree_are_told_from_rectified_ones(down, degrees, offset, unrectified):
+    """The row check's estimate of the median row offset follows the true one, and only an
+    offset above ``ROWS_MISALIGNED_PX`` beyond what no offset explains counts as unrectified."""
+    from icvp_infer.synthetic import textured_pair
+    from icvp_infer.views import ROWS_MISALIGNED_PX, views_look_unrectified
+
+    left, right = textured_pair(np.random.default_rng(0), 192, 384, 12)
+    verdict = views_look_unrectified(left, moved(right, down, degrees))
+    assert verdict is not None and verdict[0] is unrectified and abs(verdict[1] - offset) < 0.3, verdict
+    assert 1 < ROWS_MISALIGNED_PX < 2
+
+
+def test_pairs_without_features_get_no_row_verdict(views):
+    from icvp_infer.views import row_misalignment
+
+    blank, grey = np.zeros((96, 144, 3), np.float32), np.full((96, 144, 3), 128, np.float32)
+    assert row_misalignment(blank, blank) is None and row_misalignment(grey, blank) is None
+    left, right = views
+    assert row_misalignment(left, right[::-1]) is None  # upside down: no stereo matches
+
+
+def test_the_matcher_warns_once_on_rows_that_disagree_and_not_on_a_warm_up(reference_onnx, views):
+    """The fixture pair as given gives the row check its verdict (no warning); shifted 3 px
+    down it warns once per matcher, and a blank warm-up gives no verdict."""
+    left, right = views
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        as_given = StereoMatcher(reference_onnx["general"], providers=["cpu"])
+        as_given.warm_up(96, 144)
+        assert not as_given._rows_checked
+        as_given.predict(left, right)
+        assert as_given._rows_checked
+        as_given.predict(left, moved(right, 3))  # checked once a pair gave a verdict: no warning now
+        assert not [w for w in seen if ROWS_WARNING in str(w.message)]
+        shifted = StereoMatcher(reference_onnx["general"], providers=["cpu"])
+        shifted.predict(left, moved(right, 3))
+        shifted.predict(left, moved(right, 3))
+        rows = [str(w.message) for w in seen if ROWS_WARNING in str(w.message)]
+        assert len(rows) == 1 and rows[0].startswith("the views' rows look 3.") and "--rectify" in rows[0], rows
+
+
+def test_icvp_infer_names_rows_that_disagree(tmp_path, model):
+    from .conftest import write_rgb
+
+    write_rgb(tmp_path / "right_down.png", moved(read_image(RIGHT), 3).round().clip(0, 255).astype(np.uint8))
+    r = invoke(LEFT, tmp_path / "right_down.png", "-o", tmp_path / "d.pfm", "--model", model)
+    assert r.exit_code == 0 and "warning: the views' rows look 3." in r.output and (tmp_path / "d.pfm").is_file()
+    r = invoke(LEFT, RIGHT, "-o", tmp_path / "e.pfm", "--model", model)
+    assert r.exit_code == 0 and ROWS_WARNING not in r.output

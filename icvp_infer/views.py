@@ -40,7 +40,7 @@ SWAP_CHECK_MIN_MATCHED = 0.1
 #: same at every disparity, and SGBM then takes the first one, the most negative.
 SWAP_CHECK_MIN_GRADIENT = 8.0
 #: The row check (``row_misalignment``): the width (px) it shrinks a wider pair to (a 1080x1920 pair
-#: is checked as it is: 120-170 ms on 2 cores; 540x960 40-50 ms), the ORB features it takes from
+#: is checked as it is: 150-200 ms on a 2-core AMD EPYC Zen 5; 540x960 45-55 ms), the ORB features it takes from
 #: each view, and its tolerance in px of the pair as given (a match's row offset within it of a model
 #: counts as explained by the model).
 ROWS_CHECK_WIDTH = 2048
@@ -176,9 +176,10 @@ def row_misalignment(left: np.ndarray, right: np.ndarray) -> tuple[float, float]
     have kept (disparity from -16 px to half the width, row offset under 1/24 of it); a plane
     ``dy = a + b x + c y`` fitted to their row offsets by RANSAC (``ROWS_TOLERANCE``, 200 draws,
     fixed seed), then by least squares to its inliers. Returns (the median over the image of the
-    plane's offset, px of the views as given; the share of the plane's inliers that no offset
-    explains as well), or None without a verdict (``ROWS_MIN_INLIERS``, ``ROWS_MIN_INLIER_SHARE``).
-    The plane is a rectification's first-order error: a vertical shift, a turn, a scale."""
+    plane's offset, px of the views as given; the matches that no offset explains, over the
+    plane's inliers: near 1 for a rectified pair), or None without a verdict
+    (``ROWS_MIN_INLIERS``, ``ROWS_MIN_INLIER_SHARE``). The plane is a rectification's first-order
+    error: a vertical shift, a turn, a scale."""
     import cv2
 
     height, width = left.shape[:2]

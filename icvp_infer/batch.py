@@ -12,16 +12,24 @@ import numbers
 import os
 import re
 import time
-import warnings
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
-from contextlib import AbstractContextManager, contextmanager, nullcontext
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from .errors import ImageError, InputError, OutputStorageError, PairWarning, UsageError, one_line, pair_failure
+from .errors import (
+    ImageError,
+    InputError,
+    OutputStorageError,
+    UsageError,
+    one_line,
+    pair_failure,
+    pair_warnings,
+    show_pair_warnings,
+)
 from .geometry import DEPTH_FORMATS, POINTS_FRAMES, Calibration, CalibrationError, write_depth, write_ply
 from .io import (
     CONFIDENCE_FORMATS,
@@ -177,13 +185,9 @@ class BatchReport:
         self.scales.append(scale)
 
     def warn(self, label: str, messages: Iterable[str]) -> None:
-        """The ``PairWarning`` s one pair gave (``pair_warnings``): each message not given for an
-        earlier pair of the batch is shown as a ``PairWarning``, ``LABEL: message``, and kept."""
-        for message in messages:
-            if message not in self._warned:
-                self._warned.add(message)
-                self.warnings.append(f"{label}: {message}")
-                warnings.warn(f"{label}: {message}", PairWarning, stacklevel=2)
+        """The ``PairWarning`` s one pair gave (``errors.pair_warnings``): each message not given for
+        an earlier pair of the batch is shown, ``LABEL: message``, and kept."""
+        self.warnings += show_pair_warnings(label, messages, self._warned)
 
     def stop(self, reason: str) -> None:
         """Try no further pair: each later one would fail for the same ``reason``."""
@@ -554,26 +558,6 @@ def match_prepared(matcher: StereoMatcher, pair: PreparedPair, options: PairOpti
     if region is not None and not region.all():  # the black borders a rig's alpha keeps match nothing
         pred = replace(pred, disparity=np.where(region, pred.disparity, np.float32(np.inf)), valid=pred.valid & region)
     return pred, seconds
-
-
-@contextmanager
-def pair_warnings(into: list[str]) -> Iterator[None]:
-    """Record the messages of the ``PairWarning`` s given inside the block in ``into``, in order,
-    instead of showing them, so that a batch can name the pair (``BatchReport.warn``); other
-    warnings are shown as usual when the block ends. Python's warning filters are one state per
-    process: blocks must not overlap (a batch's matches run one at a time), and a warning another
-    thread gives meanwhile is caught too, so only the matching thread gives ``PairWarning`` s."""
-    caught: list[warnings.WarningMessage] = []
-    try:
-        with warnings.catch_warnings(record=True) as caught:
-            yield
-    finally:  # a pair that fails keeps its warnings too
-        for warning in caught:
-            if issubclass(warning.category, PairWarning):
-                into.append(str(warning.message))
-            else:
-                warnings.warn_explicit(warning.message, warning.category, warning.filename, warning.lineno,
-                                       source=warning.source)
 
 
 def write_outputs(pair: PreparedPair, pred: Prediction, options: PairOptions, max_disp: int) -> None:

@@ -26,12 +26,11 @@ from .batch import (
     PairOptions,
     done,
     needs_confidence,
-    pair_warnings,
     pipeline_mb,
     process_pair,
     read_pair,
 )
-from .errors import PAIR_ERRORS, InputError, OutputStorageError, UsageError, one_line, pair_failure
+from .errors import PAIR_ERRORS, InputError, OutputStorageError, UsageError, one_line, pair_failure, pair_warnings
 from .memory import CPU_ENGINE_KEYS, engine_key
 from .runtime import StereoMatcher
 from .video import NOT_SHARED_OUT

@@ -1,8 +1,12 @@
-"""The runtime's error types (each message is one line) and the one-line form of any exception."""
+"""The runtime's error types (each message is one line), the one-line form of any exception, and
+the warnings about one pair, named after it where a run matches many."""
 
 from __future__ import annotations
 
 import os
+import warnings
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 
 
 class ModelError(ValueError):
@@ -28,7 +32,7 @@ class MemoryLimitError(InputError):
 class PairWarning(RuntimeWarning):
     """A warning about one pair's views or its match (views given the wrong way round,
     disparities beyond the model's reach, a downscale to fit the memory, the views' bit depth,
-    colour or value range): a batch names the pair it is about (``batch.pair_warnings``)."""
+    colour or value range): a run of many pairs names the pair it is about (``pair_warnings``)."""
 
 
 class ImageError(ValueError):
@@ -70,3 +74,37 @@ def unforeseen(exc: BaseException) -> str:
     """The one line of an exception no handler expected (a bug): its type, then its message,
     as ``KeyError: 'right'``."""
     return f"{type(exc).__name__}: {one_line(exc)}"
+
+
+@contextmanager
+def pair_warnings(into: list[str]) -> Iterator[None]:
+    """Record the messages of the ``PairWarning`` s given inside the block in ``into``, in order,
+    instead of showing them, so that a run of many pairs can name the pair (``show_pair_warnings``);
+    other warnings are shown as usual when the block ends, a failing block's too. Python's warning
+    filters are one state per process: blocks must not overlap (a batch's matches run one at a
+    time), and a warning another thread gives meanwhile is caught too, so only the matching thread
+    gives ``PairWarning`` s."""
+    caught: list[warnings.WarningMessage] = []
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            yield
+    finally:
+        for warning in caught:
+            if issubclass(warning.category, PairWarning):
+                into.append(str(warning.message))
+            else:
+                warnings.warn_explicit(warning.message, warning.category, warning.filename, warning.lineno,
+                                       source=warning.source)
+
+
+def show_pair_warnings(label: str, messages: Iterable[str], given: set[str]) -> list[str]:
+    """Show each of one pair's ``PairWarning`` messages (``pair_warnings``) not in ``given`` (the
+    messages earlier pairs of the run gave, updated) as a ``PairWarning``, ``LABEL: message``, and
+    return those lines."""
+    lines = []
+    for message in messages:
+        if message not in given:
+            given.add(message)
+            lines.append(f"{label}: {message}")
+            warnings.warn(lines[-1], PairWarning, stacklevel=3)
+    return lines

@@ -18,9 +18,9 @@ import numpy as np
 
 from . import metrics
 from .datasets import Sample, iter_dataset
-from .errors import InputError, one_line, pair_failure
-from .io import atomic_write, write_disparity
-from .views import read_views
+from .errors import InputError, one_line, pair_failure, pair_warnings, show_pair_warnings
+from .io import atomic_write, decode_image, write_disparity
+from .views import to_float_pair
 
 if TYPE_CHECKING:
     from .runtime import StereoMatcher
@@ -110,6 +110,13 @@ class EvaluationResult:
     failed: list[Failure] = field(default_factory=list)
     unscored: list[str] = field(default_factory=list)
     submitted: list[str] = field(default_factory=list)  # pairs whose prediction is in the submission
+    warnings: list[str] = field(default_factory=list)  # "NAME: message" of each PairWarning, once per message
+    _warned: set[str] = field(default_factory=set, init=False, repr=False)  # the messages in ``warnings``
+
+    def warn(self, name: str, messages: list[str]) -> None:
+        """The ``PairWarning`` s one pair gave (``errors.pair_warnings``): each message not given for
+        an earlier pair is shown, ``NAME: message``, and kept."""
+        self.warnings += show_pair_warnings(name, messages, self._warned)
 
     @property
     def mean(self) -> dict[str, float]:
@@ -123,7 +130,7 @@ class EvaluationResult:
     def to_dict(self) -> dict:
         return {"pairs": [{"name": p.name, "seconds": p.seconds, **p.metrics} for p in self.pairs],
                 "mean": self.mean, "failed": [asdict(f) for f in self.failed], "unscored": self.unscored,
-                "submitted": self.submitted}
+                "submitted": self.submitted, "warnings": self.warnings}
 
 
 #: Layouts ``evaluate`` can write predictions in (``submission``).
@@ -169,18 +176,23 @@ def evaluate(matcher: Matcher, samples: Iterable[Sample], *, max_disp: float | N
         samples = [s for s in samples if s.gt_path is not None]
     samples = samples[:limit] if limit else samples
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="icvp-eval-read") as helper:
-        ahead = helper.submit(read_sample, samples[0]) if samples else None
+        ahead = helper.submit(read_stored_sample, samples[0]) if samples else None
         for index, sample in enumerate(progress(samples) if progress else samples):
             arrays = ahead  # the next pair is read while this one is matched
-            ahead = helper.submit(read_sample, samples[index + 1]) if index + 1 < len(samples) else None
+            ahead = helper.submit(read_stored_sample, samples[index + 1]) if index + 1 < len(samples) else None
+            given: list[str] = []
             try:
                 left, right, gt, noc_mask = arrays.result()
-                start = time.perf_counter()
-                pred = matcher(left, right, largest_disparity(gt) if gt is not None else None)
-                seconds = time.perf_counter() - start
+                with pair_warnings(given):  # the views' warnings too: converted here, not on the helper
+                    left, right = to_float_pair(left, right)
+                    start = time.perf_counter()
+                    pred = matcher(left, right, largest_disparity(gt) if gt is not None else None)
+                    seconds = time.perf_counter() - start
             except Exception as exc:  # the pair fails alone, a bug too
                 result.failed.append(Failure(sample.name, pair_failure(exc)))
                 continue
+            finally:
+                result.warn(sample.name, given)
             scored = gt is not None
             if scored:
                 calibration = sample.calibration.for_image(left.shape[1], left.shape[0]) if sample.calibration else None
@@ -197,10 +209,18 @@ def evaluate(matcher: Matcher, samples: Iterable[Sample], *, max_disp: float | N
 
 def read_sample(sample: Sample) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
     """A sample's views ((H, W, 3) RGB float32 0..255; a 10-14-bit camera's 16-bit files scaled by
-    their bit depth, ``views.read_views``), its ground truth ((H, W) px, inf where unknown) and
+    their bit depth, ``views.to_float_pair``), its ground truth ((H, W) px, inf where unknown) and
     non-occluded mask ((H, W) bool), both None without ground truth. InputError where the ground
     truth or the mask is of another size than the views."""
-    left, right = read_views(sample.left, sample.right)
+    left, right, gt, noc_mask = read_stored_sample(sample)
+    return *to_float_pair(left, right), gt, noc_mask
+
+
+def read_stored_sample(sample: Sample) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """``read_sample`` with the views as stored (``io.decode_image``: (H, W) grey or (H, W, 3)
+    RGB, in the file's type): ``evaluate`` reads them ahead on a helper thread, which must give no
+    ``PairWarning`` (``errors.pair_warnings``)."""
+    left, right = decode_image(sample.left), decode_image(sample.right)
     if sample.gt_path is None:
         return left, right, None, None
     gt, noc_mask = sample.read_gt(), sample.read_noc_mask()

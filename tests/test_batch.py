@@ -287,7 +287,7 @@ def test_a_pairs_warnings_are_recorded_and_named_once_per_batch():
     import warnings
 
     from icvp_infer import PairWarning
-    from icvp_infer.batch import pair_warnings
+    from icvp_infer.errors import pair_warnings
 
     given: list[str] = []
     with pytest.warns(UserWarning, match="^not about a pair$") as other, pytest.raises(KeyError):

@@ -185,7 +185,7 @@ def test_eval_max_memory_auto_downscales_a_pair_beyond_memory(tmp_path, monkeypa
     assert "--max-memory auto" in refused.output
     fitted = runner.invoke(app, [*args, "--max-memory", "auto", "--json", str(tmp_path / "r.json")])
     assert fitted.exit_code == 0, fitted.output
-    assert "icvp-eval: warning: a 288x192 pair needs about" in fitted.output and "matching at" in fitted.output
+    assert "icvp-eval: warning: a: a 288x192 pair needs about" in fitted.output and "matching at" in fitted.output
     scored = json.loads((tmp_path / "r.json").read_text())
     assert [p["name"] for r in scored.values() for p in r["pairs"]] == ["a"]
     bad = runner.invoke(app, [*args, "--max-memory", "lots"])
@@ -369,9 +369,9 @@ def test_the_next_pair_is_read_while_one_is_matched_and_failures_keep_their_plac
     samples = list(iter_dataset("folder", tmp_path))
     assert [s.name for s in samples] == ["a", "b", "c", "d"]
     read = {s.name: threading.Event() for s in samples}
-    real_read = evaluation.read_sample
+    real_read = evaluation.read_stored_sample
 
-    def read_sample(sample):
+    def read_stored_sample(sample):
         try:
             return real_read(sample)
         finally:
@@ -386,7 +386,7 @@ def test_the_next_pair_is_read_while_one_is_matched_and_failures_keep_their_plac
         assert after is None or read[after].wait(10.0), f"{after} not read while {matched[-1]} was matched"
         return np.full(left.shape[:2], 12.5, np.float32)
 
-    monkeypatch.setattr(evaluation, "read_sample", read_sample)
+    monkeypatch.setattr(evaluation, "read_stored_sample", read_stored_sample)
     result = evaluation.evaluate(matcher, samples)
     assert [p.name for p in result.pairs] == ["a", "b", "d"] and matched == ["a", "b", "d"]
     assert [(f.name, f.error) for f in result.failed] == [("c", "ground truth is 30x10, the images 30x20")]
@@ -424,3 +424,27 @@ def test_a_12_bit_cameras_16_bit_files_are_read_at_their_bit_depth_for_both_matc
         left, right, gt, _ = read_sample(next(iter_dataset("folder", tmp_path)))
     assert gt is None and left.dtype == np.float32
     np.testing.assert_allclose(left, img[:, :, ::-1] * (255 / 4095), rtol=1e-5, atol=1e-3)
+
+
+def test_eval_names_the_pair_a_warning_is_about(tmp_path, reference_onnx):
+    """A pair whose rows disagree (the fixture pair, its right view 3 px down) is warned about by
+    its name, on the command line and in the JSON results; the pair after it, as given, is not."""
+    from icvp_infer.io import read_image
+
+    from .conftest import LEFT, RIGHT, write_rgb
+    from .test_views import ROWS_WARNING, moved
+
+    left, right = read_image(LEFT), read_image(RIGHT)
+    for scene, view in (("a_down", moved(right, 3)), ("b_given", right)):
+        (tmp_path / scene).mkdir()
+        write_rgb(tmp_path / scene / "left.png", left.astype(np.uint8))
+        write_rgb(tmp_path / scene / "right.png", view.round().clip(0, 255).astype(np.uint8))
+        sio.write_pfm(tmp_path / scene / "disp.pfm", np.full(left.shape[:2], 10, np.float32))
+    r = runner.invoke(app, ["--dataset", "folder", "--root", str(tmp_path), "--model", str(reference_onnx["general"]),
+                            "--provider", "cpu", "--json", str(tmp_path / "r.json")])
+    assert r.exit_code == 0, r.output
+    assert r.output.count(ROWS_WARNING) == 1 and "warning: a_down: the views' rows look 3." in r.output, r.output
+    results = json.loads((tmp_path / "r.json").read_text())
+    model = next(v for k, v in results.items() if "SGBM" not in k)
+    rows = [w for w in model["warnings"] if ROWS_WARNING in w]
+    assert len(rows) == 1 and rows[0].startswith("a_down: the views' rows look 3."), model["warnings"]

@@ -506,8 +506,8 @@ class StereoMatcher:
         if unrectified:
             warnings.warn(f"the views' rows look {offset:.1f} px apart (features matched between them, the median over "
                           "the image): the model matches along rows, and a pair whose rows disagree by more than about "
-                          "1 px is matched worse; rectify the views first (icvp-infer --rectify with the rig's "
-                          "calibration)", PairWarning, stacklevel=4)
+                          "1 px is matched worse; rectify the views (icvp-infer --rectify with the rig's calibration) "
+                          "or, where they are rectified, calibrate the rig anew", PairWarning, stacklevel=4)
 
     @staticmethod
     def _target_size(h: int, w: int, scale: float | str | None, size: tuple[int, int] | None) -> tuple[int, int]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pickle
+import re
 from dataclasses import replace
 from types import SimpleNamespace
 
@@ -731,3 +732,30 @@ def test_a_batch_rectifies_every_pair(tmp_path, model):
     assert np.array_equal(a, matcher.predict(*rig.rectify(*(sio.decode_image(tmp_path / s / "a.png") for s in "LR"))))
     assert not (tmp_path / "out" / "c.pfm").exists()
     assert sorted(p.name for p in (tmp_path / "views").iterdir()) == ["a.png", "b.png"]
+
+
+def test_the_row_check_passes_a_rectified_rig_and_tells_a_stale_calibration(tmp_path, model):
+    """The row check runs on the views as matched, so after ``--rectify``: a pair rectified with
+    its rig's calibration gives no warning; rectified with the calibration of a second camera
+    turned 1 degree less than it is (a rig knocked since it was calibrated), it names the offset."""
+    from icvp_infer.synthetic import textured_pair
+
+    from .test_views import ROWS_WARNING
+
+    height, width = 288, 432  # the fixture pair's rows are too fine-grained to survive two resamplings
+    s = width / WIDTH
+    rig = replace(make_rig(width=width, height=height), K1=make_rig().K1 * [[s], [s], [1]],
+                  K2=make_rig().K2 * [[s], [s], [1]])
+    stale = replace(rig, R=cv2.Rodrigues(np.array([0.0, 0.0, np.radians(1.0)]))[0] @ rig.R)
+    write_rig(tmp_path / "rig.yml", rig)
+    write_rig(tmp_path / "stale.yml", stale)
+    for name, view in zip(("cam0.png", "cam1.png"), rig.unrectify(*textured_pair(np.random.default_rng(0), height,
+                                                                                   width, 12, cell=8))):
+        write_rgb(tmp_path / name, np.clip(np.round(view), 0, 255).astype(np.uint8))
+    common = [tmp_path / "cam0.png", tmp_path / "cam1.png", "--model", model]
+    r = invoke(*common, "-o", tmp_path / "d.pfm", "--rectify", tmp_path / "rig.yml")
+    assert r.exit_code == 0 and ROWS_WARNING not in r.output, r.output
+    r = invoke(*common, "-o", tmp_path / "e.pfm", "--rectify", tmp_path / "stale.yml")
+    found = re.search(r"warning: the views' rows look (\d+\.\d) px apart", r.output)
+    assert r.exit_code == 0 and found and 1.5 <= float(found[1]) <= 2.5, r.output  # 1 degree at 432 px: 1.9 px
+    assert "calibrate the rig anew" in r.output

@@ -55,11 +55,41 @@ AUTO_FIT = 0.8
 #: auto rule it warned for 19 of the 24 with disparities beyond the max and 4 of the 60 without
 #: (auto matched those 4 smaller, and better).
 REACH_CHECK_SHARE = 0.9
-#: The reach check probes the first pair that reaches ``REACH_CHECK_SHARE``, then every this-many-th
-#: such pair, until it has warned once: a stream whose scene comes nearer later is still warned
-#: of, and one that reaches the share on every pair and fits pays about 1.3 % more time (a probe
-#: is 0.74 s at 540x960, its compiled model imported anew, against 1.9 s a pair; bf16, Zen 5).
+#: The reach check probes the first pair that reaches ``REACH_CHECK_SHARE``, then one in this many
+#: such pairs, until it has warned once (``CheckSchedule``): a stream whose scene comes nearer later
+#: is still warned of, and one that reaches the share on every pair and fits pays about 1.3 % more
+#: time (a probe is 0.74 s at 540x960, its compiled model imported anew, against 1.9 s a pair;
+#: bf16, Zen 5).
 REACH_CHECK_EVERY = 30
+#: The swap and row checks look at each pair until one gives them a verdict, then at one pair in
+#: this many, until they have warned (``CheckSchedule``): a rig knocked during a stream, or a batch
+#: of folders from several rigs, is still looked at, for about 0.01 % more time on a CPU (11-200 ms
+#: every 100 pairs of 1-7 s each).
+VIEW_CHECK_EVERY = 100
+
+
+@dataclass
+class CheckSchedule:
+    """Which pairs one of ``match``'s checks looks at: each until one gives a verdict, then one in
+    ``every`` (so that a stream whose scene or rig changes later is still looked at), until the
+    check has warned once."""
+
+    every: int
+    skips: int = 0  # pairs to let by before the next look
+    warned: bool = False
+
+    def due(self) -> bool:
+        """Whether the check looks at this pair (asked once for each pair it could look at)."""
+        if self.warned:
+            return False
+        if self.skips:
+            self.skips -= 1
+            return False
+        return True
+
+    def verdict(self, warned: bool) -> None:
+        """The check gave a verdict on the pair it looked at, with a warning or without."""
+        self.skips, self.warned = self.every - 1, warned
 
 
 @dataclass(frozen=True)
@@ -165,10 +195,10 @@ class StereoMatcher:
                           "faster than its float32 export (ONNX Runtime: slower, with more memory)",
                           RuntimeWarning, stacklevel=2)
         self.memory_rule = self.memory_rule_on()
-        self._swap_checked = False  # a pair has given the swap check a verdict (``match``)
-        self._rows_checked = False  # a pair has given the row check a verdict (``match``)
-        # pairs reaching REACH_CHECK_SHARE to let by before the reach check probes again; None once it warned
-        self._reach_skips: int | None = 0
+        # when match's checks look at a pair: views swapped, rows that disagree, disparities beyond the max
+        self._swap_check = CheckSchedule(VIEW_CHECK_EVERY)
+        self._rows_check = CheckSchedule(VIEW_CHECK_EVERY)
+        self._reach_check = CheckSchedule(REACH_CHECK_EVERY)
 
     @property
     def precision(self) -> str:
@@ -363,13 +393,14 @@ class StereoMatcher:
         raises InputError. These checks, and the memory check, come before the images are
         converted to float32. A 10-, 12- or 14-bit camera's 16-bit views are scaled by their bit
         depth (``views.to_float_pair``); a grey view beside a colour one is matched with both in
-        grey (``views.same_colour_kind``). Until a pair gives each of them a verdict, each pair is
-        also checked for views given the wrong way round (``views.views_look_swapped``, 11-24 ms)
-        and for rows that disagree (``views.views_look_unrectified``, 25-200 ms), with a warning
-        where they look so. Without ``scale`` or ``size``, a pair whose disparity reaches
-        ``REACH_CHECK_SHARE`` of the max (the first, then one in ``REACH_CHECK_EVERY``, until it
-        has warned) is matched at a quarter of its size too, and a warning says so where
-        ``scale="auto"`` would match it smaller."""
+        grey (``views.same_colour_kind``). Pairs are also checked for views given the wrong way
+        round (``views.views_look_swapped``, 11-24 ms) and for rows that disagree
+        (``views.views_look_unrectified``, 25-200 ms): each pair until one gives the check a
+        verdict, then one in ``VIEW_CHECK_EVERY``, until it has warned once (a pair that
+        ``scale="auto"`` keeps at its probe's size is not looked at). Without ``scale`` or
+        ``size``, a pair whose disparity reaches ``REACH_CHECK_SHARE`` of the max (the first, then
+        one in ``REACH_CHECK_EVERY``, until it has warned) is matched at a quarter of its size
+        too, and a warning says so where ``scale="auto"`` would match it smaller."""
         check_match_options(scale, size, lr_check, min_confidence)
         if min_confidence is not None:
             self.check_confidence("min_confidence")
@@ -396,7 +427,7 @@ class StereoMatcher:
                 target = self._fit_memory(h, w, chosen_size, batch, held)
                 probe = None
         disp, valid, confidence = probe or self._matched(left, right, target, lr_check)
-        if scale is None and size is None and self._reach_skips is not None:
+        if scale is None and size is None:
             self._check_reach(left, right, disp, target, batch)
         if min_confidence is not None:
             valid &= confidence >= min_confidence
@@ -431,10 +462,11 @@ class StereoMatcher:
         h, w = left.shape[:2]
         if target != (h, w):
             left, right = _resize(left, target), _resize(right, target)
-        if not self._swap_checked:
-            self._check_not_swapped(left, right)
-        if not self._rows_checked and not probe:  # a probe's rows are closer, by its scale
-            self._check_rectified(left, right)
+        if not probe:  # a probe's rows are closer, by its scale; and each pair counts once
+            if self._swap_check.due():
+                self._check_not_swapped(left, right)
+            if self._rows_check.due():
+                self._check_rectified(left, right)
         pad = Padding(*target, self.info.pad_multiple)
         if lr_check is None:
             ran = self._run(pad.pad(left)[None], pad.pad(right)[None], probe)
@@ -462,23 +494,20 @@ class StereoMatcher:
                      batch: int) -> None:
         """Warn once where a pair matched without a scale, ``disp`` (H, W) px, reaches
         ``REACH_CHECK_SHARE`` of the max disparity and ``scale="auto"`` would match it smaller
-        (its probe, run here for one in ``REACH_CHECK_EVERY`` such pairs, the first included,
-        where the memory allows it beside the match at ``target`` with ``batch`` pairs)."""
+        (its probe, run here for the pairs ``CheckSchedule`` gives it, where the memory allows it
+        beside the match at ``target`` with ``batch`` pairs)."""
         h, w = disp.shape
-        if not np.any(disp >= REACH_CHECK_SHARE * self.max_disp):
+        if not np.any(disp >= REACH_CHECK_SHARE * self.max_disp) or not self._reach_check.due():
             return
-        if self._reach_skips:
-            self._reach_skips -= 1
-            return
-        self._reach_skips = REACH_CHECK_EVERY - 1
         size = self._probe_size(h, w)
         need, budget = self.estimate_memory_mb(*target, batch), self.memory_budget_mb()
         if size is None or (need is not None and budget is not None and need + self._probe_held_mb(h, w) > budget):
+            self._reach_check.verdict(False)  # none here: the next look is a schedule's step away
             return
         (probe, _, _), chosen = self._probe(left, right, size)
         self._engine.release_probe()
+        self._reach_check.verdict(chosen < 1)
         if chosen < 1:
-            self._reach_skips = None
             warnings.warn(f"this pair's disparities look beyond what the model matches well at its size (max "
                           f"disparity {self.max_disp} px; matched at {size[1] / w:.3g} of the size, "
                           f"{100 - AUTO_PERCENTILE:g} % of them are above {np.percentile(probe, AUTO_PERCENTILE):.0f} "
@@ -490,7 +519,7 @@ class StereoMatcher:
         swapped = views_look_swapped(left, right, self.max_disp)
         if swapped is None:
             return
-        self._swap_checked = True
+        self._swap_check.verdict(swapped)
         if swapped:
             warnings.warn("the views look swapped: most of the pair matches at negative disparities, which a "
                           "rectified left-right pair never has; give the left camera's image as the left view",
@@ -501,8 +530,8 @@ class StereoMatcher:
         verdict = views_look_unrectified(left, right)
         if verdict is None:
             return
-        self._rows_checked = True
         unrectified, offset = verdict
+        self._rows_check.verdict(unrectified)
         if unrectified:
             warnings.warn(f"the views' rows look {offset:.1f} px apart (features matched between them, the median over "
                           "the image): the model matches along rows, and a pair whose rows disagree by more than about "

@@ -143,9 +143,9 @@ def test_the_matcher_warns_once_on_rows_that_disagree_and_not_on_a_warm_up(refer
         warnings.simplefilter("always")
         as_given = StereoMatcher(reference_onnx["general"], providers=["cpu"])
         as_given.warm_up(96, 144)
-        assert not as_given._rows_checked
+        assert as_given._rows_check.skips == 0  # no verdict yet
         as_given.predict(left, right)
-        assert as_given._rows_checked
+        assert as_given._rows_check.skips > 0 and not as_given._rows_check.warned
         as_given.predict(left, moved(right, 3))  # checked once a pair gave a verdict: no warning now
         assert not [w for w in seen if ROWS_WARNING in str(w.message)]
         shifted = StereoMatcher(reference_onnx["general"], providers=["cpu"])
@@ -163,3 +163,27 @@ def test_icvp_infer_names_rows_that_disagree(tmp_path, model):
     assert r.exit_code == 0 and "warning: the views' rows look 3." in r.output and (tmp_path / "d.pfm").is_file()
     r = invoke(LEFT, RIGHT, "-o", tmp_path / "e.pfm", "--model", model)
     assert r.exit_code == 0 and ROWS_WARNING not in r.output
+
+
+def test_the_view_checks_look_again_after_a_verdict(reference_onnx, views, monkeypatch):
+    """After a verdict the swap and row checks look at one pair in ``VIEW_CHECK_EVERY`` (3 here),
+    so a rig knocked in the middle of a stream is still warned of, once."""
+    from icvp_infer import runtime
+
+    monkeypatch.setattr(runtime, "VIEW_CHECK_EVERY", 3)
+    left, right = views
+    matcher = StereoMatcher(reference_onnx["general"], providers=["cpu"])
+    down = moved(right, 3)
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        for pair in ((left, right), (left, down), (left, down)):  # a verdict, then two pairs not looked at
+            matcher.predict(*pair)
+        assert not [w for w in seen if ROWS_WARNING in str(w.message)]
+        for _ in range(4):  # the next one looked at warns, and that is the last look
+            matcher.predict(left, down)
+        assert len([w for w in seen if ROWS_WARNING in str(w.message)]) == 1 and matcher._rows_check.warned
+        matcher.predict(right, left)
+        matcher.predict(right, left)  # the swap check's verdict was pair 1's: it looks at pair 4 and 7, as given
+        assert not [w for w in seen if "swapped" in str(w.message)]
+        matcher.predict(right, left)  # pair 10
+        assert len([w for w in seen if "swapped" in str(w.message)]) == 1

@@ -76,11 +76,11 @@ class CheckSchedule:
 
     every: int
     skips: int = 0  # pairs to let by before the next look
-    warned: bool = False
+    done: bool = False  # looks at no more pairs: it has warned (or the matcher's checks are off)
 
     def due(self) -> bool:
         """Whether the check looks at this pair (asked once for each pair it could look at)."""
-        if self.warned:
+        if self.done:
             return False
         if self.skips:
             self.skips -= 1
@@ -89,7 +89,7 @@ class CheckSchedule:
 
     def verdict(self, warned: bool) -> None:
         """The check gave a verdict on the pair it looked at, with a warning or without."""
-        self.skips, self.warned = self.every - 1, warned
+        self.skips, self.done = self.every - 1, warned
 
 
 @dataclass(frozen=True)
@@ -157,12 +157,17 @@ class StereoMatcher:
     ``match(min_confidence=)``); UsageError where the graph has none. Off, OpenVINO leaves it
     out of the compiled graph, which saves it an exponential of every disparity plane (1-2 %
     of the time) and some memory (67 MB at 576x960).
+
+    ``checks``: ``match``'s looks at pairs for views given the wrong way round, rows that
+    disagree and disparities beyond the max, each with a warning (``match``). Off, no pair is
+    looked at: for a real-time stream whose latency must not jump (the row check takes 25-200 ms
+    of CPU on a pair it looks at, the reach check a second network pass at a quarter of the size).
     """
 
     def __init__(self, model_path: str | os.PathLike[str] | None = None,
                  providers: str | Sequence[str] | None = None, *, strict_providers: bool = False,
                  threads: int | None = None, precision: str = "auto", max_memory: float | str | None = None,
-                 confidence: bool = False) -> None:
+                 confidence: bool = False, checks: bool = True) -> None:
         if not (max_memory is None or max_memory == "auto" or (isinstance(max_memory, (int, float))
                                                                  and max_memory > 0)):
             raise ValueError(f"max_memory must be None, 'auto' or a positive number of MB, got {max_memory!r}")
@@ -196,9 +201,9 @@ class StereoMatcher:
                           RuntimeWarning, stacklevel=2)
         self.memory_rule = self.memory_rule_on()
         # when match's checks look at a pair: views swapped, rows that disagree, disparities beyond the max
-        self._swap_check = CheckSchedule(VIEW_CHECK_EVERY)
-        self._rows_check = CheckSchedule(VIEW_CHECK_EVERY)
-        self._reach_check = CheckSchedule(REACH_CHECK_EVERY)
+        self._swap_check = CheckSchedule(VIEW_CHECK_EVERY, done=not checks)
+        self._rows_check = CheckSchedule(VIEW_CHECK_EVERY, done=not checks)
+        self._reach_check = CheckSchedule(REACH_CHECK_EVERY, done=not checks)
 
     @property
     def precision(self) -> str:

@@ -184,7 +184,7 @@ def test_a_pair_beyond_the_reach_is_warned_about_once():
     beyond = r"beyond what the model matches well .* --scale auto would match it at 0\.5"
     with pytest.warns(PairWarning, match=beyond):
         as_given = matcher.match(*near)
-    assert matcher._reach_check.warned and matcher._engine._probe == {}  # the probe is not kept
+    assert matcher._reach_check.done and matcher._engine._probe == {}  # the probe is not kept
     assert np.array_equal(as_given.disparity, bundled_scale_one(near))
     with warnings.catch_warnings():
         warnings.simplefilter("error")
@@ -217,7 +217,7 @@ def test_the_reach_check_probes_again_until_it_warns(monkeypatch):
         warnings.simplefilter("always")
         for _ in range(5):
             matcher.match(*near)
-    assert [w.category for w in seen] == [PairWarning] and matcher._reach_check.warned
+    assert [w.category for w in seen] == [PairWarning] and matcher._reach_check.done
 
 
 def bundled_scale_one(pair: tuple[np.ndarray, np.ndarray]) -> np.ndarray:

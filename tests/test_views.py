@@ -145,7 +145,7 @@ def test_the_matcher_warns_once_on_rows_that_disagree_and_not_on_a_warm_up(refer
         as_given.warm_up(96, 144)
         assert as_given._rows_check.skips == 0  # no verdict yet
         as_given.predict(left, right)
-        assert as_given._rows_check.skips > 0 and not as_given._rows_check.warned
+        assert as_given._rows_check.skips > 0 and not as_given._rows_check.done
         as_given.predict(left, moved(right, 3))  # checked once a pair gave a verdict: no warning now
         assert not [w for w in seen if ROWS_WARNING in str(w.message)]
         shifted = StereoMatcher(reference_onnx["general"], providers=["cpu"])
@@ -181,9 +181,28 @@ def test_the_view_checks_look_again_after_a_verdict(reference_onnx, views, monke
         assert not [w for w in seen if ROWS_WARNING in str(w.message)]
         for _ in range(4):  # the next one looked at warns, and that is the last look
             matcher.predict(left, down)
-        assert len([w for w in seen if ROWS_WARNING in str(w.message)]) == 1 and matcher._rows_check.warned
+        assert len([w for w in seen if ROWS_WARNING in str(w.message)]) == 1 and matcher._rows_check.done
         matcher.predict(right, left)
         matcher.predict(right, left)  # the swap check's verdict was pair 1's: it looks at pair 4 and 7, as given
         assert not [w for w in seen if "swapped" in str(w.message)]
         matcher.predict(right, left)  # pair 10
         assert len([w for w in seen if "swapped" in str(w.message)]) == 1
+
+
+def test_a_matcher_without_checks_looks_at_no_pair(reference_onnx, views):
+    """``StereoMatcher(checks=False)``: swapped views, rows 3 px apart and disparities at the max
+    give no warning and no look (so no time), and the disparity is the one the checks leave alone."""
+    left, right = views
+    quiet = StereoMatcher(reference_onnx["general"], providers=["cpu"], checks=False)
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        for pair in ((left, moved(right, 3)), (right, left)):  # a fresh matcher each: every pair is looked at
+            checked = StereoMatcher(reference_onnx["general"], providers=["cpu"])
+            assert np.array_equal(quiet.predict(*pair), checked.predict(*pair))
+    said = " ".join(str(w.message) for w in seen)  # the checked matchers
+    assert SWAP_WARNING in said and ROWS_WARNING in said
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for pair in ((right, left), (left, moved(right, 3)), (left, right)):
+            quiet.predict(*pair)
+    assert all(s.skips == 0 for s in (quiet._swap_check, quiet._rows_check, quiet._reach_check))

@@ -30,8 +30,8 @@ class MemoryLimitError(InputError):
 
 
 class PairWarning(RuntimeWarning):
-    """A warning about one pair's views or its match (views given the wrong way round,
-    disparities beyond the model's reach, a downscale to fit the memory, the views' bit depth,
+    """A warning about one pair's views or its match (views given the wrong way round or whose
+    rows disagree, disparities beyond the model's reach, a downscale to fit the memory, the views' bit depth,
     colour or value range): a run of many pairs names the pair it is about (``pair_warnings``)."""
 
 

@@ -113,7 +113,7 @@ class EvaluationResult:
     warnings: list[str] = field(default_factory=list)  # "NAME: message" of each PairWarning, once per message
     _warned: set[str] = field(default_factory=set, init=False, repr=False)  # the messages in ``warnings``
 
-    def warn(self, name: str, messages: list[str]) -> None:
+    def warn(self, name: str, messages: Iterable[str]) -> None:
         """The ``PairWarning`` s one pair gave (``errors.pair_warnings``): each message not given for
         an earlier pair is shown, ``NAME: message``, and kept."""
         self.warnings += show_pair_warnings(name, messages, self._warned)

@@ -66,17 +66,22 @@ REACH_CHECK_EVERY = 30
 #: of folders from several rigs, is still looked at, for about 0.01 % more time on a CPU (11-200 ms
 #: every 100 pairs of 1-7 s each).
 VIEW_CHECK_EVERY = 100
+#: Looks in a row without a verdict (a textureless stream, or a lens's raw views, whose row offsets
+#: no plane fits) after which a check looks at one pair in its ``every`` too, so that such a stream
+#: does not pay the check on every pair.
+CHECK_PATIENCE = 10
 
 
 @dataclass
 class CheckSchedule:
-    """Which pairs one of ``match``'s checks looks at: each until one gives a verdict, then one in
-    ``every`` (so that a stream whose scene or rig changes later is still looked at), until the
-    check has warned once."""
+    """Which pairs one of ``match``'s checks looks at: each until one gives a verdict (or
+    ``CHECK_PATIENCE`` in a row give none), then one in ``every`` (so that a stream whose scene or
+    rig changes later is still looked at), until the check has warned once."""
 
     every: int
     skips: int = 0  # pairs to let by before the next look
     done: bool = False  # looks at no more pairs: it has warned (or the matcher's checks are off)
+    misses: int = 0  # looks in a row without a verdict
 
     def due(self) -> bool:
         """Whether the check looks at this pair (asked once for each pair it could look at)."""
@@ -89,7 +94,14 @@ class CheckSchedule:
 
     def verdict(self, warned: bool) -> None:
         """The check gave a verdict on the pair it looked at, with a warning or without."""
-        self.skips, self.done = self.every - 1, warned
+        self.skips, self.done, self.misses = self.every - 1, warned, 0
+
+    def no_verdict(self) -> None:
+        """The pair it looked at gave none: the next pair is looked at, unless ``CHECK_PATIENCE``
+        looks in a row gave none (then one in ``every``, until a verdict)."""
+        self.misses += 1
+        if self.misses >= CHECK_PATIENCE:
+            self.skips = self.every - 1
 
 
 @dataclass(frozen=True)
@@ -523,6 +535,7 @@ class StereoMatcher:
         """Warn once where the views, as matched, look given right view first."""
         swapped = views_look_swapped(left, right, self.max_disp)
         if swapped is None:
+            self._swap_check.no_verdict()
             return
         self._swap_check.verdict(swapped)
         if swapped:
@@ -534,6 +547,7 @@ class StereoMatcher:
         """Warn once where the views' rows, as matched, look to disagree (not rectified)."""
         verdict = views_look_unrectified(left, right)
         if verdict is None:
+            self._rows_check.no_verdict()
             return
         unrectified, offset = verdict
         self._rows_check.verdict(unrectified)

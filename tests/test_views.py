@@ -206,3 +206,22 @@ def test_a_matcher_without_checks_looks_at_no_pair(reference_onnx, views):
         for pair in ((right, left), (left, moved(right, 3)), (left, right)):
             quiet.predict(*pair)
     assert all(s.skips == 0 for s in (quiet._swap_check, quiet._rows_check, quiet._reach_check))
+
+
+def test_a_stream_without_verdicts_is_looked_at_less_after_a_while(reference_onnx, monkeypatch):
+    """Pairs that give the view checks no verdict (blank here) are looked at one after another only
+    ``CHECK_PATIENCE`` times; then one in ``VIEW_CHECK_EVERY`` (4 here)."""
+    from icvp_infer import runtime
+
+    monkeypatch.setattr(runtime, "VIEW_CHECK_EVERY", 4)
+    looks = []
+    real = runtime.views_look_unrectified
+    monkeypatch.setattr(runtime, "views_look_unrectified", lambda *pair: looks.append(1) or real(*pair))
+    matcher = StereoMatcher(reference_onnx["general"], providers=["cpu"])
+    blank = np.zeros((96, 144, 3), np.uint8)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", runtime.PairWarning)  # the test graph's reach warning on a blank pair
+        for _ in range(runtime.CHECK_PATIENCE + 8):
+            matcher.predict(blank, blank)
+    assert len(looks) == runtime.CHECK_PATIENCE + 2  # then the 4th and the 8th pair after them
+    assert not matcher._rows_check.done and not matcher._swap_check.done

@@ -453,9 +453,9 @@ class StereoMatcher:
 
     def fitting_scale(self, probe: np.ndarray) -> float:
         """The largest of ``AUTO_SCALES`` at which a pair whose disparity at a smaller size,
-        ``probe`` ((H, W) px of the input), has its ``AUTO_PERCENTILE`` th percentile within
-        ``AUTO_FIT`` x ``max_disp``; the smallest where none does."""
-        reach = float(np.percentile(probe[np.isfinite(probe)], AUTO_PERCENTILE)) if np.isfinite(probe).any() else 0.0
+        ``probe`` ((H, W) px of the input), has its ``probe_reach`` within ``AUTO_FIT`` x
+        ``max_disp``; the smallest where none does."""
+        reach = probe_reach(probe)
         return next((s for s in AUTO_SCALES if s * reach <= AUTO_FIT * self.max_disp), AUTO_SCALES[-1])
 
     def _probe_size(self, h: int, w: int) -> tuple[int, int] | None:
@@ -527,8 +527,8 @@ class StereoMatcher:
         if chosen < 1:
             warnings.warn(f"this pair's disparities look beyond what the model matches well at its size (max "
                           f"disparity {self.max_disp} px; matched at {size[1] / w:.3g} of the size, "
-                          f"{100 - AUTO_PERCENTILE:g} % of them are above {np.percentile(probe, AUTO_PERCENTILE):.0f} "
-                          f"px): --scale auto would match it at {chosen:g}",
+                          f"{100 - AUTO_PERCENTILE:g} % of them are above {probe_reach(probe):.0f} px): --scale "
+                          f"auto would match it at {chosen:g}",
                           PairWarning, stacklevel=3)
 
     def _check_not_swapped(self, left: np.ndarray, right: np.ndarray) -> None:
@@ -574,6 +574,13 @@ def check_same_size(left: np.ndarray, right: np.ndarray) -> None:
     if left.shape[:2] != right.shape[:2]:
         raise InputError(f"left and right differ in size: {left.shape[1]}x{left.shape[0]} "
                          f"vs {right.shape[1]}x{right.shape[0]}")
+
+
+def probe_reach(probe: np.ndarray) -> float:
+    """The ``AUTO_PERCENTILE`` th percentile of a probe's finite disparities ((H, W) px of the
+    input), 0 where none is finite: how far ``scale="auto"`` takes the pair to reach."""
+    finite = probe[np.isfinite(probe)]
+    return float(np.percentile(finite, AUTO_PERCENTILE)) if finite.size else 0.0
 
 
 def check_match_options(scale: float | str | None = None, size: tuple[int, int] | None = None,

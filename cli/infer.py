@@ -214,7 +214,7 @@ def main(
         rich_help_panel=INPUTS_PANEL)] = False,
     report_path: Annotated[Path | None, typer.Option(
         "--report", help="Write a batch's outcome as JSON (.json): pairs written, already there, failed with "
-                         "the reason, not run; seconds per pair.",
+                         "the reason, not run; seconds, scale and warnings per pair.",
         rich_help_panel=INPUTS_PANEL)] = None,
     frames: Annotated[str | None, typer.Option(
         metavar="START:STOP[:STEP]", help="The frames of a video to match, by number from 0, STOP not included, as "

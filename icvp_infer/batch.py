@@ -24,11 +24,11 @@ from .errors import (
     ImageError,
     InputError,
     OutputStorageError,
+    PairWarningLog,
     UsageError,
     one_line,
     pair_failure,
     pair_warnings,
-    show_pair_warnings,
 )
 from .geometry import DEPTH_FORMATS, POINTS_FRAMES, Calibration, CalibrationError, write_depth, write_ply
 from .io import (
@@ -171,8 +171,7 @@ class BatchReport:
     seconds: list[float] = field(default_factory=list)  # matching time of each written pair, in order
     scales: list[float] = field(default_factory=list)  # the width each was matched at over its own (Prediction.scale)
     nodes: dict[str, int] = field(default_factory=dict)  # pairs written per Ray node (engine ray)
-    warnings: list[str] = field(default_factory=list)  # "PATH: message" of each PairWarning, once per message
-    _warned: set[str] = field(default_factory=set, init=False, repr=False)  # the messages in ``warnings``
+    warning_log: PairWarningLog = field(default_factory=PairWarningLog)  # by left image path
 
     @property
     def ok(self) -> bool:
@@ -184,10 +183,19 @@ class BatchReport:
         self.seconds.append(seconds)
         self.scales.append(scale)
 
+    @property
+    def warnings(self) -> list[str]:
+        """"PATH: message" of each ``PairWarning`` as shown: once per message, named after the first pair."""
+        return self.warning_log.shown
+
+    @property
+    def warned(self) -> dict[str, list[str]]:
+        """Left image path -> every ``PairWarning`` message that pair gave."""
+        return self.warning_log.by_pair
+
     def warn(self, label: str, messages: Iterable[str]) -> None:
-        """The ``PairWarning`` s one pair gave (``errors.pair_warnings``): each message not given for
-        an earlier pair of the batch is shown, ``LABEL: message``, and kept."""
-        self.warnings += show_pair_warnings(label, messages, self._warned)
+        """The ``PairWarning`` s one pair gave (``errors.pair_warnings``; ``PairWarningLog.add``)."""
+        self.warning_log.add(label, messages)
 
     def stop(self, reason: str) -> None:
         """Try no further pair: each later one would fail for the same ``reason``."""
@@ -204,8 +212,11 @@ class BatchReport:
 
     def to_dict(self) -> dict:
         """The outcome as plain data (``icvp-infer --report``): left image paths by outcome,
-        each written one with its matching seconds and scale, failures and warnings as "PATH: reason"."""
-        return {"written": [{"left": left, "seconds": round(t, 4), "scale": round(scale, 4)}
+        each written one with its matching seconds, scale and warnings (all the messages it gave),
+        failures as "PATH: reason", and the warnings as shown ("PATH: message", the first pair of
+        each message)."""
+        return {"written": [{"left": left, "seconds": round(t, 4), "scale": round(scale, 4),
+                             "warnings": self.warned.get(left, [])}
                             for left, t, scale in zip(self.written, self.seconds, self.scales)],
                 "skipped": self.skipped, "failures": self.failures, "not_run": self.not_run, "stopped": self.stopped,
                 "nodes": self.nodes, "warnings": self.warnings}
@@ -216,6 +227,8 @@ class BatchReport:
         if smaller:
             scales = f"{min(smaller):.2f}" + (f" to {max(smaller):.2f}" if max(smaller) > min(smaller) + 0.005 else "")
             mean += f", {len(smaller)} matched smaller (scale {scales})"
+        warned = sum(label in self.warned for label in self.written)
+        mean += f", {warned} with warnings" if warned else ""
         skipped = f", {len(self.skipped)} already there" if self.skipped else ""
         total = len(self.written) + len(self.skipped) + len(self.failures) + len(self.not_run)
         nodes = f", on {len(self.nodes)} Ray node{'s' if len(self.nodes) > 1 else ''}" if self.nodes else ""

@@ -7,6 +7,7 @@ import os
 import warnings
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass, field
 
 
 class ModelError(ValueError):
@@ -79,7 +80,7 @@ def unforeseen(exc: BaseException) -> str:
 @contextmanager
 def pair_warnings(into: list[str]) -> Iterator[None]:
     """Record the messages of the ``PairWarning`` s given inside the block in ``into``, in order,
-    instead of showing them, so that a run of many pairs can name the pair (``show_pair_warnings``);
+    instead of showing them, so that a run of many pairs can name the pair (``PairWarningLog``);
     other warnings are shown as usual when the block ends, a failing block's too. Python's warning
     filters are one state per process: blocks must not overlap (a batch's matches run one at a
     time), and a warning another thread gives meanwhile is caught too, so only the matching thread
@@ -97,14 +98,21 @@ def pair_warnings(into: list[str]) -> Iterator[None]:
                                        source=warning.source)
 
 
-def show_pair_warnings(label: str, messages: Iterable[str], given: set[str]) -> list[str]:
-    """Show each of one pair's ``PairWarning`` messages (``pair_warnings``) not in ``given`` (the
-    messages earlier pairs of the run gave, updated) as a ``PairWarning``, ``LABEL: message``, and
-    return those lines."""
-    lines = []
-    for message in messages:
-        if message not in given:
-            given.add(message)
-            lines.append(f"{label}: {message}")
-            warnings.warn(lines[-1], PairWarning, stacklevel=3)
-    return lines
+@dataclass
+class PairWarningLog:
+    """The ``PairWarning`` s of a run's pairs (a batch, an evaluation): each message shown once,
+    ``LABEL: message`` named after the first pair that gave it, and every pair's own."""
+
+    shown: list[str] = field(default_factory=list)  # "LABEL: message", in the order shown
+    by_pair: dict[str, list[str]] = field(default_factory=dict)  # label -> all the messages it gave
+    _given: set[str] = field(default_factory=set, repr=False)  # the messages in ``shown``
+
+    def add(self, label: str, messages: Iterable[str]) -> None:
+        """One pair's messages (``pair_warnings``): kept for it, and each not given for an earlier
+        pair shown as a ``PairWarning``."""
+        for message in messages:
+            self.by_pair.setdefault(label, []).append(message)
+            if message not in self._given:
+                self._given.add(message)
+                self.shown.append(f"{label}: {message}")
+                warnings.warn(self.shown[-1], PairWarning, stacklevel=3)

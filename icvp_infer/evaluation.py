@@ -18,7 +18,7 @@ import numpy as np
 
 from . import metrics
 from .datasets import Sample, iter_dataset
-from .errors import InputError, one_line, pair_failure, pair_warnings, show_pair_warnings
+from .errors import InputError, PairWarningLog, one_line, pair_failure, pair_warnings
 from .io import atomic_write, decode_image, write_disparity
 from .views import to_float_pair
 
@@ -110,13 +110,16 @@ class EvaluationResult:
     failed: list[Failure] = field(default_factory=list)
     unscored: list[str] = field(default_factory=list)
     submitted: list[str] = field(default_factory=list)  # pairs whose prediction is in the submission
-    warnings: list[str] = field(default_factory=list)  # "NAME: message" of each PairWarning, once per message
-    _warned: set[str] = field(default_factory=set, init=False, repr=False)  # the messages in ``warnings``
+    warning_log: PairWarningLog = field(default_factory=PairWarningLog)  # by pair name
+
+    @property
+    def warnings(self) -> list[str]:
+        """"NAME: message" of each ``PairWarning`` as shown: once per message, named after the first pair."""
+        return self.warning_log.shown
 
     def warn(self, name: str, messages: Iterable[str]) -> None:
-        """The ``PairWarning`` s one pair gave (``errors.pair_warnings``): each message not given for
-        an earlier pair is shown, ``NAME: message``, and kept."""
-        self.warnings += show_pair_warnings(name, messages, self._warned)
+        """The ``PairWarning`` s one pair gave (``errors.pair_warnings``; ``PairWarningLog.add``)."""
+        self.warning_log.add(name, messages)
 
     @property
     def mean(self) -> dict[str, float]:
@@ -128,7 +131,8 @@ class EvaluationResult:
                 for k in keys}
 
     def to_dict(self) -> dict:
-        return {"pairs": [{"name": p.name, "seconds": p.seconds, **p.metrics} for p in self.pairs],
+        return {"pairs": [{"name": p.name, "seconds": p.seconds, **p.metrics,
+                           "warnings": self.warning_log.by_pair.get(p.name, [])} for p in self.pairs],
                 "mean": self.mean, "failed": [asdict(f) for f in self.failed], "unscored": self.unscored,
                 "submitted": self.submitted, "warnings": self.warnings}
 

@@ -4,6 +4,7 @@ network matches, and a report in the jobs' order whatever fails where."""
 from __future__ import annotations
 
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -302,3 +303,11 @@ def test_a_pairs_warnings_are_recorded_and_named_once_per_batch():
         report.warn("L/b.png", ["the views look swapped", "grey"])
     assert report.warnings == ["L/a.png: the views look swapped", "L/a.png: fitted to the memory", "L/b.png: grey"]
     assert [str(w.message) for w in shown] == report.warnings == report.to_dict()["warnings"]
+    report.add_written("L/a.png", 1.0, 1.0)
+    report.add_written("L/b.png", 1.0, 1.0)
+    report.add_written("L/c.png", 1.0, 1.0)
+    report.warn("L/c.png", [])  # a pair without warnings has none listed
+    written = {entry["left"]: entry["warnings"] for entry in report.to_dict()["written"]}
+    assert written == {"L/a.png": ["the views look swapped", "fitted to the memory"],
+                       "L/b.png": ["the views look swapped", "grey"], "L/c.png": []}
+    assert report.summary(Path("out")).endswith("3 of 3 pairs written to out, 1.000 s/pair, 2 with warnings")

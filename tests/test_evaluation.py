@@ -448,3 +448,5 @@ def test_eval_names_the_pair_a_warning_is_about(tmp_path, reference_onnx):
     model = next(v for k, v in results.items() if "SGBM" not in k)
     rows = [w for w in model["warnings"] if ROWS_WARNING in w]
     assert len(rows) == 1 and rows[0].startswith("a_down: the views' rows look 3."), model["warnings"]
+    by_pair = {pair["name"]: [w for w in pair["warnings"] if "rows look" in w] != [] for pair in model["pairs"]}
+    assert by_pair == {"a_down": True, "b_given": False}, model["pairs"]

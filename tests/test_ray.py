@@ -140,6 +140,9 @@ def test_ray_workers_warnings_reach_the_driver_named_after_their_pair(tmp_path, 
     given = json.loads((tmp_path / "report.json").read_text())["warnings"]
     first = left / ("a.png" if named[0] else "b.png")
     assert [w for w in given if SWAP_WARNING in w] == [w for w in given if w.startswith(f"{first}: the views")] != []
+    report = json.loads((tmp_path / "report.json").read_text())
+    written = {entry["left"]: entry["warnings"] for entry in report["written"]}
+    assert [SWAP_WARNING in " ".join(written[str(left / name)]) for name in ("a.png", "b.png")] == named
 
 
 def test_ray_plan_fills_the_cores_without_oversubscribing():

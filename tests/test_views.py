@@ -79,6 +79,9 @@ def test_a_batch_of_swapped_folders_says_so_once_naming_the_pair(tmp_path, model
     assert r.output.count(f"warning: {left / 'a.png'}: {SWAP_WARNING}") == 1 and "b.png: the" not in r.output
     given = [w for w in json.loads((tmp_path / "report.json").read_text())["warnings"] if SWAP_WARNING in w]
     assert len(given) == 1 and given[0].startswith(f"{left / 'a.png'}: {SWAP_WARNING}")
+    written = json.loads((tmp_path / "report.json").read_text())["written"]  # the first pair: the check warned
+    assert [[w for w in entry["warnings"] if SWAP_WARNING in w] != [] for entry in written] == [True, False]
+    assert "1 with warnings" in r.output
     r = invoke(tmp_path / "R", tmp_path / "L", "-o", tmp_path / "out2", "--model", model)
     assert r.exit_code == 0 and SWAP_WARNING not in r.output
 

@@ -15,6 +15,7 @@ import time
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -140,6 +141,14 @@ class Prediction:
     confidence: np.ndarray | None = None
     #: Width the network matched at over the input's (1: as given; what ``scale="auto"`` chose).
     scale: float = 1.0
+
+
+class Probe(NamedTuple):
+    """``scale="auto"``'s probe of a pair: its (H', W', 3) float32 views as matched (left, right)
+    and ``_matched``'s outputs at the input's (H, W) (disparity px, valid, confidence or None)."""
+
+    views: tuple[np.ndarray, np.ndarray]
+    outputs: tuple[np.ndarray, np.ndarray, np.ndarray | None]
 
 
 class StereoMatcher:
@@ -378,7 +387,8 @@ class StereoMatcher:
         as_given = 1.0 if size is None else None
         self.match(blank, blank, scale=as_given if scale in (None, AUTO) else scale, size=size, lr_check=lr_check)
         if scale == AUTO and (probe_size := self._probe_size(h, w)) is not None:  # kept as an auto match keeps it
-            self._matched(blank.astype(np.float32), blank.astype(np.float32), probe_size, None, probe=True)
+            small = np.zeros((*probe_size, 3), np.float32)
+            self._matched(small, small, (h, w), None, probe=True)
         return time.perf_counter() - start
 
     def predict(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
@@ -413,8 +423,8 @@ class StereoMatcher:
         grey (``views.same_colour_kind``). Pairs are also checked for views given the wrong way
         round (``views.views_look_swapped``, 11-24 ms) and for rows that disagree
         (``views.views_look_unrectified``, 25-200 ms): each pair until one gives the check a
-        verdict, then one in ``VIEW_CHECK_EVERY``, until it has warned once (a pair that
-        ``scale="auto"`` keeps at its probe's size is not looked at). Without ``scale`` or
+        verdict, then one in ``VIEW_CHECK_EVERY``, until it has warned once (as matched: a pair
+        that ``scale="auto"`` keeps at its probe's size at that size). Without ``scale`` or
         ``size``, a pair whose disparity reaches ``REACH_CHECK_SHARE`` of the max (the first, then
         one in ``REACH_CHECK_EVERY``, until it has warned) is matched at a quarter of its size
         too, and a warning says so where ``scale="auto"`` would match it smaller."""
@@ -437,13 +447,21 @@ class StereoMatcher:
         else:
             chosen = 1.0
             if probe_size is not None:
-                probe, chosen = self._probe(left, right, target)
+                probe = self._probe(left, right, target)
+                chosen = self.fitting_scale(probe.outputs[0])
             chosen_size = self._target_size(h, w, chosen, None)
             if chosen_size != probe_size or lr_check is not None:
                 held = self._probe_held_mb(h, w) if probe is not None else 0.0
                 target = self._fit_memory(h, w, chosen_size, batch, held)
                 probe = None
-        disp, valid, confidence = probe or self._matched(left, right, target, lr_check)
+        if probe is None:
+            matched = (left, right) if target == (h, w) else (_resize(left, target), _resize(right, target))
+            self._check_views(*matched)
+            disp, valid, confidence = self._matched(*matched, (h, w), lr_check)
+            del matched
+        else:
+            self._check_views(*probe.views)
+            disp, valid, confidence = probe.outputs
         if scale is None and size is None:
             self._check_reach(left, right, disp, target, batch)
         if min_confidence is not None:
@@ -464,26 +482,27 @@ class StereoMatcher:
         sizes = [self._target_size(h, w, s, None) for s in reversed(AUTO_SCALES[1:])]
         return next((size for size in sizes if min(size) >= self.min_size), None)
 
-    def _probe(self, left: np.ndarray, right: np.ndarray,
-               size: tuple[int, int]) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray | None], float]:
-        """``scale="auto"``'s probe: the (H, W, 3) float32 views matched at ``size`` (``_matched``,
-        in the probe's slot) and the scale ``fitting_scale`` takes from it."""
-        result = self._matched(left, right, size, None, probe=True)
-        return result, self.fitting_scale(result[0])
+    def _probe(self, left: np.ndarray, right: np.ndarray, size: tuple[int, int]) -> Probe:
+        """``scale="auto"``'s probe of the (H, W, 3) float32 views: matched at ``size`` (H', W')
+        (``_matched``, in the probe's slot)."""
+        views = _resize(left, size), _resize(right, size)
+        return Probe(views, self._matched(*views, left.shape[:2], None, probe=True))
 
-    def _matched(self, left: np.ndarray, right: np.ndarray, target: tuple[int, int], lr_check: float | None,
+    def _check_views(self, left: np.ndarray, right: np.ndarray) -> None:
+        """The swap and row checks, on one pair's (H', W', 3) float32 views as matched (once for
+        each pair a match gives the network, a probe kept as the match included), where their
+        ``CheckSchedule`` s give them this pair."""
+        if self._swap_check.due():
+            self._check_not_swapped(left, right)
+        if self._rows_check.due():
+            self._check_rectified(left, right)
+
+    def _matched(self, left: np.ndarray, right: np.ndarray, size: tuple[int, int], lr_check: float | None,
                  probe: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """(H, W, 3) float32 views matched at ``target`` (H', W') -> disparity (H, W) float32 px
-        of the input, valid (H, W) bool (the left-right check's), confidence (H, W) float32 or
-        None, all at the input's size. ``probe``: ``scale="auto"``'s (``_run``)."""
-        h, w = left.shape[:2]
-        if target != (h, w):
-            left, right = _resize(left, target), _resize(right, target)
-        if not probe:  # a probe's rows are closer, by its scale; and each pair counts once
-            if self._swap_check.due():
-                self._check_not_swapped(left, right)
-            if self._rows_check.due():
-                self._check_rectified(left, right)
+        """(H', W', 3) float32 views, as matched -> disparity (H, W) float32 px of the input of
+        ``size`` (H, W), valid (H, W) bool (the left-right check's), confidence (H, W) float32
+        or None, all at the input's size. ``probe``: ``scale="auto"``'s (``_run``)."""
+        target, (h, w) = left.shape[:2], size
         pad = Padding(*target, self.info.pad_multiple)
         if lr_check is None:
             ran = self._run(pad.pad(left)[None], pad.pad(right)[None], probe)
@@ -521,7 +540,8 @@ class StereoMatcher:
         if size is None or (need is not None and budget is not None and need + self._probe_held_mb(h, w) > budget):
             self._reach_check.verdict(False)  # none here: the next look is a schedule's step away
             return
-        (probe, _, _), chosen = self._probe(left, right, size)
+        probe = self._probe(left, right, size).outputs[0]
+        chosen = self.fitting_scale(probe)
         self._engine.release_probe()
         self._reach_check.verdict(chosen < 1)
         if chosen < 1:

@@ -200,19 +200,15 @@ def test_the_reach_check_probes_again_until_it_warns(monkeypatch):
     monkeypatch.setattr(runtime, "REACH_CHECK_EVERY", 3)
     matcher = StereoMatcher(bundled_model(), providers=["openvino"], precision="f32")
     near, far = shifted_pair(300), shifted_pair(40)
-    probes, probe = [], matcher._probe
-
-    def fits(left, right, size):  # the probe as it runs, its verdict that of a pair that fits
-        probes.append(size)
-        return probe(left, right, size)[0], 1.0
-
-    monkeypatch.setattr(matcher, "_probe", fits)
+    probes, probe, fitting_scale = [], matcher._probe, matcher.fitting_scale
+    monkeypatch.setattr(matcher, "_probe", lambda left, right, size: probes.append(size) or probe(left, right, size))
+    monkeypatch.setattr(matcher, "fitting_scale", lambda disparity: 1.0)  # the verdict of a pair that fits
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         for pair in (near, far, near, near, far, near, near):
             matcher.match(*pair)
     assert probes == [(48, 192), (48, 192)]  # the 1st and the 4th of the five near pairs
-    monkeypatch.setattr(matcher, "_probe", probe)  # the next one due, the 7th near pair, warns
+    monkeypatch.setattr(matcher, "fitting_scale", fitting_scale)  # the next one due, the 7th near pair, warns
     with warnings.catch_warnings(record=True) as seen:
         warnings.simplefilter("always")
         for _ in range(5):

@@ -158,6 +158,21 @@ def test_the_matcher_warns_once_on_rows_that_disagree_and_not_on_a_warm_up(refer
         assert len(rows) == 1 and rows[0].startswith("the views' rows look 3.") and "--rectify" in rows[0], rows
 
 
+def test_a_pair_auto_keeps_at_its_probes_size_is_looked_at_as_matched(reference_onnx, views):
+    """Where ``scale="auto"`` keeps the probe as the match, the row check looks at the probe's
+    views: the fixture pair enlarged 4x with its right view 12 px down is 3 px down as matched."""
+    import cv2
+
+    left, right = (cv2.resize(v, (4 * v.shape[1], 4 * v.shape[0]), interpolation=cv2.INTER_CUBIC) for v in views)
+    matcher = StereoMatcher(reference_onnx["general"], providers=["cpu"])
+    matcher.fitting_scale = lambda probe: 0.25  # as if its disparities were beyond 0.375's reach
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        assert matcher.match(left, moved(right, 12), scale="auto").scale == 0.25
+    rows = [str(w.message) for w in seen if ROWS_WARNING in str(w.message)]
+    assert len(rows) == 1 and rows[0].startswith("the views' rows look 3."), rows
+
+
 def test_icvp_infer_names_rows_that_disagree(tmp_path, model):
     from .conftest import write_rgb
 

@@ -226,7 +226,7 @@ def main(
         rich_help_panel=CLUSTER_PANEL)] = None,
     engine: Annotated[Engine, typer.Option(
         help="Batch engine: local (this process) or ray (an actor pool on a local or existing Ray cluster; pip "
-             "install \"icvp-infer[ray]\").",
+             "install \"icvp-infer\\[ray]\").",
         rich_help_panel=CLUSTER_PANEL)] = Engine.local,
     workers: Annotated[int | None, typer.Option(
         min=1, metavar="N", help="Ray workers (default: one per GPU, else cores / 4).",

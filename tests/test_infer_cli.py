@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -393,6 +394,8 @@ def test_console_script_help_and_error(tmp_path):
     assert {"--depth", "--ply", "--calib", "--focal"} <= set(panels["Depth and point clouds (with a calibration)"])
     assert {"--provider", "--threads", "--max-memory"} <= set(panels["Engine and memory"])
     assert panels["Inputs and outputs"][0] == "--output" and "--rectify" in panels["Unrectified cameras"]
+    wide = subprocess.run(cmd + ["--help"], capture_output=True, text=True, env={**os.environ, "COLUMNS": "300"})
+    assert 'pip install "icvp-infer[ray]"' in wide.stdout  # not taken for rich markup
     proc = subprocess.run(cmd + [str(tmp_path / "l.png"), str(tmp_path / "r.png"), "-o", str(tmp_path / "d.pfm"),
                                  "--model", str(tmp_path / "m.onnx")], capture_output=True, text=True)
     assert proc.returncode == 1

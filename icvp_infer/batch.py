@@ -222,6 +222,8 @@ class BatchReport:
                 "nodes": self.nodes, "warnings": self.warnings}
 
     def summary(self, output: Path) -> str:
+        """One line for the end of a batch: pairs written of all, to ``output``, mean seconds,
+        those matched smaller or with warnings, Ray nodes, and why it stopped early."""
         mean = f", {sum(self.seconds) / len(self.seconds):.3f} s/pair" if self.seconds else ""
         smaller = [scale for scale in self.scales if scale < 1]
         if smaller:

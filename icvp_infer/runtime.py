@@ -497,12 +497,12 @@ class StereoMatcher:
         if self._rows_check.due():
             self._check_rectified(left, right)
 
-    def _matched(self, left: np.ndarray, right: np.ndarray, size: tuple[int, int], lr_check: float | None,
+    def _matched(self, left: np.ndarray, right: np.ndarray, input_size: tuple[int, int], lr_check: float | None,
                  probe: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """(H', W', 3) float32 views, as matched -> disparity (H, W) float32 px of the input of
-        ``size`` (H, W), valid (H, W) bool (the left-right check's), confidence (H, W) float32
-        or None, all at the input's size. ``probe``: ``scale="auto"``'s (``_run``)."""
-        target, (h, w) = left.shape[:2], size
+        ``input_size`` (H, W), valid (H, W) bool (the left-right check's), confidence (H, W)
+        float32 or None, all at the input's size. ``probe``: ``scale="auto"``'s (``_run``)."""
+        target, (h, w) = left.shape[:2], input_size
         pad = Padding(*target, self.info.pad_multiple)
         if lr_check is None:
             ran = self._run(pad.pad(left)[None], pad.pad(right)[None], probe)

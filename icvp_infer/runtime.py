@@ -300,7 +300,7 @@ class StereoMatcher:
             return None
         return rule.estimate_mb(*Padding(height, width, self.info.pad_multiple).padded, self.max_disp, batch)
 
-    def pair_memory_mb(self, height: int, width: int, *, scale: float | None = None,
+    def pair_memory_mb(self, height: int, width: int, *, scale: float | str | None = None,
                        size: tuple[int, int] | None = None, lr_check: float | None = None,
                        key: str | None = None) -> float | None:
         """Estimated peak MB of ``match`` on an (H, W) pair with these options (before any
@@ -400,7 +400,7 @@ class StereoMatcher:
         return self.match(left, right).disparity
 
     def match_files(self, left: str | os.PathLike[str], right: str | os.PathLike[str], *,
-                    scale: float | None = None, size: tuple[int, int] | None = None,
+                    scale: float | str | None = None, size: tuple[int, int] | None = None,
                     lr_check: float | None = None, min_confidence: float | None = None) -> Prediction:
         """Read two image files (BGR on disk via OpenCV -> RGB) and ``match`` them."""
         return self.match(decode_image(left), decode_image(right), scale=scale, size=size, lr_check=lr_check,

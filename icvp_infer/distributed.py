@@ -305,13 +305,12 @@ def _run(ray, model_path, jobs, options, ray_options, skip_existing, report, pro
     note = check_fits(node_cpus, cuda, workers, threads, node_mb, reserve)
     if note:
         warnings.warn(note, RuntimeWarning, stacklevel=3)
-    memory = {"memory": int(reserve * 2**20)} if reserve else {}
-    actor = ray.remote(_PairWorker).options(num_cpus=0 if cuda else threads, num_gpus=1 if cuda else 0,
-                                            max_restarts=1, max_task_retries=0, max_concurrency=PAIRS_PER_WORKER,
-                                            **memory)
     kwargs = {**ray_options.matcher_kwargs, "threads": threads}
     kwargs["confidence"] = kwargs.get("confidence", False) or needs_confidence(jobs, options)
-    pool = [actor.remote(model_path, kwargs, options) for _ in range(workers)]
+    late = None if cuda else reservation_mb(node_mb, estimate_for_nodes(ray_options.worker_mb, None))
+    actor = ray.remote(_PairWorker)
+    pool = [_options(actor, threads, cuda, mb).remote(model_path, kwargs, options)
+            for mb in reservations(workers, node_cpus, threads, node_mb, reserve, late)]
     try:
         for job, node, matched, error, stop, given in progress(_counted(_pairs_done(ray, pool, todo), len(todo))):
             if error == NOT_RUN:
@@ -328,6 +327,24 @@ def _run(ray, model_path, jobs, options, ray_options, skip_existing, report, pro
         for worker in pool:  # those still waiting for resources, too
             ray.kill(worker)
     return report
+
+
+def reservations(workers: int, node_cpus: list[int], threads: int, node_mb: list[float], reserve: float | None,
+                 late: float | None) -> list[float | None]:
+    """The MB each of ``workers`` reserves: ``reserve`` (the estimate for the nodes' CPU kinds)
+    for those the nodes seat now, ``late`` (the largest of every kind's, ``memory.CPU_ENGINE_KEYS``)
+    for those that start only if the cluster grows, since a node that joins later may be of a
+    kind whose rule needs more (an Intel Xeon with AMX beside AMD EPYCs)."""
+    seated = _seats(node_cpus, threads, node_mb, reserve)
+    return [reserve if i < seated or late is None or reserve is None else max(reserve, late) for i in range(workers)]
+
+
+def _options(actor, threads: int, cuda: bool, reserve_mb: float | None):
+    """``ray.remote(_PairWorker)`` for a worker of ``threads`` CPUs (or one GPU) that reserves
+    ``reserve_mb`` MB."""
+    memory = {"memory": int(reserve_mb * 2**20)} if reserve_mb else {}
+    return actor.options(num_cpus=0 if cuda else threads, num_gpus=1 if cuda else 0, max_restarts=1,
+                         max_task_retries=0, max_concurrency=PAIRS_PER_WORKER, **memory)
 
 
 #: The error of a pair never handed out because the batch stopped (``BatchReport.stop``).

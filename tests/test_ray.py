@@ -474,6 +474,41 @@ def test_actors_reserve_the_pairs_memory_on_their_node(worker_mb, reserved_mb, a
     assert len(started) == actors
 
 
+def test_workers_that_wait_for_the_cluster_to_grow_reserve_what_any_cpu_kind_needs(monkeypatch):
+    """The nodes seat two of three workers: those two reserve the estimate for the nodes' CPU
+    kind (Zen 5 here), the third, which starts only on a node that joins later, the largest of
+    every kind's (a Xeon with AMX may join), cut to the largest node's as any reservation is."""
+    from icvp_infer import distributed
+    from icvp_infer.batch import BatchReport, Job, Outputs, PairOptions
+    from icvp_infer.distributed import reservations
+    from icvp_infer.memory import BF16_WITHOUT_AMX
+    from icvp_infer.pairing import Pair
+
+    asked = []
+
+    class Cluster(_FakeRay):
+        cluster_resources = staticmethod(lambda: {"CPU": 8.0, "memory": 8000.0 * 2**20})
+        nodes = staticmethod(lambda: [{"Alive": True, "NodeID": "n1", "Resources": {"CPU": 8.0,
+                                                                                     "memory": 8000.0 * 2**20}}])
+        kill = staticmethod(lambda worker: None)
+
+        @staticmethod
+        def remote(cls):
+            actor = type("Actor", (), {"remote": staticmethod(lambda *args: _FakeWorker("healthy"))})
+            return type("Remote", (), {"options": staticmethod(lambda **kw: asked.append(kw) or actor)})
+
+    monkeypatch.setattr(distributed, "nodes_rules_keys", lambda ray, nodes, kwargs: {BF16_WITHOUT_AMX})
+    by_kind = {BF16_WITHOUT_AMX: 3000.0, "openvino-bf16": 4000.0, "openvino-f32": 3500.0, "onnxruntime": 2000.0}
+    jobs = [Job(Pair(Path(f"L/{i}.png"), Path(f"R/{i}.png"), str(i)), Outputs(Path(f"o/{i}.pfm"))) for i in range(3)]
+    with pytest.warns(RuntimeWarning, match="holds 2 at once: 2 start now, the others only if the cluster grows"):
+        report = distributed._run(Cluster, "m.onnx", jobs, PairOptions(),
+                                  distributed.RayOptions(workers=3, worker_mb=by_kind), False, BatchReport(), iter)
+    assert report.ok and len(report.written) == 3
+    assert [kw["memory"] / 2**20 for kw in asked] == [3000.0, 3000.0, 4000.0]
+    assert reservations(3, [8], 2, [8000.0], 3000.0, 3000.0) == [3000.0] * 3  # one kind: the same for all
+    assert reservations(2, [1, 1], 1, [], None, None) == [None, None]  # GPUs, or nothing to reserve
+
+
 def test_a_worker_reads_and_writes_one_pair_while_it_matches_another(tmp_path, local_ray):
     """A worker's two calls at once (``PAIRS_PER_WORKER``): both pairs written, their matches
     one after another (the memory a worker reserves is one match's)."""

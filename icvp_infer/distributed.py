@@ -294,11 +294,13 @@ def _run(ray, model_path, jobs, options, ray_options, skip_existing, report, pro
     providers = ray_options.matcher_kwargs.get("providers") or ()
     cuda = bool(resources.get("GPU")) and (not providers or any(p in ("cuda", "tensorrt") for p in providers))
     node_mb = [n.get("memory", 0) / 2**20 for n in alive]
-    worker_mb = ray_options.worker_mb
+    worker_mb, keys = ray_options.worker_mb, None
     if isinstance(worker_mb, dict) and not cuda:
         seats = [n["NodeID"] for n in alive_nodes if n["Resources"].get("CPU", 0) >= 1]
-        worker_mb = estimate_for_nodes(worker_mb, nodes_rules_keys(ray, seats, ray_options.matcher_kwargs))
+        keys = nodes_rules_keys(ray, seats, ray_options.matcher_kwargs)
+        worker_mb = estimate_for_nodes(worker_mb, keys)
     reserve = None if cuda else reservation_mb(node_mb, worker_mb)
+    late = None if cuda else reservation_mb(node_mb, estimate_for_nodes(ray_options.worker_mb, same_engine(keys)))
     workers, threads = plan_workers(node_cpus, int(resources.get("GPU", 0)), cuda, ray_options.workers,
                                     ray_options.threads, node_mb, reserve)
     workers = min(workers, len(todo))
@@ -307,7 +309,6 @@ def _run(ray, model_path, jobs, options, ray_options, skip_existing, report, pro
         warnings.warn(note, RuntimeWarning, stacklevel=3)
     kwargs = {**ray_options.matcher_kwargs, "threads": threads}
     kwargs["confidence"] = kwargs.get("confidence", False) or needs_confidence(jobs, options)
-    late = None if cuda else reservation_mb(node_mb, estimate_for_nodes(ray_options.worker_mb, None))
     actor = ray.remote(_PairWorker)
     pool = [_options(actor, threads, cuda, mb).remote(model_path, kwargs, options)
             for mb in reservations(workers, node_cpus, threads, node_mb, reserve, late)]
@@ -329,12 +330,22 @@ def _run(ray, model_path, jobs, options, ray_options, skip_existing, report, pro
     return report
 
 
+def same_engine(keys: set[str] | None) -> set[str] | None:
+    """The memory rules' keys (``memory.CPU_ENGINE_KEYS``) a node of any CPU kind could have when
+    the nodes' workers run under ``keys``: every kind's of the engines they run (OpenVINO's
+    precision, and so its key, follows the CPU; ONNX Runtime has one rule). None: unknown."""
+    if not keys:
+        return None
+    engines = {key.split("-")[0] for key in keys}
+    return {key for key in CPU_ENGINE_KEYS if key.split("-")[0] in engines}
+
+
 def reservations(workers: int, node_cpus: list[int], threads: int, node_mb: list[float], reserve: float | None,
                  late: float | None) -> list[float | None]:
     """The MB each of ``workers`` reserves: ``reserve`` (the estimate for the nodes' CPU kinds)
-    for those the nodes seat now, ``late`` (the largest of every kind's, ``memory.CPU_ENGINE_KEYS``)
-    for those that start only if the cluster grows, since a node that joins later may be of a
-    kind whose rule needs more (an Intel Xeon with AMX beside AMD EPYCs)."""
+    for those the nodes seat now, ``late`` (the largest of any CPU kind's, ``same_engine``) for
+    those that start only if the cluster grows, since a node that joins later may be of a kind
+    whose rule needs more (an Intel Xeon with AMX beside AMD EPYCs)."""
     seated = _seats(node_cpus, threads, node_mb, reserve)
     return [reserve if i < seated or late is None or reserve is None else max(reserve, late) for i in range(workers)]
 

@@ -477,10 +477,11 @@ def test_actors_reserve_the_pairs_memory_on_their_node(worker_mb, reserved_mb, a
 def test_workers_that_wait_for_the_cluster_to_grow_reserve_what_any_cpu_kind_needs(monkeypatch):
     """The nodes seat two of three workers: those two reserve the estimate for the nodes' CPU
     kind (Zen 5 here), the third, which starts only on a node that joins later, the largest of
-    every kind's (a Xeon with AMX may join), cut to the largest node's as any reservation is."""
+    any CPU kind's for the engine they run (a Xeon with AMX may join; ONNX Runtime's is not
+    theirs), cut to the largest node's as any reservation is."""
     from icvp_infer import distributed
     from icvp_infer.batch import BatchReport, Job, Outputs, PairOptions
-    from icvp_infer.distributed import reservations
+    from icvp_infer.distributed import reservations, same_engine
     from icvp_infer.memory import BF16_WITHOUT_AMX
     from icvp_infer.pairing import Pair
 
@@ -498,7 +499,7 @@ def test_workers_that_wait_for_the_cluster_to_grow_reserve_what_any_cpu_kind_nee
             return type("Remote", (), {"options": staticmethod(lambda **kw: asked.append(kw) or actor)})
 
     monkeypatch.setattr(distributed, "nodes_rules_keys", lambda ray, nodes, kwargs: {BF16_WITHOUT_AMX})
-    by_kind = {BF16_WITHOUT_AMX: 3000.0, "openvino-bf16": 4000.0, "openvino-f32": 3500.0, "onnxruntime": 2000.0}
+    by_kind = {BF16_WITHOUT_AMX: 3000.0, "openvino-bf16": 4000.0, "openvino-f32": 3500.0, "onnxruntime": 6000.0}
     jobs = [Job(Pair(Path(f"L/{i}.png"), Path(f"R/{i}.png"), str(i)), Outputs(Path(f"o/{i}.pfm"))) for i in range(3)]
     with pytest.warns(RuntimeWarning, match="holds 2 at once: 2 start now, the others only if the cluster grows"):
         report = distributed._run(Cluster, "m.onnx", jobs, PairOptions(),
@@ -506,6 +507,8 @@ def test_workers_that_wait_for_the_cluster_to_grow_reserve_what_any_cpu_kind_nee
     assert report.ok and len(report.written) == 3
     assert [kw["memory"] / 2**20 for kw in asked] == [3000.0, 3000.0, 4000.0]
     assert reservations(3, [8], 2, [8000.0], 3000.0, 3000.0) == [3000.0] * 3  # one kind: the same for all
+    assert same_engine({BF16_WITHOUT_AMX}) == {BF16_WITHOUT_AMX, "openvino-bf16", "openvino-f32"}
+    assert same_engine({"onnxruntime"}) == {"onnxruntime"} and same_engine(None) is None
     assert reservations(2, [1, 1], 1, [], None, None) == [None, None]  # GPUs, or nothing to reserve
 
 

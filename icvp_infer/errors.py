@@ -105,7 +105,7 @@ class PairWarningLog:
 
     shown: list[str] = field(default_factory=list)  # "LABEL: message", in the order shown
     by_pair: dict[str, list[str]] = field(default_factory=dict)  # label -> all the messages it gave
-    _given: set[str] = field(default_factory=set, repr=False)  # the messages in ``shown``
+    _given: set[str] = field(default_factory=set, init=False, repr=False)  # the messages in ``shown``
 
     def add(self, label: str, messages: Iterable[str]) -> None:
         """One pair's messages (``pair_warnings``): kept for it, and each not given for an earlier

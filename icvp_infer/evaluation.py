@@ -133,7 +133,9 @@ class EvaluationResult:
     def to_dict(self) -> dict:
         return {"pairs": [{"name": p.name, "seconds": p.seconds, **p.metrics,
                            "warnings": self.warning_log.by_pair.get(p.name, [])} for p in self.pairs],
-                "mean": self.mean, "failed": [asdict(f) for f in self.failed], "unscored": self.unscored,
+                "mean": self.mean,
+                "failed": [{**asdict(f), "warnings": self.warning_log.by_pair.get(f.name, [])} for f in self.failed],
+                "unscored": self.unscored,
                 "submitted": self.submitted, "warnings": self.warnings}
 
 

@@ -411,6 +411,31 @@ def test_a_bug_in_one_pairs_match_fails_that_pair_alone(tmp_path):
     assert [(f.name, f.error) for f in result.failed] == [("b", "internal error: KeyError: 'right'")]
 
 
+def test_a_failed_pair_keeps_the_warnings_it_gave_in_the_json(tmp_path):
+    """A pair whose match warns and then fails lists that warning beside its error, and the
+    pairs scored list theirs (none here)."""
+    import warnings
+
+    from icvp_infer import PairWarning
+
+    for scene in ("a", "b"):
+        _pair(tmp_path / scene, ("left.png", "right.png"))
+        sio.write_pfm(tmp_path / scene / "disp.pfm", _gt())
+    calls = iter(range(2))
+
+    def matcher(left, right, top):
+        if next(calls) == 1:
+            warnings.warn("fitted to the memory", PairWarning, stacklevel=1)
+            raise MemoryError("out of memory")
+        return np.full(left.shape[:2], 12.5, np.float32)
+
+    with pytest.warns(PairWarning, match="^b: fitted to the memory$"):
+        result = evaluate(matcher, list(iter_dataset("folder", tmp_path))).to_dict()
+    assert [(p["name"], p["warnings"]) for p in result["pairs"]] == [("a", [])]
+    assert [(f["name"], f["warnings"]) for f in result["failed"]] == [("b", ["fitted to the memory"])]
+    assert result["warnings"] == ["b: fitted to the memory"]
+
+
 def test_a_12_bit_cameras_16_bit_files_are_read_at_their_bit_depth_for_both_matchers(tmp_path):
     """``read_sample`` gives SGBM and the network the same views: a pair of 16-bit files with
     12-bit values scaled by 255 / 4095, as ``StereoMatcher`` scales them."""

@@ -31,7 +31,7 @@ from .batch import (
     read_pair,
 )
 from .errors import PAIR_ERRORS, InputError, OutputStorageError, UsageError, one_line, pair_failure, pair_warnings
-from .memory import CPU_ENGINE_KEYS, engine_key
+from .memory import CPU_ENGINE_KEYS, engine_key, same_engine_keys
 from .runtime import StereoMatcher
 from .video import NOT_SHARED_OUT
 
@@ -300,7 +300,7 @@ def _run(ray, model_path, jobs, options, ray_options, skip_existing, report, pro
         keys = nodes_rules_keys(ray, seats, ray_options.matcher_kwargs)
         worker_mb = estimate_for_nodes(worker_mb, keys)
     reserve = None if cuda else reservation_mb(node_mb, worker_mb)
-    late = None if cuda else reservation_mb(node_mb, estimate_for_nodes(ray_options.worker_mb, same_engine(keys)))
+    late = None if cuda else reservation_mb(node_mb, estimate_for_nodes(ray_options.worker_mb, same_engine_keys(keys)))
     workers, threads = plan_workers(node_cpus, int(resources.get("GPU", 0)), cuda, ray_options.workers,
                                     ray_options.threads, node_mb, reserve)
     workers = min(workers, len(todo))
@@ -330,20 +330,10 @@ def _run(ray, model_path, jobs, options, ray_options, skip_existing, report, pro
     return report
 
 
-def same_engine(keys: set[str] | None) -> set[str] | None:
-    """The memory rules' keys (``memory.CPU_ENGINE_KEYS``) a node of any CPU kind could have when
-    the nodes' workers run under ``keys``: every kind's of the engines they run (OpenVINO's
-    precision, and so its key, follows the CPU; ONNX Runtime has one rule). None: unknown."""
-    if not keys:
-        return None
-    engines = {key.split("-")[0] for key in keys}
-    return {key for key in CPU_ENGINE_KEYS if key.split("-")[0] in engines}
-
-
 def reservations(workers: int, node_cpus: list[int], threads: int, node_mb: list[float], reserve: float | None,
                  late: float | None) -> list[float | None]:
     """The MB each of ``workers`` reserves: ``reserve`` (the estimate for the nodes' CPU kinds)
-    for those the nodes seat now, ``late`` (the largest of any CPU kind's, ``same_engine``) for
+    for those the nodes seat now, ``late`` (the largest of any CPU kind's, ``memory.same_engine_keys``) for
     those that start only if the cluster grows, since a node that joins later may be of a kind
     whose rule needs more (an Intel Xeon with AMX beside AMD EPYCs)."""
     seated = _seats(node_cpus, threads, node_mb, reserve)

@@ -41,6 +41,16 @@ def engine_key(engine: str, precision: str) -> str:
     return BF16_WITHOUT_AMX if precision == "bf16" and _bf16_without_amx() else f"openvino-{precision}"
 
 
+def same_engine_keys(keys: set[str] | None) -> set[str] | None:
+    """Every key of ``CPU_ENGINE_KEYS`` of the engines ``keys`` name: what a CPU of any kind may
+    have where these do (OpenVINO's precision, and so its key, follows the CPU; ONNX Runtime has
+    one). None where ``keys`` is None or empty (unknown)."""
+    if not keys:
+        return None
+    engines = {key.split("-")[0] for key in keys}  # the engine before the precision: engine_key's names
+    return {key for key in CPU_ENGINE_KEYS if key.split("-")[0] in engines}
+
+
 def _bf16_without_amx() -> bool:
     flags = set(cpu_model_and_flags()[1])
     return "avx512_bf16" in flags and "amx_bf16" not in flags

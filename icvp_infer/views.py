@@ -176,8 +176,8 @@ def row_misalignment(left: np.ndarray, right: np.ndarray) -> tuple[float, float]
     have kept (disparity from -16 px to half the width, row offset under 1/24 of it); a plane
     ``dy = a + b x + c y`` fitted to their row offsets by RANSAC (``ROWS_TOLERANCE``, 200 draws,
     fixed seed), then by least squares to its inliers. Returns (the median over the image of the
-    plane's offset, px of the views as given; the matches that no offset explains, over the
-    plane's inliers: near 1 for a rectified pair), or None without a verdict
+    plane's offset, px of the views as given; the matches the model of no offset explains, over
+    the plane's inliers: near 1 for a rectified pair), or None without a verdict
     (``ROWS_MIN_INLIERS``, ``ROWS_MIN_INLIER_SHARE``). The plane is a rectification's first-order
     error: a vertical shift, a turn, a scale."""
     import cv2

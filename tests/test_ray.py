@@ -481,8 +481,8 @@ def test_workers_that_wait_for_the_cluster_to_grow_reserve_what_any_cpu_kind_nee
     theirs), cut to the largest node's as any reservation is."""
     from icvp_infer import distributed
     from icvp_infer.batch import BatchReport, Job, Outputs, PairOptions
-    from icvp_infer.distributed import reservations, same_engine
-    from icvp_infer.memory import BF16_WITHOUT_AMX
+    from icvp_infer.distributed import reservations
+    from icvp_infer.memory import BF16_WITHOUT_AMX, same_engine_keys
     from icvp_infer.pairing import Pair
 
     asked = []
@@ -507,8 +507,8 @@ def test_workers_that_wait_for_the_cluster_to_grow_reserve_what_any_cpu_kind_nee
     assert report.ok and len(report.written) == 3
     assert [kw["memory"] / 2**20 for kw in asked] == [3000.0, 3000.0, 4000.0]
     assert reservations(3, [8], 2, [8000.0], 3000.0, 3000.0) == [3000.0] * 3  # one kind: the same for all
-    assert same_engine({BF16_WITHOUT_AMX}) == {BF16_WITHOUT_AMX, "openvino-bf16", "openvino-f32"}
-    assert same_engine({"onnxruntime"}) == {"onnxruntime"} and same_engine(None) is None
+    assert same_engine_keys({BF16_WITHOUT_AMX}) == {BF16_WITHOUT_AMX, "openvino-bf16", "openvino-f32"}
+    assert same_engine_keys({"onnxruntime"}) == {"onnxruntime"} and same_engine_keys(None) is None
     assert reservations(2, [1, 1], 1, [], None, None) == [None, None]  # GPUs, or nothing to reserve
 
 
